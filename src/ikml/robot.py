@@ -1,0 +1,542 @@
+"""The robot model: a pytorch-kinematics chain plus a fast batched kernel.
+
+pytorch-kinematics (pk) is the source of truth for the kinematic structure: every `Robot` holds a
+float64 ``pk.SerialChain``. Its generic tree FK is slow for the hot loops of IK (many small ops per
+frame), so the chain is compiled once into a product of fixed transforms and z-axis rotations,
+
+    T(q) = P_0 · Rz(q_1) · P_1 · Rz(q_2) · ... · Rz(q_n) · P_n,
+
+where every joint axis is rotated onto z by folding a constant rotation into its neighbours. Each
+factor ``Rz(q_i) · P_i`` is linear in (cos q_i, sin q_i), so all n joint transforms come out of three
+broadcast ops, and FK is n batched 4x4 products. The tests hold this kernel to pk to 1e-12 m.
+
+Units: metres and radians in code; millimetres and degrees only in configs and reports.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import xml.etree.ElementTree as ET
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pytorch_kinematics as pk
+import torch
+from torch import Tensor
+
+__all__ = ["Robot", "load_robot"]
+
+_F64 = torch.float64
+
+
+def _rot_x(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=np.float64)
+
+
+def _rot_y(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=np.float64)
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float64)
+
+
+def _homogeneous(rot: np.ndarray | None = None, pos: Sequence[float] | None = None) -> np.ndarray:
+    m = np.eye(4, dtype=np.float64)
+    if rot is not None:
+        m[:3, :3] = rot
+    if pos is not None:
+        m[:3, 3] = np.asarray(pos, dtype=np.float64)
+    return m
+
+
+def _dh_transform(alpha: float, a: float, d: float) -> np.ndarray:
+    """Tz(d) · Tx(a) · Rx(alpha): the fixed part of one standard-DH row [m, rad]."""
+    return _homogeneous(pos=(0.0, 0.0, d)) @ _homogeneous(pos=(a, 0.0, 0.0)) @ _homogeneous(
+        _rot_x(alpha)
+    )
+
+
+def _axis_to_z_frame(axis: np.ndarray) -> np.ndarray:
+    """A rotation A (3, 3) with A @ e_z = axis, so that Rot(axis, q) = A · Rz(q) · A^T."""
+    z = axis / np.linalg.norm(axis)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+def _t3d(m: np.ndarray) -> pk.Transform3d:
+    return pk.Transform3d(matrix=torch.as_tensor(m, dtype=_F64), dtype=_F64)
+
+
+class Robot:
+    """A serial arm of revolute joints: FK, poses and geometric Jacobians, batched.
+
+    Build one with :func:`load_robot` or the ``from_*`` constructors. All methods take joint
+    vectors ``q (..., n) [rad]`` of any float dtype and device and return results in the same dtype
+    and on the same device. The public methods validate their input; the ``*_unchecked`` kernels
+    skip validation (no host sync) and are what solvers call inside their loops.
+
+    Args:
+        chain: the pytorch-kinematics serial chain (float64), the source of truth.
+        name: short identifier used in artefact paths (``datasets/<name>/...``).
+        limits_rad: (n, 2) joint limits [rad]; infinite limits become [-pi, pi].
+        source: a JSON-able description of where the robot came from (hashed into ``hash``).
+    """
+
+    def __init__(
+        self,
+        chain: pk.SerialChain,
+        name: str,
+        limits_rad: Tensor | np.ndarray | Sequence[Sequence[float]],
+        source: dict | None = None,
+    ) -> None:
+        self.chain = chain
+        self.name = str(name)
+        self.source = dict(source or {})
+        pre, post = self._compile(chain)
+        self.dof = len(post)
+        limits = torch.as_tensor(np.asarray(limits_rad, dtype=np.float64), dtype=_F64)
+        if limits.shape != (self.dof, 2):
+            raise ValueError(
+                f"robot {name!r}: limits must be ({self.dof}, 2) for {self.dof} joints, "
+                f"got {tuple(limits.shape)}"
+            )
+        if torch.isnan(limits).any() or (limits[:, 0] >= limits[:, 1]).any():
+            raise ValueError(f"robot {name!r}: every joint needs lower < upper, got {limits.tolist()}")
+        self.limits = torch.where(
+            torch.isfinite(limits), limits, torch.tensor([-math.pi, math.pi], dtype=_F64)
+        )
+        self._pre = torch.as_tensor(pre, dtype=_F64)  # (4, 4) P_0
+        post_t = torch.as_tensor(np.stack(post), dtype=_F64)  # (n, 4, 4) P_1..P_n
+        # Rz(q) · P = cos q · (Cz P) + sin q · (Sz P) + (Ez P): joint transforms are linear in (c, s)
+        cz = torch.diag(torch.tensor([1.0, 1.0, 0.0, 0.0], dtype=_F64))
+        ez = torch.diag(torch.tensor([0.0, 0.0, 1.0, 1.0], dtype=_F64))
+        sz = torch.zeros(4, 4, dtype=_F64)
+        sz[0, 1], sz[1, 0] = -1.0, 1.0
+        self._mc, self._ms, self._m0 = cz @ post_t, sz @ post_t, ez @ post_t
+        self._cache: dict[tuple[torch.dtype, torch.device], tuple[Tensor, ...]] = {}
+
+    # ------------------------------------------------------------------ construction
+    @staticmethod
+    def _compile(chain: pk.SerialChain) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Fold pk's frames into P_0 and [P_1..P_n] around z-axis joint rotations."""
+        acc = np.eye(4)
+        pre: np.ndarray | None = None
+        post: list[np.ndarray] = []
+        for frame in chain._serial_frames:
+            for offset in (frame.link.offset, frame.joint.offset):
+                if offset is not None:
+                    acc = acc @ offset.get_matrix()[0].detach().cpu().numpy().astype(np.float64)
+            jtype = frame.joint.joint_type
+            if jtype == "fixed":
+                continue
+            if jtype != "revolute":
+                raise ValueError(
+                    f"joint {frame.joint.name!r} is {jtype}; ikml supports revolute joints only"
+                )
+            a = _homogeneous(_axis_to_z_frame(frame.joint.axis.detach().cpu().numpy()))
+            acc = acc @ a
+            if pre is None:
+                pre = acc
+            else:
+                post.append(acc)
+            acc = a.T.copy()
+        if pre is None:
+            raise ValueError("the chain has no revolute joint")
+        post.append(acc)
+        return pre, post
+
+    @classmethod
+    def from_dh(
+        cls,
+        name: str,
+        alpha_deg: Sequence[float],
+        a_mm: Sequence[float],
+        d_mm: Sequence[float],
+        limits_deg: Sequence[Sequence[float]],
+        theta_offset_deg: Sequence[float] | None = None,
+        dof: int = 7,
+    ) -> Robot:
+        """A robot from a standard DH table, ``T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``.
+
+        Args:
+            name: identifier, e.g. ``"iiwa7"``.
+            alpha_deg, a_mm, d_mm: (n,) link twists [deg], lengths [mm], offsets [mm].
+            limits_deg: (n, 2) joint limits [deg].
+            theta_offset_deg: (n,) constant joint offsets [deg], zero by default.
+            dof: expected number of rows; a table of another length is refused.
+        """
+        offsets = [0.0] * dof if theta_offset_deg is None else list(theta_offset_deg)
+        columns = {
+            "alpha_deg": list(alpha_deg),
+            "a_mm": list(a_mm),
+            "d_mm": list(d_mm),
+            "theta_offset_deg": offsets,
+            "limits_deg": [list(row) for row in limits_deg],
+        }
+        for key, col in columns.items():
+            if len(col) != dof:
+                raise ValueError(f"robot {name!r}: DH column {key} has {len(col)} rows, expected {dof}")
+        values = np.array(
+            [columns["alpha_deg"], columns["a_mm"], columns["d_mm"], offsets], dtype=np.float64
+        )
+        if not np.isfinite(values).all():
+            raise ValueError(f"robot {name!r}: DH table has non-finite entries: {values.tolist()}")
+        alpha = np.deg2rad(values[0])
+        a_m, d_m = values[1] / 1000.0, values[2] / 1000.0
+        theta0 = np.deg2rad(values[3])
+
+        root = pk.Frame("base")
+        parent = root
+        fixed_before = np.eye(4)
+        for i in range(dof):
+            # pk applies joint.offset before the joint motion: Rz(theta0) commutes with Rz(q)
+            offset = fixed_before @ _homogeneous(_rot_z(theta0[i]))
+            frame = pk.Frame(
+                f"link{i + 1}",
+                joint=pk.Joint(
+                    f"joint{i + 1}", offset=_t3d(offset), joint_type="revolute",
+                    axis=(0.0, 0.0, 1.0), dtype=_F64,
+                ),
+            )
+            parent.children = [frame]
+            parent = frame
+            fixed_before = _dh_transform(alpha[i], a_m[i], d_m[i])
+        flange = pk.Frame("flange", joint=pk.Joint("flange_fixed", offset=_t3d(fixed_before)))
+        parent.children = [flange]
+        chain = pk.SerialChain(pk.Chain(root, dtype=_F64), "flange", dtype=_F64)
+        limits = np.deg2rad(np.asarray(columns["limits_deg"], dtype=np.float64))
+        source = {"kind": "dh", **columns}
+        return cls(chain, name, limits, source)
+
+    @classmethod
+    def from_urdf(
+        cls,
+        path: str | Path,
+        end_link: str,
+        root_link: str = "",
+        name: str | None = None,
+        limits_deg: Sequence[Sequence[float]] | None = None,
+    ) -> Robot:
+        """A robot from a URDF file, parsed by pytorch-kinematics with origins kept in float64.
+
+        pk converts URDF ``rpy`` through float32 (FK off by ~1e-8 m); the origins are re-read here
+        in float64 and written back into the frames before the chain is built.
+
+        Args:
+            path: the URDF file.
+            end_link: the end-effector link.
+            root_link: the base link (the URDF root by default).
+            name: identifier (the file stem by default).
+            limits_deg: (n, 2) override of the URDF joint limits [deg].
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"URDF file not found: {str(path)!r}")
+        text = path.read_text()
+        try:
+            root_frame = pk.build_chain_from_urdf(text.encode())._root
+        except Exception as exc:  # pk raises assorted parser errors
+            raise ValueError(f"could not parse URDF {str(path)!r}: {exc}") from exc
+        origins = _urdf_origins_f64(text)
+
+        def patch(frame: pk.Frame) -> None:
+            joint_origin = origins["joint"].get(frame.joint.name)
+            if joint_origin is not None:
+                frame.joint.offset = _t3d(joint_origin)
+            frame.joint.axis = frame.joint.axis.to(_F64)
+            if frame.link.offset is not None:
+                frame.link.offset = frame.link.offset.to(dtype=_F64)
+            for child in frame.children:
+                patch(child)
+
+        patch(root_frame)
+        full = pk.Chain(root_frame, dtype=_F64)
+        names = set(full.get_frame_names(exclude_fixed=False))
+        for link in (end_link, root_link):
+            if link and link not in names:
+                raise ValueError(f"link {link!r} not in URDF {str(path)!r}; links: {sorted(names)}")
+        chain = pk.SerialChain(full, end_link, root_link, dtype=_F64)
+        if limits_deg is None:
+            low, high = chain.get_joint_limits()
+            limits = np.stack([low, high], axis=1)
+        else:
+            limits = np.deg2rad(np.asarray(limits_deg, dtype=np.float64))
+        digest = hashlib.sha256(text.encode()).hexdigest()
+        source = {"kind": "urdf", "path": str(path), "end_link": end_link,
+                  "root_link": root_link, "urdf_sha256": digest}
+        return cls(chain, name or path.stem, limits, source)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def hash(self) -> str:
+        """Short digest of the kinematic parameters and limits: changes iff the robot does."""
+        h = hashlib.sha256()
+        for t in (self._pre, self._mc, self._ms, self._m0, self.limits):
+            h.update(np.round(t.numpy(), 12).tobytes())
+        return h.hexdigest()[:16]
+
+    @property
+    def shoulder_m(self) -> Tensor:
+        """(3,) [m] origin of the second joint's frame at q = 0: the workspace sphere's centre."""
+        q0 = torch.zeros(1, self.dof, dtype=_F64)
+        frames = self._frames_mat(q0)
+        return frames[1][0, :3, 3] if self.dof > 1 else self._pre[:3, 3]
+
+    @property
+    def reach_m(self) -> float:
+        """Upper bound on the distance from the shoulder to the flange [m] (d3 + d5 + d7 for iiwa)."""
+        post = self._m0 + self._mc  # P_i at q = 0
+        return float(torch.linalg.norm(post[1:, :3, 3], dim=-1).sum())
+
+    def __repr__(self) -> str:
+        return f"Robot(name={self.name!r}, dof={self.dof}, hash={self.hash})"
+
+    # ------------------------------------------------------------------ validation
+    def check_q(self, q: Tensor, what: str = "q") -> Tensor:
+        """Validate joint vectors: a float tensor (..., n), all finite. Returns ``q``."""
+        if not isinstance(q, Tensor):
+            raise TypeError(f"{what} must be a torch.Tensor, got {type(q).__name__}")
+        if not q.is_floating_point():
+            raise ValueError(f"{what} must be a float tensor, got dtype {q.dtype}")
+        if q.ndim < 1 or q.shape[-1] != self.dof:
+            raise ValueError(f"{what} must have shape (..., {self.dof}), got {tuple(q.shape)}")
+        if not bool(torch.isfinite(q).all()):
+            bad = (~torch.isfinite(q)).nonzero()[0].tolist()
+            raise ValueError(f"{what} has non-finite values (first at index {bad})")
+        return q
+
+    def within_limits(self, q: Tensor, tol_rad: float = 1e-9) -> Tensor:
+        """q (..., n) [rad] -> (...,) bool: every joint inside its limits (with slack tol_rad)."""
+        lim = self.limits.to(device=q.device, dtype=q.dtype)
+        return ((q >= lim[:, 0] - tol_rad) & (q <= lim[:, 1] + tol_rad)).all(dim=-1)
+
+    def clamp(self, q: Tensor) -> Tensor:
+        """q (..., n) [rad] -> q clamped into the joint limits."""
+        lim = self.limits.to(device=q.device, dtype=q.dtype)
+        return torch.maximum(torch.minimum(q, lim[:, 1]), lim[:, 0])
+
+    def wrap(self, q: Tensor) -> Tensor:
+        """Map each angle to its 2π-equivalent inside the limits when one exists, else clamp.
+
+        q (..., n) [rad] -> (..., n) [rad]. A Newton step that carries a joint past +π lands on the
+        same physical pose at -π instead of sticking at the limit.
+        """
+        lim = self.limits.to(device=q.device, dtype=q.dtype)
+        lo, hi = lim[:, 0], lim[:, 1]
+        wrapped = lo + torch.remainder(q - lo, 2 * math.pi)
+        inside = (q >= lo) & (q <= hi)
+        q = torch.where(inside | (wrapped > hi), q, wrapped)
+        return torch.maximum(torch.minimum(q, hi), lo)
+
+    # ------------------------------------------------------------------ sampling
+    def sample_q(
+        self, n: int, generator: torch.Generator | None = None, dtype: torch.dtype = _F64,
+        device: torch.device | str | None = None,
+    ) -> Tensor:
+        """n joint vectors uniform within the limits: (n, dof) [rad]."""
+        if int(n) < 0:
+            raise ValueError(f"n must be >= 0, got {n}")
+        device = torch.device(device) if device is not None else (
+            generator.device if generator is not None else torch.device("cpu"))
+        u = torch.rand(int(n), self.dof, generator=generator, dtype=dtype, device=device)
+        lim = self.limits.to(device=device, dtype=dtype)
+        return lim[:, 0] + u * (lim[:, 1] - lim[:, 0])
+
+    # ------------------------------------------------------------------ kernels
+    # Two layouts of the same product, both held to pytorch-kinematics by the tests: small batches
+    # are bound by per-op overhead, so they take few ops on (N, 4, 4) matrices; large batches are
+    # bound by memory traffic, where batched 4x4 products are slow, so they run on columns laid out
+    # (4, 3, N) (each column of the 3x4 transform a contiguous (3, N) block, the fixed factor one
+    # GEMM), in chunks that stay in cache.
+    _SMALL_N = 512
+    _CHUNK_N = 8192
+
+    def _consts(self, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, ...]:
+        key = (dtype, device)
+        hit = self._cache.get(key)
+        if hit is None:
+            pre, mc, ms, m0 = (t.to(device=device, dtype=dtype)
+                               for t in (self._pre, self._mc, self._ms, self._m0))
+            post_t = (mc + m0).transpose(1, 2).contiguous()  # (n, 4, 4) P_i^T
+            pre_cols = pre[:3].T.reshape(4, 3, 1).contiguous()  # (4, 3, 1) columns of P_0
+            hit = (pre, mc, ms, m0, post_t, pre_cols)
+            self._cache[key] = hit
+        return hit
+
+    def _frames_mat(self, q: Tensor) -> list[Tensor]:
+        """q (N, n) -> n + 1 transforms (N, 4, 4): frame k is the pose just before joint k+1's
+        rotation (its z column is that joint's axis); frame n is the flange."""
+        pre, mc, ms, m0 = self._consts(q.dtype, q.device)[:4]
+        c, s = torch.cos(q)[..., None, None], torch.sin(q)[..., None, None]
+        a = c * mc + s * ms + m0  # (N, n, 4, 4) Rz(q_i) · P_i
+        t = pre.expand(q.shape[0], 4, 4)
+        frames = [t]
+        for i in range(self.dof):
+            t = t @ a[:, i]
+            frames.append(t)
+        return frames
+
+    def _chain_cols(self, q: Tensor, keep_frames: bool) -> tuple[Tensor, list[Tensor]]:
+        """q (N, n) -> flange columns (4, 3, N), and the pre-joint columns (4, 3, N) of every
+        joint when keep_frames (column 2 = joint axis, column 3 = joint origin)."""
+        n_rows = q.shape[0]
+        post_t, cols = self._consts(q.dtype, q.device)[4:]
+        qt = q.T
+        c, s = torch.cos(qt), torch.sin(qt)  # (n, N)
+        t = cols.expand(4, 3, n_rows)
+        frames = []
+        for i in range(self.dof):
+            if keep_frames:
+                frames.append(t)
+            t0, t1 = t[0], t[1]
+            # columns of T · Rz(q): x' = c x + s y, y' = c y - s x; z and p unchanged
+            u = torch.stack([c[i] * t0 + s[i] * t1, c[i] * t1 - s[i] * t0,
+                             t[2].expand(3, n_rows), t[3].expand(3, n_rows)])
+            t = (post_t[i] @ u.reshape(4, 3 * n_rows)).reshape(4, 3, n_rows)
+        return t, frames
+
+    def _chunked(self, fn, q: Tensor):
+        if q.shape[0] <= self._CHUNK_N:
+            return fn(q)
+        parts = [fn(chunk) for chunk in q.split(self._CHUNK_N)]
+        if isinstance(parts[0], tuple):
+            return tuple(torch.cat(p) for p in zip(*parts))
+        return torch.cat(parts)
+
+    @staticmethod
+    def _cols_to_pose(t: Tensor) -> Tensor:
+        """(4, 3, N) columns -> (N, 4, 4) homogeneous transforms."""
+        top = t.permute(2, 1, 0)  # (N, 3, 4)
+        bottom = torch.zeros_like(top[:, :1])
+        bottom[..., 3] = 1.0
+        return torch.cat([top, bottom], dim=1)
+
+    def fk_unchecked(self, q: Tensor) -> Tensor:
+        """q (N, n) [rad] -> (N, 3) [m], no validation."""
+        if q.shape[0] <= self._SMALL_N:
+            return self._frames_mat(q)[-1][:, :3, 3]
+        return self._chunked(lambda x: self._chain_cols(x, False)[0][3].T, q)
+
+    def fk_pose_unchecked(self, q: Tensor) -> Tensor:
+        """q (N, n) [rad] -> (N, 4, 4) flange poses, no validation."""
+        if q.shape[0] <= self._SMALL_N:
+            return self._frames_mat(q)[-1]
+        return self._chunked(lambda x: self._cols_to_pose(self._chain_cols(x, False)[0]), q)
+
+    def fk_jacobian_unchecked(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """q (N, n) [rad] -> pose (N, 4, 4), geometric Jacobian (N, 6, n) [v; ω] in the base
+        frame, no validation. Column i is [z_i x (p_ee - p_i); z_i]."""
+        if q.shape[0] <= self._SMALL_N:
+            frames = self._frames_mat(q)
+            stacked = torch.stack(frames[:-1], dim=1)  # (N, n, 4, 4)
+            z, p = stacked[:, :, :3, 2], stacked[:, :, :3, 3]  # (N, n, 3) axes, origins
+            pose = frames[-1]
+            jv = torch.linalg.cross(z, pose[:, None, :3, 3] - p, dim=-1)
+            return pose, torch.cat([jv, z], dim=-1).transpose(1, 2)
+        return self._chunked(self._fk_jacobian_cols, q)
+
+    def _fk_jacobian_cols(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        t, frames = self._chain_cols(q, True)
+        stacked = torch.stack(frames)  # (n, 4, 3, N)
+        z, p = stacked[:, 2], stacked[:, 3]  # (n, 3, N)
+        jv = torch.linalg.cross(z, t[3] - p, dim=1)
+        jac = torch.cat([jv, z], dim=1).permute(2, 1, 0)  # (N, 6, n)
+        return self._cols_to_pose(t), jac
+
+    # ------------------------------------------------------------------ public API
+    def _flat(self, q: Tensor) -> tuple[Tensor, tuple[int, ...]]:
+        self.check_q(q)
+        return q.reshape(-1, self.dof), q.shape[:-1]
+
+    def fk(self, q: Tensor) -> Tensor:
+        """Flange positions. q (..., n) [rad] -> (..., 3) [m]."""
+        flat, batch = self._flat(q)
+        return self.fk_unchecked(flat).reshape(*batch, 3)
+
+    def fk_pose(self, q: Tensor) -> Tensor:
+        """Flange poses. q (..., n) [rad] -> (..., 4, 4) homogeneous transforms [m]."""
+        flat, batch = self._flat(q)
+        return self.fk_pose_unchecked(flat).reshape(*batch, 4, 4)
+
+    def jacobian(self, q: Tensor, part: str = "full") -> Tensor:
+        """Geometric Jacobian of the flange in the base frame.
+
+        Args:
+            q: (..., n) [rad].
+            part: ``"full"`` -> (..., 6, n) rows [v; ω]; ``"pos"`` -> (..., 3, n) [m/rad];
+                ``"rot"`` -> (..., 3, n) [rad/rad].
+        """
+        rows = {"full": slice(0, 6), "pos": slice(0, 3), "rot": slice(3, 6)}
+        if part not in rows:
+            raise ValueError(f"part must be one of {sorted(rows)}, got {part!r}")
+        flat, batch = self._flat(q)
+        jac = self.fk_jacobian_unchecked(flat)[1][:, rows[part]]
+        return jac.reshape(*batch, jac.shape[1], self.dof)
+
+    def fk_pk(self, q: Tensor) -> Tensor:
+        """Flange poses through pytorch-kinematics itself (slow; the oracle). q (N, n) -> (N, 4, 4)."""
+        self.check_q(q)
+        chain = self.chain
+        if chain.dtype != q.dtype or torch.device(chain.device) != q.device:
+            chain = self.chain.to(dtype=q.dtype, device=q.device)
+        return chain.forward_kinematics(q.reshape(-1, self.dof)).get_matrix()
+
+
+def _urdf_origins_f64(text: str) -> dict[str, dict[str, np.ndarray]]:
+    """Joint origins of a URDF as float64 4x4 matrices (xyz, then R = Rz(y) Ry(p) Rx(r))."""
+    out: dict[str, dict[str, np.ndarray]] = {"joint": {}}
+    root = ET.fromstring(text)
+    for joint in root.iter("joint"):
+        origin = joint.find("origin")
+        if origin is None:
+            continue
+        xyz = [float(v) for v in origin.get("xyz", "0 0 0").split()]
+        r, p, y = (float(v) for v in origin.get("rpy", "0 0 0").split())
+        out["joint"][joint.get("name")] = _homogeneous(_rot_z(y) @ _rot_y(p) @ _rot_x(r), xyz)
+    return out
+
+
+def load_robot(spec: str | dict | Robot = "iiwa7") -> Robot:
+    """A `Robot` by config name (``"iiwa7"``, ``"iiwa7_std"``), a robot config mapping with a
+    ``_target_``, or a `Robot` (returned as is).
+
+    Names resolve to ``conf/robot/<name>.yaml``.
+    """
+    if isinstance(spec, Robot):
+        return spec
+    from hydra.utils import instantiate
+    from omegaconf import DictConfig, OmegaConf
+
+    from ikml.paths import conf_dir
+
+    if isinstance(spec, str):
+        path = conf_dir() / "robot" / f"{spec}.yaml"
+        if not path.is_file():
+            known = sorted(p.stem for p in (conf_dir() / "robot").glob("*.yaml"))
+            raise ValueError(f"unknown robot {spec!r}; known: {known}")
+        cfg = OmegaConf.load(path)
+    elif isinstance(spec, dict | DictConfig):
+        cfg = OmegaConf.create(spec) if isinstance(spec, dict) else spec
+    else:
+        raise TypeError(f"robot spec must be a name, a config or a Robot, got {type(spec).__name__}")
+    if "_target_" not in cfg:
+        raise ValueError(f"robot config has no _target_: {OmegaConf.to_yaml(cfg)}")
+    try:
+        robot = instantiate(cfg)
+    except Exception as exc:  # Hydra wraps constructor errors; surface the cause
+        cause = exc.__cause__ or exc
+        if isinstance(cause, ValueError | TypeError):
+            raise ValueError(str(cause)) from exc
+        raise
+    if not isinstance(robot, Robot):
+        raise ValueError(f"robot config built a {type(robot).__name__}, not a Robot")
+    return robot

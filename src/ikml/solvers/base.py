@@ -1,0 +1,152 @@
+"""One protocol for everything that maps targets (+ optional seeds) to joint vectors."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from contextlib import contextmanager
+from typing import Protocol, runtime_checkable
+
+import torch
+from torch import Tensor
+
+from ikml.types import IKProblem, IKResult
+
+__all__ = ["Pipeline", "Solver", "Stopwatch", "check_seeds"]
+
+
+@runtime_checkable
+class Solver(Protocol):
+    """Predictors, refiners, metaheuristics and hybrids all look like this.
+
+    ``solve`` must not mutate its inputs and returns tensors on ``problem.targets``' device.
+    ``seeds`` (B, S, n) or (B, n) [rad] are initial configurations (an initial population for
+    population methods); solvers that cannot use them ignore them.
+    """
+
+    name: str
+
+    def solve(
+        self,
+        problem: IKProblem,
+        seeds: Tensor | None = None,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> IKResult: ...
+
+
+def check_seeds(problem: IKProblem, seeds: Tensor | None, dtype: torch.dtype) -> Tensor | None:
+    """Validate seeds and bring them to (B, S, n) in ``dtype`` on the targets' device.
+
+    Raises ValueError naming the problem: wrong shape, non-finite values, outside the limits.
+    """
+    if seeds is None:
+        return None
+    robot, b = problem.robot, problem.batch_size
+    if not isinstance(seeds, Tensor):
+        raise TypeError(f"seeds must be a torch.Tensor, got {type(seeds).__name__}")
+    if seeds.ndim == 2:
+        seeds = seeds[:, None, :]
+    if seeds.ndim != 3 or seeds.shape[0] != b or seeds.shape[2] != robot.dof or seeds.shape[1] < 1:
+        raise ValueError(
+            f"seeds must be (B, {robot.dof}) or (B, S, {robot.dof}) with B = {b}, "
+            f"got {tuple(seeds.shape)}"
+        )
+    if not seeds.is_floating_point():
+        raise ValueError(f"seeds must be a float tensor, got dtype {seeds.dtype}")
+    if not bool(torch.isfinite(seeds).all()):
+        raise ValueError("seeds has non-finite values")
+    inside = robot.within_limits(seeds, tol_rad=1e-6)
+    if not bool(inside.all()):
+        bt, st = (~inside).nonzero()[0].tolist()
+        raise ValueError(
+            f"seeds[{bt}, {st}] = {seeds[bt, st].tolist()} is outside the joint limits "
+            f"{robot.limits.tolist()}"
+        )
+    return robot.clamp(seeds.to(device=problem.targets.device, dtype=dtype))
+
+
+class Stopwatch:
+    """Wall-clock timing that waits for queued CUDA work, so GPU times are real."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.times_s: dict[str, float] = {}
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    @contextmanager
+    def __call__(self, key: str):
+        self._sync()
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self._sync()
+            self.times_s[key] = self.times_s.get(key, 0.0) + time.perf_counter() - start
+
+    @property
+    def total_s(self) -> float:
+        return sum(self.times_s.values())
+
+
+class Pipeline:
+    """Solvers in sequence: stage i's best q per target seeds stage i+1. Itself a `Solver`.
+
+    Per target, the pipeline keeps the best candidate seen at any stage, so adding a stage never
+    makes a target worse. Iterations add up; histories concatenate along T.
+
+    Args:
+        stages: the solvers, first to last.
+        name: shown in tables (``"dt+nr"``).
+    """
+
+    def __init__(self, stages: Sequence[Solver], name: str = "pipeline") -> None:
+        if not stages:
+            raise ValueError("a Pipeline needs at least one stage")
+        for i, stage in enumerate(stages):
+            if not isinstance(stage, Solver):
+                raise TypeError(f"stage {i} ({type(stage).__name__}) is not a Solver")
+        self.stages = list(stages)
+        self.name = name
+
+    def solve(
+        self,
+        problem: IKProblem,
+        seeds: Tensor | None = None,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> IKResult:
+        watch = Stopwatch(problem.targets.device)
+        best: IKResult | None = None
+        histories: list[Tensor] = []
+        iterations = None
+        for i, stage in enumerate(self.stages):
+            with watch(f"{i}:{stage.name}"):
+                res = stage.solve(problem, seeds, generator=generator)
+            iterations = res.iterations if iterations is None else iterations + res.iterations
+            if res.history_mm is not None:
+                histories.append(res.history_mm)
+            best = res if best is None else _better(best, res)
+            seeds = best.q.detach()[:, None, :]
+        assert best is not None
+        history = torch.cat(histories) if histories else None
+        return problem.result(
+            best.q, iterations, watch.total_s, watch.times_s, history
+        )
+
+
+def _better(old: IKResult, new: IKResult) -> IKResult:
+    """Per target, the candidate that succeeds, else the one with the lower error."""
+    take_new = (new.success & ~old.success) | ((new.success == old.success)
+                                               & (new.err_mm <= old.err_mm))
+    q = torch.where(take_new[:, None], new.q, old.q.to(new.q.dtype))
+    return IKResult(
+        q=q,
+        err_mm=torch.where(take_new, new.err_mm, old.err_mm),
+        success=torch.where(take_new, new.success, old.success),
+        iterations=new.iterations,
+        time_s=new.time_s,
+    )
