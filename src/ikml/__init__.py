@@ -1,4 +1,4 @@
-"""ikml: inverse kinematics of redundant arms by a learned first guess and batched Newton refinement."""
+"""ikml: inverse kinematics of redundant arms, a learned first guess + batched Newton refinement."""
 
 from ikml.api import available_methods, get_solver, solve
 from ikml.robot import Robot, load_robot

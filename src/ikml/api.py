@@ -61,7 +61,9 @@ def get_solver(method: str = "lm", robot: str = "iiwa7", **overrides: Any) -> So
             OmegaConf.update(node, key, value, merge=False)
     solver = instantiate(node, _convert_="partial")
     if not isinstance(solver, Solver):
-        raise ValueError(f"config {group}/{method}.yaml built a {type(solver).__name__}, not a Solver")
+        raise ValueError(
+            f"config {group}/{method}.yaml built a {type(solver).__name__}, not a Solver"
+        )
     return solver
 
 

@@ -7,8 +7,8 @@ frame), so the chain is compiled once into a product of fixed transforms and z-a
     T(q) = P_0 · Rz(q_1) · P_1 · Rz(q_2) · ... · Rz(q_n) · P_n,
 
 where every joint axis is rotated onto z by folding a constant rotation into its neighbours. Each
-factor ``Rz(q_i) · P_i`` is linear in (cos q_i, sin q_i), so all n joint transforms come out of three
-broadcast ops, and FK is n batched 4x4 products. The tests hold this kernel to pk to 1e-12 m.
+factor ``Rz(q_i) · P_i`` is linear in (cos q_i, sin q_i), so all n joint transforms come out of
+three broadcast ops, and FK is n batched 4x4 products. The tests hold this kernel to pk to 1e-12 m.
 
 Units: metres and radians in code; millimetres and degrees only in configs and reports.
 """
@@ -57,8 +57,10 @@ def _homogeneous(rot: np.ndarray | None = None, pos: Sequence[float] | None = No
 
 def _dh_transform(alpha: float, a: float, d: float) -> np.ndarray:
     """Tz(d) · Tx(a) · Rx(alpha): the fixed part of one standard-DH row [m, rad]."""
-    return _homogeneous(pos=(0.0, 0.0, d)) @ _homogeneous(pos=(a, 0.0, 0.0)) @ _homogeneous(
-        _rot_x(alpha)
+    return (
+        _homogeneous(pos=(0.0, 0.0, d))
+        @ _homogeneous(pos=(a, 0.0, 0.0))
+        @ _homogeneous(_rot_x(alpha))
     )
 
 
@@ -110,13 +112,15 @@ class Robot:
                 f"got {tuple(limits.shape)}"
             )
         if torch.isnan(limits).any() or (limits[:, 0] >= limits[:, 1]).any():
-            raise ValueError(f"robot {name!r}: every joint needs lower < upper, got {limits.tolist()}")
+            raise ValueError(
+                f"robot {name!r}: every joint needs lower < upper, got {limits.tolist()}"
+            )
         self.limits = torch.where(
             torch.isfinite(limits), limits, torch.tensor([-math.pi, math.pi], dtype=_F64)
         )
         self._pre = torch.as_tensor(pre, dtype=_F64)  # (4, 4) P_0
         post_t = torch.as_tensor(np.stack(post), dtype=_F64)  # (n, 4, 4) P_1..P_n
-        # Rz(q) · P = cos q · (Cz P) + sin q · (Sz P) + (Ez P): joint transforms are linear in (c, s)
+        # Rz(q) · P = cos q · (Cz P) + sin q · (Sz P) + (Ez P): linear in (cos q, sin q)
         cz = torch.diag(torch.tensor([1.0, 1.0, 0.0, 0.0], dtype=_F64))
         ez = torch.diag(torch.tensor([0.0, 0.0, 1.0, 1.0], dtype=_F64))
         sz = torch.zeros(4, 4, dtype=_F64)
@@ -184,7 +188,9 @@ class Robot:
         }
         for key, col in columns.items():
             if len(col) != dof:
-                raise ValueError(f"robot {name!r}: DH column {key} has {len(col)} rows, expected {dof}")
+                raise ValueError(
+                    f"robot {name!r}: DH column {key} has {len(col)} rows, expected {dof}"
+                )
         values = np.array(
             [columns["alpha_deg"], columns["a_mm"], columns["d_mm"], offsets], dtype=np.float64
         )
@@ -203,8 +209,11 @@ class Robot:
             frame = pk.Frame(
                 f"link{i + 1}",
                 joint=pk.Joint(
-                    f"joint{i + 1}", offset=_t3d(offset), joint_type="revolute",
-                    axis=(0.0, 0.0, 1.0), dtype=_F64,
+                    f"joint{i + 1}",
+                    offset=_t3d(offset),
+                    joint_type="revolute",
+                    axis=(0.0, 0.0, 1.0),
+                    dtype=_F64,
                 ),
             )
             parent.children = [frame]
@@ -271,8 +280,13 @@ class Robot:
         else:
             limits = np.deg2rad(np.asarray(limits_deg, dtype=np.float64))
         digest = hashlib.sha256(text.encode()).hexdigest()
-        source = {"kind": "urdf", "path": str(path), "end_link": end_link,
-                  "root_link": root_link, "urdf_sha256": digest}
+        source = {
+            "kind": "urdf",
+            "path": str(path),
+            "end_link": end_link,
+            "root_link": root_link,
+            "urdf_sha256": digest,
+        }
         return cls(chain, name or path.stem, limits, source)
 
     # ------------------------------------------------------------------ properties
@@ -293,7 +307,7 @@ class Robot:
 
     @property
     def reach_m(self) -> float:
-        """Upper bound on the distance from the shoulder to the flange [m] (d3 + d5 + d7 for iiwa)."""
+        """Upper bound on the shoulder-to-flange distance [m] (d3 + d5 + d7 for the iiwa)."""
         post = self._m0 + self._mc  # P_i at q = 0
         return float(torch.linalg.norm(post[1:, :3, 3], dim=-1).sum())
 
@@ -324,14 +338,17 @@ class Robot:
         lim = self.limits.to(device=q.device, dtype=q.dtype)
         return torch.maximum(torch.minimum(q, lim[:, 1]), lim[:, 0])
 
-    def wrap(self, q: Tensor) -> Tensor:
+    def wrap(self, q: Tensor, dim: int = -1) -> Tensor:
         """Map each angle to its 2π-equivalent inside the limits when one exists, else clamp.
 
-        q (..., n) [rad] -> (..., n) [rad]. A Newton step that carries a joint past +π lands on the
-        same physical pose at -π instead of sticking at the limit.
+        q (..., n) [rad] -> (..., n) [rad] (joints along ``dim``; ``dim=0`` for (n, N) columns). A
+        Newton step that carries a joint past +π lands on the same physical pose at -π instead of
+        sticking at the limit.
         """
         lim = self.limits.to(device=q.device, dtype=q.dtype)
-        lo, hi = lim[:, 0], lim[:, 1]
+        shape = [1] * q.ndim
+        shape[dim] = self.dof
+        lo, hi = lim[:, 0].reshape(shape), lim[:, 1].reshape(shape)
         wrapped = lo + torch.remainder(q - lo, 2 * math.pi)
         inside = (q >= lo) & (q <= hi)
         q = torch.where(inside | (wrapped > hi), q, wrapped)
@@ -339,14 +356,20 @@ class Robot:
 
     # ------------------------------------------------------------------ sampling
     def sample_q(
-        self, n: int, generator: torch.Generator | None = None, dtype: torch.dtype = _F64,
+        self,
+        n: int,
+        generator: torch.Generator | None = None,
+        dtype: torch.dtype = _F64,
         device: torch.device | str | None = None,
     ) -> Tensor:
         """n joint vectors uniform within the limits: (n, dof) [rad]."""
         if int(n) < 0:
             raise ValueError(f"n must be >= 0, got {n}")
-        device = torch.device(device) if device is not None else (
-            generator.device if generator is not None else torch.device("cpu"))
+        device = (
+            torch.device(device)
+            if device is not None
+            else (generator.device if generator is not None else torch.device("cpu"))
+        )
         u = torch.rand(int(n), self.dof, generator=generator, dtype=dtype, device=device)
         lim = self.limits.to(device=device, dtype=dtype)
         return lim[:, 0] + u * (lim[:, 1] - lim[:, 0])
@@ -358,17 +381,19 @@ class Robot:
     # (4, 3, N) (each column of the 3x4 transform a contiguous (3, N) block, the fixed factor one
     # GEMM), in chunks that stay in cache.
     _SMALL_N = 512
-    _CHUNK_N = 8192
+    _CHUNK_N = 65536
 
     def _consts(self, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, ...]:
         key = (dtype, device)
         hit = self._cache.get(key)
         if hit is None:
-            pre, mc, ms, m0 = (t.to(device=device, dtype=dtype)
-                               for t in (self._pre, self._mc, self._ms, self._m0))
+            pre, mc, ms, m0 = (
+                t.to(device=device, dtype=dtype) for t in (self._pre, self._mc, self._ms, self._m0)
+            )
             post_t = (mc + m0).transpose(1, 2).contiguous()  # (n, 4, 4) P_i^T
             pre_cols = pre[:3].T.reshape(4, 3, 1).contiguous()  # (4, 3, 1) columns of P_0
-            hit = (pre, mc, ms, m0, post_t, pre_cols)
+            sign = torch.tensor([1.0, -1.0], dtype=dtype, device=device)[:, None, None]
+            hit = (pre, mc, ms, m0, post_t, pre_cols, sign)
             self._cache[key] = hit
         return hit
 
@@ -385,24 +410,37 @@ class Robot:
             frames.append(t)
         return frames
 
-    def _chain_cols(self, q: Tensor, keep_frames: bool) -> tuple[Tensor, list[Tensor]]:
-        """q (N, n) -> flange columns (4, 3, N), and the pre-joint columns (4, 3, N) of every
+    def _chain_cols(self, qt: Tensor, keep_frames: bool) -> tuple[Tensor, list[Tensor]]:
+        """qt (n, N) -> flange columns (4, 3, N), and the pre-joint columns (4, 3, N) of every
         joint when keep_frames (column 2 = joint axis, column 3 = joint origin)."""
-        n_rows = q.shape[0]
-        post_t, cols = self._consts(q.dtype, q.device)[4:]
-        qt = q.T
-        c, s = torch.cos(qt), torch.sin(qt)  # (n, N)
+        n_rows = qt.shape[1]
+        post_t, cols, sign = self._consts(qt.dtype, qt.device)[4:]
+        c, s = torch.cos(qt)[:, None, None], torch.sin(qt)[:, None, None]  # (n, 1, 1, N)
         t = cols.expand(4, 3, n_rows)
         frames = []
         for i in range(self.dof):
             if keep_frames:
                 frames.append(t)
-            t0, t1 = t[0], t[1]
-            # columns of T · Rz(q): x' = c x + s y, y' = c y - s x; z and p unchanged
-            u = torch.stack([c[i] * t0 + s[i] * t1, c[i] * t1 - s[i] * t0,
-                             t[2].expand(3, n_rows), t[3].expand(3, n_rows)])
+            xy = t[:2]
+            # columns of T · Rz(q): [x', y'] = c [x, y] + s [y, -x]; z and p unchanged
+            u = torch.cat([c[i] * xy + s[i] * (xy.flip(0) * sign), t[2:].expand(2, 3, n_rows)])
             t = (post_t[i] @ u.reshape(4, 3 * n_rows)).reshape(4, 3, n_rows)
         return t, frames
+
+    def fk_jacobian_cols(self, qt: Tensor) -> tuple[Tensor, Tensor]:
+        """Structure-of-arrays FK + Jacobian for solver loops, no validation.
+
+        Args:
+            qt: (n, N) [rad] joint vectors as columns.
+
+        Returns:
+            flange (4, 3, N): the columns x, y, z (rotation) and p (position [m]) of each pose;
+            jac (6, n, N): the geometric Jacobian [v; ω], batch last.
+        """
+        t, frames = self._chain_cols(qt, True)
+        z = torch.stack([f[2] for f in frames], dim=1)  # (3, n, N) joint axes
+        d = t[3][:, None] - torch.stack([f[3] for f in frames], dim=1)  # (3, n, N) joint->flange
+        return t, torch.cat([_cross(z, d, dim=0), z])
 
     def _chunked(self, fn, q: Tensor):
         if q.shape[0] <= self._CHUNK_N:
@@ -424,13 +462,13 @@ class Robot:
         """q (N, n) [rad] -> (N, 3) [m], no validation."""
         if q.shape[0] <= self._SMALL_N:
             return self._frames_mat(q)[-1][:, :3, 3]
-        return self._chunked(lambda x: self._chain_cols(x, False)[0][3].T, q)
+        return self._chunked(lambda x: self._chain_cols(x.T, False)[0][3].T, q)
 
     def fk_pose_unchecked(self, q: Tensor) -> Tensor:
         """q (N, n) [rad] -> (N, 4, 4) flange poses, no validation."""
         if q.shape[0] <= self._SMALL_N:
             return self._frames_mat(q)[-1]
-        return self._chunked(lambda x: self._cols_to_pose(self._chain_cols(x, False)[0]), q)
+        return self._chunked(lambda x: self._cols_to_pose(self._chain_cols(x.T, False)[0]), q)
 
     def fk_jacobian_unchecked(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """q (N, n) [rad] -> pose (N, 4, 4), geometric Jacobian (N, 6, n) [v; ω] in the base
@@ -442,15 +480,11 @@ class Robot:
             pose = frames[-1]
             jv = torch.linalg.cross(z, pose[:, None, :3, 3] - p, dim=-1)
             return pose, torch.cat([jv, z], dim=-1).transpose(1, 2)
-        return self._chunked(self._fk_jacobian_cols, q)
+        return self._chunked(self._fk_jacobian_batch_first, q)
 
-    def _fk_jacobian_cols(self, q: Tensor) -> tuple[Tensor, Tensor]:
-        t, frames = self._chain_cols(q, True)
-        stacked = torch.stack(frames)  # (n, 4, 3, N)
-        z, p = stacked[:, 2], stacked[:, 3]  # (n, 3, N)
-        jv = torch.linalg.cross(z, t[3] - p, dim=1)
-        jac = torch.cat([jv, z], dim=1).permute(2, 1, 0)  # (N, 6, n)
-        return self._cols_to_pose(t), jac
+    def _fk_jacobian_batch_first(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        t, jac = self.fk_jacobian_cols(q.T)
+        return self._cols_to_pose(t), jac.permute(2, 0, 1)
 
     # ------------------------------------------------------------------ public API
     def _flat(self, q: Tensor) -> tuple[Tensor, tuple[int, ...]]:
@@ -483,12 +517,20 @@ class Robot:
         return jac.reshape(*batch, jac.shape[1], self.dof)
 
     def fk_pk(self, q: Tensor) -> Tensor:
-        """Flange poses through pytorch-kinematics itself (slow; the oracle). q (N, n) -> (N, 4, 4)."""
+        """Flange poses through pytorch-kinematics itself (slow: the oracle). q (N, n) -> (N, 4, 4)"""
         self.check_q(q)
         chain = self.chain
         if chain.dtype != q.dtype or torch.device(chain.device) != q.device:
             chain = self.chain.to(dtype=q.dtype, device=q.device)
         return chain.forward_kinematics(q.reshape(-1, self.dof)).get_matrix()
+
+
+def _cross(a: Tensor, b: Tensor, dim: int) -> Tensor:
+    """Cross product along ``dim`` (size 3) by slicing: cheaper than linalg.cross on strided
+    batch-last layouts."""
+    a0, a1, a2 = a.unbind(dim)
+    b0, b1, b2 = b.unbind(dim)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=dim)
 
 
 def _urdf_origins_f64(text: str) -> dict[str, dict[str, np.ndarray]]:
@@ -527,7 +569,9 @@ def load_robot(spec: str | dict | Robot = "iiwa7") -> Robot:
     elif isinstance(spec, dict | DictConfig):
         cfg = OmegaConf.create(spec) if isinstance(spec, dict) else spec
     else:
-        raise TypeError(f"robot spec must be a name, a config or a Robot, got {type(spec).__name__}")
+        raise TypeError(
+            f"robot spec must be a name, a config or a Robot, got {type(spec).__name__}"
+        )
     if "_target_" not in cfg:
         raise ValueError(f"robot config has no _target_: {OmegaConf.to_yaml(cfg)}")
     try:

@@ -13,9 +13,7 @@ from ikml.robot import Robot
 __all__ = ["IKProblem", "IKResult", "pose_errors"]
 
 
-def pose_errors(
-    robot: Robot, q: Tensor, targets: Tensor
-) -> tuple[Tensor, Tensor | None]:
+def pose_errors(robot: Robot, q: Tensor, targets: Tensor) -> tuple[Tensor, Tensor | None]:
     """Position and orientation error of joint vectors against targets.
 
     Args:

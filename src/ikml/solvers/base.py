@@ -133,15 +133,14 @@ class Pipeline:
             seeds = best.q.detach()[:, None, :]
         assert best is not None
         history = torch.cat(histories) if histories else None
-        return problem.result(
-            best.q, iterations, watch.total_s, watch.times_s, history
-        )
+        return problem.result(best.q, iterations, watch.total_s, watch.times_s, history)
 
 
 def _better(old: IKResult, new: IKResult) -> IKResult:
     """Per target, the candidate that succeeds, else the one with the lower error."""
-    take_new = (new.success & ~old.success) | ((new.success == old.success)
-                                               & (new.err_mm <= old.err_mm))
+    take_new = (new.success & ~old.success) | (
+        (new.success == old.success) & (new.err_mm <= old.err_mm)
+    )
     q = torch.where(take_new[:, None], new.q, old.q.to(new.q.dtype))
     return IKResult(
         q=q,

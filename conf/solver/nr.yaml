@@ -1,0 +1,13 @@
+# The paper's Newton-Raphson (eq. 9): q ← q + J⁺ e with the right pseudo-inverse, random seeds + restarts.
+_target_: ikml.solvers.newton.NewtonRaphson
+name: nr
+eps: 1.0e-12           # Tikhonov floor on J Jᵀ, only for exact singularities
+max_step_rad: null     # null = the paper's uncapped step
+max_iters: 30          # the paper's iteration count
+n_seeds: 1
+retries: [4, 16, 64]
+refine_joints: null
+rot_weight: 0.5
+dtype: float64
+differentiable: false
+compile: false

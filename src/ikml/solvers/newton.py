@@ -1,0 +1,438 @@
+"""Batched Newton-family refiners: one loop, steps that differ only in the linear solve.
+
+The loop (`LeastSquaresRefiner`) owns seeds, iterations, convergence, freezing, joint limits,
+restarts and bookkeeping; subclasses implement only `step` (theseus' shape):
+
+- `NewtonRaphson`: the paper's eq. 9, ``dq = J⁺ e`` with the right pseudo-inverse of the 3x7
+  position Jacobian, ``J⁺ = Jᵀ (J Jᵀ)⁻¹`` (a 1e-12 floor keeps it finite at singularities).
+- `LevenbergMarquardt`: damped least squares with Chan-style adaptive damping,
+  ``dq = Jᵀ (J Jᵀ + λ I)⁻¹ e`` with ``λ = k · ½‖e‖²`` (Chan & Lawrence; the best of the damping
+  schemes measured by Haviland & Corke). The push-through identity gives the 7x7 normal equations
+  ``(JᵀJ + λI)⁻¹ Jᵀ e`` from an m x m solve, m = 3 (position) or 6 (pose).
+
+Everything is batched over N = B targets x S seeds; converged rows freeze (masks, no per-target
+loop); the loop exits when no row is active. Results never leave the joint limits.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import Tensor
+
+from ikml.robot import Robot
+from ikml.solvers.base import Stopwatch, check_seeds
+from ikml.types import IKProblem, IKResult
+
+__all__ = [
+    "LeastSquaresRefiner",
+    "LevenbergMarquardt",
+    "NewtonRaphson",
+    "damped_step",
+    "pose_residual",
+    "spd_solve",
+]
+
+_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+def spd_solve(a: Tensor, b: Tensor) -> Tensor:
+    """Solve a x = b for symmetric positive definite a, batch last.
+
+    Args:
+        a: (m, m, N); b: (m, N).
+
+    Returns:
+        x (m, N). For m = 3 (the position problem) the adjugate formula is a dozen elementwise ops,
+        far cheaper than N tiny LAPACK calls on a CPU; other sizes go to a batched Cholesky.
+    """
+    if a.shape[0] != 3:
+        chol = torch.linalg.cholesky(a.permute(2, 0, 1))
+        return torch.cholesky_solve(b.T[..., None], chol)[..., 0].T
+    a00, a01, a02, a11, a12, a22 = a[0, 0], a[0, 1], a[0, 2], a[1, 1], a[1, 2], a[2, 2]
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    inv_det = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
+    b0, b1, b2 = b[0], b[1], b[2]
+    return (
+        torch.stack(
+            [
+                c00 * b0 + c01 * b1 + c02 * b2,
+                c01 * b0 + c11 * b1 + c12 * b2,
+                c02 * b0 + c12 * b1 + c22 * b2,
+            ]
+        )
+        * inv_det
+    )
+
+
+def damped_step(jac: Tensor, e: Tensor, lam: Tensor) -> Tensor:
+    """dq = Jᵀ (J Jᵀ + λ I)⁻¹ e, batch last. jac (m, k, N), e (m, N), lam (N,) -> dq (k, N)."""
+    m = jac.shape[0]
+    jjt = (jac[:, None] * jac[None]).sum(dim=2)  # (m, m, N)
+    eye = torch.eye(m, dtype=jac.dtype, device=jac.device)[..., None]
+    # a floor relative to the matrix scale keeps J Jᵀ + λI positive definite in the working
+    # precision (float32 included) at singular configurations
+    trace = jjt.diagonal(dim1=0, dim2=1).sum(dim=-1)
+    lam = lam + (16 * torch.finfo(jac.dtype).eps) * trace
+    y = spd_solve(jjt + lam * eye, e)
+    return (jac * y[:, None]).sum(dim=0)
+
+
+def pose_residual(
+    flange: Tensor, targets: Tensor, rot_weight: float
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Residual of flange poses against targets, batch last.
+
+    Args:
+        flange: (4, 3, N) pose columns x, y, z, p of the current flange poses.
+        targets: (3, N) positions [m], or (4, 3, N) pose columns.
+        rot_weight: metres of residual per radian of orientation error (pose targets).
+
+    Returns:
+        e (3, N) or (6, N) residual [m], err_m (N,) position error, rot_err_rad (N,) or None.
+    """
+    if targets.shape[0] == 3 and targets.ndim == 2:
+        e = targets - flange[3]
+        return e, _norm0(e), None
+    e_pos = targets[3] - flange[3]
+    r, rt = flange[:3], targets[:3]  # (3 columns, 3, N)
+    # Siciliano's orientation error ½ Σ n × n_d: the rotation vector to first order, smooth
+    # everywhere, so the same Newton step serves rotation and position
+    e_rot = 0.5 * _cross(r, rt).sum(dim=0)
+    tr = (r * rt).sum(dim=(0, 1))
+    rot_err = torch.acos(((tr - 1.0) / 2.0).clamp(-1.0, 1.0))
+    return torch.cat([e_pos, rot_weight * e_rot]), _norm0(e_pos), rot_err
+
+
+def _norm0(x: Tensor) -> Tensor:
+    """Euclidean norm over dim 0; linalg.norm's strided reduction is ~30x slower here."""
+    return (x * x).sum(dim=0).sqrt()
+
+
+def _cross(a: Tensor, b: Tensor) -> Tensor:
+    """Cross product along dim 1 of (c, 3, N) tensors."""
+    a0, a1, a2 = a.unbind(1)
+    b0, b1, b2 = b.unbind(1)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=1)
+
+
+class LeastSquaresRefiner:
+    """The shared Newton loop. Subclasses implement `step`.
+
+    Args:
+        name: shown in tables.
+        max_iters: iterations per round.
+        n_seeds: random seeds per target when no seeds are given (S).
+        retries: seeds per target of each restart round; each round re-solves only the targets
+            still unsolved, from fresh uniform seeds (ikflow's repeat counts). ``[]`` = single shot.
+            With ``refine_joints`` only those joints are redrawn.
+        refine_joints: 0-based indices of the joints to move (the paper's DTNR moves joints 1-3:
+            ``[0, 1, 2]``); the others keep their seed values. None = all.
+        rot_weight: residual metres per radian, full-pose targets.
+        dtype: ``"float64"`` (default) or ``"float32"``: the loop's precision.
+        differentiable: keep the iterations on the autograd graph (gradients reach the seeds).
+        callback: ``callback(iteration, best_err_mm (N,))`` after every iteration.
+        compile: fuse each iteration with ``torch.compile`` (one-off compile cost of seconds;
+            pays off for repeated solves, e.g. single-target latency).
+    """
+
+    def __init__(
+        self,
+        name: str,
+        max_iters: int = 20,
+        n_seeds: int = 1,
+        retries: Sequence[int] = (4, 16, 64),
+        refine_joints: Sequence[int] | None = None,
+        rot_weight: float = 0.5,
+        dtype: str = "float64",
+        differentiable: bool = False,
+        callback: Callable[[int, Tensor], None] | None = None,
+        compile: bool = False,
+    ) -> None:
+        if int(max_iters) < 1:
+            raise ValueError(f"max_iters must be >= 1, got {max_iters}")
+        if int(n_seeds) < 1:
+            raise ValueError(f"n_seeds must be >= 1, got {n_seeds}")
+        retries = [int(r) for r in retries]
+        if any(r < 1 for r in retries):
+            raise ValueError(f"retries must be positive seed counts, got {retries}")
+        if dtype not in _DTYPES:
+            raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
+        if not rot_weight > 0:
+            raise ValueError(f"rot_weight must be > 0, got {rot_weight}")
+        self.name = name
+        self.max_iters = int(max_iters)
+        self.n_seeds = int(n_seeds)
+        self.retries = retries
+        self.refine_joints = None if refine_joints is None else [int(j) for j in refine_joints]
+        self.rot_weight = float(rot_weight)
+        self.dtype = _DTYPES[dtype]
+        self.differentiable = bool(differentiable)
+        self.callback = callback
+        self.compile = bool(compile)
+        self._compiled = None
+
+    # -------------------------------------------------------------- the step (subclasses)
+    def step(self, jac: Tensor, e: Tensor) -> Tensor:
+        """jac (m, k, N) Jacobian of the refined joints, e (m, N) residual -> dq (k, N) [rad].
+
+        Batch last, as the loop runs (m = 3 position rows or 6 pose rows, k refined joints)."""
+        raise NotImplementedError
+
+    # -------------------------------------------------------------- the loop
+    def _joint_index(self, robot: Robot, device: torch.device) -> Tensor | None:
+        if self.refine_joints is None:
+            return None
+        bad = [j for j in self.refine_joints if not 0 <= j < robot.dof]
+        if bad or not self.refine_joints or len(set(self.refine_joints)) != len(self.refine_joints):
+            raise ValueError(
+                f"refine_joints must be distinct 0-based joint indices in [0, {robot.dof}), "
+                f"got {self.refine_joints}"
+            )
+        return torch.tensor(self.refine_joints, device=device)
+
+    def _update(
+        self,
+        robot: Robot,
+        q: Tensor,
+        tgt: Tensor,
+        joints: Tensor | None,
+        tol_m: float,
+        rot_tol_rad: float,
+        best: tuple[Tensor, ...],
+        active: Tensor,
+        group: int = 1,
+    ) -> tuple[Tensor, tuple[Tensor, ...], Tensor]:
+        """One iteration, batch last: evaluate q, fold it into the best-so-far, take a step.
+
+        A pure tensor function (no host sync), so ``compile=True`` can fuse it into one kernel.
+
+        Args:
+            q: (n, N) [rad]; tgt: (3, N) or (4, 3, N); active: (N,) rows still iterating.
+            best: (best_q (n, N), best_score (N,), best_err_m (N,), best_rot_rad (N,)).
+            group: consecutive rows that are seeds of one target; all stop when one converges.
+
+        Returns:
+            the stepped q (n, N) (frozen where inactive), the new best tuple, the new active mask.
+        """
+        best_q, best_score, best_err, best_rot = best
+        flange, jac = robot.fk_jacobian_cols(q)
+        e, err_m, rot_err = pose_residual(flange, tgt, self.rot_weight)
+        conv = err_m < tol_m
+        score = err_m
+        if rot_err is not None:
+            conv = conv & (rot_err < rot_tol_rad)
+            score = err_m + self.rot_weight * rot_err
+        # the best candidate so far per row: converged beats unconverged, then lower error
+        score = torch.where(conv, score - 1e6, score)
+        better = score < best_score
+        best = (
+            torch.where(better, q, best_q),
+            torch.where(better, score, best_score),
+            torch.where(better, err_m, best_err),
+            best_rot if rot_err is None else torch.where(better, rot_err, best_rot),
+        )
+        done = conv if group == 1 else conv.reshape(-1, group).any(1).repeat_interleave(group)
+        active = active & ~done
+        jac = jac[: e.shape[0]]
+        if joints is not None:
+            jac = jac[:, joints]
+        dq = self.step(jac, e)
+        if joints is not None:
+            dq = torch.zeros_like(q).index_copy(0, joints, dq)
+        return torch.where(active, robot.wrap(q + dq, dim=0), q), best, active
+
+    def refine(
+        self,
+        problem: IKProblem,
+        q0: Tensor,
+        targets: Tensor,
+        history: bool = True,
+        group: int = 1,
+    ) -> tuple[Tensor, Tensor, Tensor | None, Tensor, list[Tensor]]:
+        """Run the loop from N starting points.
+
+        The loop runs batch last (joint vectors as (n, N) columns): every op is then a contiguous
+        elementwise op or one GEMM, with no tiny batched matrix products.
+
+        Args:
+            problem: supplies the robot and the tolerances.
+            q0: (N, n) [rad] starting joint vectors, inside the limits.
+            targets: (N, 3) or (N, 4, 4) the target of each row, in the loop dtype.
+            group: rows come in consecutive groups of seeds of one target; a group stops as soon
+                as one of its seeds converges.
+
+        Returns:
+            q (N, n) best joint vector seen per row, err_m (N,), rot_err_rad (N,) or None,
+            iters (N,) iterations each row was active, and the best-error history per iteration,
+            a list of (N,) [m] tensors.
+        """
+        robot = problem.robot
+        joints = self._joint_index(robot, q0.device)
+        tgt = targets.T if targets.ndim == 2 else targets[:, :3, :].permute(2, 1, 0)
+        q = q0.T
+        n_rows = q.shape[1]
+        inf = torch.full((n_rows,), torch.inf, dtype=q.dtype, device=q.device)
+        best = (q, inf, inf, None if targets.ndim == 2 else inf)
+        active = torch.ones(n_rows, dtype=torch.bool, device=q.device)
+        iters = torch.zeros(n_rows, dtype=torch.long, device=q.device)
+        trace: list[Tensor] = []
+        update = self._compiled_update() if self.compile else self._update
+        for it in range(self.max_iters + 1):
+            was_active = active
+            q, best, active = update(
+                robot, q, tgt, joints, problem.tol_m, problem.rot_tol_rad, best, active, group
+            )
+            if history:
+                trace.append(best[2])
+            if self.callback is not None:
+                self.callback(it, best[2] * 1000.0)
+            if it == self.max_iters or not bool(active.any()):
+                break
+            iters = iters + (was_active & active).long()
+        return best[0].T, best[2], best[3], iters, trace
+
+    def _compiled_update(self):
+        if self._compiled is None:
+            self._compiled = torch.compile(self._update, dynamic=True)
+        return self._compiled
+
+    def solve(
+        self,
+        problem: IKProblem,
+        seeds: Tensor | None = None,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> IKResult:
+        """Refine seeds (B, S, n) or (B, n), or n_seeds uniform random seeds per target, then run
+        the restart rounds on the targets still unsolved. Returns the best q per target."""
+        grad = torch.enable_grad() if self.differentiable else torch.no_grad()
+        with grad:
+            return self._solve(problem, seeds, generator)
+
+    def _uniform_seeds(self, robot: Robot, n: int, device, generator) -> Tensor:
+        if generator is not None and generator.device != device:
+            raise ValueError(f"generator is on {generator.device}, targets on {device}")
+        return robot.sample_q(n, generator, dtype=self.dtype, device=device)
+
+    def _solve(self, problem: IKProblem, seeds, generator) -> IKResult:
+        robot, b, dev = problem.robot, problem.batch_size, problem.targets.device
+        watch = Stopwatch(dev)
+        with watch(self.name):
+            seeds = check_seeds(problem, seeds, self.dtype)
+            if seeds is None:
+                seeds = self._uniform_seeds(robot, b * self.n_seeds, dev, generator)
+                seeds = seeds.reshape(b, self.n_seeds, robot.dof)
+            targets = problem.targets.to(self.dtype)
+            q, err, rot, iters, trace = self._round(problem, seeds, targets)
+            solved = problem.converged(err, rot)
+            history = [torch.stack(trace)] if trace else []
+            for k in self.retries:
+                todo = (~solved).nonzero()[:, 0]
+                if todo.numel() == 0:
+                    break
+                fresh = self._uniform_seeds(robot, todo.numel() * k, dev, generator)
+                fresh = fresh.reshape(-1, k, robot.dof)
+                if self.refine_joints is not None:
+                    # only the refined joints restart; the others keep the first seed's values
+                    keep = torch.ones(robot.dof, dtype=torch.bool, device=dev)
+                    keep[self.refine_joints] = False
+                    fresh = torch.where(keep, seeds[todo, :1], fresh)
+                q_r, err_r, rot_r, it_r, trace_r = self._round(problem, fresh, targets[todo])
+                take = _less(err_r, rot_r, problem, err[todo], None if rot is None else rot[todo])
+                idx = todo[take]
+                q = q.index_copy(0, idx, q_r[take])
+                err = err.index_copy(0, idx, err_r[take])
+                if rot is not None:
+                    rot = rot.index_copy(0, idx, rot_r[take])
+                iters = iters.index_add(0, todo, it_r)
+                solved = problem.converged(err, rot)
+                if trace_r:
+                    last = history[-1][-1]
+                    rows = torch.stack(trace_r)  # (T_r, len(todo))
+                    block = last.expand(rows.shape[0], b).clone()
+                    block[:, todo] = torch.minimum(rows, last[todo])
+                    history.append(block)
+        hist_mm = torch.cat(history) * 1000.0 if history else None
+        return problem.result(q, iters, watch.total_s, watch.times_s, hist_mm)
+
+    def _round(
+        self, problem: IKProblem, seeds: Tensor, targets: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor | None, Tensor, list[Tensor]]:
+        """Refine seeds (B, S, n) against targets (B, ...); keep the best seed per target."""
+        b, s, n = seeds.shape
+        tgt = targets.repeat_interleave(s, dim=0) if s > 1 else targets
+        q, err, rot, iters, trace = self.refine(problem, seeds.reshape(b * s, n), tgt, group=s)
+        score = err if rot is None else err + self.rot_weight * rot
+        score = torch.where(problem.converged(err, rot), score - 1e6, score).reshape(b, s)
+        pick = score.argmin(dim=1)
+        ar = torch.arange(b, device=seeds.device)
+        flat = ar * s + pick
+        iters_t = iters.reshape(b, s).amax(dim=1)  # seeds of one target run in lockstep
+        trace_t = [t.reshape(b, s).amin(dim=1) for t in trace]
+        return (q[flat], err[flat], None if rot is None else rot[flat], iters_t, trace_t)
+
+
+def _less(err_new, rot_new, problem: IKProblem, err_old, rot_old) -> Tensor:
+    """Rows where the new candidate beats the old: converged first, then lower position error."""
+    c_new, c_old = problem.converged(err_new, rot_new), problem.converged(err_old, rot_old)
+    return (c_new & ~c_old) | ((c_new == c_old) & (err_new < err_old))
+
+
+class NewtonRaphson(LeastSquaresRefiner):
+    """The paper's Newton-Raphson, eq. 9: ``q ← q + J⁺ e`` (right pseudo-inverse).
+
+    Args:
+        eps: Tikhonov floor on J Jᵀ, only to keep the step finite at exact singularities.
+        max_step_rad: cap on the step's norm [rad] (None = the paper's uncapped step).
+        **kwargs: see `LeastSquaresRefiner`.
+    """
+
+    def __init__(
+        self,
+        name: str = "nr",
+        eps: float = 1e-12,
+        max_step_rad: float | None = None,
+        max_iters: int = 30,
+        **kwargs,
+    ) -> None:
+        super().__init__(name=name, max_iters=max_iters, **kwargs)
+        self.eps = float(eps)
+        self.max_step_rad = None if max_step_rad is None else float(max_step_rad)
+
+    def step(self, jac: Tensor, e: Tensor) -> Tensor:
+        lam = torch.full(e.shape[1:], self.eps, dtype=e.dtype, device=e.device)
+        dq = damped_step(jac, e, lam)
+        if self.max_step_rad is not None:
+            norm = _norm0(dq)
+            dq = dq * (self.max_step_rad / norm.clamp_min(self.max_step_rad))
+        return dq
+
+
+class LevenbergMarquardt(LeastSquaresRefiner):
+    """Damped least squares with Chan-style damping ``λ = k · ½‖e‖² + λ_min``.
+
+    Args:
+        k: damping gain [1/m²]: large steps far from the target, Gauss-Newton near it.
+        lambda_min: floor that keeps J Jᵀ + λI invertible at singular configurations.
+        **kwargs: see `LeastSquaresRefiner`.
+    """
+
+    def __init__(
+        self, name: str = "lm", k: float = 0.1, lambda_min: float = 1e-9, **kwargs
+    ) -> None:
+        super().__init__(name=name, **kwargs)
+        if not k >= 0 or not lambda_min > 0:
+            raise ValueError(f"need k >= 0 and lambda_min > 0, got k={k}, lambda_min={lambda_min}")
+        self.k = float(k)
+        self.lambda_min = float(lambda_min)
+
+    def step(self, jac: Tensor, e: Tensor) -> Tensor:
+        lam = self.k * 0.5 * (e * e).sum(dim=0) + self.lambda_min
+        return damped_step(jac, e, lam)
