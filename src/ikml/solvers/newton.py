@@ -282,20 +282,45 @@ class LeastSquaresRefiner:
         best = (q, inf, inf, None if targets.ndim == 2 else inf)
         active = torch.ones(n_rows, dtype=torch.bool, device=q.device)
         iters = torch.zeros(n_rows, dtype=torch.long, device=q.device)
+        # Rows that converged are frozen, but still cost a full iteration while they sit in the
+        # batch; whenever at most half the rows are active, the loop moves on with the active
+        # ones only (`idx` maps them to the full batch; their results are written back at the end).
+        full: list | None = None  # [best tuple, iters] of the full batch once compacted
+        idx: Tensor | None = None
         trace: list[Tensor] = []
         update = self._compiled_update() if self.compile else self._update
+
+        def write_back() -> tuple[tuple[Tensor | None, ...], Tensor]:
+            if full is None:
+                return best, iters
+            fb, fi = full
+            merged = tuple(None if f is None else f.index_copy(-1, idx, b) for f, b in
+                           zip(fb, best))
+            return merged, fi.index_copy(0, idx, iters)
+
         for it in range(self.max_iters + 1):
             was_active = active
             q, best, active = update(
                 robot, q, tgt, joints, problem.tol_m, problem.rot_tol_rad, best, active, group
             )
-            if history:
-                trace.append(best[2])
-            if self.callback is not None:
-                self.callback(it, best[2] * 1000.0)
-            if it == self.max_iters or not bool(active.any()):
-                break
             iters = iters + (was_active & active).long()
+            if history or self.callback is not None:
+                err_now = best[2] if full is None else full[0][2].index_copy(0, idx, best[2])
+                if history:
+                    trace.append(err_now)
+                if self.callback is not None:
+                    self.callback(it, err_now * 1000.0)
+            n_active = int(active.sum())
+            if it == self.max_iters or n_active == 0:
+                break
+            if n_active <= active.shape[0] // 2:
+                full = list(write_back())
+                keep = active.nonzero()[:, 0]
+                idx = keep if idx is None else idx[keep]
+                q, tgt = q[:, keep], tgt[..., keep]
+                best = tuple(None if t is None else t[..., keep] for t in best)
+                active, iters = active[keep], iters[keep]
+        best, iters = write_back()
         return best[0].T, best[2], best[3], iters, trace
 
     def _compiled_update(self):
