@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from contextlib import contextmanager
 from typing import Protocol, runtime_checkable
 
@@ -99,11 +99,18 @@ class Pipeline:
     makes a target worse. Iterations add up; histories concatenate along T.
 
     Args:
-        stages: the solvers, first to last.
-        name: shown in tables (``"dt+nr"``).
+        stages: the solvers, first to last; or a mapping ``{"0": first, "1": second, ...}``,
+            ordered by its integer keys (how Hydra composes stages from ``solver/`` configs).
+        name: shown in tables (``"dtnr"``).
     """
 
-    def __init__(self, stages: Sequence[Solver], name: str = "pipeline") -> None:
+    def __init__(self, stages: Sequence[Solver] | Mapping[str, Solver], name: str = "pipeline"):
+        if isinstance(stages, Mapping):
+            try:
+                order = sorted(stages, key=int)
+            except ValueError as exc:
+                raise ValueError(f"stage keys must be integers, got {list(stages)}") from exc
+            stages = [stages[k] for k in order]
         if not stages:
             raise ValueError("a Pipeline needs at least one stage")
         for i, stage in enumerate(stages):

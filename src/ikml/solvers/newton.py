@@ -275,11 +275,14 @@ class LeastSquaresRefiner:
         """
         robot = problem.robot
         joints = self._joint_index(robot, q0.device)
-        tgt = targets.T if targets.ndim == 2 else targets[:, :3, :].permute(2, 1, 0)
-        q = q0.T
+        # contiguous, unaliased buffers: one memory layout for every call (and one compiled graph)
+        tgt = (targets.T if targets.ndim == 2 else targets[:, :3, :].permute(2, 1, 0)).contiguous()
+        q = q0.T.contiguous()
         n_rows = q.shape[1]
-        inf = torch.full((n_rows,), torch.inf, dtype=q.dtype, device=q.device)
-        best = (q, inf, inf, None if targets.ndim == 2 else inf)
+        best = (
+            q.clone(),
+            *(torch.full((n_rows,), torch.inf, dtype=q.dtype, device=q.device) for _ in range(3)),
+        )
         active = torch.ones(n_rows, dtype=torch.bool, device=q.device)
         iters = torch.zeros(n_rows, dtype=torch.long, device=q.device)
         # Rows that converged are frozen, but still cost a full iteration while they sit in the
@@ -294,8 +297,7 @@ class LeastSquaresRefiner:
             if full is None:
                 return best, iters
             fb, fi = full
-            merged = tuple(None if f is None else f.index_copy(-1, idx, b) for f, b in
-                           zip(fb, best))
+            merged = tuple(f.index_copy(-1, idx, b) for f, b in zip(fb, best))
             return merged, fi.index_copy(0, idx, iters)
 
         for it in range(self.max_iters + 1):
@@ -318,10 +320,10 @@ class LeastSquaresRefiner:
                 keep = active.nonzero()[:, 0]
                 idx = keep if idx is None else idx[keep]
                 q, tgt = q[:, keep], tgt[..., keep]
-                best = tuple(None if t is None else t[..., keep] for t in best)
+                best = tuple(t[..., keep] for t in best)
                 active, iters = active[keep], iters[keep]
         best, iters = write_back()
-        return best[0].T, best[2], best[3], iters, trace
+        return best[0].T, best[2], None if targets.ndim == 2 else best[3], iters, trace
 
     def _compiled_update(self):
         if self._compiled is None:

@@ -1,0 +1,217 @@
+"""`python -m ikml.eval hybrid=<name>` or `solver=<name>`: the paper's protocol, Table 5.
+
+The paper (section III.B.3): 100 random targets from the workspace sphere, the same for every
+method, success = error < 1 mm. Per-target mode times each target alone, as the paper did;
+``eval.batch=true`` solves all targets in one batched call and reports throughput. Sphere targets
+that even a strong reference solve cannot reach are counted (``n_unreachable``): they fail for every
+method alike.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+from tqdm.auto import tqdm
+
+from ikml.io import atomic_path, upsert_csv, write_json_atomic
+from ikml.metrics import TABLE5_COLUMNS, convergence_curve, pad_histories, table5_row
+from ikml.paths import conf_dir
+from ikml.robot import Robot
+from ikml.solvers import LevenbergMarquardt, Solver
+from ikml.types import IKProblem
+
+__all__ = ["evaluate", "main"]
+
+log = logging.getLogger(__name__)
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _method(cfg: DictConfig) -> tuple[str, DictConfig]:
+    chosen = [g for g in ("hybrid", "solver") if cfg.get(g) is not None]
+    if len(chosen) != 1:
+        raise ValueError(
+            "pick exactly one method: `python -m ikml.eval hybrid=<name>` or `solver=<name>` "
+            f"(got {chosen or 'none'})"
+        )
+    return chosen[0], cfg[chosen[0]]
+
+
+def reference_reachable(robot: Robot, targets: torch.Tensor, tol_mm: float) -> torch.Tensor:
+    """(B,) bool: targets a strong LM (50 iterations, 1 + 16 + 64 + 256 seeds) solves. The rest
+    are treated as outside the reachable set."""
+    strong = LevenbergMarquardt(name="reference", max_iters=50, retries=[16, 64, 256])
+    gen = torch.Generator(targets.device).manual_seed(0)
+    return strong.solve(IKProblem(robot, targets, tol_mm=tol_mm), generator=gen).success
+
+
+def _solve_per_target(solver: Solver, robot: Robot, targets, cfg) -> dict[str, Any]:
+    device = targets.device
+    problems = [
+        IKProblem(robot, targets[i : i + 1], tol_mm=cfg.tol_mm) for i in range(targets.shape[0])
+    ]
+    for _ in range(int(cfg.warmup)):
+        solver.solve(problems[0], generator=torch.Generator(device).manual_seed(0))
+    qs, its, times, hists = [], [], [], []
+    for i, problem in enumerate(tqdm(problems, desc="targets", leave=False)):
+        gen = torch.Generator(device).manual_seed(int(cfg.solve_seed) + i)
+        _sync(device)
+        start = time.perf_counter()
+        res = solver.solve(problem, generator=gen)
+        _sync(device)
+        times.append(time.perf_counter() - start)
+        qs.append(res.q.detach().double())
+        its.append(res.iterations)
+        if res.history_mm is not None:
+            hists.append(res.history_mm[:, 0])
+    return {
+        "q": torch.cat(qs),
+        "iterations": torch.cat(its),
+        "time_s": torch.tensor(times, dtype=torch.float64),
+        "history_mm": pad_histories(hists) if len(hists) == len(problems) else None,
+    }
+
+
+def _solve_batch(solver: Solver, robot: Robot, targets, cfg) -> dict[str, Any]:
+    device = targets.device
+    problem = IKProblem(robot, targets, tol_mm=cfg.tol_mm)
+    for _ in range(int(cfg.warmup)):
+        solver.solve(problem, generator=torch.Generator(device).manual_seed(0))
+    gen = torch.Generator(device).manual_seed(int(cfg.solve_seed))
+    _sync(device)
+    start = time.perf_counter()
+    res = solver.solve(problem, generator=gen)
+    _sync(device)
+    elapsed = time.perf_counter() - start
+    return {
+        "q": res.q.detach().double(),
+        "iterations": res.iterations,
+        "time_s": torch.tensor([elapsed], dtype=torch.float64),
+        "history_mm": None if res.history_mm is None else res.history_mm.detach().double().cpu(),
+    }
+
+
+def evaluate(cfg: DictConfig) -> dict[str, Any]:
+    """Run one method under the paper's protocol; write metrics.json, table5.csv, the
+    convergence curve and TensorBoard scalars. Returns the flat ``eval/...`` metrics."""
+    group, node = _method(cfg)
+    ecfg = cfg.eval
+    device = _device(str(ecfg.device))
+    robot: Robot = instantiate(cfg.robot)
+    solver = instantiate(node, _convert_="partial")
+    if not isinstance(solver, Solver):
+        raise ValueError(f"{group} config built a {type(solver).__name__}, not a Solver")
+    sampler = instantiate(ecfg.sampler)
+    targets = sampler.sample(
+        robot, int(ecfg.n_targets), generator=torch.Generator().manual_seed(int(ecfg.seed))
+    )
+    targets = targets.to(device=device, dtype=torch.float64)
+    reachable = (
+        reference_reachable(robot, targets, ecfg.tol_mm)
+        if ecfg.reference_check
+        else torch.ones(targets.shape[0], dtype=torch.bool, device=device)
+    )
+
+    run = (_solve_batch if ecfg.batch else _solve_per_target)(solver, robot, targets, ecfg)
+    problem = IKProblem(robot, targets, tol_mm=ecfg.tol_mm)
+    scored = problem.result(run["q"].to(device))
+    limit_ok = robot.within_limits(run["q"])
+    row = {
+        "method": getattr(solver, "name", OmegaConf.select(node, "name") or group),
+        "mode": "batch" if ecfg.batch else "per_target",
+        "robot": robot.name,
+        **table5_row(scored.err_mm, scored.success, run["iterations"], run["time_s"], limit_ok),
+        "n_unreachable": int((~reachable).sum()),
+        "time_s": float(run["time_s"].sum()),
+    }
+    out_dir = Path(cfg.paths.output_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    curve = None
+    if run["history_mm"] is not None:
+        curve = convergence_curve(run["history_mm"], scored.success.cpu())
+        with atomic_path(out_dir / "history_mm.npy") as tmp, tmp.open("wb") as f:
+            np.save(f, run["history_mm"].numpy())
+        write_json_atomic(out_dir / "convergence.json", curve)
+    write_json_atomic(
+        out_dir / "metrics.json",
+        {
+            "row": row,
+            "method_config": OmegaConf.to_container(node, resolve=True),
+            "eval": OmegaConf.to_container(ecfg, resolve=True),
+            "robot_hash": robot.hash,
+            "targets_m": targets.cpu().tolist(),
+            "err_mm": scored.err_mm.cpu().tolist(),
+            "success": scored.success.cpu().tolist(),
+            "reachable": reachable.cpu().tolist(),
+        },
+    )
+    upsert_csv(
+        Path(cfg.paths.log_dir) / "table5.csv",
+        row,
+        key=("robot", "method", "mode"),
+        columns=TABLE5_COLUMNS,
+    )
+    _tensorboard(out_dir / "tensorboard", row, curve)
+    metrics = {f"eval/{k}": v for k, v in row.items() if isinstance(v, int | float)}
+    log.info(
+        "%s (%s): success %.3f, %.3g ms/target",
+        row["method"],
+        row["mode"],
+        row["success_rate"],
+        1000 * row["avg_time_s"],
+    )
+    return metrics
+
+
+def _tensorboard(log_dir: Path, row: dict, curve: dict | None) -> None:
+    from torch.utils.tensorboard import SummaryWriter
+
+    with SummaryWriter(str(log_dir)) as writer:
+        for key, value in row.items():
+            if isinstance(value, int | float) and np.isfinite(value):
+                writer.add_scalar(f"eval/{key}", value, 0)
+        if curve is not None:
+            for it, mean, sd in zip(curve["iteration"], curve["mean_mm"], curve["sd_mm"]):
+                writer.add_scalar("convergence/err_mm_mean", mean, it)
+                writer.add_scalar("convergence/err_mm_mean_plus_sd", mean + sd, it)
+                writer.add_scalar("convergence/err_mm_mean_minus_sd", max(mean - sd, 0.0), it)
+            from ikml.viz.convergence import plot_convergence
+
+            writer.add_figure("convergence/band", plot_convergence({row["method"]: curve}), 0)
+
+
+@hydra.main(config_path=str(conf_dir()), config_name="eval", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    try:
+        metrics = evaluate(cfg)
+    except ValueError as exc:  # bad config or missing checkpoint: one clear line, no traceback
+        raise SystemExit(f"ikml.eval: {exc}") from None
+    width = max(len(k) for k in metrics)
+    for key, value in metrics.items():
+        print(
+            f"{key:<{width}}  {value:.6g}"
+            if isinstance(value, float)
+            else f"{key:<{width}}  {value}"
+        )
+    return float(metrics["eval/success_rate"])
+
+
+if __name__ == "__main__":
+    main()

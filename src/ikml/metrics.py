@@ -1,0 +1,119 @@
+"""Table 5 of the paper, and the convergence curves behind its figures.
+
+Definitions (the paper names the columns but not all formulas; ours are these):
+
+- ``iterations``: mean iterations per target (summed over pipeline stages and restarts).
+- ``best_fitness_mm`` / ``worst_fitness_mm``: min / max final position error over all targets.
+- ``best_time_s`` / ``worst_time_s``: min / max per-target wall time (per-target mode).
+- ``avg_fitness_mm``: mean final error over the *successful* targets (the paper's "average
+  fitness"; it reports values far below its 1 mm threshold, so failures cannot be included).
+- ``weighted_fitness_mm``: the geometric mean of the error over the successful targets (floored
+  at 1e-16 mm). The paper gives no formula; its weighted column sits orders of magnitude below
+  its plain average, as a log-scale mean of errors spanning 1e-15 to 1 mm does. Our reading.
+- ``sd_mm``: standard deviation of the final error over all targets (the paper's SD column is of
+  the same order as its worst fitness, so it is over all targets, failures included).
+- ``avg_time_s``: mean per-target wall time; ``success_rate``: fraction with error < tol and
+  inside the limits.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+__all__ = ["TABLE5_COLUMNS", "convergence_curve", "pad_histories", "table5_row"]
+
+TABLE5_COLUMNS = [
+    "method",
+    "mode",
+    "robot",
+    "n_targets",
+    "iterations",
+    "best_fitness_mm",
+    "worst_fitness_mm",
+    "best_time_s",
+    "worst_time_s",
+    "avg_fitness_mm",
+    "weighted_fitness_mm",
+    "sd_mm",
+    "avg_time_s",
+    "success_rate",
+    "err_mm_p50",
+    "err_mm_p95",
+    "solves_per_s",
+    "limit_violations",
+    "n_unreachable",
+    "time_s",
+]
+
+
+def table5_row(
+    err_mm: Tensor, success: Tensor, iterations: Tensor, time_s: Tensor, limit_ok: Tensor
+) -> dict[str, float]:
+    """The Table 5 columns for one method.
+
+    Args:
+        err_mm: (B,) final position error [mm].
+        success: (B,) bool, error < tolerance and within limits.
+        iterations: (B,) iterations per target.
+        time_s: (B,) wall time per target [s] (per-target mode), or a single total (batch mode,
+            then the per-target times are total / B).
+        limit_ok: (B,) bool, the returned q is within the joint limits.
+    """
+    err = err_mm.detach().double().cpu()
+    ok = success.detach().cpu().bool()
+    its = iterations.detach().double().cpu()
+    t = time_s.detach().double().cpu().reshape(-1)
+    if t.numel() == 1 and err.numel() > 1:
+        t = t.expand(err.numel()) / err.numel()
+    n_ok = int(ok.sum())
+    nan = math.nan
+    return {
+        "n_targets": int(err.numel()),
+        "iterations": float(its.mean()),
+        "best_fitness_mm": float(err.min()),
+        "worst_fitness_mm": float(err.max()),
+        "best_time_s": float(t.min()),
+        "worst_time_s": float(t.max()),
+        "avg_fitness_mm": float(err[ok].mean()) if n_ok else nan,
+        "weighted_fitness_mm": float(err[ok].clamp_min(1e-16).log().mean().exp()) if n_ok else nan,
+        "sd_mm": float(err.std(unbiased=False)),
+        "avg_time_s": float(t.mean()),
+        "success_rate": n_ok / err.numel(),
+        "err_mm_p50": float(err.median()),
+        "err_mm_p95": float(torch.quantile(err, 0.95)),
+        "solves_per_s": float(err.numel() / t.sum()) if float(t.sum()) > 0 else nan,
+        "limit_violations": int((~limit_ok.cpu().bool()).sum()),
+    }
+
+
+def pad_histories(histories: list[Tensor]) -> Tensor:
+    """Per-target histories (T_i,) -> (T, B), each padded with its last value (best so far)."""
+    t_max = max(h.shape[0] for h in histories)
+    out = torch.empty(t_max, len(histories), dtype=torch.float64)
+    for j, h in enumerate(histories):
+        h = h.detach().double().cpu()
+        out[: h.shape[0], j] = h
+        out[h.shape[0] :, j] = h[-1]
+    return out
+
+
+def convergence_curve(history_mm: Tensor, success: Tensor | None = None) -> dict[str, list]:
+    """Mean and SD of the best-so-far error per iteration, over the successful targets when
+    ``success`` is given (the paper averages its convergence graphs over successful runs).
+
+    Args:
+        history_mm: (T, B) [mm].
+        success: (B,) bool or None.
+    """
+    h = history_mm.detach().double().cpu()
+    if success is not None and bool(success.any()):
+        h = h[:, success.cpu().bool()]
+    return {
+        "iteration": list(range(h.shape[0])),
+        "mean_mm": h.mean(dim=1).tolist(),
+        "sd_mm": h.std(dim=1, unbiased=False).tolist(),
+        "median_mm": h.median(dim=1).values.tolist(),
+    }

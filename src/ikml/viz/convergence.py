@@ -1,0 +1,41 @@
+"""Average convergence graphs with SD bands (the figures after the paper's Table 5)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+__all__ = ["plot_convergence"]
+
+
+def plot_convergence(curves: Mapping[str, Mapping[str, list]], title: str | None = None):
+    """One line per method: mean best-so-far error per iteration [mm], ±1 SD band, log scale.
+
+    Args:
+        curves: method name -> `ikml.metrics.convergence_curve` output.
+
+    Returns:
+        a matplotlib Figure (Agg canvas; pyplot is not touched).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 4.0), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for name, curve in curves.items():
+        it = np.asarray(curve["iteration"])
+        mean = np.asarray(curve["mean_mm"])
+        sd = np.asarray(curve["sd_mm"])
+        (line,) = ax.plot(it, np.maximum(mean, 1e-16), label=name)
+        # a log axis cannot show mean - sd below zero: the band's floor is a tenth of the mean
+        lo = np.maximum(mean - sd, np.maximum(mean, 1e-16) * 0.1)
+        ax.fill_between(it, lo, np.maximum(mean + sd, 1e-16), color=line.get_color(), alpha=0.2)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("best position error so far [mm]")
+    ax.axhline(1.0, color="0.5", lw=0.8, ls="--")
+    ax.set_title(title or "average convergence (successful targets, ±1 SD)")
+    ax.legend(fontsize="small")
+    return fig
