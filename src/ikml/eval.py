@@ -157,6 +157,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
             "eval": OmegaConf.to_container(ecfg, resolve=True),
             "robot_hash": robot.hash,
             "targets_m": targets.cpu().tolist(),
+            "q": run["q"].cpu().tolist(),
             "err_mm": scored.err_mm.cpu().tolist(),
             "success": scored.success.cpu().tolist(),
             "reachable": reachable.cpu().tolist(),
