@@ -261,9 +261,12 @@ class Robot:
             joint_origin = origins["joint"].get(frame.joint.name)
             if joint_origin is not None:
                 frame.joint.offset = _t3d(joint_origin)
-            frame.joint.axis = frame.joint.axis.to(_F64)
+            axis = origins["axis"].get(frame.joint.name)
+            # pk normalises axes in float32; off-axis joints need the float64 unit vector
+            frame.joint.axis = (frame.joint.axis.to(_F64) if axis is None else
+                                torch.as_tensor(axis / np.linalg.norm(axis), dtype=_F64))
             if frame.link.offset is not None:
-                frame.link.offset = frame.link.offset.to(dtype=_F64)
+                frame.link.offset = frame.link.offset.to(frame.link.offset.device, dtype=_F64)
             for child in frame.children:
                 patch(child)
 
@@ -310,6 +313,11 @@ class Robot:
         """Upper bound on the shoulder-to-flange distance [m] (d3 + d5 + d7 for the iiwa)."""
         post = self._m0 + self._mc  # P_i at q = 0
         return float(torch.linalg.norm(post[1:, :3, 3], dim=-1).sum())
+
+    def fk_factors(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The compiled chain, float64: P_0 (4, 4) and Mc, Ms, M0 (n, 4, 4) with
+        ``T(q) = P_0 · Π_i (cos q_i · Mc_i + sin q_i · Ms_i + M0_i)``. For FK outside torch."""
+        return self._pre.clone(), self._mc.clone(), self._ms.clone(), self._m0.clone()
 
     def __repr__(self) -> str:
         return f"Robot(name={self.name!r}, dof={self.dof}, hash={self.hash})"
@@ -437,6 +445,10 @@ class Robot:
             flange (4, 3, N): the columns x, y, z (rotation) and p (position [m]) of each pose;
             jac (6, n, N): the geometric Jacobian [v; ω], batch last.
         """
+        if qt.shape[1] <= self._SMALL_N:
+            # few rows: per-op overhead dominates, and the matrix path has a quarter of the ops
+            pose, jac = self.fk_jacobian_unchecked(qt.T)
+            return pose[:, :3, :].permute(2, 1, 0), jac.permute(1, 2, 0)
         t, frames = self._chain_cols(qt, True)
         z = torch.stack([f[2] for f in frames], dim=1)  # (3, n, N) joint axes
         d = t[3][:, None] - torch.stack([f[3] for f in frames], dim=1)  # (3, n, N) joint->flange
@@ -517,7 +529,7 @@ class Robot:
         return jac.reshape(*batch, jac.shape[1], self.dof)
 
     def fk_pk(self, q: Tensor) -> Tensor:
-        """Flange poses through pytorch-kinematics itself (slow: the oracle). q (N, n) -> (N, 4, 4)"""
+        """Flange poses through pytorch-kinematics (slow: the oracle). q (N, n) -> (N, 4, 4)."""
         self.check_q(q)
         chain = self.chain
         if chain.dtype != q.dtype or torch.device(chain.device) != q.device:
@@ -534,10 +546,15 @@ def _cross(a: Tensor, b: Tensor, dim: int) -> Tensor:
 
 
 def _urdf_origins_f64(text: str) -> dict[str, dict[str, np.ndarray]]:
-    """Joint origins of a URDF as float64 4x4 matrices (xyz, then R = Rz(y) Ry(p) Rx(r))."""
-    out: dict[str, dict[str, np.ndarray]] = {"joint": {}}
+    """Joint origins of a URDF as float64 4x4 matrices (xyz, then R = Rz(y) Ry(p) Rx(r)) and
+    joint axes as float64 vectors, by joint name."""
+    out: dict[str, dict[str, np.ndarray]] = {"joint": {}, "axis": {}}
     root = ET.fromstring(text)
     for joint in root.iter("joint"):
+        axis = joint.find("axis")
+        if axis is not None:
+            out["axis"][joint.get("name")] = np.array(
+                [float(v) for v in axis.get("xyz", "1 0 0").split()], dtype=np.float64)
         origin = joint.find("origin")
         if origin is None:
             continue

@@ -1,0 +1,235 @@
+"""Derivative-free local minimisers from scipy.optimize: Nelder-Mead and COBYLA.
+
+These are the one place in ikml with a Python loop over targets: scipy minimises one scalar
+function at a time, so each target (and each of its starts) is one ``scipy.optimize.minimize``
+call on the position error in millimetres. The objective is a small numpy FK (the robot's
+compiled product of fixed transforms and z rotations), far cheaper per call than a torch kernel
+on one row; ``n_workers > 1`` spreads the targets over a process pool.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.optimize import minimize
+from torch import Tensor
+
+from ikml.robot import Robot
+from ikml.solvers.base import Stopwatch, check_seeds
+from ikml.types import IKProblem, IKResult
+
+__all__ = ["COBYLA", "NelderMead", "ScipyMinimizer", "numpy_fk"]
+
+log = logging.getLogger(__name__)
+
+
+def _fk_factors(robot: Robot) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The robot's FK factors as float64 numpy: P_0 (4, 4) and Mc, Ms, M0 (n, 4, 4), with
+    T(q) = P_0 Π_i (cos q_i Mc_i + sin q_i Ms_i + M0_i)."""
+    return tuple(t.numpy() for t in robot.fk_factors())
+
+
+def numpy_fk(factors: Sequence[np.ndarray], q: np.ndarray) -> np.ndarray:
+    """Flange position of one joint vector. q (n,) [rad] -> (3,) [m]."""
+    pre, mc, ms, m0 = factors
+    c, s = np.cos(q), np.sin(q)
+    t = pre
+    for i in range(q.shape[0]):
+        t = t @ (c[i] * mc[i] + s[i] * ms[i] + m0[i])
+    return t[:3, 3]
+
+
+class _Solved(Exception):
+    """Raised by the objective to end a run as soon as the error is within tolerance."""
+
+
+def _solve_target(job: tuple) -> tuple[np.ndarray, float, int, list[float]]:
+    """Minimise one target from its starts; module level so process pools can pickle it.
+
+    Returns the best q (n,), its error [mm], the iterations used (all starts) and the best-so-far
+    error after every iteration [mm].
+    """
+    factors, target, starts, lo, hi, method, options, tol_mm, stop_at_tol = job
+    bounds = list(zip(lo, hi))
+    best = {"f": math.inf, "x": starts[0].copy()}
+    history: list[float] = []
+
+    def objective(q: np.ndarray) -> float:
+        f = 1000.0 * float(np.linalg.norm(numpy_fk(factors, np.clip(q, lo, hi)) - target))
+        if f < best["f"]:
+            best["f"], best["x"] = f, np.clip(q, lo, hi).copy()
+        if stop_at_tol and f < tol_mm:
+            raise _Solved
+        return f
+
+    def callback(*_args: Any) -> None:
+        history.append(best["f"])
+
+    iters = 0
+    for x0 in starts:
+        n_before = len(history)
+        try:
+            res = minimize(
+                objective, x0, method=method, bounds=bounds, options=options, callback=callback
+            )
+            iters += int(getattr(res, "nit", 0) or len(history) - n_before)
+        except _Solved:
+            iters += len(history) - n_before + 1
+            history.append(best["f"])
+            break
+        if best["f"] < tol_mm:
+            break
+    return best["x"], best["f"], iters, history
+
+
+class ScipyMinimizer:
+    """``scipy.optimize.minimize`` per target (and per start) on the position error [mm].
+
+    Args:
+        name: shown in tables.
+        method: a derivative-free scipy method (``"Nelder-Mead"``, ``"COBYLA"``, ``"Powell"``).
+        options: the method's scipy options (``maxiter``, ``xatol``, ``rhobeg``, ...).
+        n_starts: random starts per target when no seeds are given, tried in turn until one
+            succeeds.
+        stop_at_tol: end a run once the error is below the problem's tolerance (as every other
+            ikml method does) instead of polishing to the method's own tolerances.
+        n_workers: processes over targets (1 = in this process; 0 or -1 = all CPUs).
+    """
+
+    def __init__(
+        self,
+        name: str,
+        method: str,
+        options: dict | None = None,
+        n_starts: int = 1,
+        stop_at_tol: bool = True,
+        n_workers: int = 1,
+    ) -> None:
+        if int(n_starts) < 1:
+            raise ValueError(f"n_starts must be >= 1, got {n_starts}")
+        if int(n_workers) < -1:
+            raise ValueError(f"n_workers must be >= -1, got {n_workers}")
+        self.name, self.method = name, str(method)
+        self.options = dict(options or {})
+        self.n_starts, self.stop_at_tol = int(n_starts), bool(stop_at_tol)
+        self.n_workers = int(n_workers)
+
+    def solve(
+        self,
+        problem: IKProblem,
+        seeds: Tensor | None = None,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> IKResult:
+        """Minimise from seeds (B, S, n) or ``n_starts`` uniform random starts per target."""
+        if problem.full_pose:
+            raise ValueError(
+                f"{self.name} solves position targets (B, 3) only, got (B, 4, 4) poses"
+            )
+        robot, b, dev = problem.robot, problem.batch_size, problem.targets.device
+        watch = Stopwatch(dev)
+        with watch(self.name):
+            seeds = check_seeds(problem, seeds, torch.float64)
+            if seeds is None:
+                if generator is not None and generator.device != dev:
+                    raise ValueError(f"generator is on {generator.device}, targets on {dev}")
+                seeds = robot.sample_q(b * self.n_starts, generator, device=dev)
+                seeds = seeds.reshape(b, self.n_starts, robot.dof)
+            factors = _fk_factors(robot)
+            lim = robot.limits.numpy()
+            targets = problem.targets.detach().cpu().numpy().astype(np.float64)
+            starts = seeds.cpu().numpy()
+            jobs = [
+                (
+                    factors,
+                    targets[i],
+                    starts[i],
+                    lim[:, 0],
+                    lim[:, 1],
+                    self.method,
+                    self.options,
+                    problem.tol_mm,
+                    self.stop_at_tol,
+                )
+                for i in range(b)
+            ]
+            workers = (os.cpu_count() or 1) if self.n_workers in (0, -1) else self.n_workers
+            if workers > 1 and b > 1:
+                with ProcessPoolExecutor(max_workers=min(workers, b)) as pool:
+                    out = list(pool.map(_solve_target, jobs, chunksize=max(1, b // (4 * workers))))
+            else:
+                out = [_solve_target(job) for job in jobs]
+        q = torch.as_tensor(np.stack([o[0] for o in out]), dtype=torch.float64, device=dev)
+        iters = torch.tensor([o[2] for o in out], dtype=torch.long, device=dev)
+        history = _pad_histories([o[3] for o in out], [o[1] for o in out])
+        return problem.result(
+            q, iters, watch.total_s, watch.times_s, torch.as_tensor(history, device=dev)
+        )
+
+
+def _pad_histories(histories: list[list[float]], final: list[float]) -> np.ndarray:
+    """Ragged per-target curves -> (T, B) [mm], each padded with its final value."""
+    t = max(1, max(len(h) for h in histories))
+    out = np.empty((t, len(histories)))
+    for j, (h, f) in enumerate(zip(histories, final)):
+        h = h or [f]
+        out[: len(h), j] = h
+        out[len(h) :, j] = h[-1]
+    return out
+
+
+class NelderMead(ScipyMinimizer):
+    """scipy's bounded Nelder-Mead simplex (one target at a time; see `ScipyMinimizer`).
+
+    Args:
+        max_iters: simplex iterations per start (scipy's ``maxiter``).
+        adaptive: dimension-adapted coefficients (Gao & Han), scipy's ``adaptive``.
+        xatol, fatol: scipy's convergence tolerances [rad], [mm].
+        **kwargs: see `ScipyMinimizer`.
+    """
+
+    def __init__(
+        self,
+        name: str = "nm",
+        max_iters: int = 1400,
+        adaptive: bool = False,
+        xatol: float = 1e-8,
+        fatol: float = 1e-8,
+        **kwargs,
+    ) -> None:
+        options = {
+            "maxiter": int(max_iters),
+            "adaptive": bool(adaptive),
+            "xatol": float(xatol),
+            "fatol": float(fatol),
+        }
+        super().__init__(name, "Nelder-Mead", options, **kwargs)
+
+
+class COBYLA(ScipyMinimizer):
+    """scipy's COBYLA, linear approximations in a trust region (see `ScipyMinimizer`).
+
+    Args:
+        max_iters: function evaluations per start (scipy's ``maxiter``).
+        rhobeg: initial trust-region radius [rad].
+        tol: final trust-region radius [rad].
+        **kwargs: see `ScipyMinimizer`.
+    """
+
+    def __init__(
+        self,
+        name: str = "cobyla",
+        max_iters: int = 1000,
+        rhobeg: float = 0.5,
+        tol: float = 1e-8,
+        **kwargs,
+    ) -> None:
+        options = {"maxiter": int(max_iters), "rhobeg": float(rhobeg), "tol": float(tol)}
+        super().__init__(name, "COBYLA", options, **kwargs)
