@@ -37,6 +37,12 @@ def test_table5_row_matches_hand_computed_values():
     assert row["success_rate"] == pytest.approx(0.75)
     assert row["solves_per_s"] == pytest.approx(4 / 0.56)
     assert row["limit_violations"] == 1
+    assert (
+        row["success_rate_reachable"] == 0.75 and row["avg_time_reachable_s"] == row["avg_time_s"]
+    )
+    part = table5_row(err, success, iters, times, limit_ok, torch.tensor([1, 1, 0, 1]).bool())
+    assert part["success_rate_reachable"] == 1.0
+    assert part["avg_time_reachable_s"] == pytest.approx(0.02)
     # batch mode: one total time shared by all targets
     batch = table5_row(err, success, iters, torch.tensor([0.2], dtype=torch.float64), limit_ok)
     assert batch["avg_time_s"] == pytest.approx(0.05)
@@ -100,6 +106,7 @@ def test_eval_counts_unreachable_sphere_targets(tmp_path):
     metrics = evaluate(cfg)
     # sphere targets outside the reachable set fail for every method alike
     assert metrics["eval/success_rate"] <= 1 - metrics["eval/n_unreachable"] / 30 + 1e-9
+    assert metrics["eval/success_rate_reachable"] >= metrics["eval/success_rate"]
 
 
 def test_eval_needs_exactly_one_method(tmp_path):

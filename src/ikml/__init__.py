@@ -1,16 +1,23 @@
 """ikml: inverse kinematics of redundant arms, a learned first guess + batched Newton refinement."""
 
 from ikml.api import available_methods, get_solver, solve
+from ikml.data import IKDataset, ensure_dataset, load_dataset
 from ikml.robot import Robot, load_robot
 from ikml.types import IKProblem, IKResult
+from ikml.workspace import sample_reachable, sample_sphere
 
 __all__ = [
+    "IKDataset",
     "IKProblem",
     "IKResult",
     "Robot",
     "available_methods",
+    "ensure_dataset",
     "get_solver",
+    "load_dataset",
     "load_robot",
+    "sample_reachable",
+    "sample_sphere",
     "solve",
 ]
 __version__ = "0.1.0"

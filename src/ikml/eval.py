@@ -137,7 +137,9 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         "method": getattr(solver, "name", OmegaConf.select(node, "name") or group),
         "mode": "batch" if ecfg.batch else "per_target",
         "robot": robot.name,
-        **table5_row(scored.err_mm, scored.success, run["iterations"], run["time_s"], limit_ok),
+        **table5_row(
+            scored.err_mm, scored.success, run["iterations"], run["time_s"], limit_ok, reachable
+        ),
         "n_unreachable": int((~reachable).sum()),
         "time_s": float(run["time_s"].sum()),
     }

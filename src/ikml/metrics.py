@@ -14,6 +14,8 @@ Definitions (the paper names the columns but not all formulas; ours are these):
   the same order as its worst fitness, so it is over all targets, failures included).
 - ``avg_time_s``: mean per-target wall time; ``success_rate``: fraction with error < tol and
   inside the limits.
+- ``success_rate_reachable`` / ``avg_time_reachable_s``: the same over the targets a strong
+  reference solve reaches (sphere targets in the holes the joint limits cut fail for everyone).
 """
 
 from __future__ import annotations
@@ -50,7 +52,12 @@ TABLE5_COLUMNS = [
 
 
 def table5_row(
-    err_mm: Tensor, success: Tensor, iterations: Tensor, time_s: Tensor, limit_ok: Tensor
+    err_mm: Tensor,
+    success: Tensor,
+    iterations: Tensor,
+    time_s: Tensor,
+    limit_ok: Tensor,
+    reachable: Tensor | None = None,
 ) -> dict[str, float]:
     """The Table 5 columns for one method.
 
@@ -61,6 +68,7 @@ def table5_row(
         time_s: (B,) wall time per target [s] (per-target mode), or a single total (batch mode,
             then the per-target times are total / B).
         limit_ok: (B,) bool, the returned q is within the joint limits.
+        reachable: (B,) bool, targets known to have a solution (all when None).
     """
     err = err_mm.detach().double().cpu()
     ok = success.detach().cpu().bool()
@@ -70,6 +78,8 @@ def table5_row(
         t = t.expand(err.numel()) / err.numel()
     n_ok = int(ok.sum())
     nan = math.nan
+    reach = torch.ones_like(ok) if reachable is None else reachable.detach().cpu().bool()
+    n_reach = int(reach.sum())
     return {
         "n_targets": int(err.numel()),
         "iterations": float(its.mean()),
@@ -82,6 +92,8 @@ def table5_row(
         "sd_mm": float(err.std(unbiased=False)),
         "avg_time_s": float(t.mean()),
         "success_rate": n_ok / err.numel(),
+        "success_rate_reachable": int((ok & reach).sum()) / n_reach if n_reach else nan,
+        "avg_time_reachable_s": float(t[reach].mean()) if n_reach else nan,
         "err_mm_p50": float(err.median()),
         "err_mm_p95": float(torch.quantile(err, 0.95)),
         "solves_per_s": float(err.numel() / t.sum()) if float(t.sum()) > 0 else nan,

@@ -353,7 +353,7 @@ class Robot:
         Newton step that carries a joint past +π lands on the same physical pose at -π instead of
         sticking at the limit.
         """
-        lim = self.limits.to(device=q.device, dtype=q.dtype)
+        lim = self._consts(q.dtype, q.device)[7]
         shape = [1] * q.ndim
         shape[dim] = self.dof
         lo, hi = lim[:, 0].reshape(shape), lim[:, 1].reshape(shape)
@@ -401,7 +401,8 @@ class Robot:
             post_t = (mc + m0).transpose(1, 2).contiguous()  # (n, 4, 4) P_i^T
             pre_cols = pre[:3].T.reshape(4, 3, 1).contiguous()  # (4, 3, 1) columns of P_0
             sign = torch.tensor([1.0, -1.0], dtype=dtype, device=device)[:, None, None]
-            hit = (pre, mc, ms, m0, post_t, pre_cols, sign)
+            limits = self.limits.to(device=device, dtype=dtype)
+            hit = (pre, mc, ms, m0, post_t, pre_cols, sign, limits)
             self._cache[key] = hit
         return hit
 
@@ -422,7 +423,7 @@ class Robot:
         """qt (n, N) -> flange columns (4, 3, N), and the pre-joint columns (4, 3, N) of every
         joint when keep_frames (column 2 = joint axis, column 3 = joint origin)."""
         n_rows = qt.shape[1]
-        post_t, cols, sign = self._consts(qt.dtype, qt.device)[4:]
+        post_t, cols, sign = self._consts(qt.dtype, qt.device)[4:7]
         c, s = torch.cos(qt)[:, None, None], torch.sin(qt)[:, None, None]  # (n, 1, 1, N)
         t = cols.expand(4, 3, n_rows)
         frames = []

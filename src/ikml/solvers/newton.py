@@ -73,14 +73,13 @@ def spd_solve(a: Tensor, b: Tensor) -> Tensor:
 
 def damped_step(jac: Tensor, e: Tensor, lam: Tensor) -> Tensor:
     """dq = Jᵀ (J Jᵀ + λ I)⁻¹ e, batch last. jac (m, k, N), e (m, N), lam (N,) -> dq (k, N)."""
-    m = jac.shape[0]
     jjt = (jac[:, None] * jac[None]).sum(dim=2)  # (m, m, N)
-    eye = torch.eye(m, dtype=jac.dtype, device=jac.device)[..., None]
+    diag = jjt.diagonal(dim1=0, dim2=1)  # (N, m) view
     # a floor relative to the matrix scale keeps J Jᵀ + λI positive definite in the working
     # precision (float32 included) at singular configurations
-    trace = jjt.diagonal(dim1=0, dim2=1).sum(dim=-1)
-    lam = lam + (16 * torch.finfo(jac.dtype).eps) * trace
-    y = spd_solve(jjt + lam * eye, e)
+    lam = lam + (16 * torch.finfo(jac.dtype).eps) * diag.sum(dim=-1)
+    diag.add_(lam[:, None])
+    y = spd_solve(jjt, e)
     return (jac * y[:, None]).sum(dim=0)
 
 
