@@ -129,8 +129,11 @@ def main() -> None:
     parser.add_argument("--skip-pk", action="store_true")
     parser.add_argument("--skip-rtb", action="store_true")
     parser.add_argument("--compile", action="store_true", help="also time lm with compile=True")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     parser.add_argument("--out", default="outputs/benchmarks/bench_ik.json")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     robot = ikml.load_robot("iiwa7")
     gen = torch.Generator().manual_seed(args.seed)
