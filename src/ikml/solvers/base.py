@@ -12,7 +12,16 @@ from torch import Tensor
 
 from ikml.types import IKProblem, IKResult
 
-__all__ = ["Pipeline", "Solver", "Stopwatch", "check_seeds"]
+__all__ = [
+    "Pipeline",
+    "Solver",
+    "Stopwatch",
+    "check_generator",
+    "check_seeds",
+    "require_positions",
+    "start_points",
+    "uniform_seeds",
+]
 
 
 @runtime_checkable
@@ -64,6 +73,43 @@ def check_seeds(problem: IKProblem, seeds: Tensor | None, dtype: torch.dtype) ->
             f"{robot.limits.tolist()}"
         )
     return robot.clamp(seeds.to(device=problem.targets.device, dtype=dtype))
+
+
+def check_generator(problem: IKProblem, generator: torch.Generator | None) -> None:
+    """Refuse a generator on another device than the targets (torch would fail deep inside)."""
+    dev = problem.targets.device
+    if generator is not None and generator.device != dev:
+        raise ValueError(f"generator is on {generator.device}, targets on {dev}")
+
+
+def require_positions(problem: IKProblem, who: str) -> None:
+    """For solvers of the paper's position problem: refuse (B, 4, 4) pose targets."""
+    if problem.full_pose:
+        raise ValueError(f"{who} solves position targets (B, 3) only, got (B, 4, 4) poses")
+
+
+def uniform_seeds(
+    problem: IKProblem, b: int, s: int, dtype: torch.dtype, generator: torch.Generator | None
+) -> Tensor:
+    """(b, s, n) joint vectors uniform within the limits, on the targets' device."""
+    check_generator(problem, generator)
+    robot = problem.robot
+    q = robot.sample_q(b * s, generator, dtype=dtype, device=problem.targets.device)
+    return q.reshape(b, s, robot.dof)
+
+
+def start_points(
+    problem: IKProblem,
+    seeds: Tensor | None,
+    n_default: int,
+    dtype: torch.dtype,
+    generator: torch.Generator | None,
+) -> Tensor:
+    """The validated seeds (B, S, n), or ``n_default`` uniform seeds per target without them."""
+    checked = check_seeds(problem, seeds, dtype)
+    if checked is None:
+        return uniform_seeds(problem, problem.batch_size, n_default, dtype, generator)
+    return checked
 
 
 class Stopwatch:

@@ -21,7 +21,11 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from ikml.solvers.base import Stopwatch, check_seeds
+from ikml.solvers.base import (
+    Stopwatch,
+    require_positions,
+    start_points,
+)
 from ikml.types import IKProblem, IKResult
 
 __all__ = ["CCD", "ccd_joint_angle"]
@@ -118,13 +122,7 @@ class CCD:
         generator: torch.Generator | None = None,
     ) -> IKResult:
         """Descend from seeds (B, S, n) or ``n_starts`` uniform random starts per target."""
-        if problem.full_pose:
-            raise ValueError(
-                f"{self.name} solves position targets (B, 3) only, got (B, 4, 4) poses"
-            )
-        dev = problem.targets.device
-        if generator is not None and generator.device != dev:
-            raise ValueError(f"generator is on {generator.device}, targets on {dev}")
+        require_positions(problem, self.name)
         with torch.no_grad():
             return self._solve(problem, seeds, generator)
 
@@ -132,10 +130,7 @@ class CCD:
         robot, b, dev = problem.robot, problem.batch_size, problem.targets.device
         watch = Stopwatch(dev)
         with watch(self.name):
-            seeds = check_seeds(problem, seeds, self.dtype)
-            if seeds is None:
-                seeds = robot.sample_q(b * self.n_starts, gen, dtype=self.dtype, device=dev)
-                seeds = seeds.reshape(b, self.n_starts, robot.dof)
+            seeds = start_points(problem, seeds, self.n_starts, self.dtype, gen)
             s = seeds.shape[1]
             q = seeds.reshape(b * s, robot.dof)  # (N, n), N = B S, target-major
             targets = problem.targets.to(self.dtype).repeat_interleave(s, dim=0)  # (N, 3)

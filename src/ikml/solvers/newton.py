@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from ikml.robot import Robot
-from ikml.solvers.base import Stopwatch, check_seeds
+from ikml.solvers.base import Stopwatch, start_points, uniform_seeds
 from ikml.types import IKProblem, IKResult
 
 __all__ = [
@@ -342,19 +342,11 @@ class LeastSquaresRefiner:
         with grad:
             return self._solve(problem, seeds, generator)
 
-    def _uniform_seeds(self, robot: Robot, n: int, device, generator) -> Tensor:
-        if generator is not None and generator.device != device:
-            raise ValueError(f"generator is on {generator.device}, targets on {device}")
-        return robot.sample_q(n, generator, dtype=self.dtype, device=device)
-
     def _solve(self, problem: IKProblem, seeds, generator) -> IKResult:
         robot, b, dev = problem.robot, problem.batch_size, problem.targets.device
         watch = Stopwatch(dev)
         with watch(self.name):
-            seeds = check_seeds(problem, seeds, self.dtype)
-            if seeds is None:
-                seeds = self._uniform_seeds(robot, b * self.n_seeds, dev, generator)
-                seeds = seeds.reshape(b, self.n_seeds, robot.dof)
+            seeds = start_points(problem, seeds, self.n_seeds, self.dtype, generator)
             targets = problem.targets.to(self.dtype)
             q, err, rot, iters, trace = self._round(problem, seeds, targets)
             solved = problem.converged(err, rot)
@@ -363,8 +355,7 @@ class LeastSquaresRefiner:
                 todo = (~solved).nonzero()[:, 0]
                 if todo.numel() == 0:
                     break
-                fresh = self._uniform_seeds(robot, todo.numel() * k, dev, generator)
-                fresh = fresh.reshape(-1, k, robot.dof)
+                fresh = uniform_seeds(problem, todo.numel(), k, self.dtype, generator)
                 if self.refine_joints is not None:
                     # only the refined joints restart; the others keep the first seed's values
                     keep = torch.ones(robot.dof, dtype=torch.bool, device=dev)

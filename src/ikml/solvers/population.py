@@ -28,7 +28,12 @@ import torch
 from torch import Tensor
 
 from ikml.robot import Robot
-from ikml.solvers.base import Stopwatch, check_seeds
+from ikml.solvers.base import (
+    Stopwatch,
+    check_generator,
+    check_seeds,
+    require_positions,
+)
 from ikml.types import IKProblem, IKResult
 
 __all__ = [
@@ -223,13 +228,8 @@ class PopulationSolver:
         Returns the best q per target, the iterations each target was active, and the best error
         so far after every iteration, ``history_mm (T + 1, B)`` (row 0 = initial population).
         """
-        if problem.full_pose:
-            raise ValueError(
-                f"{self.name} solves position targets (B, 3) only, got (B, 4, 4) poses"
-            )
-        dev = problem.targets.device
-        if generator is not None and generator.device != dev:
-            raise ValueError(f"generator is on {generator.device}, targets on {dev}")
+        require_positions(problem, self.name)
+        check_generator(problem, generator)
         with torch.no_grad():
             return self._solve(problem, seeds, generator)
 

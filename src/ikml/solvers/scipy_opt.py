@@ -22,7 +22,11 @@ from scipy.optimize import minimize
 from torch import Tensor
 
 from ikml.robot import Robot
-from ikml.solvers.base import Stopwatch, check_seeds
+from ikml.solvers.base import (
+    Stopwatch,
+    require_positions,
+    start_points,
+)
 from ikml.types import IKProblem, IKResult
 
 __all__ = ["COBYLA", "NelderMead", "ScipyMinimizer", "numpy_fk"]
@@ -129,19 +133,11 @@ class ScipyMinimizer:
         generator: torch.Generator | None = None,
     ) -> IKResult:
         """Minimise from seeds (B, S, n) or ``n_starts`` uniform random starts per target."""
-        if problem.full_pose:
-            raise ValueError(
-                f"{self.name} solves position targets (B, 3) only, got (B, 4, 4) poses"
-            )
+        require_positions(problem, self.name)
         robot, b, dev = problem.robot, problem.batch_size, problem.targets.device
         watch = Stopwatch(dev)
         with watch(self.name):
-            seeds = check_seeds(problem, seeds, torch.float64)
-            if seeds is None:
-                if generator is not None and generator.device != dev:
-                    raise ValueError(f"generator is on {generator.device}, targets on {dev}")
-                seeds = robot.sample_q(b * self.n_starts, generator, device=dev)
-                seeds = seeds.reshape(b, self.n_starts, robot.dof)
+            seeds = start_points(problem, seeds, self.n_starts, torch.float64, generator)
             factors = _fk_factors(robot)
             lim = robot.limits.numpy()
             targets = problem.targets.detach().cpu().numpy().astype(np.float64)

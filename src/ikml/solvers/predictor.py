@@ -1,0 +1,89 @@
+"""A learned predictor behind the `Solver` protocol: one-shot prediction, zero iterations."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ikml.models.base import Predictor, check_robot, load_predictor
+from ikml.solvers.base import Stopwatch
+from ikml.types import IKProblem, IKResult, pose_errors
+
+__all__ = ["PredictorSolver"]
+
+
+class PredictorSolver:
+    """Predict q for every target; optionally keep the best of jittered copies.
+
+    The predictor is loaded from its checkpoint folder on first use, so building the solver
+    from a config is cheap and a missing checkpoint surfaces as a ValueError from ``solve``.
+
+    Args:
+        predictor: a fitted `Predictor`, or the path of its checkpoint folder.
+        name: shown in tables (``"tree"``).
+        n_samples: candidates per target: the prediction plus ``n_samples - 1`` Gaussian
+            perturbations of it; the one with the lowest position error is returned.
+        jitter_rad: standard deviation of those perturbations [rad].
+
+    ``solve`` ignores seeds, reports ``iterations = 0`` and returns q (B, n) float64, clamped to
+    the joint limits, on the targets' device. Full-pose targets are predicted from their position.
+    """
+
+    def __init__(self, predictor: Predictor | str | os.PathLike, name: str = "predictor",
+                 n_samples: int = 1, jitter_rad: float = 0.0) -> None:
+        if int(n_samples) < 1:
+            raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+        if float(jitter_rad) < 0:
+            raise ValueError(f"jitter_rad must be >= 0, got {jitter_rad}")
+        self._predictor = predictor
+        self.name = str(name)
+        self.n_samples = int(n_samples)
+        self.jitter_rad = float(jitter_rad)
+
+    @property
+    def predictor(self) -> Predictor:
+        if not hasattr(self._predictor, "predict"):
+            self._predictor = load_predictor(self._predictor)
+        return self._predictor  # type: ignore[return-value]
+
+    def __repr__(self) -> str:
+        return f"PredictorSolver(name={self.name!r}, predictor={self._predictor!r})"
+
+    def solve(self, problem: IKProblem, seeds: Tensor | None = None, *,
+              generator: torch.Generator | None = None) -> IKResult:
+        predictor = self.predictor
+        robot = problem.robot
+        meta: dict[str, Any] = getattr(predictor, "meta", {}) or {}
+        if "robot_hash" in meta:
+            check_robot(meta, robot, f"of solver {self.name!r}")
+        targets = problem.targets
+        device = targets.device
+        pos = (targets if targets.ndim == 2 else targets[:, :3, 3]).to(torch.float64)
+        watch = Stopwatch(device)
+        with watch("predict"):
+            q = predictor.predict(pos).to(device=device, dtype=torch.float64)
+            if q.shape != (problem.batch_size, robot.dof):
+                raise ValueError(f"predictor {self.name!r} returned {tuple(q.shape)}, expected "
+                                 f"({problem.batch_size}, {robot.dof})")
+            q = robot.clamp(q)
+        if self.n_samples > 1:
+            with watch("jitter"):
+                q = self._best_of_jittered(problem, q, generator)
+        return problem.result(q, 0, watch.total_s, watch.times_s)
+
+    def _best_of_jittered(self, problem: IKProblem, q: Tensor,
+                          generator: torch.Generator | None) -> Tensor:
+        """q (B, n) -> the lowest-error of q and its S - 1 perturbations, (B, n)."""
+        b, n, s = q.shape[0], q.shape[1], self.n_samples
+        noise = torch.randn(b, s - 1, n, generator=generator, dtype=q.dtype,
+                            device=q.device) * self.jitter_rad
+        cands = problem.robot.clamp(torch.cat([q[:, None], q[:, None] + noise], dim=1))
+        targets = problem.targets.to(q.dtype)
+        rep = targets.repeat_interleave(s, dim=0)
+        err_m, rot = pose_errors(problem.robot, cands.reshape(b * s, n), rep)
+        score = err_m if rot is None else err_m + rot * 0.1  # 1 rad ~ 100 mm
+        best = score.reshape(b, s).argmin(dim=1)
+        return cands[torch.arange(b, device=q.device), best]
