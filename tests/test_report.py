@@ -50,3 +50,24 @@ def test_report_from_a_tiny_run(tmp_path):
     assert page.count("data:image/png;base64,") == len(out["figures"])
     for name in out["figures"]:
         assert f"## {name}" in md
+
+
+def test_tuning_table_takes_best_fitness_and_mean_of_best_two_times(tmp_path):
+    import json
+
+    from ikml.report import tuning_table
+
+    runs = [(10, 1, [2.0, 4.0], 1.0), (10, 2, [1.0, 1.0], 3.0), (10, 3, [5.0, 5.0], 2.0),
+            (20, 1, [0.5, 0.5], 4.0)]
+    for job, (pop, seed, err, time_s) in enumerate(runs):
+        d = tmp_path / "eval" / "multiruns" / "2026-01-01_00-00-00" / str(job)
+        d.mkdir(parents=True)
+        (d / "metrics.json").write_text(json.dumps({
+            "row": {"time_s": time_s}, "err_mm": err, "tuning": {"solver": "pso"},
+            "overrides": [f"solver.pop_size={pop}", f"eval.solve_seed={seed}", "solver=pso",
+                          "+sweep=pso_pop"]}))
+    table = tuning_table(tmp_path)
+    rows = {r["params"]["pop_size"]: r for r in table["pso_pop"]}
+    assert rows["10"]["best_fitness_mm"] == 1.0 and rows["10"]["runs"] == 3
+    assert rows["10"]["time_s"] == 1.5  # mean of the two fastest runs (1.0 s, 2.0 s)
+    assert rows["20"]["best_fitness_mm"] == 0.5 and rows["20"]["time_s"] == 4.0

@@ -155,6 +155,8 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         out_dir / "metrics.json",
         {
             "row": row,
+            "overrides": _task_overrides(),
+            "tuning": OmegaConf.to_container(cfg.tuning, resolve=True) if "tuning" in cfg else None,
             "method_config": OmegaConf.to_container(node, resolve=True),
             "eval": OmegaConf.to_container(ecfg, resolve=True),
             "robot_hash": robot.hash,
@@ -181,6 +183,15 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         1000 * row["avg_time_s"],
     )
     return metrics
+
+
+def _task_overrides() -> list[str]:
+    """The command-line overrides of this Hydra job (the swept values of a multirun job)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return []
+    return list(HydraConfig.get().overrides.task)
 
 
 def _tensorboard(log_dir: Path, row: dict, curve: dict | None) -> None:

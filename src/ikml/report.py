@@ -2,8 +2,9 @@
 
 It collects Table 4 (``outputs/table4.csv``, written by ``ikml.train``), Table 5
 (``outputs/table5.csv``, written by ``ikml.eval``) beside the paper's numbers, the average
-convergence graphs with SD bands (``convergence.json`` of the newest eval run of each method), the
-tuning graphs when sweep results exist, a 3-D plot of the arm in a solved pose, the decision tree's
+convergence graphs with SD bands (``convergence.json`` of the newest eval run of each method),
+the tuning graphs of the ``conf/sweep/`` multiruns when they exist (time in green, fitness in
+blue), a 3-D plot of the arm in a solved pose, the decision tree's
 first three layers, and the workspace figures of the newest ``ikml.generate`` run.
 """
 
@@ -28,7 +29,7 @@ from ikml.io import atomic_path
 from ikml.paths import conf_dir
 from ikml.robot import Robot
 
-__all__ = ["PAPER_TABLE4", "PAPER_TABLE5", "build_report", "main"]
+__all__ = ["PAPER_TABLE4", "PAPER_TABLE5", "build_report", "main", "tuning_table"]
 
 log = logging.getLogger(__name__)
 
@@ -181,30 +182,79 @@ def _tree_figure(ckpt_dir: Path, robot: Robot):
     return fig
 
 
+def tuning_table(log_dir: Path) -> dict[str, list[dict[str, Any]]]:
+    """Aggregate the section III.A tuning sweeps (``conf/sweep/``) from their multirun jobs.
+
+    Jobs of one multirun that differ only in ``eval.solve_seed`` are the repeated runs of one
+    node. Per node, as the paper: the best fitness of the runs (a run's fitness is its mean final
+    error over the targets [mm]) and the mean time of the best two runs [s].
+
+    Returns:
+        sweep name -> rows ``{params: {key: value}, best_fitness_mm, time_s, runs}``.
+    """
+    out: dict[str, list[dict[str, Any]]] = {}
+    for sweep_dir in sorted((log_dir / "eval" / "multiruns").glob("*")):
+        nodes: dict[tuple, dict[str, Any]] = {}
+        name = None
+        for metrics in sorted(sweep_dir.glob("*/metrics.json")):
+            m = json.loads(metrics.read_text())
+            if not m.get("tuning"):
+                continue
+            params = {}
+            for o in m.get("overrides", []):
+                key, _, value = o.partition("=")
+                if key.startswith("+sweep"):
+                    name = value
+                elif key.startswith("solver.") and key != "eval.solve_seed":
+                    params[key.removeprefix("solver.")] = value
+            node = nodes.setdefault(tuple(sorted(params.items())), {"params": params, "runs": []})
+            node["runs"].append((float(np.mean(m["err_mm"])), float(m["row"]["time_s"])))
+        if not nodes or name is None:
+            continue
+        rows = []
+        for node in nodes.values():
+            fits = [f for f, _ in node["runs"]]
+            times = sorted(t for _, t in node["runs"])
+            rows.append({"params": node["params"], "best_fitness_mm": min(fits),
+                         "time_s": float(np.mean(times[:2])), "runs": len(node["runs"])})
+        out[name] = rows
+    return out
+
+
 def _tuning_figures(log_dir: Path) -> dict[str, Any]:
-    """Tuning graphs from ``outputs/tuning/*.csv`` (columns: parameter, value, time_s,
-    best_fitness_mm): time in green, fitness in blue, as the paper draws them."""
+    """One graph per sweep: time in green, best fitness in blue (log), against the first swept
+    parameter; a second swept parameter gives one line per value."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     figs = {}
-    for path in sorted((log_dir / "tuning").glob("*.csv")):
-        rows = _read_csv(path)
-        if not rows or not {"value", "time_s", "best_fitness_mm"} <= set(rows[0]):
+    for name, rows in tuning_table(log_dir).items():
+        keys = sorted({k for r in rows for k in r["params"]})
+        if not keys:
             continue
-        rows.sort(key=lambda r: float(r["value"]))
-        x = [float(r["value"]) for r in rows]
-        fig = Figure(figsize=(5.5, 3.2), layout="constrained")
+        x_key, line_key = keys[0], (keys[1] if len(keys) > 1 else None)
+        fig = Figure(figsize=(6.0, 3.4), layout="constrained")
         FigureCanvasAgg(fig)
         ax = fig.add_subplot()
-        ax.plot(x, [float(r["time_s"]) for r in rows], "-o", color="tab:green")
-        ax.set_ylabel("time [s]", color="tab:green")
         ax2 = ax.twinx()
-        ax2.plot(x, [float(r["best_fitness_mm"]) for r in rows], "-s", color="tab:blue")
-        ax2.set_ylabel("best fitness [mm]", color="tab:blue")
-        ax.set_xlabel(rows[0].get("parameter", "value"))
-        ax.set_title(path.stem)
-        figs[f"tuning: {path.stem}"] = fig
+        groups: dict[str, list] = {}
+        for r in rows:
+            groups.setdefault(r["params"].get(line_key, "") if line_key else "", []).append(r)
+        for label, grp in sorted(groups.items()):
+            grp.sort(key=lambda r: float(r["params"][x_key]))
+            x = [float(r["params"][x_key]) for r in grp]
+            tag = f" {line_key}={label}" if line_key else ""
+            ax.plot(x, [r["time_s"] for r in grp], "-o", color="tab:green", ms=3, alpha=0.8)
+            ax2.plot(x, [r["best_fitness_mm"] for r in grp], "-s", color="tab:blue", ms=3,
+                     alpha=0.8, label=tag.strip() or None)
+        ax.set_xlabel(x_key)
+        ax.set_ylabel("time [s] (mean of best 2)", color="tab:green")
+        ax2.set_ylabel("best fitness [mm] (best of runs)", color="tab:blue")
+        ax2.set_yscale("log")
+        if line_key:
+            ax2.legend(fontsize="x-small")
+        ax.set_title(f"tuning: {name}")
+        figs[f"tuning: {name}"] = fig
     return figs
 
 
