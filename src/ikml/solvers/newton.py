@@ -304,7 +304,6 @@ class LeastSquaresRefiner:
             q, best, active = update(
                 robot, q, tgt, joints, problem.tol_m, problem.rot_tol_rad, best, active, group
             )
-            iters = iters + (was_active & active).long()
             if history or self.callback is not None:
                 err_now = best[2] if full is None else full[0][2].index_copy(0, idx, best[2])
                 if history:
@@ -314,6 +313,7 @@ class LeastSquaresRefiner:
             n_active = int(active.sum())
             if it == self.max_iters or n_active == 0:
                 break
+            iters = iters + (was_active & active).long()  # rows that took a step
             if n_active <= active.shape[0] // 2:
                 full = list(write_back())
                 keep = active.nonzero()[:, 0]
