@@ -10,6 +10,8 @@ defaults:
   - override /hydra/sweeper: optuna
   - override /hydra/launcher: joblib
 
+tuning:
+  solver: pso
 eval:
   batch: true
 hydra:
