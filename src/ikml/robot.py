@@ -411,11 +411,11 @@ class Robot:
         rotation (its z column is that joint's axis); frame n is the flange."""
         pre, mc, ms, m0 = self._consts(q.dtype, q.device)[:4]
         c, s = torch.cos(q)[..., None, None], torch.sin(q)[..., None, None]
-        a = c * mc + s * ms + m0  # (N, n, 4, 4) Rz(q_i) · P_i
+        a = (c * mc + s * ms + m0).unbind(1)  # n x (N, 4, 4): Rz(q_i) · P_i
         t = pre.expand(q.shape[0], 4, 4)
         frames = [t]
-        for i in range(self.dof):
-            t = t @ a[:, i]
+        for a_i in a:
+            t = torch.bmm(t, a_i)  # bmm skips matmul's broadcasting logic: tiny batches
             frames.append(t)
         return frames
 

@@ -35,6 +35,7 @@ __all__ = [
 ]
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
+_SMALL_N = 512  # rows below which per-op overhead, not memory traffic, bounds an iteration
 
 
 def spd_solve(a: Tensor, b: Tensor) -> Tensor:
@@ -72,15 +73,24 @@ def spd_solve(a: Tensor, b: Tensor) -> Tensor:
 
 
 def damped_step(jac: Tensor, e: Tensor, lam: Tensor) -> Tensor:
-    """dq = Jᵀ (J Jᵀ + λ I)⁻¹ e, batch last. jac (m, k, N), e (m, N), lam (N,) -> dq (k, N)."""
+    """dq = Jᵀ (J Jᵀ + λ I)⁻¹ e, batch last. jac (m, k, N), e (m, N), lam (N,) -> dq (k, N).
+
+    A floor of 16 ε · trace(J Jᵀ) is added to λ: it keeps J Jᵀ + λI positive definite in the
+    working precision (float32 included) at singular configurations.
+    """
+    floor = 16 * torch.finfo(jac.dtype).eps
+    if jac.shape[-1] <= _SMALL_N:
+        # few rows: bound by per-op overhead, where batched LAPACK on (N, m, m) takes fewer ops
+        jb = jac.permute(2, 0, 1)  # (N, m, k)
+        a = jb @ jb.transpose(1, 2)  # (N, m, m)
+        diag = a.diagonal(dim1=1, dim2=2)
+        diag.add_((lam + floor * diag.sum(dim=-1))[:, None])
+        y = torch.cholesky_solve(e.T[..., None], torch.linalg.cholesky_ex(a)[0])
+        return (jb.transpose(1, 2) @ y)[..., 0].T
     jjt = (jac[:, None] * jac[None]).sum(dim=2)  # (m, m, N)
     diag = jjt.diagonal(dim1=0, dim2=1)  # (N, m) view
-    # a floor relative to the matrix scale keeps J Jᵀ + λI positive definite in the working
-    # precision (float32 included) at singular configurations
-    lam = lam + (16 * torch.finfo(jac.dtype).eps) * diag.sum(dim=-1)
-    diag.add_(lam[:, None])
-    y = spd_solve(jjt, e)
-    return (jac * y[:, None]).sum(dim=0)
+    diag.add_((lam + floor * diag.sum(dim=-1))[:, None])
+    return (jac * spd_solve(jjt, e)[:, None]).sum(dim=0)
 
 
 def pose_residual(
