@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping, Sequence
 from contextlib import contextmanager
+from dataclasses import replace
 from typing import Protocol, runtime_checkable
 
 import torch
@@ -186,7 +187,9 @@ class Pipeline:
             seeds = best.q.detach()[:, None, :]
         assert best is not None
         history = torch.cat(histories) if histories else None
-        return problem.result(best.q, iterations, watch.total_s, watch.times_s, history)
+        # the merged candidates were already scored by their stages: no FK again
+        return replace(best, iterations=iterations, time_s=watch.total_s,
+                       stage_times_s=watch.times_s, history_mm=history)
 
 
 def _better(old: IKResult, new: IKResult) -> IKResult:
@@ -194,11 +197,14 @@ def _better(old: IKResult, new: IKResult) -> IKResult:
     take_new = (new.success & ~old.success) | (
         (new.success == old.success) & (new.err_mm <= old.err_mm)
     )
-    q = torch.where(take_new[:, None], new.q, old.q.to(new.q.dtype))
+    rot = None
+    if new.rot_err_deg is not None and old.rot_err_deg is not None:
+        rot = torch.where(take_new, new.rot_err_deg, old.rot_err_deg)
     return IKResult(
-        q=q,
+        q=torch.where(take_new[:, None], new.q, old.q.to(new.q.dtype)),
         err_mm=torch.where(take_new, new.err_mm, old.err_mm),
         success=torch.where(take_new, new.success, old.success),
         iterations=new.iterations,
         time_s=new.time_s,
+        rot_err_deg=rot,
     )
