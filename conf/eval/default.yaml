@@ -9,3 +9,4 @@ batch: false         # false: each target solved and timed alone (the paper); tr
 warmup: 1            # untimed solves before timing (first-call overheads)
 reference_check: true  # count targets a strong LM cannot reach (unreachable for every method)
 device: auto         # cuda when available, else cpu
+label: null          # the method's name in table5.csv (default: the solver's name), e.g. dtnr-single

@@ -134,7 +134,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     scored = problem.result(run["q"].to(device))
     limit_ok = robot.within_limits(run["q"])
     row = {
-        "method": getattr(solver, "name", OmegaConf.select(node, "name") or group),
+        "method": ecfg.get("label") or getattr(solver, "name", group),
         "mode": "batch" if ecfg.batch else "per_target",
         "robot": robot.name,
         **table5_row(
