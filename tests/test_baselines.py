@@ -407,7 +407,9 @@ def test_batched_ga_equals_per_target_reference(iiwa7):
 
 
 # ---------------------------------------------------------------------- sweep configs
-SWEEPS = sorted(p.stem for p in (conf_dir() / "sweep").glob("*.yaml"))
+SWEEPS = sorted(p.stem for p in (conf_dir() / "sweep").glob("*.yaml")
+                if not p.stem.endswith("_optuna"))
+OPTUNA_SWEEPS = sorted(p.stem for p in (conf_dir() / "sweep").glob("*_optuna.yaml"))
 
 
 def test_there_are_sweeps_for_every_tuned_method():
@@ -446,3 +448,28 @@ def test_sweep_config_composes_and_every_node_instantiates(sweep, tmp_path):
             for value in (values[0], values[-1]):
                 solver = ikml.get_solver(method, **{key.split(".", 1)[1]: value})
                 assert isinstance(solver, Solver)
+
+
+@pytest.mark.parametrize("sweep", OPTUNA_SWEEPS)
+def test_optuna_sweep_composes_with_its_solver(sweep, tmp_path):
+    """The Optuna sweeper and joblib launcher plugins resolve, and every searched key is a key of
+    the solver that instantiates at both ends of its interval."""
+    import re
+
+    from hydra import compose, initialize_config_dir
+
+    method = sweep.split("_")[0]
+    with initialize_config_dir(str(conf_dir()), version_base="1.3"):
+        cfg = compose("eval", overrides=[f"solver={method}", f"+sweep={sweep}",
+                                         f"paths.output_dir={tmp_path}"],
+                      return_hydra_config=True)
+    assert "optuna" in cfg.hydra.sweeper._target_.lower()
+    assert "joblib" in cfg.hydra.launcher._target_.lower()
+    assert cfg.tuning.solver == cfg.solver.name == method
+    for key, spec in cfg.hydra.sweeper.params.items():
+        name = key.split(".", 1)[1]
+        assert key.startswith("solver.") and name in cfg.solver, key
+        lo, hi = (float(v) for v in re.findall(r"interval\(([^,]+),([^)]+)\)", spec)[0])
+        cast = int if spec.startswith("int(") else float
+        for value in (cast(lo), cast(hi)):
+            assert isinstance(ikml.get_solver(method, **{name: value}), Solver)

@@ -1,7 +1,7 @@
 # @package _global_
 # Automatic tuning with Optuna (needs the plugins: pip install -e '.[sweep]'), trials run in
 # parallel on this machine by the joblib launcher:
-#   python -m ikml.eval solver=pso +sweep=optuna_pso
+#   python -m ikml.eval solver=pso +sweep=pso_optuna
 # The objective is ikml.eval's return value, the success rate on the eval targets (maximised).
 # Any solver: copy this file, set `solver` and the search space in hydra.sweeper.params.
 # On a cluster swap the launcher: `hydra/launcher=submitit_slurm` (hydra-submitit-launcher) or
