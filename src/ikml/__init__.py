@@ -2,6 +2,7 @@
 
 from ikml.api import available_methods, get_solver, solve
 from ikml.data import IKDataset, ensure_dataset, load_dataset
+from ikml.models.base import load_predictor
 from ikml.robot import Robot, load_robot
 from ikml.types import IKProblem, IKResult
 from ikml.workspace import sample_reachable, sample_sphere
@@ -15,6 +16,7 @@ __all__ = [
     "ensure_dataset",
     "get_solver",
     "load_dataset",
+    "load_predictor",
     "load_robot",
     "sample_reachable",
     "sample_sphere",

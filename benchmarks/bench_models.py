@@ -1,0 +1,120 @@
+"""Table 4 reproduction: train every learned predictor on the paper data, compare with the paper.
+
+Each model trains in its own process through the real entry point (``python -m ikml.train``), so
+its peak memory is its own. The table adds the mean-prediction baseline (the constant mean joint
+vector of the training split) on the same fitness targets.
+
+    python benchmarks/bench_models.py                                 # all models, data=paper
+    python benchmarks/bench_models.py --models tree knn --data tiny
+    python benchmarks/bench_models.py --collect-only                  # re-read checkpoints
+    python benchmarks/bench_models.py --models ffnn --override model.max_epochs=5
+
+Writes ``outputs/benchmarks/bench_models.json`` (``--out``) and prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+# The paper's Table 4 (r², MSE [rad²], average fitness [mm]) and its decision-tree depth.
+PAPER = {
+    "linear": {"r2": 0.00752, "mse_rad2": 3.2210, "fitness_mm": 782},
+    "poly": {"r2": -0.03298, "mse_rad2": 3.3524, "fitness_mm": 719},
+    "tree": {"r2": -0.76185, "mse_rad2": 5.7142, "fitness_mm": 24},
+    "ffnn": {"r2": 0.09713, "mse_rad2": 2.9307, "fitness_mm": 665},
+}
+COLUMNS = ["r2", "r2_abs", "r2_angle", "mse_rad2", "fitness_mm", "fitness_mm_p50",
+           "fitness_mm_p95", "train_time_s", "infer_time_s_per_1e4", "peak_rss_mb"]
+
+
+def run_model(model: str, root: Path, data: str, overrides: list[str], threads: int) -> float:
+    cmd = [sys.executable, "-m", "ikml.train", f"model={model}", f"data={data}",
+           f"paths.root_dir={root}", f"torch_threads={threads}",
+           "trainer.enable_progress_bar=false", *overrides]
+    print("$", " ".join(cmd), flush=True)
+    start = time.perf_counter()
+    subprocess.run(cmd, check=True, cwd=root)
+    return time.perf_counter() - start
+
+
+def mean_baseline(root: Path, data: str, n_targets: int, seed: int) -> dict[str, float]:
+    from omegaconf import OmegaConf
+
+    from ikml.data import ensure_dataset
+    from ikml.metrics_ml import fitness_mm, fitness_targets, regression_metrics
+    from ikml.paths import conf_dir
+    from ikml.robot import load_robot
+
+    robot = load_robot("iiwa7")
+    ds = ensure_dataset(robot, OmegaConf.load(conf_dir() / "data" / f"{data}.yaml"),
+                        root / "datasets")
+    q_mean = ds.q_train.mean(dim=0)
+    out = regression_metrics(q_mean.expand_as(ds.q_test), ds.q_test)
+    targets = fitness_targets(robot, n_targets, seed)
+    out.update(fitness_mm(robot, q_mean.expand(n_targets, -1), targets))
+    return out
+
+
+def fmt(v) -> str:
+    if v is None or v == "":
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--models", nargs="+", default=["linear", "poly", "tree", "knn", "ffnn"])
+    ap.add_argument("--data", default="paper")
+    ap.add_argument("--root", type=Path, default=Path(os.environ.get("IKML_ROOT", ".")))
+    ap.add_argument("--override", action="append", default=[], help="extra Hydra override")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--collect-only", action="store_true", help="do not train, read meta.json")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    root = args.root.resolve()
+
+    results: dict[str, dict] = {}
+    for model in args.models:
+        wall_s = None if args.collect_only else run_model(model, root, args.data, args.override,
+                                                          args.threads)
+        meta = json.loads((root / "checkpoints" / "iiwa7" / model / "meta.json").read_text())
+        row = {k: meta["metrics"].get(k) for k in COLUMNS}
+        row.update(tree_depth=meta["fit"].get("tree_depth"), epochs=meta["fit"].get("epochs"),
+                   dataset_id=meta["dataset_id"], wall_s=wall_s,
+                   n_fitness_targets=meta["fitness"]["n_targets"])
+        results[model] = row
+    first = next(iter(results.values()))
+    fit_seed = json.loads((root / "checkpoints" / "iiwa7" / args.models[0] / "meta.json")
+                          .read_text())["fitness"]["seed"]
+    results["mean (baseline)"] = mean_baseline(root, args.data, first["n_fitness_targets"],
+                                               fit_seed)
+
+    head = ["model", "r2", "|r2|", "r2 angle", "MSE rad²", "fit mean mm", "fit p50 mm",
+            "fit p95 mm", "train s", "infer s/1e4", "peak RSS MB", "depth/epochs",
+            "paper r2", "paper MSE", "paper fit mm"]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for model, r in results.items():
+        p = PAPER.get(model, {})
+        cells = [model, *(fmt(r.get(k)) for k in COLUMNS),
+                 fmt(r.get("tree_depth") or r.get("epochs")),
+                 fmt(p.get("r2")), fmt(p.get("mse_rad2")), fmt(p.get("fitness_mm"))]
+        print("| " + " | ".join(cells) + " |")
+    out = args.out or root / "outputs" / "benchmarks" / "bench_models.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps({"data": args.data, "results": results, "paper": PAPER}, indent=2))
+    os.replace(tmp, out)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,7 @@
+# `tensorboard --logdir outputs` shows every run: train/val loss, lr, table4/* metrics.
+tensorboard:
+  _target_: lightning.pytorch.loggers.TensorBoardLogger
+  save_dir: ${paths.output_dir}/tensorboard
+  name: ""
+  version: ""
+  default_hp_metric: false

@@ -1,0 +1,70 @@
+"""Table 4 / Appendix 1 metrics of a learned predictor: r² (three flavours), MSE, fitness.
+
+- ``r2``: plain coefficient of determination, 1 - SS_res / SS_tot per joint, averaged over
+  joints (scikit-learn's ``r2_score(multioutput="uniform_average")``). Can be negative.
+- ``r2_abs``: the paper's quirk, ``|r2|``: the absolute value of the plain score (the paper says it
+  recorded "an absolute value of r²" to account for angle wrapping). It hides a worse-than-mean
+  model, so it is reported only for comparison with the paper.
+- ``r2_angle``: angle-aware r², residuals and deviations wrapped to (-π, π] and deviations taken
+  about the circular mean; equal to ``r2`` when no joint crosses ±π.
+- ``mse_rad2``: mean squared joint error over all joints [rad²] (the paper's MSE).
+- fitness: the FK position error of the predicted (clamped) joints at reachable targets [mm].
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ikml.robot import Robot
+
+__all__ = ["fitness_mm", "fitness_targets", "regression_metrics", "wrap_to_pi"]
+
+
+def wrap_to_pi(a: Tensor) -> Tensor:
+    """Angles (...) [rad] -> their equivalents in (-π, π]."""
+    return a - 2 * math.pi * torch.ceil((a - math.pi) / (2 * math.pi))
+
+
+def regression_metrics(q_pred: Tensor, q_true: Tensor) -> dict[str, float]:
+    """q_pred, q_true (M, n) [rad] -> {r2, r2_abs, r2_angle, mse_rad2} (float64 arithmetic)."""
+    if q_pred.shape != q_true.shape or q_pred.ndim != 2:
+        raise ValueError(f"q_pred and q_true must both be (M, n), got {tuple(q_pred.shape)} "
+                         f"and {tuple(q_true.shape)}")
+    p, t = q_pred.to(torch.float64), q_true.to(torch.float64)
+    ss_res = ((t - p) ** 2).sum(dim=0)
+    ss_tot = ((t - t.mean(dim=0)) ** 2).sum(dim=0).clamp_min(1e-300)
+    r2 = float((1 - ss_res / ss_tot).mean())
+    circ_mean = torch.atan2(torch.sin(t).mean(dim=0), torch.cos(t).mean(dim=0))
+    ss_res_w = (wrap_to_pi(t - p) ** 2).sum(dim=0)
+    ss_tot_w = (wrap_to_pi(t - circ_mean) ** 2).sum(dim=0).clamp_min(1e-300)
+    r2_angle = float((1 - ss_res_w / ss_tot_w).mean())
+    return {"r2": r2, "r2_abs": abs(r2), "r2_angle": r2_angle,
+            "mse_rad2": float(((t - p) ** 2).mean())}
+
+
+def fitness_targets(robot: Robot, n: int, seed: int) -> Tensor:
+    """n reachable targets (n, 3) [m], float64: FK of joint vectors uniform in the limits.
+
+    The same (robot, n, seed) always gives the same targets, so every model meets the same set.
+    """
+    gen = torch.Generator().manual_seed(int(seed))
+    return robot.fk(robot.sample_q(int(n), generator=gen, dtype=torch.float64))
+
+
+def fitness_mm(robot: Robot, q_pred: Tensor, targets: Tensor) -> dict[str, float]:
+    """Position error of clamped predictions q_pred (B, n) [rad] at targets (B, 3) [m].
+
+    Returns mean (the paper's "average fitness"), median and 95th percentile [mm], and the share
+    of raw predictions outside the joint limits.
+    """
+    q = q_pred.to(torch.float64)
+    err_mm = torch.linalg.norm(robot.fk_unchecked(robot.clamp(q)) - targets.to(q), dim=-1) * 1e3
+    return {
+        "fitness_mm": float(err_mm.mean()),
+        "fitness_mm_p50": float(err_mm.median()),
+        "fitness_mm_p95": float(torch.quantile(err_mm, 0.95)),
+        "outside_limits_rate": float((~robot.within_limits(q)).double().mean()),
+    }

@@ -1,0 +1,191 @@
+"""`python -m ikml.train model=<name>`: train a learned predictor, evaluate it, save it.
+
+Examples:
+    python -m ikml.train model=tree                      # checkpoints/iiwa7/tree/
+    python -m ikml.train model=ffnn model.loss=fk label=ffnn_fk
+    python -m ikml.train model=ffnn ckpt_path=last       # resume from the last Lightning ckpt
+    python -m ikml.train -m model=poly 'model.degree=range(4,11)' 'label=poly_d${model.degree}'
+    python -m ikml.train model=ffnn_paper trainer=ddp trainer.devices=4   # data-parallel
+
+The stage loads (or generates) the dataset, fits ``instantiate(cfg.model)`` (a `Predictor`; the
+model decides how it trains), computes the Table 4 metrics on the validation split and on
+``n_fitness_targets`` seeded reachable targets, writes ``<save_dir>/{model file, meta.json}``
+and upserts the model's row of ``${paths.log_dir}/table4.csv``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import resource
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+import ikml
+import ikml.paths
+from ikml.metrics_ml import fitness_mm, fitness_targets, regression_metrics
+from ikml.models.base import FORMAT_VERSION, Predictor, TrainData, atomic_path, write_json_atomic
+from ikml.robot import Robot, load_robot
+
+__all__ = ["TABLE4_COLUMNS", "main", "train", "upsert_table4"]
+
+log = logging.getLogger(__name__)
+
+TABLE4_COLUMNS = [
+    "robot", "model", "kind", "r2", "r2_abs", "r2_angle", "mse_rad2", "fitness_mm",
+    "fitness_mm_p50", "fitness_mm_p95", "outside_limits_rate", "train_time_s",
+    "infer_time_s_per_1e4", "peak_rss_mb", "tree_depth", "epochs", "n_fitness_targets",
+    "dataset_id", "checkpoint", "updated_utc",
+]
+
+
+def upsert_table4(path: Path, row: dict[str, Any]) -> None:
+    """Insert or replace the (robot, model) row of the CSV at ``path``, atomically."""
+    path = Path(path)
+    rows: list[dict[str, Any]] = []
+    if path.is_file():
+        with path.open(newline="") as f:
+            rows = [r for r in csv.DictReader(f)
+                    if (r.get("robot"), r.get("model")) != (str(row["robot"]), str(row["model"]))]
+    rows.append({k: row.get(k, "") for k in TABLE4_COLUMNS})
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=TABLE4_COLUMNS, extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(rows)
+    with atomic_path(path) as tmp:
+        tmp.write_text(buf.getvalue())
+
+
+def _instantiate_dict(node: DictConfig | None) -> list[Any]:
+    """Every entry of a group like ``callbacks``/``logger`` that has a ``_target_``."""
+    from hydra.utils import instantiate
+
+    if not node:
+        return []
+    return [instantiate(v) for v in node.values() if isinstance(v, DictConfig) and "_target_" in v]
+
+
+def _inference_time_s(predictor: Predictor, targets: torch.Tensor, repeats: int = 3) -> float:
+    """Best-of-``repeats`` wall time of one prediction of ``targets`` (after a warm-up) [s]."""
+    predictor.predict(targets[:16])
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        predictor.predict(targets)
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def evaluate_predictor(predictor: Predictor, robot: Robot, data: TrainData,
+                       n_fitness_targets: int, fitness_seed: int) -> dict[str, float]:
+    """The Table 4 metrics: validation r² (plain, |r²|, angle-aware) and MSE [rad²]; fitness on
+    ``n_fitness_targets`` seeded reachable targets [mm]; inference time per 10^4 targets [s]."""
+    metrics = regression_metrics(predictor.predict(data.pos_val), data.q_val)
+    targets = fitness_targets(robot, n_fitness_targets, fitness_seed)
+    metrics.update(fitness_mm(robot, predictor.predict(targets), targets))
+    metrics["infer_time_s_per_1e4"] = _inference_time_s(predictor, targets[:10_000])
+    return metrics
+
+
+def train(cfg: DictConfig) -> dict[str, Any]:
+    """Train, evaluate and save the model of ``cfg``; returns the flat metric dict."""
+    from hydra.utils import instantiate
+
+    from ikml.data import ensure_dataset
+
+    robot = load_robot(cfg.robot)
+    ds = ensure_dataset(robot, cfg.data, cfg.paths.data_dir)
+    data = TrainData(ds.pos_train, ds.q_train, ds.pos_test, ds.q_test)
+    predictor: Predictor = instantiate(cfg.model, _convert_="partial")
+    if not isinstance(predictor, Predictor):
+        raise ValueError(f"model config built a {type(predictor).__name__}, not a Predictor")
+
+    loggers = _instantiate_dict(cfg.get("logger"))
+    callbacks = _instantiate_dict(cfg.get("callbacks"))
+    trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+
+    save_dir = Path(cfg.save_dir)
+    log.info("training %s on %s (%d train / %d val rows)", cfg.label, ds.id,
+             data.pos_train.shape[0], data.pos_val.shape[0])
+    start = time.perf_counter()
+    facts = predictor.fit(data, robot=robot, trainer=trainer, ckpt_path=cfg.get("ckpt_path"),
+                          seed=int(cfg.seed))
+    train_time_s = time.perf_counter() - start
+    if not trainer.is_global_zero:
+        return {}  # data-parallel runs evaluate and save once, on rank 0
+
+    metrics: dict[str, Any] = evaluate_predictor(
+        predictor, robot, data, int(cfg.n_fitness_targets), int(cfg.fitness_seed))
+    metrics["train_time_s"] = train_time_s
+    metrics["peak_rss_mb"] = _peak_rss_mb()
+    metrics.update({k: v for k, v in facts.items() if isinstance(v, int | float)})
+
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "ikml_version": ikml.__version__,
+        "name": str(cfg.label),
+        "kind": predictor.kind,
+        "class": f"{type(predictor).__module__}.{type(predictor).__qualname__}",
+        "robot": robot.name,
+        "robot_hash": robot.hash,
+        "dof": robot.dof,
+        "dataset_id": ds.id,
+        "dataset": {"name": str(cfg.data.name), "n_train": int(data.pos_train.shape[0]),
+                    "n_val": int(data.pos_val.shape[0])},
+        "fit": facts,
+        "metrics": metrics,
+        "fitness": {"n_targets": int(cfg.n_fitness_targets), "seed": int(cfg.fitness_seed)},
+        "model_config": OmegaConf.to_container(cfg.model, resolve=True),
+        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    # a checkpoint folder without meta.json reads as "missing", never as a half-written model
+    (save_dir / "meta.json").unlink(missing_ok=True)
+    meta.update(predictor.save(save_dir))
+    write_json_atomic(save_dir / "meta.json", meta)
+    log.info("saved %s to %s", cfg.label, save_dir)
+
+    scalars = {f"table4/{k}": float(v) for k, v in metrics.items() if isinstance(v, int | float)}
+    for lg in trainer.loggers:
+        lg.log_metrics(scalars, step=max(int(trainer.global_step), 0))
+        lg.save()
+    row = {"robot": robot.name, "model": cfg.label, "kind": predictor.kind,
+           "dataset_id": ds.id, "checkpoint": str(save_dir),
+           "n_fitness_targets": int(cfg.n_fitness_targets),
+           "updated_utc": meta["created_utc"], "tree_depth": facts.get("tree_depth", ""),
+           "epochs": facts.get("epochs", ""),
+           **{k: f"{v:.6g}" for k, v in metrics.items() if isinstance(v, float)}}
+    upsert_table4(Path(cfg.paths.log_dir) / "table4.csv", row)
+    output_dir = cfg.paths.get("output_dir")
+    if output_dir:
+        write_json_atomic(Path(output_dir) / "metrics.json", {"label": str(cfg.label), **metrics})
+    return metrics
+
+
+@hydra.main(config_path=str(ikml.paths.conf_dir()), config_name="train", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    import lightning as L
+
+    if cfg.get("torch_threads"):
+        # per run, not per import: small nets on a shared CPU run faster on fewer threads
+        torch.set_num_threads(int(cfg.torch_threads))
+    L.seed_everything(int(cfg.seed), workers=True)
+    metrics = train(cfg)
+    print(f"{cfg.label}: " + ", ".join(
+        f"{k}={metrics[k]:.4g}" for k in ("r2", "r2_angle", "mse_rad2", "fitness_mm",
+                                          "fitness_mm_p50", "train_time_s") if k in metrics))
+    return float(metrics.get("fitness_mm", float("nan")))
+
+
+if __name__ == "__main__":
+    main()
