@@ -95,6 +95,7 @@ def test_eval_stage_writes_table5_metrics_and_curves(tmp_path, batch):
     with (tmp_path / "outputs" / "table5.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert [(r["method"], r["mode"]) for r in rows] == [("lm", saved["row"]["mode"])]
+    assert float(rows[0]["success_rate_reachable"]) == metrics["eval/success_rate_reachable"]
     # a second run of the same method and mode replaces its row
     evaluate(cfg)
     with (tmp_path / "outputs" / "table5.csv").open() as f:

@@ -42,6 +42,8 @@ TABLE5_COLUMNS = [
     "sd_mm",
     "avg_time_s",
     "success_rate",
+    "success_rate_reachable",
+    "avg_time_reachable_s",
     "err_mm_p50",
     "err_mm_p95",
     "solves_per_s",
