@@ -95,7 +95,14 @@ class SklearnPredictor:
         if pos.ndim != 2 or pos.shape[1] != 3:
             raise ValueError(f"pos must be (B, 3) [m], got {tuple(pos.shape)}")
         x = self.in_norm.encode(pos.detach().to("cpu", torch.float64)).numpy()
-        y = np.asarray(self.estimator.predict(x), dtype=np.float64).reshape(x.shape[0], -1)
+        if hasattr(self.estimator, "tree_"):
+            # a tree's own input validation costs more than its prediction for small batches;
+            # check_input=False is its documented bypass for C-contiguous float32 input
+            x32 = np.ascontiguousarray(x, dtype=np.float32)
+            y = self.estimator.predict(x32, check_input=False)
+        else:
+            y = self.estimator.predict(x)
+        y = np.asarray(y, dtype=np.float64).reshape(x.shape[0], -1)
         q = self.out_norm.decode(torch.from_numpy(y))
         return q.to(pos.device)
 
