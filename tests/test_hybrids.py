@@ -48,8 +48,8 @@ def test_hybrid_solves_reachable_targets(name, root, targets, iiwa7, monkeypatch
     assert isinstance(solver, Pipeline) and solver.name == name
     problem = IKProblem(iiwa7, targets)
     res = solver.solve(problem, generator=torch.Generator().manual_seed(0))
-    if name == "dtnr_paper":
-        # the wrist stays where the (tiny, poor) tree put it, so only the error can be asked for
+    if solver.stages[1].refine_joints is not None:
+        # the other joints stay where the (tiny, poor) tree put them: only the error can be asked
         seed = solver.stages[0].solve(problem)
         assert float(res.err_mm.median()) < 0.5 * float(seed.err_mm.median())
     else:  # restarts back up a learned seed that does not converge

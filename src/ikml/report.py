@@ -80,6 +80,61 @@ PAPER_TABLE5 = {
     },
 }
 _PAPER_ALIASES = {"dtnr_paper": "dtnr", "lm": "nr"}
+# Appendix 1: polynomial degree sweep (r², MSE, average fitness [mm]).
+for _deg, (_r2, _mse, _fit) in {
+    4: (0.04502, 3.0975, 683),
+    5: (0.04531, 3.0965, 684),
+    6: (0.05501, 3.0651, 667),
+    7: (0.05265, 3.0727, 652),
+    8: (0.03326, 3.1356, 650),
+    9: (0.04330, 3.1031, 690),
+    10: (-0.5960, 5.1749, 698),
+}.items():
+    PAPER_TABLE4[f"poly_d{_deg}"] = {"r2": _r2, "mse": _mse, "avg_fitness_mm": _fit}
+
+# (header, our column, the paper's key): a cell shows ours when the column is set, else the paper's
+T4_COLUMNS = [
+    ("model", "model", None),
+    ("r²", "r2", None),
+    ("r² (paper)", None, "r2"),
+    ("abs r² (paper's quirk)", "r2_abs", None),
+    ("r² angle-wrapped", "r2_angle", None),
+    ("MSE rad²", "mse_rad2", None),
+    ("MSE (paper)", None, "mse"),
+    ("avg fitness mm", "fitness_mm", None),
+    ("p50 mm", "fitness_mm_p50", None),
+    ("avg fitness mm (paper)", None, "avg_fitness_mm"),
+    ("train s", "train_time_s", None),
+    ("infer s / 10⁴", "infer_time_s_per_1e4", None),
+    ("tree depth", "tree_depth", None),
+]
+T5_COLUMNS = [
+    ("method", "method", None),
+    ("mode", "mode", None),
+    ("n", "n_targets", None),
+    ("iters", "iterations", None),
+    ("iters (paper)", None, "iterations"),
+    ("best mm", "best_fitness_mm", None),
+    ("worst mm", "worst_fitness_mm", None),
+    ("worst mm (paper)", None, "worst_fitness_mm"),
+    ("avg mm", "avg_fitness_mm", None),
+    ("weighted mm", "weighted_fitness_mm", None),
+    ("SD mm", "sd_mm", None),
+    ("best s", "best_time_s", None),
+    ("worst s", "worst_time_s", None),
+    ("avg s", "avg_time_s", None),
+    ("avg s reachable", "avg_time_reachable_s", None),
+    ("avg s (paper)", None, "avg_time_s"),
+    ("success", "success_rate", None),
+    ("success reachable", "success_rate_reachable", None),
+    ("success (paper)", None, "success_rate"),
+    ("unreachable", "n_unreachable", None),
+    ("limit viol.", "limit_violations", None),
+]
+
+
+def _row(columns, ours: dict, paper: dict) -> list:
+    return [ours.get(key) if key else paper.get(pkey) for _, key, pkey in columns]
 
 
 def _read_csv(path: Path) -> list[dict[str, str]]:
@@ -215,8 +270,14 @@ def tuning_table(log_dir: Path) -> dict[str, list[dict[str, Any]]]:
         for node in nodes.values():
             fits = [f for f, _ in node["runs"]]
             times = sorted(t for _, t in node["runs"])
-            rows.append({"params": node["params"], "best_fitness_mm": min(fits),
-                         "time_s": float(np.mean(times[:2])), "runs": len(node["runs"])})
+            rows.append(
+                {
+                    "params": node["params"],
+                    "best_fitness_mm": min(fits),
+                    "time_s": float(np.mean(times[:2])),
+                    "runs": len(node["runs"]),
+                }
+            )
         out[name] = rows
     return out
 
@@ -245,8 +306,15 @@ def _tuning_figures(log_dir: Path) -> dict[str, Any]:
             x = [float(r["params"][x_key]) for r in grp]
             tag = f" {line_key}={label}" if line_key else ""
             ax.plot(x, [r["time_s"] for r in grp], "-o", color="tab:green", ms=3, alpha=0.8)
-            ax2.plot(x, [r["best_fitness_mm"] for r in grp], "-s", color="tab:blue", ms=3,
-                     alpha=0.8, label=tag.strip() or None)
+            ax2.plot(
+                x,
+                [r["best_fitness_mm"] for r in grp],
+                "-s",
+                color="tab:blue",
+                ms=3,
+                alpha=0.8,
+                label=tag.strip() or None,
+            )
         ax.set_xlabel(x_key)
         ax.set_ylabel("time [s] (mean of best 2)", color="tab:green")
         ax2.set_ylabel("best fitness [mm] (best of runs)", color="tab:blue")
@@ -276,35 +344,9 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
     figures: dict[str, bytes] = {}
 
     t4 = [r for r in _read_csv(log_dir / "table4.csv") if r.get("robot", robot.name) == robot.name]
-    rows4 = []
-    for r in t4:
-        paper = PAPER_TABLE4.get(r.get("model", ""), {})
-        rows4.append(
-            [
-                r.get("model"),
-                r.get("r2"),
-                paper.get("r2"),
-                r.get("mse_rad2"),
-                paper.get("mse"),
-                r.get("avg_fitness_mm"),
-                paper.get("avg_fitness_mm"),
-                r.get("train_time_s"),
-                r.get("infer_time_s_per_1e4"),
-            ]
-        )
-    h4 = [
-        "model",
-        "r² (ours)",
-        "r² (paper)",
-        "MSE rad² (ours)",
-        "MSE (paper)",
-        "avg fitness mm (ours)",
-        "avg fitness mm (paper)",
-        "train s",
-        "infer s / 10⁴",
-    ]
+    rows4 = [_row(T4_COLUMNS, r, PAPER_TABLE4.get(r.get("model", ""), {})) for r in t4]
     sections.append(
-        ("Table 4: learned predictors", *_table(h4, rows4))
+        ("Table 4: learned predictors", *_table([c[0] for c in T4_COLUMNS], rows4))
         if rows4
         else (
             "Table 4: learned predictors",
@@ -314,55 +356,13 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
     )
 
     t5 = [r for r in _read_csv(log_dir / "table5.csv") if r.get("robot", robot.name) == robot.name]
-    rows5 = []
-    for r in t5:
-        paper = PAPER_TABLE5.get(_PAPER_ALIASES.get(r["method"], r["method"]), {})
-        rows5.append(
-            [
-                r["method"],
-                r["mode"],
-                r["n_targets"],
-                r["iterations"],
-                paper.get("iterations"),
-                r["best_fitness_mm"],
-                r["worst_fitness_mm"],
-                paper.get("worst_fitness_mm"),
-                r["avg_fitness_mm"],
-                r["weighted_fitness_mm"],
-                r["sd_mm"],
-                r["best_time_s"],
-                r["worst_time_s"],
-                r["avg_time_s"],
-                paper.get("avg_time_s"),
-                r["success_rate"],
-                paper.get("success_rate"),
-                r["n_unreachable"],
-                r["limit_violations"],
-            ]
-        )
-    h5 = [
-        "method",
-        "mode",
-        "n",
-        "iters",
-        "iters (paper)",
-        "best mm",
-        "worst mm",
-        "worst mm (paper)",
-        "avg mm",
-        "weighted mm",
-        "SD mm",
-        "best s",
-        "worst s",
-        "avg s",
-        "avg s (paper)",
-        "success",
-        "success (paper)",
-        "unreachable",
-        "limit viol.",
+    t5.sort(key=lambda r: (r["mode"] != "per_target", r["method"]))
+    rows5 = [
+        _row(T5_COLUMNS, r, PAPER_TABLE5.get(_PAPER_ALIASES.get(r["method"], r["method"]), {}))
+        for r in t5
     ]
     sections.append(
-        ("Table 5: methods on the paper's protocol", *_table(h5, rows5))
+        ("Table 5: methods on the paper's protocol", *_table([c[0] for c in T5_COLUMNS], rows5))
         if rows5
         else (
             "Table 5",
@@ -371,7 +371,7 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
         )
     )
 
-    from ikml.viz.convergence import plot_convergence
+    from ikml.viz.convergence import plot_convergence_grid
 
     runs = _newest_runs(log_dir, "eval")
     curves = {}
@@ -379,8 +379,11 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
         path = run / "convergence.json"
         if path.is_file():
             curves[key] = json.loads(path.read_text())
+    curves = {
+        k.removesuffix(" (per_target)"): v for k, v in curves.items() if k.endswith("(per_target)")
+    }
     if curves:
-        figures["convergence"] = _png(plot_convergence(curves))
+        figures["convergence"] = _png(plot_convergence_grid(curves))
 
     solved = None
     for run in runs.values():

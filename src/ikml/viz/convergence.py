@@ -6,7 +6,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-__all__ = ["plot_convergence"]
+__all__ = ["plot_convergence", "plot_convergence_grid"]
 
 
 def plot_convergence(curves: Mapping[str, Mapping[str, list]], title: str | None = None):
@@ -38,4 +38,35 @@ def plot_convergence(curves: Mapping[str, Mapping[str, list]], title: str | None
     ax.axhline(1.0, color="0.5", lw=0.8, ls="--")
     ax.set_title(title or "average convergence (successful targets, ±1 SD)")
     ax.legend(fontsize="small")
+    return fig
+
+
+def plot_convergence_grid(curves: Mapping[str, Mapping[str, list]], cols: int = 4):
+    """One small panel per method (as the figures after the paper's Table 5): mean best-so-far
+    error per iteration [mm] over the successful targets, ±1 SD band, log scale, 1 mm line."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    names = sorted(curves)
+    rows = max(1, -(-len(names) // cols))
+    fig = Figure(figsize=(3.2 * cols, 2.3 * rows), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, cols, squeeze=False)
+    for ax, name in zip(axes.flat, names):
+        curve = curves[name]
+        it = np.asarray(curve["iteration"])
+        mean = np.maximum(np.asarray(curve["mean_mm"]), 1e-16)
+        sd = np.asarray(curve["sd_mm"])
+        ax.plot(it, mean, color="tab:blue", lw=1.2)
+        ax.fill_between(
+            it, np.maximum(mean - sd, mean * 0.1), mean + sd, color="tab:blue", alpha=0.2
+        )
+        ax.axhline(1.0, color="0.5", lw=0.7, ls="--")
+        ax.set_yscale("log")
+        ax.set_title(name, fontsize="small")
+        ax.tick_params(labelsize="x-small")
+    for ax in list(axes.flat)[len(names) :]:
+        ax.set_visible(False)
+    fig.supxlabel("iteration", fontsize="small")
+    fig.supylabel("best error so far [mm]", fontsize="small")
     return fig
