@@ -379,8 +379,12 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
         path = run / "convergence.json"
         if path.is_file():
             curves[key] = json.loads(path.read_text())
+    # one panel per method: its per-target run (the paper's protocol), else its batch run
+    per_target = {k.removesuffix(" (per_target)") for k in curves if k.endswith("(per_target)")}
     curves = {
-        k.removesuffix(" (per_target)"): v for k, v in curves.items() if k.endswith("(per_target)")
+        k.removesuffix(" (per_target)"): v
+        for k, v in curves.items()
+        if k.endswith("(per_target)") or k.removesuffix(" (batch)") not in per_target
     }
     if curves:
         figures["convergence"] = _png(plot_convergence_grid(curves))
