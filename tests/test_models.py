@@ -12,9 +12,10 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
+from ikml.io import write_json_atomic
 from ikml.metrics_ml import fitness_mm, regression_metrics, wrap_to_pi
 from ikml.models import Normalizer, Predictor, TrainData, load_predictor
-from ikml.models.base import FORMAT_VERSION, write_json_atomic
+from ikml.models.base import FORMAT_VERSION
 from ikml.models.ffnn import FFNN, FFNNPredictor
 from ikml.models.sklearn import PolynomialPredictor
 from ikml.paths import conf_dir

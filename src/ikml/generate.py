@@ -7,10 +7,7 @@ Generates (or reuses) ``${paths.data_dir}/<robot>/<data.name>/``, draws the work
 
 from __future__ import annotations
 
-import json
 import logging
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -19,24 +16,12 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
+from ikml.io import write_json_atomic
 from ikml.paths import conf_dir
 
 __all__ = ["format_summary", "generate", "main"]
 
 log = logging.getLogger(__name__)
-
-
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=2)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _figures(cfg: DictConfig, robot, ds, out_dir: Path) -> list[str]:
@@ -98,7 +83,7 @@ def generate(cfg: DictConfig) -> dict[str, Any]:
         "figures": figures,
         "time_s": time.perf_counter() - t0,
     }
-    _write_json_atomic(out_dir / "summary.json", summary)
+    write_json_atomic(out_dir / "summary.json", summary)
     return summary
 
 

@@ -15,8 +15,6 @@ and upserts the model's row of ``${paths.log_dir}/table4.csv``.
 
 from __future__ import annotations
 
-import csv
-import io
 import logging
 import resource
 import time
@@ -30,8 +28,9 @@ from omegaconf import DictConfig, OmegaConf
 
 import ikml
 import ikml.paths
+from ikml.io import upsert_csv, write_json_atomic
 from ikml.metrics_ml import fitness_mm, fitness_targets, regression_metrics
-from ikml.models.base import FORMAT_VERSION, Predictor, TrainData, atomic_path, write_json_atomic
+from ikml.models.base import FORMAT_VERSION, Predictor, TrainData
 from ikml.robot import Robot, load_robot
 
 __all__ = ["TABLE4_COLUMNS", "main", "train", "upsert_table4"]
@@ -39,28 +38,32 @@ __all__ = ["TABLE4_COLUMNS", "main", "train", "upsert_table4"]
 log = logging.getLogger(__name__)
 
 TABLE4_COLUMNS = [
-    "robot", "model", "kind", "r2", "r2_abs", "r2_angle", "mse_rad2", "fitness_mm",
-    "fitness_mm_p50", "fitness_mm_p95", "outside_limits_rate", "train_time_s",
-    "infer_time_s_per_1e4", "peak_rss_mb", "tree_depth", "epochs", "n_fitness_targets",
-    "dataset_id", "checkpoint", "updated_utc",
+    "robot",
+    "model",
+    "kind",
+    "r2",
+    "r2_abs",
+    "r2_angle",
+    "mse_rad2",
+    "fitness_mm",
+    "fitness_mm_p50",
+    "fitness_mm_p95",
+    "outside_limits_rate",
+    "train_time_s",
+    "infer_time_s_per_1e4",
+    "peak_rss_mb",
+    "tree_depth",
+    "epochs",
+    "n_fitness_targets",
+    "dataset_id",
+    "checkpoint",
+    "updated_utc",
 ]
 
 
 def upsert_table4(path: Path, row: dict[str, Any]) -> None:
     """Insert or replace the (robot, model) row of the CSV at ``path``, atomically."""
-    path = Path(path)
-    rows: list[dict[str, Any]] = []
-    if path.is_file():
-        with path.open(newline="") as f:
-            rows = [r for r in csv.DictReader(f)
-                    if (r.get("robot"), r.get("model")) != (str(row["robot"]), str(row["model"]))]
-    rows.append({k: row.get(k, "") for k in TABLE4_COLUMNS})
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=TABLE4_COLUMNS, extrasaction="ignore")
-    writer.writeheader()
-    writer.writerows(rows)
-    with atomic_path(path) as tmp:
-        tmp.write_text(buf.getvalue())
+    upsert_csv(path, row, key=("robot", "model"), columns=TABLE4_COLUMNS)
 
 
 def _instantiate_dict(node: DictConfig | None) -> list[Any]:
@@ -87,8 +90,9 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def evaluate_predictor(predictor: Predictor, robot: Robot, data: TrainData,
-                       n_fitness_targets: int, fitness_seed: int) -> dict[str, float]:
+def evaluate_predictor(
+    predictor: Predictor, robot: Robot, data: TrainData, n_fitness_targets: int, fitness_seed: int
+) -> dict[str, float]:
     """The Table 4 metrics: validation r² (plain, |r²|, angle-aware) and MSE [rad²]; fitness on
     ``n_fitness_targets`` seeded reachable targets [mm]; inference time per 10^4 targets [s]."""
     metrics = regression_metrics(predictor.predict(data.pos_val), data.q_val)
@@ -116,17 +120,24 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
 
     save_dir = Path(cfg.save_dir)
-    log.info("training %s on %s (%d train / %d val rows)", cfg.label, ds.id,
-             data.pos_train.shape[0], data.pos_val.shape[0])
+    log.info(
+        "training %s on %s (%d train / %d val rows)",
+        cfg.label,
+        ds.id,
+        data.pos_train.shape[0],
+        data.pos_val.shape[0],
+    )
     start = time.perf_counter()
-    facts = predictor.fit(data, robot=robot, trainer=trainer, ckpt_path=cfg.get("ckpt_path"),
-                          seed=int(cfg.seed))
+    facts = predictor.fit(
+        data, robot=robot, trainer=trainer, ckpt_path=cfg.get("ckpt_path"), seed=int(cfg.seed)
+    )
     train_time_s = time.perf_counter() - start
     if not trainer.is_global_zero:
         return {}  # data-parallel runs evaluate and save once, on rank 0
 
     metrics: dict[str, Any] = evaluate_predictor(
-        predictor, robot, data, int(cfg.n_fitness_targets), int(cfg.fitness_seed))
+        predictor, robot, data, int(cfg.n_fitness_targets), int(cfg.fitness_seed)
+    )
     metrics["train_time_s"] = train_time_s
     metrics["peak_rss_mb"] = _peak_rss_mb()
     metrics.update({k: v for k, v in facts.items() if isinstance(v, int | float)})
@@ -141,8 +152,11 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         "robot_hash": robot.hash,
         "dof": robot.dof,
         "dataset_id": ds.id,
-        "dataset": {"name": str(cfg.data.name), "n_train": int(data.pos_train.shape[0]),
-                    "n_val": int(data.pos_val.shape[0])},
+        "dataset": {
+            "name": str(cfg.data.name),
+            "n_train": int(data.pos_train.shape[0]),
+            "n_val": int(data.pos_val.shape[0]),
+        },
         "fit": facts,
         "metrics": metrics,
         "fitness": {"n_targets": int(cfg.n_fitness_targets), "seed": int(cfg.fitness_seed)},
@@ -159,12 +173,18 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     for lg in trainer.loggers:
         lg.log_metrics(scalars, step=max(int(trainer.global_step), 0))
         lg.save()
-    row = {"robot": robot.name, "model": cfg.label, "kind": predictor.kind,
-           "dataset_id": ds.id, "checkpoint": str(save_dir),
-           "n_fitness_targets": int(cfg.n_fitness_targets),
-           "updated_utc": meta["created_utc"], "tree_depth": facts.get("tree_depth", ""),
-           "epochs": facts.get("epochs", ""),
-           **{k: f"{v:.6g}" for k, v in metrics.items() if isinstance(v, float)}}
+    row = {
+        "robot": robot.name,
+        "model": cfg.label,
+        "kind": predictor.kind,
+        "dataset_id": ds.id,
+        "checkpoint": str(save_dir),
+        "n_fitness_targets": int(cfg.n_fitness_targets),
+        "updated_utc": meta["created_utc"],
+        "tree_depth": facts.get("tree_depth", ""),
+        "epochs": facts.get("epochs", ""),
+        **{k: f"{v:.6g}" for k, v in metrics.items() if isinstance(v, float)},
+    }
     upsert_table4(Path(cfg.paths.log_dir) / "table4.csv", row)
     output_dir = cfg.paths.get("output_dir")
     if output_dir:
@@ -181,9 +201,14 @@ def main(cfg: DictConfig) -> float:
         torch.set_num_threads(int(cfg.torch_threads))
     L.seed_everything(int(cfg.seed), workers=True)
     metrics = train(cfg)
-    print(f"{cfg.label}: " + ", ".join(
-        f"{k}={metrics[k]:.4g}" for k in ("r2", "r2_angle", "mse_rad2", "fitness_mm",
-                                          "fitness_mm_p50", "train_time_s") if k in metrics))
+    print(
+        f"{cfg.label}: "
+        + ", ".join(
+            f"{k}={metrics[k]:.4g}"
+            for k in ("r2", "r2_angle", "mse_rad2", "fitness_mm", "fitness_mm_p50", "train_time_s")
+            if k in metrics
+        )
+    )
     return float(metrics.get("fitness_mm", float("nan")))
 
 

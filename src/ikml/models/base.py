@@ -10,9 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -27,10 +24,8 @@ __all__ = [
     "Normalizer",
     "Predictor",
     "TrainData",
-    "atomic_path",
     "load_predictor",
     "read_meta",
-    "write_json_atomic",
 ]
 
 FORMAT_VERSION = 1
@@ -52,8 +47,10 @@ class TrainData:
     q_val: Tensor
 
     def __post_init__(self) -> None:
-        for a, b, what in ((self.pos_train, self.q_train, "train"),
-                           (self.pos_val, self.q_val, "val")):
+        for a, b, what in (
+            (self.pos_train, self.q_train, "train"),
+            (self.pos_val, self.q_val, "val"),
+        ):
             if a.ndim != 2 or a.shape[1] != 3 or b.ndim != 2 or a.shape[0] != b.shape[0]:
                 raise ValueError(
                     f"{what} split must be pos (M, 3) and q (M, n), got {tuple(a.shape)} and "
@@ -79,8 +76,10 @@ class Normalizer:
         """x (M, D) -> the statistics of its columns (float64), or the identity."""
         x = x.detach().to(torch.float64)
         if not enabled:
-            return cls(torch.zeros(x.shape[1], dtype=torch.float64),
-                       torch.ones(x.shape[1], dtype=torch.float64))
+            return cls(
+                torch.zeros(x.shape[1], dtype=torch.float64),
+                torch.ones(x.shape[1], dtype=torch.float64),
+            )
         std = x.std(dim=0)
         return cls(x.mean(dim=0), torch.where(std > 1e-12, std, torch.ones_like(std)))
 
@@ -125,32 +124,6 @@ class Predictor(Protocol):
     def save(self, folder: Path) -> dict[str, Any]: ...
 
 
-# ---------------------------------------------------------------------------- atomic files
-@contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; on success it replaces ``path`` atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        # mkstemp makes 0600 files; give the result the permissions a plain open() would
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write ``obj`` as indented JSON to ``path`` via temp file + os.replace."""
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-
-
 # ---------------------------------------------------------------------------- loading
 def _train_hint(folder: Path) -> str:
     return f"train it with `python -m ikml.train model={folder.name}`"
@@ -165,13 +138,15 @@ def read_meta(path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
     folder = p if p.is_dir() or not p.suffix else p.parent
     meta_path = folder / "meta.json"
     if not meta_path.is_file():
-        raise ValueError(f"no checkpoint at {folder} (missing {meta_path.name}); "
-                         f"{_train_hint(folder)}")
+        raise ValueError(
+            f"no checkpoint at {folder} (missing {meta_path.name}); {_train_hint(folder)}"
+        )
     try:
         meta = json.loads(meta_path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"corrupt checkpoint metadata {meta_path}: {exc}; "
-                         f"{_train_hint(folder)}") from exc
+        raise ValueError(
+            f"corrupt checkpoint metadata {meta_path}: {exc}; {_train_hint(folder)}"
+        ) from exc
     if not isinstance(meta, dict):
         raise ValueError(f"corrupt checkpoint metadata {meta_path}: not a JSON object")
     missing = [k for k in ("kind", "class", "format_version", "robot_hash") if k not in meta]
@@ -215,8 +190,10 @@ def load_predictor(path: str | os.PathLike, robot: Robot | str | None = None) ->
         check_robot(meta, load_robot(robot), str(folder))
     cls_path = str(meta["class"])
     if not cls_path.startswith(_ALLOWED_CLASS_PREFIX):
-        raise ValueError(f"checkpoint {folder}: refusing to load class {cls_path!r} "
-                         f"(only {_ALLOWED_CLASS_PREFIX}*)")
+        raise ValueError(
+            f"checkpoint {folder}: refusing to load class {cls_path!r} "
+            f"(only {_ALLOWED_CLASS_PREFIX}*)"
+        )
     try:
         cls = get_class(cls_path)
     except Exception as exc:
@@ -226,6 +203,7 @@ def load_predictor(path: str | os.PathLike, robot: Robot | str | None = None) ->
     except ValueError:
         raise
     except Exception as exc:  # a truncated zip, a bad state dict, ...: all "corrupt"
-        raise ValueError(f"corrupt checkpoint {folder}: {type(exc).__name__}: {exc}; "
-                         f"{_train_hint(folder)}") from exc
+        raise ValueError(
+            f"corrupt checkpoint {folder}: {type(exc).__name__}: {exc}; {_train_hint(folder)}"
+        ) from exc
     return predictor

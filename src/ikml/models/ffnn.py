@@ -23,7 +23,8 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
 
-from ikml.models.base import Normalizer, TrainData, atomic_path
+from ikml.io import atomic_path
+from ikml.models.base import Normalizer, TrainData
 from ikml.robot import Robot
 
 __all__ = ["FFNN", "LOSSES", "FFNNModule", "FFNNPredictor", "RowsDataModule"]
@@ -56,8 +57,13 @@ class FFNN(nn.Module):
     Shapes: x (B, in_dim) -> (B, out_dim).
     """
 
-    def __init__(self, hidden: Sequence[int], activation: str = "torch.nn.SiLU",
-                 in_dim: int = 3, out_dim: int = 7) -> None:
+    def __init__(
+        self,
+        hidden: Sequence[int],
+        activation: str = "torch.nn.SiLU",
+        in_dim: int = 3,
+        out_dim: int = 7,
+    ) -> None:
         super().__init__()
         widths = [int(in_dim), *(int(h) for h in hidden), int(out_dim)]
         if any(w < 1 for w in widths):
@@ -139,10 +145,17 @@ class FFNNModule(L.LightningModule):
             raise ValueError(f"unknown loss {loss!r}; choose one of {sorted(LOSSES)}")
         hidden = [int(h) for h in hidden]
         self.save_hyperparameters(
-            {"hidden": hidden, "activation": str(activation), "in_mean": list(in_mean),
-             "in_std": list(in_std), "out_mean": list(out_mean), "out_std": list(out_std),
-             "limits": [list(row) for row in limits], "loss": loss,
-             "limit_weight": float(limit_weight)}
+            {
+                "hidden": hidden,
+                "activation": str(activation),
+                "in_mean": list(in_mean),
+                "in_std": list(in_std),
+                "out_mean": list(out_mean),
+                "out_std": list(out_std),
+                "limits": [list(row) for row in limits],
+                "loss": loss,
+                "limit_weight": float(limit_weight),
+            }
         )
         self.net = FFNN(hidden, activation, in_dim=len(in_mean), out_dim=len(out_mean))
         f32 = torch.float32
@@ -170,17 +183,33 @@ class FFNNModule(L.LightningModule):
         pos, q = batch
         z = self.net((pos - self.in_mean) / self.in_std)
         loss = self.loss_fn(self, z, q, pos)
-        self.log(f"{stage}/loss", loss, prog_bar=True, on_step=stage == "train", on_epoch=True,
-                 batch_size=pos.shape[0], sync_dist=stage != "train")
+        self.log(
+            f"{stage}/loss",
+            loss,
+            prog_bar=True,
+            on_step=stage == "train",
+            on_epoch=True,
+            batch_size=pos.shape[0],
+            sync_dist=stage != "train",
+        )
         if stage == "val":
             q_pred = self.decode_q(z)
             q_clamped = torch.maximum(torch.minimum(q_pred, self.limits[:, 1]), self.limits[:, 0])
-            self.log("val/mse_rad2", torch.mean((q_pred - q) ** 2), batch_size=pos.shape[0],
-                     sync_dist=True)
+            self.log(
+                "val/mse_rad2",
+                torch.mean((q_pred - q) ** 2),
+                batch_size=pos.shape[0],
+                sync_dist=True,
+            )
             if self.robot is not None:
                 err_mm = torch.linalg.norm(self.robot.fk_unchecked(q_clamped) - pos, dim=-1) * 1e3
-                self.log("val/pos_err_mm", err_mm.mean(), prog_bar=True,
-                         batch_size=pos.shape[0], sync_dist=True)
+                self.log(
+                    "val/pos_err_mm",
+                    err_mm.mean(),
+                    prog_bar=True,
+                    batch_size=pos.shape[0],
+                    sync_dist=True,
+                )
         return loss
 
     def training_step(self, batch: tuple[Tensor, Tensor], batch_idx: int) -> Tensor:
@@ -194,9 +223,13 @@ class FFNNModule(L.LightningModule):
         opt = factory(params=self.parameters())
         if self.scheduler_factory is None:
             return opt
-        return {"optimizer": opt,
-                "lr_scheduler": {"scheduler": self.scheduler_factory(optimizer=opt),
-                                 "interval": "epoch"}}
+        return {
+            "optimizer": opt,
+            "lr_scheduler": {
+                "scheduler": self.scheduler_factory(optimizer=opt),
+                "interval": "epoch",
+            },
+        }
 
 
 class _Rows(Dataset):
@@ -231,10 +264,14 @@ class RowsDataModule(L.LightningDataModule):
         self.seed = int(seed)
 
     def _loader(self, rows: _Rows, shuffle: bool) -> DataLoader:
-        base = (RandomSampler(rows, generator=torch.Generator().manual_seed(self.seed))
-                if shuffle else SequentialSampler(rows))
-        return DataLoader(rows, sampler=BatchSampler(base, self.batch_size, drop_last=False),
-                          batch_size=None)
+        base = (
+            RandomSampler(rows, generator=torch.Generator().manual_seed(self.seed))
+            if shuffle
+            else SequentialSampler(rows)
+        )
+        return DataLoader(
+            rows, sampler=BatchSampler(base, self.batch_size, drop_last=False), batch_size=None
+        )
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.train_rows, True)
@@ -285,43 +322,70 @@ class FFNNPredictor:
         self.optimizer, self.scheduler = optimizer, scheduler
         self.loss, self.limit_weight = loss, float(limit_weight)
         self.batch_size = int(batch_size)
-        self.normalize_inputs, self.normalize_outputs = bool(normalize_inputs), bool(
-            normalize_outputs)
+        self.normalize_inputs, self.normalize_outputs = (
+            bool(normalize_inputs),
+            bool(normalize_outputs),
+        )
         self.max_epochs = max_epochs
         self.predict_batch = int(predict_batch)
         self.module: FFNNModule | None = None
         self.meta: dict[str, Any] = {}
 
     def __repr__(self) -> str:
-        return (f"FFNNPredictor(name={self.name!r}, layers={len(self.hidden) + 1}, "
-                f"loss={self.loss!r})")
+        return (
+            f"FFNNPredictor(name={self.name!r}, layers={len(self.hidden) + 1}, loss={self.loss!r})"
+        )
 
     def build(self, data: TrainData, robot: Robot) -> FFNNModule:
         """The untrained LightningModule, its normalisation fitted on the train split."""
         in_norm = Normalizer.fit(data.pos_train, self.normalize_inputs)
         out_norm = Normalizer.fit(data.q_train, self.normalize_outputs)
         return FFNNModule(
-            hidden=self.hidden, activation=self.activation,
-            in_mean=in_norm.mean.tolist(), in_std=in_norm.std.tolist(),
-            out_mean=out_norm.mean.tolist(), out_std=out_norm.std.tolist(),
-            limits=robot.limits.tolist(), loss=self.loss, limit_weight=self.limit_weight,
-            optimizer=self.optimizer, scheduler=self.scheduler, robot=robot,
+            hidden=self.hidden,
+            activation=self.activation,
+            in_mean=in_norm.mean.tolist(),
+            in_std=in_norm.std.tolist(),
+            out_mean=out_norm.mean.tolist(),
+            out_std=out_norm.std.tolist(),
+            limits=robot.limits.tolist(),
+            loss=self.loss,
+            limit_weight=self.limit_weight,
+            optimizer=self.optimizer,
+            scheduler=self.scheduler,
+            robot=robot,
         )
 
-    def fit(self, data: TrainData, *, robot: Robot, trainer: L.Trainer | None = None,
-            ckpt_path: str | None = None, seed: int = 0, **context: Any) -> dict[str, Any]:
+    def fit(
+        self,
+        data: TrainData,
+        *,
+        robot: Robot,
+        trainer: L.Trainer | None = None,
+        ckpt_path: str | None = None,
+        seed: int = 0,
+        **context: Any,
+    ) -> dict[str, Any]:
         """Train with ``trainer`` (required); ``ckpt_path`` resumes ("last" or a file)."""
         if trainer is None:
             raise ValueError("FFNNPredictor.fit needs a lightning Trainer (conf/trainer)")
         self.module = self.build(data, robot)
         dm = RowsDataModule(data, self.batch_size, seed=seed)
-        log.info("training %r (%d linear layers, loss=%s) on %d rows", self.name,
-                 self.module.net.n_linear, self.loss, data.pos_train.shape[0])
+        log.info(
+            "training %r (%d linear layers, loss=%s) on %d rows",
+            self.name,
+            self.module.net.n_linear,
+            self.loss,
+            data.pos_train.shape[0],
+        )
         trainer.fit(self.module, datamodule=dm, ckpt_path=ckpt_path)
         self.module.eval()
-        return {"n_linear_layers": self.module.net.n_linear, "epochs": int(trainer.current_epoch),
-                "global_steps": int(trainer.global_step), "loss": self.loss,
-                "n_parameters": sum(p.numel() for p in self.module.parameters())}
+        return {
+            "n_linear_layers": self.module.net.n_linear,
+            "epochs": int(trainer.current_epoch),
+            "global_steps": int(trainer.global_step),
+            "loss": self.loss,
+            "n_parameters": sum(p.numel() for p in self.module.parameters()),
+        }
 
     @torch.no_grad()
     def predict(self, pos: Tensor) -> Tensor:
@@ -339,29 +403,42 @@ class FFNNPredictor:
         if self.module is None:
             raise ValueError(f"predictor {self.name!r} is not fitted; nothing to save")
         # a minimal Lightning checkpoint: FFNNModule.load_from_checkpoint reads it as is
-        ckpt = {"state_dict": {k: v.detach().cpu() for k, v in self.module.state_dict().items()},
-                "hyper_parameters": dict(self.module.hparams),
-                "pytorch-lightning_version": L.__version__}
+        ckpt = {
+            "state_dict": {k: v.detach().cpu() for k, v in self.module.state_dict().items()},
+            "hyper_parameters": dict(self.module.hparams),
+            "pytorch-lightning_version": L.__version__,
+        }
         with atomic_path(Path(folder) / _MODEL_FILE) as tmp:
             torch.save(ckpt, tmp)
         hp = self.module.hparams
         return {
             "file": _MODEL_FILE,
-            "normalization": {"input": {"mean": hp.in_mean, "std": hp.in_std},
-                              "output": {"mean": hp.out_mean, "std": hp.out_std}},
-            "init": {"name": self.name, "kind": self.kind, "hidden": self.hidden,
-                     "activation": self.activation, "loss": self.loss,
-                     "limit_weight": self.limit_weight, "batch_size": self.batch_size,
-                     "normalize_inputs": self.normalize_inputs,
-                     "normalize_outputs": self.normalize_outputs, "max_epochs": self.max_epochs},
+            "normalization": {
+                "input": {"mean": hp.in_mean, "std": hp.in_std},
+                "output": {"mean": hp.out_mean, "std": hp.out_std},
+            },
+            "init": {
+                "name": self.name,
+                "kind": self.kind,
+                "hidden": self.hidden,
+                "activation": self.activation,
+                "loss": self.loss,
+                "limit_weight": self.limit_weight,
+                "batch_size": self.batch_size,
+                "normalize_inputs": self.normalize_inputs,
+                "normalize_outputs": self.normalize_outputs,
+                "max_epochs": self.max_epochs,
+            },
         }
 
     @classmethod
     def load(cls, folder: Path, meta: dict[str, Any]) -> FFNNPredictor:
         file = Path(folder) / meta.get("file", _MODEL_FILE)
         if not file.is_file():
-            raise ValueError(f"checkpoint {folder} has meta.json but no {file.name}; retrain it "
-                             f"with `python -m ikml.train model={meta.get('name')}`")
+            raise ValueError(
+                f"checkpoint {folder} has meta.json but no {file.name}; retrain it "
+                f"with `python -m ikml.train model={meta.get('name')}`"
+            )
         obj = cls(**meta["init"])
         obj.module = FFNNModule.load_from_checkpoint(file, map_location="cpu", weights_only=True)
         obj.module.eval()

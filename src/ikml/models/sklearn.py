@@ -14,7 +14,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.models.base import Normalizer, TrainData, atomic_path
+from ikml.io import atomic_path
+from ikml.models.base import Normalizer, TrainData
 from ikml.robot import Robot
 
 __all__ = ["PolynomialPredictor", "SklearnPredictor"]
@@ -116,9 +117,12 @@ class SklearnPredictor:
         return {
             "file": _MODEL_FILE,
             "normalization": {"input": self.in_norm.to_dict(), "output": self.out_norm.to_dict()},
-            "init": {"name": self.name, "kind": self.kind,
-                     "normalize_inputs": self.normalize_inputs,
-                     "normalize_outputs": self.normalize_outputs},
+            "init": {
+                "name": self.name,
+                "kind": self.kind,
+                "normalize_inputs": self.normalize_inputs,
+                "normalize_outputs": self.normalize_outputs,
+            },
         }
 
     @classmethod
@@ -131,8 +135,10 @@ class SklearnPredictor:
 
         file = Path(folder) / meta.get("file", _MODEL_FILE)
         if not file.is_file():
-            raise ValueError(f"checkpoint {folder} has meta.json but no {file.name}; retrain it "
-                             f"with `python -m ikml.train model={meta.get('name')}`")
+            raise ValueError(
+                f"checkpoint {folder} has meta.json but no {file.name}; retrain it "
+                f"with `python -m ikml.train model={meta.get('name')}`"
+            )
         untrusted = sio.get_untrusted_types(file=file)
         bad = [t for t in untrusted if not t.startswith(_TRUSTED_PREFIXES)]
         if bad:
@@ -155,8 +161,14 @@ class PolynomialPredictor(SklearnPredictor):
         name, normalize_inputs, normalize_outputs: as `SklearnPredictor`.
     """
 
-    def __init__(self, degree: int = 8, name: str = "poly", kind: str = "sklearn",
-                 normalize_inputs: bool = True, normalize_outputs: bool = True) -> None:
+    def __init__(
+        self,
+        degree: int = 8,
+        name: str = "poly",
+        kind: str = "sklearn",
+        normalize_inputs: bool = True,
+        normalize_outputs: bool = True,
+    ) -> None:
         from sklearn.linear_model import LinearRegression
         from sklearn.pipeline import make_pipeline
         from sklearn.preprocessing import PolynomialFeatures
@@ -165,8 +177,9 @@ class PolynomialPredictor(SklearnPredictor):
             raise ValueError(f"degree must be >= 1, got {degree}")
         self.degree = int(degree)
         # the constant column comes from the intercept, so the features omit it
-        estimator = make_pipeline(PolynomialFeatures(self.degree, include_bias=False),
-                                  LinearRegression())
+        estimator = make_pipeline(
+            PolynomialFeatures(self.degree, include_bias=False), LinearRegression()
+        )
         super().__init__(estimator, name, kind, normalize_inputs, normalize_outputs)
 
     def save(self, folder: Path) -> dict[str, Any]:

@@ -7,8 +7,6 @@ global state or the user's backend, and written atomically (temp file + rename).
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -16,23 +14,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ikml.io import atomic_path
 from ikml.robot import Robot
 
 __all__ = ["plot_sampling", "plot_task_space"]
 
 
 def _save(fig, path: Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=120)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    return Path(path)
 
 
 def _np(x: Tensor) -> np.ndarray:
