@@ -19,6 +19,7 @@ __all__ = [
     "Stopwatch",
     "check_generator",
     "check_seeds",
+    "parse_dtype",
     "require_positions",
     "start_points",
     "uniform_seeds",
@@ -74,6 +75,16 @@ def check_seeds(problem: IKProblem, seeds: Tensor | None, dtype: torch.dtype) ->
             f"{robot.limits.tolist()}"
         )
     return robot.clamp(seeds.to(device=problem.targets.device, dtype=dtype))
+
+
+_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+def parse_dtype(name: str) -> torch.dtype:
+    """A solver's working precision from its config name (``"float64"`` or ``"float32"``)."""
+    if name not in _DTYPES:
+        raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {name!r}")
+    return _DTYPES[name]
 
 
 def check_generator(problem: IKProblem, generator: torch.Generator | None) -> None:
@@ -188,8 +199,13 @@ class Pipeline:
         assert best is not None
         history = torch.cat(histories) if histories else None
         # the merged candidates were already scored by their stages: no FK again
-        return replace(best, iterations=iterations, time_s=watch.total_s,
-                       stage_times_s=watch.times_s, history_mm=history)
+        return replace(
+            best,
+            iterations=iterations,
+            time_s=watch.total_s,
+            stage_times_s=watch.times_s,
+            history_mm=history,
+        )
 
 
 def _better(old: IKResult, new: IKResult) -> IKResult:

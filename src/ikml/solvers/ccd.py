@@ -23,14 +23,13 @@ from torch import Tensor
 
 from ikml.solvers.base import (
     Stopwatch,
+    parse_dtype,
     require_positions,
     start_points,
 )
 from ikml.types import IKProblem, IKResult
 
 __all__ = ["CCD", "ccd_joint_angle"]
-
-_DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
 
 def ccd_joint_angle(
@@ -106,11 +105,9 @@ class CCD:
             raise ValueError(f"n_starts must be >= 1, got {n_starts}")
         if order not in ("backward", "forward"):
             raise ValueError(f"order must be 'backward' or 'forward', got {order!r}")
-        if dtype not in _DTYPES:
-            raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
         self.name = name
         self.max_iters, self.n_starts, self.order = int(max_iters), int(n_starts), order
-        self.dtype = _DTYPES[dtype]
+        self.dtype = parse_dtype(dtype)
         self.compact = bool(compact)
         self.callback = callback
 

@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from ikml.robot import Robot
-from ikml.solvers.base import Stopwatch, start_points, uniform_seeds
+from ikml.solvers.base import Stopwatch, parse_dtype, start_points, uniform_seeds
 from ikml.types import IKProblem, IKResult
 
 __all__ = [
@@ -34,7 +34,6 @@ __all__ = [
     "spd_solve",
 ]
 
-_DTYPES = {"float64": torch.float64, "float32": torch.float32}
 _SMALL_N = 512  # rows below which per-op overhead, not memory traffic, bounds an iteration
 
 
@@ -171,8 +170,6 @@ class LeastSquaresRefiner:
         retries = [int(r) for r in retries]
         if any(r < 1 for r in retries):
             raise ValueError(f"retries must be positive seed counts, got {retries}")
-        if dtype not in _DTYPES:
-            raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
         if not rot_weight > 0:
             raise ValueError(f"rot_weight must be > 0, got {rot_weight}")
         self.name = name
@@ -181,7 +178,7 @@ class LeastSquaresRefiner:
         self.retries = retries
         self.refine_joints = None if refine_joints is None else [int(j) for j in refine_joints]
         self.rot_weight = float(rot_weight)
-        self.dtype = _DTYPES[dtype]
+        self.dtype = parse_dtype(dtype)
         self.differentiable = bool(differentiable)
         self.callback = callback
         self.compile = bool(compile)

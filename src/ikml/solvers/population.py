@@ -32,6 +32,7 @@ from ikml.solvers.base import (
     Stopwatch,
     check_generator,
     check_seeds,
+    parse_dtype,
     require_positions,
 )
 from ikml.types import IKProblem, IKResult
@@ -48,8 +49,6 @@ __all__ = [
     "fitness_mm",
     "reflect",
 ]
-
-_DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
 
 class Bounds(NamedTuple):
@@ -175,12 +174,10 @@ class PopulationSolver:
             raise ValueError(f"pop_size must be >= 1, got {pop_size}")
         if int(max_iters) < 1:
             raise ValueError(f"max_iters must be >= 1, got {max_iters}")
-        if dtype not in _DTYPES:
-            raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
         self.name = name
         self.pop_size = int(pop_size)
         self.max_iters = int(max_iters)
-        self.dtype = _DTYPES[dtype]
+        self.dtype = parse_dtype(dtype)
         self.compact = bool(compact)
         self.callback = callback
 

@@ -32,8 +32,13 @@ class PredictorSolver:
     the joint limits, on the targets' device. Full-pose targets are predicted from their position.
     """
 
-    def __init__(self, predictor: Predictor | str | os.PathLike, name: str = "predictor",
-                 n_samples: int = 1, jitter_rad: float = 0.0) -> None:
+    def __init__(
+        self,
+        predictor: Predictor | str | os.PathLike,
+        name: str = "predictor",
+        n_samples: int = 1,
+        jitter_rad: float = 0.0,
+    ) -> None:
         if int(n_samples) < 1:
             raise ValueError(f"n_samples must be >= 1, got {n_samples}")
         if float(jitter_rad) < 0:
@@ -52,8 +57,13 @@ class PredictorSolver:
     def __repr__(self) -> str:
         return f"PredictorSolver(name={self.name!r}, predictor={self._predictor!r})"
 
-    def solve(self, problem: IKProblem, seeds: Tensor | None = None, *,
-              generator: torch.Generator | None = None) -> IKResult:
+    def solve(
+        self,
+        problem: IKProblem,
+        seeds: Tensor | None = None,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> IKResult:
         predictor = self.predictor
         robot = problem.robot
         meta: dict[str, Any] = getattr(predictor, "meta", {}) or {}
@@ -66,20 +76,25 @@ class PredictorSolver:
         with watch("predict"):
             q = predictor.predict(pos).to(device=device, dtype=torch.float64)
             if q.shape != (problem.batch_size, robot.dof):
-                raise ValueError(f"predictor {self.name!r} returned {tuple(q.shape)}, expected "
-                                 f"({problem.batch_size}, {robot.dof})")
+                raise ValueError(
+                    f"predictor {self.name!r} returned {tuple(q.shape)}, expected "
+                    f"({problem.batch_size}, {robot.dof})"
+                )
             q = robot.clamp(q)
         if self.n_samples > 1:
             with watch("jitter"):
                 q = self._best_of_jittered(problem, q, generator)
         return problem.result(q, 0, watch.total_s, watch.times_s)
 
-    def _best_of_jittered(self, problem: IKProblem, q: Tensor,
-                          generator: torch.Generator | None) -> Tensor:
+    def _best_of_jittered(
+        self, problem: IKProblem, q: Tensor, generator: torch.Generator | None
+    ) -> Tensor:
         """q (B, n) -> the lowest-error of q and its S - 1 perturbations, (B, n)."""
         b, n, s = q.shape[0], q.shape[1], self.n_samples
-        noise = torch.randn(b, s - 1, n, generator=generator, dtype=q.dtype,
-                            device=q.device) * self.jitter_rad
+        noise = (
+            torch.randn(b, s - 1, n, generator=generator, dtype=q.dtype, device=q.device)
+            * self.jitter_rad
+        )
         cands = problem.robot.clamp(torch.cat([q[:, None], q[:, None] + noise], dim=1))
         targets = problem.targets.to(q.dtype)
         rep = targets.repeat_interleave(s, dim=0)
