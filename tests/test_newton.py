@@ -296,3 +296,25 @@ def test_runs_on_the_targets_device(iiwa7, device):
     )
     assert res.q.device.type == device.type and res.err_mm.device.type == device.type
     assert res.success_rate >= 0.98
+
+
+def test_auto_seed_count_uses_more_seeds_for_tiny_batches(iiwa7):
+    _, targets = _reachable(iiwa7, 1, seed=23)
+    problem = IKProblem(iiwa7, targets)
+
+    def run(n_seeds):
+        return LevenbergMarquardt(n_seeds=n_seeds, retries=[]).solve(
+            problem, generator=torch.Generator().manual_seed(4)
+        )
+
+    auto, eight, one = run(None), run(8), run(1)
+    torch.testing.assert_close(auto.q, eight.q, rtol=0, atol=0)
+    assert not torch.equal(auto.q, one.q)
+    # from 64 targets on, one seed each
+    _, many = _reachable(iiwa7, 64, seed=24)
+    big = IKProblem(iiwa7, many)
+    a = LevenbergMarquardt(retries=[]).solve(big, generator=torch.Generator().manual_seed(4))
+    b = LevenbergMarquardt(n_seeds=1, retries=[]).solve(
+        big, generator=torch.Generator().manual_seed(4)
+    )
+    torch.testing.assert_close(a.q, b.q, rtol=0, atol=0)

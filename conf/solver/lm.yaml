@@ -4,7 +4,7 @@ name: lm
 k: 0.1                 # [1/m²]
 lambda_min: 1.0e-9
 max_iters: 20          # per round
-n_seeds: 1             # random seeds per target when none are given
+n_seeds: null          # random seeds per target when none are given; null: 8 for one target, 1 from 64 on
 retries: [4, 16, 64]   # seeds per target of each restart round on the still-unsolved targets; [] = single shot
 refine_joints: null    # 0-based joint indices to move; null = all
 rot_weight: 0.5        # residual metres per radian (full-pose targets)

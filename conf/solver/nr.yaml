@@ -4,7 +4,7 @@ name: nr
 eps: 1.0e-12           # Tikhonov floor on J Jᵀ, only for exact singularities
 max_step_rad: null     # null = the paper's uncapped step
 max_iters: 30          # the paper's iteration count
-n_seeds: 1
+n_seeds: null          # null: 8 seeds for one target, 1 from 64 targets on
 retries: [4, 16, 64]
 refine_joints: null
 rot_weight: 0.5

@@ -136,7 +136,9 @@ class LeastSquaresRefiner:
     Args:
         name: shown in tables.
         max_iters: iterations per round.
-        n_seeds: random seeds per target when no seeds are given (S).
+        n_seeds: random seeds per target when no seeds are given (S); None: 8 for a single
+            target, down to 1 from 64 targets on (seeds are nearly free while per-op overhead,
+            not arithmetic, bounds an iteration, and the first seed to converge ends its target).
         retries: seeds per target of each restart round; each round re-solves only the targets
             still unsolved, from fresh uniform seeds (ikflow's repeat counts). ``[]`` = single shot.
             With ``refine_joints`` only those joints are redrawn.
@@ -154,7 +156,7 @@ class LeastSquaresRefiner:
         self,
         name: str,
         max_iters: int = 20,
-        n_seeds: int = 1,
+        n_seeds: int | None = None,
         retries: Sequence[int] = (4, 16, 64),
         refine_joints: Sequence[int] | None = None,
         rot_weight: float = 0.5,
@@ -165,8 +167,8 @@ class LeastSquaresRefiner:
     ) -> None:
         if int(max_iters) < 1:
             raise ValueError(f"max_iters must be >= 1, got {max_iters}")
-        if int(n_seeds) < 1:
-            raise ValueError(f"n_seeds must be >= 1, got {n_seeds}")
+        if n_seeds is not None and int(n_seeds) < 1:
+            raise ValueError(f"n_seeds must be >= 1 or None, got {n_seeds}")
         retries = [int(r) for r in retries]
         if any(r < 1 for r in retries):
             raise ValueError(f"retries must be positive seed counts, got {retries}")
@@ -174,7 +176,7 @@ class LeastSquaresRefiner:
             raise ValueError(f"rot_weight must be > 0, got {rot_weight}")
         self.name = name
         self.max_iters = int(max_iters)
-        self.n_seeds = int(n_seeds)
+        self.n_seeds = None if n_seeds is None else int(n_seeds)
         self.retries = retries
         self.refine_joints = None if refine_joints is None else [int(j) for j in refine_joints]
         self.rot_weight = float(rot_weight)
@@ -203,21 +205,18 @@ class LeastSquaresRefiner:
             )
         return torch.tensor(self.refine_joints, device=device)
 
-    def _update(
+    def _evaluate(
         self,
         robot: Robot,
         q: Tensor,
         tgt: Tensor,
-        joints: Tensor | None,
         tol_m: float,
         rot_tol_rad: float,
         best: tuple[Tensor, ...],
         active: Tensor,
         group: int = 1,
-    ) -> tuple[Tensor, tuple[Tensor, ...], Tensor]:
-        """One iteration, batch last: evaluate q, fold it into the best-so-far, take a step.
-
-        A pure tensor function (no host sync), so ``compile=True`` can fuse it into one kernel.
+    ) -> tuple[tuple[Tensor, ...], Tensor, Tensor, Tensor]:
+        """Evaluate q and fold it into the best-so-far, batch last (no host sync).
 
         Args:
             q: (n, N) [rad]; tgt: (3, N) or (4, 3, N); active: (N,) rows still iterating.
@@ -225,7 +224,7 @@ class LeastSquaresRefiner:
             group: consecutive rows that are seeds of one target; all stop when one converges.
 
         Returns:
-            the stepped q (n, N) (frozen where inactive), the new best tuple, the new active mask.
+            the new best tuple, the new active mask, the residual e (m, N) and Jacobian (6, n, N).
         """
         best_q, best_score, best_err, best_rot = best
         flange, jac = robot.fk_jacobian_cols(q)
@@ -245,14 +244,25 @@ class LeastSquaresRefiner:
             best_rot if rot_err is None else torch.where(better, rot_err, best_rot),
         )
         done = conv if group == 1 else conv.reshape(-1, group).any(1).repeat_interleave(group)
-        active = active & ~done
+        return best, active & ~done, e, jac
+
+    def _advance(
+        self,
+        robot: Robot,
+        q: Tensor,
+        e: Tensor,
+        jac: Tensor,
+        joints: Tensor | None,
+        active: Tensor,
+    ) -> Tensor:
+        """One step on the active rows, wrapped into the limits: q (n, N) -> (n, N)."""
         jac = jac[: e.shape[0]]
         if joints is not None:
             jac = jac[:, joints]
         dq = self.step(jac, e)
         if joints is not None:
             dq = torch.zeros_like(q).index_copy(0, joints, dq)
-        return torch.where(active, robot.wrap(q + dq, dim=0), q), best, active
+        return torch.where(active, robot.wrap(q + dq, dim=0), q)
 
     def refine(
         self,
@@ -281,7 +291,9 @@ class LeastSquaresRefiner:
         """
         robot = problem.robot
         joints = self._joint_index(robot, q0.device)
-        # contiguous, unaliased buffers: one memory layout for every call (and one compiled graph)
+        # contiguous, unaliased buffers: one memory layout for every call (and one compiled graph);
+        # the step after the last evaluation is never taken: a target solved by its seed costs
+        # one evaluation
         tgt = (targets.T if targets.ndim == 2 else targets[:, :3, :].permute(2, 1, 0)).contiguous()
         q = q0.T.contiguous()
         n_rows = q.shape[1]
@@ -297,7 +309,7 @@ class LeastSquaresRefiner:
         full: list | None = None  # [best tuple, iters] of the full batch once compacted
         idx: Tensor | None = None
         trace: list[Tensor] = []
-        update = self._compiled_update() if self.compile else self._update
+        evaluate, advance = self._kernels()
 
         def write_back() -> tuple[tuple[Tensor | None, ...], Tensor]:
             if full is None:
@@ -308,8 +320,8 @@ class LeastSquaresRefiner:
 
         for it in range(self.max_iters + 1):
             was_active = active
-            q, best, active = update(
-                robot, q, tgt, joints, problem.tol_m, problem.rot_tol_rad, best, active, group
+            best, active, e, jac = evaluate(
+                robot, q, tgt, problem.tol_m, problem.rot_tol_rad, best, active, group
             )
             if history or self.callback is not None:
                 err_now = best[2] if full is None else full[0][2].index_copy(0, idx, best[2])
@@ -320,7 +332,8 @@ class LeastSquaresRefiner:
             n_active = int(active.sum())
             if it == self.max_iters or n_active == 0:
                 break
-            iters = iters + (was_active & active).long()  # rows that took a step
+            iters = iters + (was_active & active).long()  # rows that take a step
+            q = advance(robot, q, e, jac, joints, active)
             if n_active <= active.shape[0] // 2:
                 full = list(write_back())
                 keep = active.nonzero()[:, 0]
@@ -331,9 +344,15 @@ class LeastSquaresRefiner:
         best, iters = write_back()
         return best[0].T, best[2], None if targets.ndim == 2 else best[3], iters, trace
 
-    def _compiled_update(self):
+    def _kernels(self):
+        """The per-iteration functions, fused by torch.compile when ``compile=True``."""
+        if not self.compile:
+            return self._evaluate, self._advance
         if self._compiled is None:
-            self._compiled = torch.compile(self._update, dynamic=True)
+            self._compiled = (
+                torch.compile(self._evaluate, dynamic=True),
+                torch.compile(self._advance, dynamic=True),
+            )
         return self._compiled
 
     def solve(
@@ -353,7 +372,8 @@ class LeastSquaresRefiner:
         robot, b, dev = problem.robot, problem.batch_size, problem.targets.device
         watch = Stopwatch(dev)
         with watch(self.name):
-            seeds = start_points(problem, seeds, self.n_seeds, self.dtype, generator)
+            n_seeds = self.n_seeds or min(8, max(1, 64 // b))
+            seeds = start_points(problem, seeds, n_seeds, self.dtype, generator)
             targets = problem.targets.to(self.dtype)
             q, err, rot, iters, trace = self._round(problem, seeds, targets)
             solved = problem.converged(err, rot)
