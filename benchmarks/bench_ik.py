@@ -50,16 +50,20 @@ def _stats(
 def run_ikml(solver, robot, targets, seeds, batch: int, gen_seed: int = 0):
     n = targets.shape[0]
     qs, iters = [], []
+
+    def first(i):  # None: the solver draws its own seeds (as many as it likes)
+        return None if seeds is None else seeds[i : i + batch]
+
     solver.solve(
         IKProblem(robot, targets[:batch]),
-        seeds[:batch],
+        first(0),
         generator=torch.Generator().manual_seed(gen_seed),
     )  # warm-up
     start = time.perf_counter()
     for i in range(0, n, batch):
         res = solver.solve(
             IKProblem(robot, targets[i : i + batch]),
-            seeds[i : i + batch],
+            first(i),
             generator=torch.Generator().manual_seed(gen_seed + i),
         )
         qs.append(res.q.double())
@@ -168,6 +172,9 @@ def main() -> None:
             n = n_single if batch == 1 else args.n_targets
             q, it, el = run_ikml(solver, robot, targets[:n], seeds[:n], batch)
             add(name, batch, q, it, el, n)
+    # single targets with the solver's own seeds: 8 random seeds in lockstep for one target
+    q, it, el = run_ikml(LevenbergMarquardt(), robot, targets[:n_single], None, 1)
+    add("ikml lm (own seeds)", 1, q, it, el, n_single)
     if args.compile:
         solver = LevenbergMarquardt(compile=True)
         t0 = time.perf_counter()
