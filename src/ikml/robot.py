@@ -7,8 +7,10 @@ frame), so the chain is compiled once into a product of fixed transforms and z-a
     T(q) = P_0 · Rz(q_1) · P_1 · Rz(q_2) · ... · Rz(q_n) · P_n,
 
 where every joint axis is rotated onto z by folding a constant rotation into its neighbours. Each
-factor ``Rz(q_i) · P_i`` is linear in (cos q_i, sin q_i), so all n joint transforms come out of
-three broadcast ops, and FK is n batched 4x4 products. The tests hold this kernel to pk to 1e-12 m.
+factor ``Rz(q_i) · P_i`` is linear in (cos q_i, sin q_i). Small batches take the product as n
+batched 4x4 matrix products (few ops: per-op overhead dominates); large ones on the transform's
+columns laid out (4, 3, N), one GEMM per joint, in cache-sized chunks (memory traffic dominates).
+The tests hold both paths to pk to 1e-12 m.
 
 Units: metres and radians in code; millimetres and degrees only in configs and reports.
 """
