@@ -67,7 +67,9 @@ def test_history_is_monotone_and_sticky(iiwa7):
     q_true, targets = _reachable(iiwa7, 64, seed=4)
     seeds = q_true.clone()
     seeds[32:] = iiwa7.sample_q(32, torch.Generator().manual_seed(9))  # half start solved
-    res = LevenbergMarquardt(max_iters=20, retries=[]).solve(IKProblem(iiwa7, targets), seeds)
+    res = LevenbergMarquardt(max_iters=20, retries=[]).solve(
+        IKProblem(iiwa7, targets, history=True), seeds
+    )
     hist = res.history_mm
     assert hist.shape[1] == 64 and hist.shape[0] >= 2
     assert bool((hist[1:] <= hist[:-1] + 1e-12).all())
@@ -112,7 +114,7 @@ def test_unreachable_targets_are_flagged(iiwa7):
     far = centre + torch.tensor([[2.0, 0.0, 0.0], [0.0, -1.5, 0.5]], dtype=torch.float64)
     _q_true, near = _reachable(iiwa7, 2, seed=8)
     targets = torch.cat([far, near])
-    res = LevenbergMarquardt(max_iters=20, retries=[4]).solve(
+    res = LevenbergMarquardt(max_iters=20, n_seeds=64, retries=[4]).solve(
         IKProblem(iiwa7, targets), generator=torch.Generator().manual_seed(0)
     )
     assert res.success.tolist() == [False, False, True, True]
@@ -130,7 +132,7 @@ def test_singular_configurations_do_not_blow_up(iiwa7):
         [[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.0, 0.05]], dtype=torch.float64
     )
     for solver in (NewtonRaphson(max_iters=20), LevenbergMarquardt(max_iters=20)):
-        res = solver.solve(IKProblem(iiwa7, targets), q_sing)
+        res = solver.solve(IKProblem(iiwa7, targets, history=True), q_sing)
         assert bool(torch.isfinite(res.q).all())
         assert bool(torch.isfinite(res.history_mm).all())
         assert bool(iiwa7.within_limits(res.q).all())
@@ -298,23 +300,23 @@ def test_runs_on_the_targets_device(iiwa7, device):
     assert res.success_rate >= 0.98
 
 
-def test_auto_seed_count_uses_more_seeds_for_tiny_batches(iiwa7):
+@pytest.mark.parametrize("backend", ["torch", "kernel"])
+def test_auto_seed_count_fits_the_backend(iiwa7, backend):
+    """torch: 8 seeds for one target (seeds are nearly free there), 1 from 64 targets on; the
+    compiled kernel pays for every seed and always takes 1."""
     _, targets = _reachable(iiwa7, 1, seed=23)
     problem = IKProblem(iiwa7, targets)
 
-    def run(n_seeds):
-        return LevenbergMarquardt(n_seeds=n_seeds, retries=[]).solve(
-            problem, generator=torch.Generator().manual_seed(4)
+    def run(n_seeds, p=problem):
+        return LevenbergMarquardt(n_seeds=n_seeds, retries=[], backend=backend).solve(
+            p, generator=torch.Generator().manual_seed(4)
         )
 
     auto, eight, one = run(None), run(8), run(1)
-    torch.testing.assert_close(auto.q, eight.q, rtol=0, atol=0)
-    assert not torch.equal(auto.q, one.q)
+    tiny = eight if backend == "torch" else one
+    torch.testing.assert_close(auto.q, tiny.q, rtol=0, atol=0)
+    assert not torch.equal(eight.q, one.q)
     # from 64 targets on, one seed each
     _, many = _reachable(iiwa7, 64, seed=24)
     big = IKProblem(iiwa7, many)
-    a = LevenbergMarquardt(retries=[]).solve(big, generator=torch.Generator().manual_seed(4))
-    b = LevenbergMarquardt(n_seeds=1, retries=[]).solve(
-        big, generator=torch.Generator().manual_seed(4)
-    )
-    torch.testing.assert_close(a.q, b.q, rtol=0, atol=0)
+    torch.testing.assert_close(run(None, big).q, run(1, big).q, rtol=0, atol=0)

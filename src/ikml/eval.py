@@ -65,7 +65,8 @@ def reference_reachable(robot: Robot, targets: torch.Tensor, tol_mm: float) -> t
 def _solve_per_target(solver: Solver, robot: Robot, targets, cfg) -> dict[str, Any]:
     device = targets.device
     problems = [
-        IKProblem(robot, targets[i : i + 1], tol_mm=cfg.tol_mm) for i in range(targets.shape[0])
+        IKProblem(robot, targets[i : i + 1], tol_mm=cfg.tol_mm, history=True)
+        for i in range(targets.shape[0])
     ]
     for _ in range(int(cfg.warmup)):
         solver.solve(problems[0], generator=torch.Generator(device).manual_seed(0))
@@ -91,7 +92,7 @@ def _solve_per_target(solver: Solver, robot: Robot, targets, cfg) -> dict[str, A
 
 def _solve_batch(solver: Solver, robot: Robot, targets, cfg) -> dict[str, Any]:
     device = targets.device
-    problem = IKProblem(robot, targets, tol_mm=cfg.tol_mm)
+    problem = IKProblem(robot, targets, tol_mm=cfg.tol_mm, history=True)
     for _ in range(int(cfg.warmup)):
         solver.solve(problem, generator=torch.Generator(device).manual_seed(0))
     gen = torch.Generator(device).manual_seed(int(cfg.solve_seed))

@@ -129,6 +129,8 @@ class Robot:
         sz[0, 1], sz[1, 0] = -1.0, 1.0
         self._mc, self._ms, self._m0 = cz @ post_t, sz @ post_t, ez @ post_t
         self._cache: dict[tuple[torch.dtype, torch.device], tuple[Tensor, ...]] = {}
+        self._kernel_cache: dict[np.dtype, tuple[np.ndarray, ...]] = {}
+        self._hash: str | None = None
 
     # ------------------------------------------------------------------ construction
     @staticmethod
@@ -298,10 +300,12 @@ class Robot:
     @property
     def hash(self) -> str:
         """Short digest of the kinematic parameters and limits: changes iff the robot does."""
-        h = hashlib.sha256()
-        for t in (self._pre, self._mc, self._ms, self._m0, self.limits):
-            h.update(np.round(t.numpy(), 12).tobytes())
-        return h.hexdigest()[:16]
+        if self._hash is None:
+            h = hashlib.sha256()
+            for t in (self._pre, self._mc, self._ms, self._m0, self.limits):
+                h.update(np.round(t.numpy(), 12).tobytes())
+            self._hash = h.hexdigest()[:16]
+        return self._hash
 
     @property
     def shoulder_m(self) -> Tensor:
@@ -320,6 +324,23 @@ class Robot:
         """The compiled chain, float64: P_0 (4, 4) and Mc, Ms, M0 (n, 4, 4) with
         ``T(q) = P_0 · Π_i (cos q_i · Mc_i + sin q_i · Ms_i + M0_i)``. For FK outside torch."""
         return self._pre.clone(), self._mc.clone(), self._ms.clone(), self._m0.clone()
+
+    def kernel_chain(self, dtype: np.dtype | type = np.float64) -> tuple[np.ndarray, ...]:
+        """The chain for the compiled kernels (`ikml.kernels`): C-contiguous numpy arrays
+        ``pre (3, 4)`` = P_0, ``post (n, 3, 4)`` = P_1..P_n (top rows of the affine transforms)
+        and ``limits (n, 2)`` [rad], in ``dtype``. Cached; treat as read-only."""
+        key = np.dtype(dtype)
+        hit = self._kernel_cache.get(key)
+        if hit is None:
+            post = (self._mc + self._m0)[:, :3, :]  # Cz + Ez = I: P_i itself
+            hit = tuple(
+                np.ascontiguousarray(t.numpy(), dtype=key)
+                for t in (self._pre[:3], post, self.limits)
+            )
+            for arr in hit:
+                arr.setflags(write=False)
+            self._kernel_cache[key] = hit
+        return hit
 
     def __repr__(self) -> str:
         return f"Robot(name={self.name!r}, dof={self.dof}, hash={self.hash})"

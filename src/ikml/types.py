@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -13,26 +14,89 @@ from ikml.robot import Robot
 __all__ = ["IKProblem", "IKResult", "pose_errors"]
 
 
-def pose_errors(robot: Robot, q: Tensor, targets: Tensor) -> tuple[Tensor, Tensor | None]:
+def pose_errors(
+    robot: Robot, q: Tensor, targets: Tensor, tool_axis: Tensor | None = None
+) -> tuple[Tensor, Tensor | None]:
     """Position and orientation error of joint vectors against targets.
 
     Args:
         robot: the arm.
         q: (N, n) [rad] joint vectors.
-        targets: (N, 3) positions [m] or (N, 4, 4) poses.
+        targets: (N, 3) positions [m], (N, 4, 4) poses, or (N, 6) positions + unit tool-axis
+            directions (see `IKProblem`).
+        tool_axis: (3,) the flange axis that axis targets direct (default z).
 
     Returns:
-        err_m (N,) Euclidean position error [m]; rot_err_rad (N,) geodesic rotation error [rad],
-        or None for position targets.
+        err_m (N,) Euclidean position error [m]; rot_err_rad (N,) the geodesic rotation error
+        (poses) or the angle between the tool axis and its target direction (axis targets)
+        [rad], None for position targets.
     """
-    if targets.ndim == 2:
+    kind = _target_kind(targets)
+    if _compiled_scoring(q, targets):
+        return _pose_errors_compiled(robot, q, targets, kind, tool_axis)
+    if kind == "position":
         return torch.linalg.norm(robot.fk_unchecked(q) - targets, dim=-1), None
     pose = robot.fk_pose_unchecked(q)
-    err_m = torch.linalg.norm(pose[:, :3, 3] - targets[:, :3, 3], dim=-1)
+    pos = targets[:, :3] if kind == "axis" else targets[:, :3, 3]
+    err_m = torch.linalg.norm(pose[:, :3, 3] - pos, dim=-1)
+    if kind == "axis":
+        axis = _axis_of(tool_axis, pose.dtype, pose.device)
+        a = pose[:, :3, :3] @ axis  # (N, 3)
+        b = targets[:, 3:]
+        cross = torch.linalg.cross(a, b, dim=-1).norm(dim=-1)
+        return err_m, torch.atan2(cross, (a * b).sum(dim=-1))
     # trace(R_target^T R) = 1 + 2 cos(angle)
     tr = (targets[:, :3, :3] * pose[:, :3, :3]).sum(dim=(-2, -1))
     rot_err = torch.acos(((tr - 1.0) / 2.0).clamp(-1.0, 1.0))
     return err_m, rot_err
+
+
+_Z_AXIS = (0.0, 0.0, 1.0)
+
+
+def _axis_of(tool_axis: Tensor | None, dtype: torch.dtype, device: torch.device) -> Tensor:
+    if tool_axis is None:
+        return torch.tensor(_Z_AXIS, dtype=dtype, device=device)
+    return tool_axis.to(dtype=dtype, device=device)
+
+
+def _target_kind(targets: Tensor) -> str:
+    if targets.ndim == 3:
+        return "pose"
+    return "axis" if targets.shape[-1] == 6 else "position"
+
+
+def _compiled_scoring(q: Tensor, targets: Tensor) -> bool:
+    """Whether the compiled FK scores these rows: float64 CPU tensors off the autograd graph
+    (one call instead of ~30 torch ops per score)."""
+    from ikml import kernels
+
+    return (
+        q.device.type == "cpu"
+        and targets.device.type == "cpu"
+        and q.dtype == torch.float64
+        and targets.dtype == torch.float64
+        and not (q.requires_grad or targets.requires_grad)
+        and kernels.available()
+    )
+
+
+def _pose_errors_compiled(
+    robot: Robot, q: Tensor, targets: Tensor, kind: str, tool_axis: Tensor | None
+) -> tuple[Tensor, Tensor | None]:
+    from ikml import kernels
+    from ikml.kernels.chain import KIND_AXIS, KIND_POS, KIND_POSE, score_rows
+
+    pre, post, _ = robot.kernel_chain(np.float64)
+    q_np = np.ascontiguousarray(q.numpy())
+    if kind == "pose":
+        t_np = np.ascontiguousarray(targets[:, :3, :].numpy()).reshape(-1, 12)
+    else:
+        t_np = np.ascontiguousarray(targets.numpy())
+    axis = np.asarray(_Z_AXIS if tool_axis is None else tool_axis.tolist(), dtype=np.float64)
+    code = {"position": KIND_POS, "pose": KIND_POSE, "axis": KIND_AXIS}[kind]
+    err_m, rot = score_rows(code, q_np, t_np, axis, pre, post, kernels.threads_for(q_np.shape[0]))
+    return torch.from_numpy(err_m), None if kind == "position" else torch.from_numpy(rot)
 
 
 @dataclass(frozen=True)
@@ -41,15 +105,26 @@ class IKProblem:
 
     Args:
         robot: the arm.
-        targets: (B, 3) flange positions [m] (the paper's problem), or (B, 4, 4) flange poses.
+        targets: one of three kinds, by shape:
+            (B, 3) flange positions [m] (the paper's problem);
+            (B, 4, 4) flange poses (position + orientation);
+            (B, 6) positions [m] + directions: ``targets[:, 3:]`` is where the flange axis
+            ``tool_axis`` must point (position + approach direction, the common grasp; rotation
+            about that axis is free). Directions are normalised; a zero one is refused.
         tol_mm: success threshold on position error [mm] (the paper's 1 mm).
-        rot_tol_deg: success threshold on orientation error [deg], full-pose targets only.
+        rot_tol_deg: success threshold on orientation error [deg] (poses: the geodesic angle;
+            axis targets: the angle between the tool axis and its target direction).
+        tool_axis: (3,) the flange-frame axis that axis targets direct, default z (0, 0, 1).
+        history: ask iterative solvers to record ``IKResult.history_mm`` (off by default: it
+            costs memory proportional to iterations x targets).
     """
 
     robot: Robot
     targets: Tensor
     tol_mm: float = 1.0
     rot_tol_deg: float = 1.0
+    tool_axis: tuple[float, float, float] = _Z_AXIS
+    history: bool = False
 
     def __post_init__(self) -> None:
         t = self.targets
@@ -57,9 +132,12 @@ class IKProblem:
             raise TypeError(f"targets must be a torch.Tensor, got {type(t).__name__}")
         if not t.is_floating_point():
             raise ValueError(f"targets must be a float tensor, got dtype {t.dtype}")
-        if not (t.ndim == 2 and t.shape[1] == 3) and not (t.ndim == 3 and t.shape[1:] == (4, 4)):
+        if not (t.ndim == 2 and t.shape[1] in (3, 6)) and not (
+            t.ndim == 3 and t.shape[1:] == (4, 4)
+        ):
             raise ValueError(
-                f"targets must be (B, 3) positions [m] or (B, 4, 4) poses, got {tuple(t.shape)}"
+                "targets must be (B, 3) positions [m], (B, 4, 4) poses or (B, 6) positions + "
+                f"tool-axis directions, got {tuple(t.shape)}"
             )
         if t.shape[0] == 0:
             raise ValueError("targets is empty (B = 0)")
@@ -71,14 +149,39 @@ class IKProblem:
             raise ValueError(f"tol_mm must be a positive number, got {self.tol_mm}")
         if not (self.rot_tol_deg > 0 and math.isfinite(self.rot_tol_deg)):
             raise ValueError(f"rot_tol_deg must be a positive number, got {self.rot_tol_deg}")
+        axis = tuple(float(v) for v in self.tool_axis)
+        norm = math.sqrt(sum(v * v for v in axis)) if len(axis) == 3 else 0.0
+        if not (norm > 0 and math.isfinite(norm)):
+            raise ValueError(f"tool_axis must be a non-zero 3-vector, got {self.tool_axis}")
+        object.__setattr__(self, "tool_axis", tuple(v / norm for v in axis))
+        if self.kind == "axis":
+            length = t[:, 3:].norm(dim=1)
+            if not bool((length > 1e-9).all()):
+                bad = (length <= 1e-9).nonzero()[:, 0].tolist()
+                raise ValueError(f"targets rows {bad[:10]} have a zero tool-axis direction")
+            if not bool(((length - 1.0).abs() < 1e-12).all()):
+                object.__setattr__(
+                    self, "targets", torch.cat([t[:, :3], t[:, 3:] / length[:, None]], dim=1)
+                )
 
     @property
     def batch_size(self) -> int:
         return self.targets.shape[0]
 
     @property
+    def kind(self) -> str:
+        """``"position"``, ``"pose"`` or ``"axis"`` (position + tool-axis direction)."""
+        return _target_kind(self.targets)
+
+    @property
     def full_pose(self) -> bool:
         return self.targets.ndim == 3
+
+    @property
+    def positions(self) -> Tensor:
+        """(B, 3) the target positions [m], whatever the kind."""
+        t = self.targets
+        return t[:, :3, 3] if t.ndim == 3 else t[:, :3]
 
     @property
     def tol_m(self) -> float:
@@ -88,12 +191,39 @@ class IKProblem:
     def rot_tol_rad(self) -> float:
         return math.radians(self.rot_tol_deg)
 
+    def axis_tensor(self, dtype: torch.dtype = torch.float64) -> Tensor:
+        """(3,) `tool_axis` as a tensor on the targets' device."""
+        return torch.tensor(self.tool_axis, dtype=dtype, device=self.targets.device)
+
     def converged(self, err_m: Tensor, rot_err_rad: Tensor | None) -> Tensor:
         """Whether errors (...,) meet the tolerances (limits not checked)."""
         ok = err_m < self.tol_m
         if rot_err_rad is not None:
             ok = ok & (rot_err_rad < self.rot_tol_rad)
         return ok
+
+    def score(self, err_m: Tensor, rot_err_rad: Tensor | None, rot_weight: float) -> Tensor:
+        """The one ranking score of candidates that meet the tolerances equally:
+        ``err_m + rot_weight * rot_err_rad`` [m] (rot_weight in metres per radian)."""
+        return err_m if rot_err_rad is None else err_m + rot_weight * rot_err_rad
+
+    def better(
+        self,
+        err_new: Tensor,
+        rot_new: Tensor | None,
+        err_old: Tensor,
+        rot_old: Tensor | None,
+        rot_weight: float,
+    ) -> Tensor:
+        """Where the new candidate beats the old: converged first, then the lower `score`."""
+        c_new, c_old = self.converged(err_new, rot_new), self.converged(err_old, rot_old)
+        lower = self.score(err_new, rot_new, rot_weight) < self.score(err_old, rot_old, rot_weight)
+        return (c_new & ~c_old) | ((c_new == c_old) & lower)
+
+    def errors(self, q: Tensor) -> tuple[Tensor, Tensor | None]:
+        """err_m (B,), rot_err_rad (B,) or None of joint vectors q (B, n), in float64."""
+        targets64 = self.targets.detach().to(torch.float64)
+        return pose_errors(self.robot, q.detach().to(torch.float64), targets64, self.axis_tensor())
 
     def result(
         self,
@@ -102,6 +232,7 @@ class IKProblem:
         time_s: float = 0.0,
         stage_times_s: dict[str, float] | None = None,
         history_mm: Tensor | None = None,
+        errors: tuple[Tensor, Tensor | None] | None = None,
     ) -> IKResult:
         """Score the best joint vector per target into an `IKResult`.
 
@@ -109,9 +240,10 @@ class IKProblem:
             q: (B, n) [rad], any float dtype; errors are computed in float64.
             iterations: (B,) or a scalar count.
             history_mm: (T, B) best error so far per iteration [mm], optional.
+            errors: (err_m (B,), rot_err_rad (B,) or None) of q if the caller has them exactly
+                (float64 FK of this very q); otherwise they are computed.
         """
-        targets64 = self.targets.to(torch.float64)
-        err_m, rot = pose_errors(self.robot, q.detach().to(torch.float64), targets64)
+        err_m, rot = self.errors(q) if errors is None else errors
         success = self.converged(err_m, rot) & self.robot.within_limits(q.detach())
         if not isinstance(iterations, Tensor):
             iterations = torch.full((self.batch_size,), int(iterations), dtype=torch.long)
@@ -139,7 +271,7 @@ class IKResult:
         time_s: wall time of the whole solve [s].
         stage_times_s: wall time per stage of a pipeline [s].
         history_mm: (T, B) best error so far after each iteration [mm], or None.
-        rot_err_deg: (B,) orientation error [deg] for full-pose targets, else None.
+        rot_err_deg: (B,) orientation error [deg] for pose and axis targets, else None.
     """
 
     q: Tensor

@@ -1,0 +1,137 @@
+"""Compiled forward kinematics of the robot's chain ``T(q) = P_0 · Π_i Rz(q_i) · P_i`` (numba).
+
+The chain arrives as two arrays (`ikml.robot.Robot.kernel_chain`): ``pre (3, 4)`` = P_0 and
+``post (n, 3, 4)`` = P_1..P_n, the top three rows of each affine transform. Every function works on
+one joint vector at a time with caller-owned scratch, so the solver loops allocate nothing.
+
+Target kinds (the ``kind`` argument; `ikml.types.IKProblem` documents them):
+``0`` position (3,) [m]; ``1`` pose, (3, 4) [R | p] flattened to (12,); ``2`` position + tool
+axis direction (6,): [p, a] with ``a`` the unit direction the flange axis ``axis_local`` must take.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ikml.kernels import run_chunks
+
+__all__ = ["KIND_AXIS", "KIND_POS", "KIND_POSE", "chain_frames", "chain_pose", "score_rows"]
+
+KIND_POS, KIND_POSE, KIND_AXIS = 0, 1, 2
+
+
+@njit(cache=True, nogil=True)
+def _mul_joint(t, p, c, s):
+    """t <- t · Rz(q) · P for one joint; each row of t transforms independently (affine P)."""
+    for r in range(3):
+        x = t[r, 0]
+        y = t[r, 1]
+        z = t[r, 2]
+        # columns of t · Rz(q): x' = c x + s y, y' = c y - s x
+        x2 = c * x + s * y
+        y2 = c * y - s * x
+        t[r, 0] = x2 * p[0, 0] + y2 * p[1, 0] + z * p[2, 0]
+        t[r, 1] = x2 * p[0, 1] + y2 * p[1, 1] + z * p[2, 1]
+        t[r, 2] = x2 * p[0, 2] + y2 * p[1, 2] + z * p[2, 2]
+        t[r, 3] = x2 * p[0, 3] + y2 * p[1, 3] + z * p[2, 3] + t[r, 3]
+
+
+@njit(cache=True, nogil=True)
+def chain_frames(q, pre, post, t, zs, ps):
+    """FK plus the joint frames the geometric Jacobian needs.
+
+    Args:
+        q: (n,) [rad].
+        pre, post: the chain, (3, 4) and (n, 3, 4).
+        t: (3, 4) out: the flange pose [R | p] [m].
+        zs, ps: (n, 3) out: joint i's axis and origin in the base frame (its Jacobian column is
+            [z_i x (p - p_i); z_i]).
+    """
+    for r in range(3):
+        for c in range(4):
+            t[r, c] = pre[r, c]
+    for i in range(q.shape[0]):
+        for r in range(3):
+            zs[i, r] = t[r, 2]
+            ps[i, r] = t[r, 3]
+        _mul_joint(t, post[i], math.cos(q[i]), math.sin(q[i]))
+
+
+@njit(cache=True, nogil=True)
+def chain_pose(q, pre, post, t):
+    """FK only: q (n,) [rad] -> t (3, 4) [R | p] [m] (written in place)."""
+    for r in range(3):
+        for c in range(4):
+            t[r, c] = pre[r, c]
+    for i in range(q.shape[0]):
+        _mul_joint(t, post[i], math.cos(q[i]), math.sin(q[i]))
+
+
+@njit(cache=True, nogil=True)
+def target_errors(kind, t, tgt, axis_local):
+    """Position error [m] and rotation error [rad] of flange pose t (3, 4) against one target.
+
+    The rotation error is the geodesic angle (pose) or the angle between the flange axis and the
+    target direction (axis); 0 for position targets.
+    """
+    e0 = tgt[0] - t[0, 3] if kind != KIND_POSE else tgt[3] - t[0, 3]
+    e1 = tgt[1] - t[1, 3] if kind != KIND_POSE else tgt[7] - t[1, 3]
+    e2 = tgt[2] - t[2, 3] if kind != KIND_POSE else tgt[11] - t[2, 3]
+    err = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    rot = 0.0
+    if kind == KIND_POSE:
+        tr = 0.0
+        for r in range(3):
+            for c in range(3):
+                tr += tgt[4 * r + c] * t[r, c]
+        rot = math.acos(min(1.0, max(-1.0, 0.5 * (tr - 1.0))))
+    elif kind == KIND_AXIS:
+        a0, a1, a2 = _axis(t, axis_local)
+        c0 = a1 * tgt[5] - a2 * tgt[4]
+        c1 = a2 * tgt[3] - a0 * tgt[5]
+        c2 = a0 * tgt[4] - a1 * tgt[3]
+        rot = math.atan2(
+            math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), a0 * tgt[3] + a1 * tgt[4] + a2 * tgt[5]
+        )
+    return err, rot
+
+
+@njit(cache=True, nogil=True)
+def _axis(t, axis_local):
+    """The flange axis ``R · axis_local`` in the base frame."""
+    a0 = t[0, 0] * axis_local[0] + t[0, 1] * axis_local[1] + t[0, 2] * axis_local[2]
+    a1 = t[1, 0] * axis_local[0] + t[1, 1] * axis_local[1] + t[1, 2] * axis_local[2]
+    a2 = t[2, 0] * axis_local[0] + t[2, 1] * axis_local[1] + t[2, 2] * axis_local[2]
+    return a0, a1, a2
+
+
+@njit(cache=True, nogil=True)
+def _score_range(lo, hi, kind, q, targets, axis_local, pre, post, err_m, rot_rad):
+    t = np.empty((3, 4), dtype=q.dtype)
+    for i in range(lo, hi):
+        chain_pose(q[i], pre, post, t)
+        err_m[i], rot_rad[i] = target_errors(kind, t, targets[i], axis_local)
+
+
+def score_rows(kind, q, targets, axis_local, pre, post, n_threads: int = 1):
+    """Errors of N joint vectors against N targets, (N,) [m] and (N,) [rad].
+
+    Args:
+        kind: the target kind (`KIND_POS`, `KIND_POSE`, `KIND_AXIS`).
+        q: (N, n) [rad]; targets: (N, 3), (N, 12) or (N, 6) as ``kind`` says.
+        n_threads: 1 runs serially in the calling thread; more splits the rows into chunks.
+    """
+    n_rows = q.shape[0]
+    err_m = np.empty(n_rows, dtype=q.dtype)
+    rot_rad = np.zeros(n_rows, dtype=q.dtype)
+    run_chunks(
+        lambda lo, hi: _score_range(
+            lo, hi, kind, q, targets, axis_local, pre, post, err_m, rot_rad
+        ),
+        n_rows,
+        n_threads,
+    )
+    return err_m, rot_rad
