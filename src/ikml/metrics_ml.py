@@ -31,8 +31,10 @@ def wrap_to_pi(a: Tensor) -> Tensor:
 def regression_metrics(q_pred: Tensor, q_true: Tensor) -> dict[str, float]:
     """q_pred, q_true (M, n) [rad] -> {r2, r2_abs, r2_angle, mse_rad2} (float64 arithmetic)."""
     if q_pred.shape != q_true.shape or q_pred.ndim != 2:
-        raise ValueError(f"q_pred and q_true must both be (M, n), got {tuple(q_pred.shape)} "
-                         f"and {tuple(q_true.shape)}")
+        raise ValueError(
+            f"q_pred and q_true must both be (M, n), got {tuple(q_pred.shape)} "
+            f"and {tuple(q_true.shape)}"
+        )
     p, t = q_pred.to(torch.float64), q_true.to(torch.float64)
     ss_res = ((t - p) ** 2).sum(dim=0)
     ss_tot = ((t - t.mean(dim=0)) ** 2).sum(dim=0).clamp_min(1e-300)
@@ -41,8 +43,12 @@ def regression_metrics(q_pred: Tensor, q_true: Tensor) -> dict[str, float]:
     ss_res_w = (wrap_to_pi(t - p) ** 2).sum(dim=0)
     ss_tot_w = (wrap_to_pi(t - circ_mean) ** 2).sum(dim=0).clamp_min(1e-300)
     r2_angle = float((1 - ss_res_w / ss_tot_w).mean())
-    return {"r2": r2, "r2_abs": abs(r2), "r2_angle": r2_angle,
-            "mse_rad2": float(((t - p) ** 2).mean())}
+    return {
+        "r2": r2,
+        "r2_abs": abs(r2),
+        "r2_angle": r2_angle,
+        "mse_rad2": float(((t - p) ** 2).mean()),
+    }
 
 
 def fitness_targets(robot: Robot, n: int, seed: int) -> Tensor:

@@ -267,8 +267,11 @@ class Robot:
                 frame.joint.offset = _t3d(joint_origin)
             axis = origins["axis"].get(frame.joint.name)
             # pk normalises axes in float32; off-axis joints need the float64 unit vector
-            frame.joint.axis = (frame.joint.axis.to(_F64) if axis is None else
-                                torch.as_tensor(axis / np.linalg.norm(axis), dtype=_F64))
+            frame.joint.axis = (
+                frame.joint.axis.to(_F64)
+                if axis is None
+                else torch.as_tensor(axis / np.linalg.norm(axis), dtype=_F64)
+            )
             if frame.link.offset is not None:
                 frame.link.offset = frame.link.offset.to(frame.link.offset.device, dtype=_F64)
             for child in frame.children:
@@ -578,7 +581,8 @@ def _urdf_origins_f64(text: str) -> dict[str, dict[str, np.ndarray]]:
         axis = joint.find("axis")
         if axis is not None:
             out["axis"][joint.get("name")] = np.array(
-                [float(v) for v in axis.get("xyz", "1 0 0").split()], dtype=np.float64)
+                [float(v) for v in axis.get("xyz", "1 0 0").split()], dtype=np.float64
+            )
         origin = joint.find("origin")
         if origin is None:
             continue

@@ -60,6 +60,12 @@ def _axis_of(tool_axis: Tensor | None, dtype: torch.dtype, device: torch.device)
     return tool_axis.to(dtype=dtype, device=device)
 
 
+def _all_finite(t: Tensor) -> bool:
+    if t.device.type == "cpu":  # numpy's reduction: a fraction of a torch op's fixed cost
+        return bool(np.isfinite(t.detach().numpy()).all())
+    return bool(torch.isfinite(t).all())
+
+
 def _target_kind(targets: Tensor) -> str:
     if targets.ndim == 3:
         return "pose"
@@ -141,8 +147,8 @@ class IKProblem:
             )
         if t.shape[0] == 0:
             raise ValueError("targets is empty (B = 0)")
-        finite = torch.isfinite(t).reshape(t.shape[0], -1).all(dim=1)
-        if not bool(finite.all()):
+        if not _all_finite(t):
+            finite = torch.isfinite(t).reshape(t.shape[0], -1).all(dim=1)
             bad = (~finite).nonzero()[:, 0].tolist()
             raise ValueError(f"targets has non-finite values in rows {bad[:10]}")
         if not (self.tol_mm > 0 and math.isfinite(self.tol_mm)):
@@ -233,6 +239,7 @@ class IKProblem:
         stage_times_s: dict[str, float] | None = None,
         history_mm: Tensor | None = None,
         errors: tuple[Tensor, Tensor | None] | None = None,
+        success: Tensor | None = None,
     ) -> IKResult:
         """Score the best joint vector per target into an `IKResult`.
 
@@ -242,9 +249,12 @@ class IKProblem:
             history_mm: (T, B) best error so far per iteration [mm], optional.
             errors: (err_m (B,), rot_err_rad (B,) or None) of q if the caller has them exactly
                 (float64 FK of this very q); otherwise they are computed.
+            success: (B,) with ``errors``: converged and within the limits, if the caller
+                checked exactly that; otherwise it is computed.
         """
         err_m, rot = self.errors(q) if errors is None else errors
-        success = self.converged(err_m, rot) & self.robot.within_limits(q.detach())
+        if success is None or errors is None:
+            success = self.converged(err_m, rot) & self.robot.within_limits(q.detach())
         if not isinstance(iterations, Tensor):
             iterations = torch.full((self.batch_size,), int(iterations), dtype=torch.long)
         return IKResult(

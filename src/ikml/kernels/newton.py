@@ -193,7 +193,7 @@ def _wrap(x, lo, hi):
 def _solve_range(
     lo_b, hi_b, kind, targets, axis_local, seeds, n_draw, pre, post, limits, refine,
     max_iters, retries, fparams, rng_seed, index_offset,
-    q_out, err_out, rot_out, conv_out, iters_out, evals_out, hist,
+    q_out, err_out, rot_out, success_out, iters_out, evals_out, hist,
 ):  # fmt: skip
     """Solve targets lo_b..hi_b-1 into the output arrays (see `solve_batch`)."""
     n = post.shape[0]
@@ -273,11 +273,13 @@ def _solve_range(
                 if any_conv or it == max_iters:
                     break
                 steps += 1
+        inside = True
         for j in range(n):
             q_out[b, j] = best_q[j]
+            inside = inside and limits[j, 0] - 1e-9 <= best_q[j] <= limits[j, 1] + 1e-9
         err_out[b] = best_err
         rot_out[b] = best_rot
-        conv_out[b] = best_conv
+        success_out[b] = best_conv and inside
         iters_out[b] = steps
         evals_out[b] = evals
         if record:
@@ -327,8 +329,9 @@ def solve_batch(
         n_threads: 1 = serial in the calling thread; more = chunks on a thread pool.
 
     Returns:
-        q (B, n), err_m (B,), rot_rad (B,), converged (B,), iterations (B,) steps taken,
-        evaluations (B,), and history (T, B) [m] (T = the most evaluations of any target) or None.
+        q (B, n), err_m (B,), rot_rad (B,), success (B,) (converged and within the limits),
+        iterations (B,) steps taken, evaluations (B,), and history (T, B) [m] (T = the most
+        evaluations of any target) or None.
     """
     b = targets.shape[0]
     n = post.shape[0]
@@ -337,7 +340,7 @@ def solve_batch(
         "q": np.empty((b, n), dtype=dt),
         "err_m": np.empty(b, dtype=dt),
         "rot_rad": np.empty(b, dtype=dt),
-        "converged": np.empty(b, dtype=np.bool_),
+        "success": np.empty(b, dtype=np.bool_),
         "iterations": np.empty(b, dtype=np.int64),
         "evaluations": np.empty(b, dtype=np.int64),
     }
@@ -348,7 +351,7 @@ def solve_batch(
         _solve_range(
             lo, hi, kind, targets, axis_local, seeds, n_draw, pre, post, limits, refine,
             max_iters, retries, fparams, np.uint64(rng_seed), index_offset, out["q"],
-            out["err_m"], out["rot_rad"], out["converged"], out["iterations"],
+            out["err_m"], out["rot_rad"], out["success"], out["iterations"],
             out["evaluations"], hist,
         )  # fmt: skip
 

@@ -263,6 +263,7 @@ class LeastSquaresRefiner:
         self.backend = backend
         self.threads = None if threads is None else int(threads)
         self._compiled = None
+        self._const_cache: dict[tuple, tuple] = {}
 
     # -------------------------------------------------------------- the step (subclasses)
     def damping(self) -> tuple[float, float, float | None]:
@@ -338,6 +339,32 @@ class LeastSquaresRefiner:
         return res
 
     # -------------------------------------------------------------- the compiled backend
+    def _kernel_consts(self, problem: IKProblem, np_dtype: type) -> tuple:
+        """The per-(robot, tolerances) arrays of a kernel call, cached: a one-target solve costs
+        microseconds, and rebuilding them would be a good share of that."""
+        robot = problem.robot
+        key = (id(robot), robot.hash, np_dtype, problem.tol_mm, problem.rot_tol_deg,
+               problem.tool_axis)  # fmt: skip
+        hit = self._const_cache.get(key)
+        if hit is None:
+            lam0, k, cap = self.damping()
+            fparams = np.array(
+                [problem.tol_m, problem.rot_tol_rad, self.rot_weight, lam0, k, cap or 0.0,
+                 16 * np.finfo(np_dtype).eps],
+                dtype=np.float64,
+            )  # fmt: skip
+            hit = (
+                *robot.kernel_chain(np_dtype),
+                np.asarray(problem.tool_axis, dtype=np_dtype),
+                np.asarray(self._joints(robot), dtype=np.int64),
+                np.asarray(self.retries, dtype=np.int64),
+                fparams,
+            )
+            if len(self._const_cache) > 64:
+                self._const_cache.clear()
+            self._const_cache[key] = hit
+        return hit
+
     def _solve_kernel(self, problem: IKProblem, seeds, generator) -> IKResult:
         from ikml.kernels.chain import KIND_AXIS, KIND_POS, KIND_POSE
         from ikml.kernels.newton import solve_batch
@@ -345,7 +372,7 @@ class LeastSquaresRefiner:
         start = time.perf_counter()
         robot, b = problem.robot, problem.batch_size
         np_dtype = np.float64 if self.dtype == torch.float64 else np.float32
-        pre, post, limits = robot.kernel_chain(np_dtype)
+        pre, post, limits, axis, joints, retries, fparams = self._kernel_consts(problem, np_dtype)
         checked = check_seeds(problem, seeds, self.dtype)
         seeds_np = (
             np.empty((b, 0, robot.dof), dtype=np_dtype)
@@ -356,42 +383,38 @@ class LeastSquaresRefiner:
         kind = problem.kind
         t = problem.targets.detach()
         tgt = (t[:, :3, :].reshape(b, 12) if kind == "pose" else t).numpy()
-        lam0, k, cap = self.damping()
-        fparams = np.array(
-            [problem.tol_m, problem.rot_tol_rad, self.rot_weight, lam0, k, cap or 0.0,
-             16 * np.finfo(np_dtype).eps],
-            dtype=np.float64,
-        )  # fmt: skip
         record = problem.history or self.callback is not None
-        rows = b * max(seeds_np.shape[1], n_draw)
         out = solve_batch(
             {"position": KIND_POS, "pose": KIND_POSE, "axis": KIND_AXIS}[kind],
             np.ascontiguousarray(tgt, dtype=np_dtype),
-            np.asarray(problem.tool_axis, dtype=np_dtype),
+            axis,
             seeds_np,
             n_draw,
             pre,
             post,
             limits,
-            np.asarray(self._joints(robot), dtype=np.int64),
+            joints,
             self.max_iters,
-            np.asarray(self.retries, dtype=np.int64),
+            retries,
             fparams,
             _draw_seed(generator),
             record,
-            kernels.threads_for(rows, self.threads),
+            kernels.threads_for(b * max(seeds_np.shape[1], n_draw), self.threads),
         )
         q = torch.from_numpy(out["q"])
-        errors = None
-        if self.dtype == torch.float64:
-            # the kernel's errors are the float64 FK of this very q: no second FK
-            rot = None if kind == "position" else torch.from_numpy(out["rot_rad"])
-            errors = (torch.from_numpy(out["err_m"]), rot)
         hist = None if out["history"] is None else torch.from_numpy(out["history"] * 1000.0)
         elapsed = time.perf_counter() - start
-        return problem.result(
-            q, torch.from_numpy(out["iterations"]), elapsed, {self.name: elapsed}, hist, errors
-        )
+        times = {self.name: elapsed}
+        iterations = torch.from_numpy(out["iterations"])
+        if self.dtype != torch.float64:
+            # float32 iterations: score the result in float64 like every other solver
+            return problem.result(q, iterations, elapsed, times, hist)
+        # the kernel's errors are the float64 FK of this very q, and its success flag is
+        # converged AND within the limits: nothing to recompute
+        rot = None if kind == "position" else torch.from_numpy(out["rot_rad"])
+        errors = (torch.from_numpy(out["err_m"]), rot)
+        success = torch.from_numpy(out["success"])
+        return problem.result(q, iterations, elapsed, times, hist, errors, success)
 
     # -------------------------------------------------------------- the torch backend
     def _solve_torch(self, problem: IKProblem, seeds, generator) -> IKResult:
@@ -435,7 +458,7 @@ class LeastSquaresRefiner:
             targets = _loop_targets(problem, self.dtype)
             q, err, rot, iters, trace = self._round(problem, seeds, targets, record)
             solved = problem.converged(err, rot)
-            history = [torch.stack(trace)] if record else []
+            history = [torch.stack(trace)] if record else []  # (T, 3, B) [conv, score, err]
             for k in self.retries:
                 todo = (~solved).nonzero()[:, 0]
                 if todo.numel() == 0:
@@ -461,12 +484,23 @@ class LeastSquaresRefiner:
                 if record:
                     # every target of this round used all of the last round's evaluations, so
                     # rounds stack along the iteration axis; the others hold their last value
-                    last = history[-1][-1]
-                    rows = torch.stack(trace_r)  # (T_r, len(todo))
-                    block = last.expand(rows.shape[0], b).clone()
-                    block[:, todo] = torch.minimum(rows, last[todo])
+                    last = history[-1][-1]  # (3, B)
+                    rows = torch.stack(trace_r)  # (T_r, 3, len(todo))
+                    prev = last[:, todo, None].expand(3, todo.numel(), rows.shape[0])
+                    pick = (
+                        _best_seed(
+                            torch.stack([prev[0], rows[:, 0].T]).permute(1, 2, 0).reshape(-1, 2)
+                            > 0.5,
+                            torch.stack([prev[1], rows[:, 1].T]).permute(1, 2, 0).reshape(-1, 2),
+                        )
+                        .reshape(todo.numel(), rows.shape[0])
+                        .T
+                    )  # (T_r, len(todo)) 0 = old
+                    block = last.expand(rows.shape[0], 3, b).clone()
+                    block[:, :, todo] = torch.where(pick[:, None] == 1, rows,
+                                                    last[None, :, todo])  # fmt: skip
                     history.append(block)
-        hist_mm = torch.cat(history) * 1000.0 if record else None
+        hist_mm = torch.cat(history)[:, 2] * 1000.0 if record else None
         return problem.result(q, iters, watch.total_s, watch.times_s, hist_mm)
 
     def _round(
@@ -478,13 +512,14 @@ class LeastSquaresRefiner:
         q, err, rot, conv, iters, trace = self.refine(
             problem, seeds.reshape(b * s, n), tgt, group=s, history=record
         )
-        score = problem.score(err, rot, self.rot_weight).reshape(b, s)
-        conv = conv.reshape(b, s)
-        # converged seeds first, then the lower score
-        key = torch.where(conv.any(dim=1, keepdim=True) & ~conv, torch.inf, score)
-        flat = torch.arange(b, device=seeds.device) * s + key.argmin(dim=1)
+        ar = torch.arange(b, device=seeds.device)
+        flat = ar * s + _best_seed(conv.reshape(b, s), problem.score(err, rot, self.rot_weight)
+                                   .reshape(b, s))  # fmt: skip
         iters_t = iters.reshape(b, s).amax(dim=1)  # seeds of one target run in lockstep
-        trace_t = [t.reshape(b, s).amin(dim=1) for t in trace]
+        trace_t = []
+        for row in trace:  # (3, N) -> (3, B): each target's best-ranked seed
+            row = row.reshape(3, b, s)
+            trace_t.append(row[:, ar, _best_seed(row[0] > 0.5, row[1])])
         return (q[flat], err[flat], None if rot is None else rot[flat], iters_t, trace_t)
 
     def _evaluate(
@@ -568,8 +603,9 @@ class LeastSquaresRefiner:
 
         Returns:
             q (N, n) best joint vector seen per row, err_m (N,), rot_err_rad (N,) or None,
-            converged (N,), iters (N,) steps each row took, and the best-error history, a list
-            of (N,) [m] tensors (empty without ``history``).
+            converged (N,), iters (N,) steps each row took, and the history: per evaluation,
+            (3, N) [converged, score, err_m] of each row's best candidate (empty without
+            ``history``).
         """
         robot = problem.robot
         joints = (
@@ -610,7 +646,12 @@ class LeastSquaresRefiner:
                 robot, q, tgt, problem.tol_m, problem.rot_tol_rad, axis, best, active, group
             )
             if history:
-                trace.append(best[3] if full is None else full[0][3].index_copy(0, idx, best[3]))
+                now = (
+                    best[1:4]
+                    if full is None
+                    else tuple(f.index_copy(0, idx, b) for f, b in zip(full[0][1:4], best[1:4]))
+                )
+                trace.append(torch.stack([now[0].to(now[1].dtype), now[1], now[2]]))
             n_active = int(active.sum())
             if it == self.max_iters or n_active == 0:
                 break
@@ -637,6 +678,11 @@ class LeastSquaresRefiner:
                 torch.compile(self._advance, dynamic=True),
             )
         return self._compiled
+
+
+def _best_seed(conv: Tensor, score: Tensor) -> Tensor:
+    """(B, S) -> (B,) index of each target's best seed: converged first, then the lower score."""
+    return torch.where(conv.any(dim=1, keepdim=True) & ~conv, torch.inf, score).argmin(dim=1)
 
 
 def _draw_seed(generator: torch.Generator | None) -> int:
