@@ -1,85 +1,207 @@
-"""IK engine benchmark: ikml lm / nr vs pytorch-kinematics PseudoInverseIK vs roboticstoolbox ik_LM.
+"""IK engine benchmark: ikml (compiled kernel and torch path) vs roboticstoolbox, TRAC-IK, pk.
 
-The same reachable targets (FK of uniform joint vectors) and, where the API takes them, the same
-first seed per target for every solver, in one run, so the ratios are fair on a noisy machine.
-Success = position error < 1 mm AND within the joint limits, re-checked here with ikml's FK for
-every solver.
+One run, the same reachable targets (FK of joint vectors uniform within the limits) for every
+solver, quiet and then again with a background process burning one core. Success is re-checked
+here with ikml's float64 FK for every solver: position error < 1 mm (poses: and rotation error
+< 0.01 rad), inside the joint limits.
 
-    python benchmarks/bench_ik.py                 # 10,000 targets
-    python benchmarks/bench_ik.py --n-targets 2000 --skip-pk
+- single: each target solved alone by a solver built once (median and p95 latency);
+- batch: one call on B targets (throughput), at 1 and 2 threads;
+- rtb ``ik_LM`` (C++) and TRAC-IK (``pytracik``, full pose) have no batch call: their batch
+  throughput is their per-target loop.
 
-roboticstoolbox-python is a benchmark-only dependency: ``pip install roboticstoolbox-python``.
+    python benchmarks/bench_ik.py                        # everything, ~2 minutes on 2 cores
+    python benchmarks/bench_ik.py --no-hog --batches 1000,10000
+    python benchmarks/bench_ik.py --ckpt-root /tmp/ikp   # + dtnr / nnfknr single targets
+
+Anchors are benchmark-only dependencies: ``pip install -e '.[bench]'``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
+import subprocess
+import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import torch
 
 import ikml
+from ikml.io import write_json_atomic
 from ikml.solvers import LevenbergMarquardt, NewtonRaphson
 from ikml.types import IKProblem
 
+POS_TOL_MM = 1.0
+ROT_TOL_RAD = 0.01
 
-def _stats(
-    robot, q: np.ndarray, targets: torch.Tensor, iters: np.ndarray, time_s: float, n: int
-) -> dict:
-    q_t = torch.as_tensor(q, dtype=torch.float64)
-    err_mm = ((robot.fk(q_t) - targets).norm(dim=-1) * 1000).numpy()
-    inside = robot.within_limits(q_t, tol_rad=1e-9).numpy()
-    ok = (err_mm < 1.0) & inside
+
+# --------------------------------------------------------------------------- scoring
+def _check(robot, q: np.ndarray, targets: torch.Tensor) -> dict:
+    """Success re-checked by ikml's FK: < 1 mm (poses: and < 0.01 rad), inside the limits."""
+    q_t = torch.as_tensor(np.asarray(q, dtype=np.float64))
+    err_m, rot = IKProblem(robot, targets).errors(q_t)
+    # 1e-6 rad of slack: TRAC-IK keeps its limits in float32
+    ok = (err_m * 1000 < POS_TOL_MM) & robot.within_limits(q_t, tol_rad=1e-6)
+    if rot is not None:
+        ok &= rot < ROT_TOL_RAD
     return {
-        "success_rate": float(ok.mean()),
-        "err_mm_p50": float(np.median(err_mm)),
-        "err_mm_p95": float(np.percentile(err_mm, 95)),
-        "limit_violations": int((~inside).sum()),
-        "mean_iterations": float(np.mean(iters)),
-        "time_s": time_s,
-        "solves_per_s": n / time_s,
+        "success_rate": float(ok.double().mean()),
+        "err_mm_p50": float(err_m.median() * 1000),
+        "limit_violations": int((~robot.within_limits(q_t, tol_rad=1e-6)).sum()),
     }
 
 
-def run_ikml(solver, robot, targets, seeds, batch: int, gen_seed: int = 0):
-    n = targets.shape[0]
-    qs, iters = [], []
+def _row(solver, mode, batch, threads, load, check, times_s, iters, n) -> dict:
+    t = np.asarray(times_s)
+    per_target = t / (1 if mode == "single" else n)
+    return {
+        "solver": solver,
+        "mode": mode,
+        "batch": batch,
+        "threads": threads,
+        "load": load,
+        "n": n,
+        **check,
+        "mean_iterations": float(np.mean(iters)) if len(iters) else float("nan"),
+        "median_us": float(np.median(per_target) * 1e6),
+        "p95_us": float(np.percentile(per_target, 95) * 1e6),
+        "solves_per_s": float(n / t.sum()),
+    }
 
-    def first(i):  # None: the solver draws its own seeds (as many as it likes)
-        return None if seeds is None else seeds[i : i + batch]
 
-    solver.solve(
-        IKProblem(robot, targets[:batch]),
-        first(0),
-        generator=torch.Generator().manual_seed(gen_seed),
-    )  # warm-up
-    start = time.perf_counter()
-    for i in range(0, n, batch):
+# --------------------------------------------------------------------------- ikml
+def ikml_single(solver, robot, targets, rot_tol_deg=1.0, tol_mm=1.0):
+    probs = [
+        IKProblem(robot, targets[i : i + 1], tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
+        for i in range(targets.shape[0])
+    ]
+    gens = [torch.Generator().manual_seed(i) for i in range(len(probs))]
+    for p in probs[:20]:  # warm-up: compilation, caches
+        solver.solve(p, generator=torch.Generator().manual_seed(0))
+    qs, its, times = [], [], []
+    for i in range(len(probs)):
+        start = time.perf_counter()
+        # the problem is built inside the timed region: it is part of every call a user makes
         res = solver.solve(
-            IKProblem(robot, targets[i : i + batch]),
-            first(i),
-            generator=torch.Generator().manual_seed(gen_seed + i),
+            IKProblem(robot, targets[i : i + 1], tol_mm=tol_mm, rot_tol_deg=rot_tol_deg),
+            generator=gens[i],
         )
+        times.append(time.perf_counter() - start)
         qs.append(res.q.double())
-        iters.append(res.iterations)
+        its.append(res.iterations)
+    return torch.cat(qs).numpy(), torch.cat(its).numpy(), times
+
+
+def ikml_batch(solver, robot, targets, rot_tol_deg=1.0, tol_mm=1.0):
+    warm = IKProblem(robot, targets[:64], tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
+    solver.solve(warm, generator=torch.Generator().manual_seed(0))
+    start = time.perf_counter()
+    res = solver.solve(
+        IKProblem(robot, targets, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg),
+        generator=torch.Generator().manual_seed(1),
+    )
     elapsed = time.perf_counter() - start
-    return torch.cat(qs).numpy(), torch.cat(iters).numpy(), elapsed
+    return res.q.double().numpy(), res.iterations.numpy(), [elapsed]
 
 
-def run_pk(robot, targets, batch: int, retries: int = 10):
+# --------------------------------------------------------------------------- anchors
+def _dh_rows(robot):
+    cfg = robot.source
+    if cfg.get("kind") != "dh":
+        raise ValueError("the anchors are built from a DH robot")
+    return list(zip(cfg["d_mm"], cfg["a_mm"], cfg["alpha_deg"], cfg["limits_deg"]))
+
+
+def rtb_single(robot, targets, seeds, pose: bool):
+    import roboticstoolbox as rtb
+
+    links = [
+        rtb.RevoluteDH(d=d / 1000, a=a / 1000, alpha=math.radians(al), qlim=np.deg2rad(lim))
+        for d, a, al, lim in _dh_rows(robot)
+    ]
+    ets = rtb.DHRobot(links).ets()
+    if pose:
+        mats = targets.numpy()
+        mask, tol = np.ones(6), 1e-6
+    else:
+        mats = np.broadcast_to(np.eye(4), (targets.shape[0], 4, 4)).copy()
+        mats[:, :3, 3] = targets.numpy()
+        # its residual E = ½‖e‖²: success below 1 mm
+        mask, tol = np.array([1, 1, 1, 0, 0, 0], dtype=float), 0.5 * (0.999e-3) ** 2
+    s_np = seeds.numpy()
+    for i in range(5):
+        ets.ik_LM(mats[i], q0=s_np[i], mask=mask, tol=tol)
+    qs, its, times = [], [], []
+    for i in range(mats.shape[0]):
+        start = time.perf_counter()
+        sol = ets.ik_LM(mats[i], q0=s_np[i], mask=mask, tol=tol)
+        times.append(time.perf_counter() - start)
+        qs.append(sol.q)
+        its.append(sol.iterations)
+    return np.stack(qs), np.asarray(its), times
+
+
+def _iiwa_urdf(robot) -> str:
+    """The DH table as a URDF (joint origins Tz(d) Tx(a) Rx(α) of the previous row)."""
+    parts = ['<robot name="dh">', '<link name="base"/>']
+    prev = (0.0, 0.0, 0.0)
+    rows = _dh_rows(robot)
+    for i, (d, a, al, lim) in enumerate(rows):
+        pd, pa, pal = prev
+        parts.append(f'<link name="l{i + 1}"/>')
+        parent = "base" if i == 0 else f"l{i}"
+        parts.append(
+            f'<joint name="j{i + 1}" type="revolute"><parent link="{parent}"/>'
+            f'<child link="l{i + 1}"/><origin xyz="{pa / 1000} 0 {pd / 1000}" '
+            f'rpy="{math.radians(pal)} 0 0"/><axis xyz="0 0 1"/>'
+            f'<limit lower="{math.radians(lim[0])}" upper="{math.radians(lim[1])}" '
+            'effort="1" velocity="1"/></joint>'
+        )
+        prev = (d, a, al)
+    pd, pa, pal = prev
+    parts.append('<link name="flange"/>')
+    parts.append(
+        f'<joint name="flange_fixed" type="fixed"><parent link="l{len(rows)}"/>'
+        f'<child link="flange"/><origin xyz="{pa / 1000} 0 {pd / 1000}" '
+        f'rpy="{math.radians(pal)} 0 0"/></joint>'
+    )
+    parts.append("</robot>")
+    return "".join(parts)
+
+
+def tracik_single(robot, poses, seeds):
+    import pytracik
+    from scipy.spatial.transform import Rotation
+
+    # its defaults: 5 ms timeout, epsilon 1e-5, Speed (the first solution found)
+    solver = pytracik.TRAC_IK(
+        "base", "flange", _iiwa_urdf(robot), 0.005, 1e-5, pytracik.SolveType.Speed
+    )
+    mats = poses.numpy()
+    quat = Rotation.from_matrix(mats[:, :3, :3]).as_quat()  # x, y, z, w
+    s_np = seeds.numpy()
+    qs, times = [], []
+    for i in range(mats.shape[0]):
+        x, y, z = mats[i, :3, 3]
+        start = time.perf_counter()
+        out = pytracik.ik(solver, s_np[i], x, y, z, *quat[i])
+        times.append(time.perf_counter() - start)
+        qs.append(np.asarray(out, dtype=np.float64)[1:])  # [status, q...]
+    return np.stack(qs), np.zeros(0), times
+
+
+def pk_batch(robot, targets, retries: int = 10):
     import pytorch_kinematics as pk
 
-    chain = robot.chain
     ik = pk.PseudoInverseIK(
-        chain, num_retries=retries, joint_limits=robot.limits, orientation_weight=0.0
-    )  # the position problem; other defaults kept
-    n = targets.shape[0]
+        robot.chain, num_retries=retries, joint_limits=robot.limits, orientation_weight=0.0
+    )
     eye = torch.eye(3, dtype=torch.float64)
 
     def solve(t):
@@ -90,165 +212,211 @@ def run_pk(robot, targets, batch: int, retries: int = 10):
         best = err.argmin(dim=1)
         return sol.solutions[torch.arange(t.shape[0]), best], sol.iterations
 
-    solve(targets[:batch])
-    qs, iters = [], []
+    solve(targets[:8])
     start = time.perf_counter()
-    for i in range(0, n, batch):
-        q, it = solve(targets[i : i + batch])
-        qs.append(q)
-        iters.append(np.full(q.shape[0], it))
+    q, it = solve(targets)
     elapsed = time.perf_counter() - start
-    return torch.cat(qs).numpy(), np.concatenate(iters), elapsed
+    return q.numpy(), np.full(targets.shape[0], it), [elapsed]
 
 
-def run_rtb(robot, targets, seeds):
-    import roboticstoolbox as rtb
-    from spatialmath import SE3
+# --------------------------------------------------------------------------- the run
+@contextmanager
+def core_hog(enabled: bool):
+    """A background process busy on one core for the duration of the block."""
+    if not enabled:
+        yield
+        return
+    proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    time.sleep(0.5)
+    try:
+        yield
+    finally:
+        proc.kill()
+        proc.wait()
 
-    cfg = robot.source
-    links = [
-        rtb.RevoluteDH(d=d / 1000, a=a / 1000, alpha=math.radians(al), qlim=np.deg2rad(lim))
-        for d, a, al, lim in zip(cfg["d_mm"], cfg["a_mm"], cfg["alpha_deg"], cfg["limits_deg"])
-    ]
-    ets = rtb.DHRobot(links).ets()
-    mask = np.array([1, 1, 1, 0, 0, 0], dtype=float)
-    tol = 0.5 * (0.999e-3) ** 2  # its residual E = ½‖e‖²: success below 1 mm
-    t_np, s_np = targets.numpy(), seeds.numpy()
-    ets.ik_LM(SE3(t_np[0]).A, q0=s_np[0], mask=mask, tol=tol)
-    qs, iters = [], []
-    start = time.perf_counter()
-    for i in range(t_np.shape[0]):
-        sol = ets.ik_LM(SE3(t_np[i]).A, q0=s_np[i], mask=mask, tol=tol)
-        qs.append(sol.q)
-        iters.append(sol.iterations)
-    elapsed = time.perf_counter() - start
-    return np.stack(qs), np.asarray(iters), elapsed
+
+def measure(args, robot, load: str) -> list[dict]:
+    rows: list[dict] = []
+    gen = torch.Generator().manual_seed(args.seed)
+    n_max = max(args.batch_sizes)
+    q_true = robot.sample_q(n_max, gen)
+    pos = robot.fk(q_true)
+    poses = robot.fk_pose(q_true)
+    seeds = robot.sample_q(n_max, gen)  # the first seed of the anchors that take one
+    n1 = args.n_single
+    rot_deg = math.degrees(ROT_TOL_RAD)
+
+    def add(name, mode, batch, threads, out, t, n):
+        q, iters, times = out
+        row = _row(name, mode, batch, threads, load, _check(robot, q, t[:n]), times, iters, n)
+        rows.append(row)
+        print(
+            f"  [{load}] {name:26s} {mode:6s} B={batch:<7d} thr={threads} "
+            f"success={row['success_rate']:.4f} median={row['median_us']:9.1f} us "
+            f"{row['solves_per_s']:10.0f}/s",
+            flush=True,
+        )
+
+    kernel = {"lm": LevenbergMarquardt(backend="kernel"), "nr": NewtonRaphson(backend="kernel")}
+    for name, solver in kernel.items():
+        add(f"ikml {name} kernel", "single", 1, 1, ikml_single(solver, robot, pos[:n1]), pos, n1)
+    add(
+        "ikml lm kernel pose", "single", 1, 1,
+        ikml_single(kernel["lm"], robot, poses[:n1], rot_deg), poses, n1,
+    )  # fmt: skip
+    torch_lm = LevenbergMarquardt(backend="torch")
+    with ikml.kernels.torch_threads(1):
+        add("ikml lm torch", "single", 1, 1, ikml_single(torch_lm, robot, pos[:n1]), pos, n1)
+    for threads in args.thread_counts:
+        for name in ("lm", "nr"):
+            solver = kernel[name].__class__(backend="kernel", threads=threads)
+            for b in args.batch_sizes:
+                add(f"ikml {name} kernel", "batch", b, threads,
+                    ikml_batch(solver, robot, pos[:b]), pos, b)  # fmt: skip
+        pose_lm = LevenbergMarquardt(backend="kernel", threads=threads)
+        b = min(10_000, n_max)
+        add("ikml lm kernel pose", "batch", b, threads,
+            ikml_batch(pose_lm, robot, poses[:b], rot_deg), poses, b)  # fmt: skip
+        b = min(10_000, n_max)
+        add("ikml lm torch", "batch", b, threads,
+            ikml_batch(LevenbergMarquardt(backend="torch", threads=threads), robot, pos[:b]),
+            pos, b)  # fmt: skip
+    # precision: the same solver at 1 µm
+    for tol_mm in (1.0, 1e-3):
+        add(f"ikml lm kernel tol={tol_mm:g}mm", "single", 1, 1,
+            ikml_single(kernel["lm"], robot, pos[:n1], tol_mm=tol_mm), pos, n1)  # fmt: skip
+    if args.ckpt_root:
+        for method in ("dtnr", "nnfknr", "knnnr"):
+            try:
+                solver = ikml.get_solver(method)
+                add(f"ikml {method}", "single", 1, 1, ikml_single(solver, robot, pos[:n1]), pos, n1)
+            except ValueError as exc:
+                print(f"  skip {method}: {exc}")
+        # the one-call API, warm: its overhead over solver.solve
+        ikml.solve(pos[:1], method="lm")
+        times = []
+        for i in range(n1):
+            start = time.perf_counter()
+            ikml.solve(pos[i : i + 1], method="lm", seed=i)
+            times.append(time.perf_counter() - start)
+        rows.append({"solver": "ikml.solve lm (warm)", "mode": "single", "batch": 1,
+                     "threads": 1, "load": load, "n": n1,
+                     "median_us": float(np.median(times) * 1e6)})  # fmt: skip
+    if not args.skip_rtb:
+        try:
+            n_rtb = args.n_anchor
+            add(
+                "rtb ik_LM (C++)",
+                "single",
+                1,
+                1,
+                rtb_single(robot, pos[:n_rtb], seeds[:n_rtb], pose=False),
+                pos,
+                n_rtb,
+            )
+            add(
+                "rtb ik_LM (C++) pose",
+                "single",
+                1,
+                1,
+                rtb_single(robot, poses[:n_rtb], seeds[:n_rtb], pose=True),
+                poses,
+                n_rtb,
+            )
+        except ImportError:
+            print("  roboticstoolbox-python not installed: pip install -e '.[bench]'")
+    if not args.skip_tracik:
+        try:
+            n_tr = args.n_anchor
+            add(
+                "TRAC-IK pose",
+                "single",
+                1,
+                1,
+                tracik_single(robot, poses[:n_tr], seeds[:n_tr]),
+                poses,
+                n_tr,
+            )
+        except ImportError:
+            print("  pytracik not installed: pip install -e '.[bench]'")
+    if not args.skip_pk:
+        b = min(1000, n_max)
+        add("pk PseudoInverseIK", "batch", b, torch.get_num_threads(), pk_batch(robot, pos[:b]),
+            pos, b)  # fmt: skip
+    return rows
+
+
+def _ratios(rows: list[dict]) -> None:
+    """Per row: throughput over the rtb anchor of the same load (and TRAC-IK for poses), and
+    the slowdown under the core hog."""
+    anchor = {}
+    for r in rows:
+        if r["solver"].startswith(("rtb", "TRAC")):
+            anchor[(r["solver"], r["load"])] = r
+    quiet = {(r["solver"], r["mode"], r["batch"], r["threads"]): r for r in rows
+             if r["load"] == "quiet"}  # fmt: skip
+    for r in rows:
+        pose = "pose" in r["solver"]
+        ref = anchor.get(("TRAC-IK pose" if pose else "rtb ik_LM (C++)", r["load"]))
+        if ref and "solves_per_s" in r:
+            r["x_anchor"] = r["solves_per_s"] / ref["solves_per_s"]
+            r["latency_vs_anchor"] = r["median_us"] / ref["median_us"]
+        base = quiet.get((r["solver"], r["mode"], r["batch"], r["threads"]))
+        if r["load"] == "hog" and base and "solves_per_s" in r:
+            r["hog_slowdown"] = base["solves_per_s"] / r["solves_per_s"]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n-targets", type=int, default=10_000)
-    parser.add_argument("--n-single", type=int, default=300, help="targets for batch-1 timing")
+    parser.add_argument("--n-single", type=int, default=300, help="targets timed one by one")
+    parser.add_argument("--n-anchor", type=int, default=1000, help="targets for rtb / TRAC-IK")
+    parser.add_argument("--batches", default="1000,10000,100000")
+    parser.add_argument("--threads", default="1,2", help="thread counts of the batch runs")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--skip-pk", action="store_true")
+    parser.add_argument("--no-hog", action="store_true", help="skip the run with a core hog")
+    parser.add_argument("--ckpt-root", default=None, help="IKML_ROOT with checkpoints/")
     parser.add_argument("--skip-rtb", action="store_true")
-    parser.add_argument("--compile", action="store_true", help="also time lm with compile=True")
-    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    parser.add_argument("--skip-tracik", action="store_true")
+    parser.add_argument("--skip-pk", action="store_true")
     parser.add_argument("--out", default="outputs/benchmarks/bench_ik.json")
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    args.batch_sizes = [int(b) for b in args.batches.split(",")]
+    args.thread_counts = [int(t) for t in args.threads.split(",")]
+    if args.ckpt_root:
+        os.environ["IKML_ROOT"] = args.ckpt_root
 
     robot = ikml.load_robot("iiwa7")
-    gen = torch.Generator().manual_seed(args.seed)
-    q_true = robot.sample_q(args.n_targets, gen)
-    targets = robot.fk(q_true)
-    seeds = robot.sample_q(args.n_targets, gen)  # the first seed of every solver that takes one
-    n_single = min(args.n_single, args.n_targets)
+    rows = measure(args, robot, "quiet")
+    if not args.no_hog:
+        with core_hog(True):
+            rows += measure(args, robot, "hog")
+    _ratios(rows)
 
-    rows: list[dict] = []
-
-    def add(solver: str, batch: int, q, iters, elapsed, n, t=targets):
-        row = {
-            "solver": solver,
-            "batch": batch,
-            "n": n,
-            **_stats(robot, q, t[:n], iters, elapsed, n),
-        }
-        rows.append(row)
-        print(
-            f"  {solver:22s} batch={batch:<6d} success={row['success_rate']:.4f} "
-            f"{row['solves_per_s']:9.0f} solves/s",
-            flush=True,
-        )
-
-    ours = {
-        "ikml lm": LevenbergMarquardt(),
-        "ikml nr": NewtonRaphson(),
-        "ikml lm (no restarts)": LevenbergMarquardt(retries=[]),
-    }
-    for name, solver in ours.items():
-        for batch in (1, 100, args.n_targets):
-            n = n_single if batch == 1 else args.n_targets
-            q, it, el = run_ikml(solver, robot, targets[:n], seeds[:n], batch)
-            add(name, batch, q, it, el, n)
-    # single targets with the solver's own seeds: 8 random seeds in lockstep for one target
-    q, it, el = run_ikml(LevenbergMarquardt(), robot, targets[:n_single], None, 1)
-    add("ikml lm (own seeds)", 1, q, it, el, n_single)
-    if args.compile:
-        solver = LevenbergMarquardt(compile=True)
-        t0 = time.perf_counter()
-        run_ikml(solver, robot, targets[:8], seeds[:8], 1)
-        print(f"  compile warm-up {time.perf_counter() - t0:.1f} s")
-        for batch in (1, args.n_targets):
-            n = n_single if batch == 1 else args.n_targets
-            q, it, el = run_ikml(solver, robot, targets[:n], seeds[:n], batch)
-            add("ikml lm (compiled)", batch, q, it, el, n)
-
-    # full pose: position + orientation, the same joint vectors
-    poses = robot.fk_pose(q_true)
-    solver = LevenbergMarquardt()
-    res = solver.solve(IKProblem(robot, poses[:1]), generator=torch.Generator().manual_seed(0))
-    start = time.perf_counter()
-    res = solver.solve(IKProblem(robot, poses), seeds, generator=torch.Generator().manual_seed(0))
-    el = time.perf_counter() - start
-    rows.append(
-        {
-            "solver": "ikml lm (full pose)",
-            "batch": args.n_targets,
-            "n": args.n_targets,
-            "success_rate": res.success_rate,
-            "err_mm_p50": float(res.err_mm.median()),
-            "err_mm_p95": float(res.err_mm.quantile(0.95)),
-            "rot_err_deg_p95": float(res.rot_err_deg.quantile(0.95)),
-            "limit_violations": int((~robot.within_limits(res.q)).sum()),
-            "mean_iterations": float(res.iterations.double().mean()),
-            "time_s": el,
-            "solves_per_s": args.n_targets / el,
-        }
-    )
-    print(f"  full pose: success={res.success_rate:.4f}", flush=True)
-
-    if not args.skip_rtb:
-        try:
-            q, it, el = run_rtb(robot, targets[: n_single * 4], seeds[: n_single * 4])
-            add("rtb ik_LM (C++)", 1, q, it, el, n_single * 4)
-        except ImportError:
-            print("  roboticstoolbox-python not installed: pip install roboticstoolbox-python")
-    if not args.skip_pk:
-        for batch in (1, 100, args.n_targets):
-            n = min(100, n_single) if batch == 1 else args.n_targets
-            q, it, el = run_pk(robot, targets[:n], batch)
-            add("pk PseudoInverseIK", batch, q, it, el, n)
-
-    anchor = next((r for r in rows if r["solver"].startswith("rtb")), None)
-    print()
     head = (
-        f"{'solver':24s} {'batch':>6s} {'n':>6s} {'success':>8s} {'p50 mm':>9s} {'p95 mm':>9s} "
-        f"{'iters':>6s} {'solves/s':>10s} {'x rtb':>7s} {'ms/solve':>9s}"
+        f"{'solver':28s} {'mode':6s} {'B':>7s} {'thr':>3s} {'load':5s} {'success':>8s} "
+        f"{'median us':>10s} {'p95 us':>9s} {'solves/s':>10s} {'x anchor':>9s} {'hog x':>6s}"
     )
-    print(head)
-    print("-" * len(head))
+    print("\n" + head + "\n" + "-" * len(head))
     for r in rows:
-        ratio = r["solves_per_s"] / anchor["solves_per_s"] if anchor else float("nan")
+        if "success_rate" not in r:
+            print(f"{r['solver']:28s} {r['mode']:6s} {r['batch']:>7d} {r['threads']:>3d} "
+                  f"{r['load']:5s} {'':>8s} {r['median_us']:>10.1f}")  # fmt: skip
+            continue
         print(
-            f"{r['solver']:24s} {r['batch']:>6d} {r['n']:>6d} {r['success_rate']:>8.4f} "
-            f"{r['err_mm_p50']:>9.2e} {r['err_mm_p95']:>9.2e} {r['mean_iterations']:>6.2f} "
-            f"{r['solves_per_s']:>10.0f} {ratio:>7.2f} {1000 / r['solves_per_s']:>9.3f}"
+            f"{r['solver']:28s} {r['mode']:6s} {r['batch']:>7d} {r['threads']:>3d} "
+            f"{r['load']:5s} {r['success_rate']:>8.4f} {r['median_us']:>10.1f} "
+            f"{r['p95_us']:>9.1f} {r['solves_per_s']:>10.0f} {r.get('x_anchor', math.nan):>9.2f} "
+            f"{r.get('hog_slowdown', math.nan):>6.2f}"
         )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     meta = {
         "machine": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(),
         "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
-        "n_targets": args.n_targets,
         "seed": args.seed,
+        "note": "x anchor: throughput / rtb ik_LM (poses: / TRAC-IK) in the same load",
     }
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
-    os.replace(tmp, out)
+    out = Path(args.out)
+    write_json_atomic(out, {"meta": meta, "rows": rows})
     print(f"\nwrote {out}")
 
 

@@ -4,10 +4,12 @@ name: lm
 k: 0.1                 # [1/m²]
 lambda_min: 1.0e-9
 max_iters: 20          # per round
-n_seeds: null          # random seeds per target when none are given; null: 8 for one target, 1 from 64 on
+n_seeds: null          # random seeds per target when none are given; null: 1 on the kernel (torch: 8 for one target, 1 from 64 on)
 retries: [4, 16, 64]   # seeds per target of each restart round on the still-unsolved targets; [] = single shot
 refine_joints: null    # 0-based joint indices to move; null = all
 rot_weight: 0.5        # residual metres per radian (full-pose targets)
 dtype: float64
 differentiable: false
-compile: false
+compile: false         # torch path: fuse each iteration with torch.compile
+backend: auto          # auto: the compiled kernel on CPU (torch on CUDA / differentiable) | kernel | torch
+threads: null          # null: $IKML_NUM_THREADS, else 1 below 256 rows, else the physical cores

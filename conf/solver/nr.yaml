@@ -4,10 +4,12 @@ name: nr
 eps: 1.0e-12           # Tikhonov floor on J Jᵀ, only for exact singularities
 max_step_rad: null     # null = the paper's uncapped step
 max_iters: 30          # the paper's iteration count
-n_seeds: null          # null: 8 seeds for one target, 1 from 64 targets on
+n_seeds: null          # null: 1 on the kernel (torch: 8 seeds for one target, 1 from 64 targets on)
 retries: [4, 16, 64]
 refine_joints: null
 rot_weight: 0.5
 dtype: float64
 differentiable: false
-compile: false
+compile: false         # torch path: fuse each iteration with torch.compile
+backend: auto          # auto: the compiled kernel on CPU (torch on CUDA / differentiable) | kernel | torch
+threads: null          # null: $IKML_NUM_THREADS, else 1 below 256 rows, else the physical cores

@@ -1,5 +1,11 @@
 """`ikml.solve`: the one-call Python API. Method names resolve to configs in ``conf/solver/`` and
-``conf/hybrid/``, so registering a method is adding a YAML file."""
+``conf/hybrid/``, so registering a method is adding a YAML file.
+
+Built solvers and robots are cached per process (keyed by method, robot and overrides): composing
+a Hydra config costs ~0.1 s, far more than solving one target. Solvers hold no per-call state, so
+a cached one returns a fresh result every call; learned predictors re-read their checkpoint when
+its files change on disk. `clear_cache` drops everything (e.g. after editing a config file).
+"""
 
 from __future__ import annotations
 
@@ -15,9 +21,27 @@ from ikml.robot import Robot, load_robot
 from ikml.solvers.base import Solver
 from ikml.types import IKProblem, IKResult
 
-__all__ = ["available_methods", "get_solver", "solve"]
+__all__ = ["available_methods", "clear_cache", "get_solver", "solve"]
 
 _GROUPS = ("solver", "hybrid")
+_SOLVERS: dict[tuple, Solver] = {}
+_ROBOTS: dict[str, Robot] = {}
+
+
+def clear_cache() -> None:
+    """Forget every cached solver and robot (the next call builds them from the configs)."""
+    _SOLVERS.clear()
+    _ROBOTS.clear()
+
+
+def _frozen(value: Any) -> Any:
+    """A hashable copy of an override value (lists and dicts included), for the cache key."""
+    if isinstance(value, Mapping):
+        return tuple(sorted((str(k), _frozen(v)) for k, v in value.items()))
+    if isinstance(value, list | tuple):
+        return tuple(_frozen(v) for v in value)
+    hash(value)
+    return value
 
 
 def available_methods() -> list[str]:
@@ -34,24 +58,41 @@ def _method_group(method: str) -> str:
 
 
 def get_solver(method: str = "lm", robot: str = "iiwa7", **overrides: Any) -> Solver:
-    """Build the solver of a method from its config, with top-level options overridden.
+    """The solver of a method, built from its config with top-level options overridden.
+
+    Cached: the same (method, robot, overrides) returns the same instance; treat it as
+    read-only (`clear_cache` to rebuild).
 
     Args:
         method: a name from `available_methods` (``"lm"``, ``"nr"``, ...).
         robot: the robot config name, for configs that refer to it (checkpoint paths).
         **overrides: config keys of the method, e.g. ``max_iters=50``.
     """
+    try:
+        key = (method, robot, _frozen(overrides))
+    except TypeError:  # an unhashable override value: build without caching
+        return _build_solver(method, robot, overrides)
+    solver = _SOLVERS.get(key)
+    if solver is None:
+        solver = _SOLVERS[key] = _build_solver(method, robot, overrides)
+    return solver
+
+
+def _build_solver(method: str, robot: str, overrides: Mapping[str, Any]) -> Solver:
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
     from hydra.utils import instantiate
     from omegaconf import OmegaConf, open_dict
 
     group = _method_group(method)
+    # a robot without a config (a Robot object) still names its checkpoint folders
+    has_config = (conf_dir() / "robot" / f"{robot}.yaml").is_file()
+    args = [f"+{group}={method}", f"robot={robot}" if has_config else f"robot.name={robot}"]
     if GlobalHydra.instance().is_initialized():
-        cfg = compose("solve", overrides=[f"+{group}={method}", f"robot={robot}"])
+        cfg = compose("solve", overrides=args)
     else:
         with initialize_config_dir(str(conf_dir()), version_base="1.3"):
-            cfg = compose("solve", overrides=[f"+{group}={method}", f"robot={robot}"])
+            cfg = compose("solve", overrides=args)
     node = cfg[group]
     with open_dict(node):
         for key, value in overrides.items():
@@ -82,6 +123,17 @@ def _as_tensor(x: Any, name: str, device: torch.device | str | None) -> Tensor:
     return t if device is None else t.to(device)
 
 
+def _robot(robot: str | Robot | Mapping) -> tuple[Robot, str]:
+    """The robot and the config name its method configs see (checkpoint paths)."""
+    if isinstance(robot, str):
+        hit = _ROBOTS.get(robot)
+        if hit is None:
+            hit = _ROBOTS[robot] = load_robot(robot)
+        return hit, robot
+    robot_obj = load_robot(robot)
+    return robot_obj, robot_obj.name
+
+
 def solve(
     targets: Tensor | np.ndarray,
     method: str = "lm",
@@ -108,13 +160,10 @@ def solve(
     Returns:
         An `IKResult` with the best q (B, n) per target.
     """
-    robot_obj = load_robot(robot)
+    robot_obj, name = _robot(robot)
     targets_t = _as_tensor(targets, "targets", device)
     problem = IKProblem(robot_obj, targets_t, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
     seeds_t = None if seeds is None else _as_tensor(seeds, "seeds", targets_t.device)
-    name = robot if isinstance(robot, str) else robot_obj.name
-    if not (conf_dir() / "robot" / f"{name}.yaml").is_file():
-        name = "iiwa7"
     solver = get_solver(method, robot=name, **overrides)
     generator = torch.Generator(device=targets_t.device).manual_seed(int(seed))
     return solver.solve(problem, seeds_t, generator=generator)

@@ -364,11 +364,20 @@ class Robot:
 
     def within_limits(self, q: Tensor, tol_rad: float = 1e-9) -> Tensor:
         """q (..., n) [rad] -> (...,) bool: every joint inside its limits (with slack tol_rad)."""
+        host = _small_host_array(q)
+        if host is not None:
+            lim = self.kernel_chain(host.dtype)[2]
+            inside = (host >= lim[:, 0] - tol_rad) & (host <= lim[:, 1] + tol_rad)
+            return torch.from_numpy(np.asarray(inside.all(axis=-1)))
         lim = self.limits.to(device=q.device, dtype=q.dtype)
         return ((q >= lim[:, 0] - tol_rad) & (q <= lim[:, 1] + tol_rad)).all(dim=-1)
 
     def clamp(self, q: Tensor) -> Tensor:
         """q (..., n) [rad] -> q clamped into the joint limits."""
+        host = _small_host_array(q)
+        if host is not None:
+            lim = self.kernel_chain(host.dtype)[2]
+            return torch.from_numpy(np.clip(host, lim[:, 0], lim[:, 1]))
         lim = self.limits.to(device=q.device, dtype=q.dtype)
         return torch.maximum(torch.minimum(q, lim[:, 1]), lim[:, 0])
 
@@ -562,6 +571,22 @@ class Robot:
         if chain.dtype != q.dtype or torch.device(chain.device) != q.device:
             chain = self.chain.to(dtype=q.dtype, device=q.device)
         return chain.forward_kinematics(q.reshape(-1, self.dof)).get_matrix()
+
+
+def _small_host_array(t: Tensor, max_numel: int = 65536) -> np.ndarray | None:
+    """A numpy view of a small float CPU tensor off the autograd graph, else None.
+
+    Small-batch bookkeeping (limit checks, clamps) costs a few numpy calls instead of torch ops,
+    whose fixed cost of microseconds each dominates a one-target solve.
+    """
+    if (
+        t.device.type == "cpu"
+        and t.dtype in (torch.float64, torch.float32)
+        and not t.requires_grad
+        and t.numel() <= max_numel
+    ):
+        return t.numpy()
+    return None
 
 
 def _cross(a: Tensor, b: Tensor, dim: int) -> Tensor:

@@ -3,21 +3,33 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from ikml import kernels
 from ikml.robot import Robot
 
 __all__ = ["IKProblem", "IKResult", "pose_errors"]
 
 
+_Z_AXIS = (0.0, 0.0, 1.0)
+_KIND_CODES = {"position": 0, "pose": 1, "axis": 2}  # ikml.kernels.chain.KIND_*
+
+
 def pose_errors(
-    robot: Robot, q: Tensor, targets: Tensor, tool_axis: Tensor | None = None
+    robot: Robot,
+    q: Tensor,
+    targets: Tensor,
+    tool_axis: Sequence[float] | Tensor = _Z_AXIS,
 ) -> tuple[Tensor, Tensor | None]:
     """Position and orientation error of joint vectors against targets.
+
+    Float64 CPU tensors off the autograd graph go through the compiled FK (one call instead of
+    ~30 torch ops); everything else through torch.
 
     Args:
         robot: the arm.
@@ -32,7 +44,14 @@ def pose_errors(
         [rad], None for position targets.
     """
     kind = _target_kind(targets)
-    if _compiled_scoring(q, targets):
+    if (
+        q.device.type == "cpu"
+        and targets.device.type == "cpu"
+        and q.dtype == torch.float64
+        and targets.dtype == torch.float64
+        and not (q.requires_grad or targets.requires_grad)
+        and kernels.available()
+    ):
         return _pose_errors_compiled(robot, q, targets, kind, tool_axis)
     if kind == "position":
         return torch.linalg.norm(robot.fk_unchecked(q) - targets, dim=-1), None
@@ -40,7 +59,7 @@ def pose_errors(
     pos = targets[:, :3] if kind == "axis" else targets[:, :3, 3]
     err_m = torch.linalg.norm(pose[:, :3, 3] - pos, dim=-1)
     if kind == "axis":
-        axis = _axis_of(tool_axis, pose.dtype, pose.device)
+        axis = torch.as_tensor(tool_axis, dtype=pose.dtype, device=pose.device)
         a = pose[:, :3, :3] @ axis  # (N, 3)
         b = targets[:, 3:]
         cross = torch.linalg.cross(a, b, dim=-1).norm(dim=-1)
@@ -51,17 +70,9 @@ def pose_errors(
     return err_m, rot_err
 
 
-_Z_AXIS = (0.0, 0.0, 1.0)
-
-
-def _axis_of(tool_axis: Tensor | None, dtype: torch.dtype, device: torch.device) -> Tensor:
-    if tool_axis is None:
-        return torch.tensor(_Z_AXIS, dtype=dtype, device=device)
-    return tool_axis.to(dtype=dtype, device=device)
-
-
 def _all_finite(t: Tensor) -> bool:
-    if t.device.type == "cpu":  # numpy's reduction: a fraction of a torch op's fixed cost
+    if t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64):
+        # numpy's reduction: a fraction of a torch op's fixed cost
         return bool(np.isfinite(t.detach().numpy()).all())
     return bool(torch.isfinite(t).all())
 
@@ -72,26 +83,10 @@ def _target_kind(targets: Tensor) -> str:
     return "axis" if targets.shape[-1] == 6 else "position"
 
 
-def _compiled_scoring(q: Tensor, targets: Tensor) -> bool:
-    """Whether the compiled FK scores these rows: float64 CPU tensors off the autograd graph
-    (one call instead of ~30 torch ops per score)."""
-    from ikml import kernels
-
-    return (
-        q.device.type == "cpu"
-        and targets.device.type == "cpu"
-        and q.dtype == torch.float64
-        and targets.dtype == torch.float64
-        and not (q.requires_grad or targets.requires_grad)
-        and kernels.available()
-    )
-
-
 def _pose_errors_compiled(
-    robot: Robot, q: Tensor, targets: Tensor, kind: str, tool_axis: Tensor | None
+    robot: Robot, q: Tensor, targets: Tensor, kind: str, tool_axis
 ) -> tuple[Tensor, Tensor | None]:
-    from ikml import kernels
-    from ikml.kernels.chain import KIND_AXIS, KIND_POS, KIND_POSE, score_rows
+    from ikml.kernels.chain import score_rows  # numba loads on first use
 
     pre, post, _ = robot.kernel_chain(np.float64)
     q_np = np.ascontiguousarray(q.numpy())
@@ -99,9 +94,9 @@ def _pose_errors_compiled(
         t_np = np.ascontiguousarray(targets[:, :3, :].numpy()).reshape(-1, 12)
     else:
         t_np = np.ascontiguousarray(targets.numpy())
-    axis = np.asarray(_Z_AXIS if tool_axis is None else tool_axis.tolist(), dtype=np.float64)
-    code = {"position": KIND_POS, "pose": KIND_POSE, "axis": KIND_AXIS}[kind]
-    err_m, rot = score_rows(code, q_np, t_np, axis, pre, post, kernels.threads_for(q_np.shape[0]))
+    axis = np.asarray(tool_axis, dtype=np.float64)
+    threads = kernels.threads_for(q_np.shape[0])
+    err_m, rot = score_rows(_KIND_CODES[kind], q_np, t_np, axis, pre, post, threads)
     return torch.from_numpy(err_m), None if kind == "position" else torch.from_numpy(rot)
 
 
@@ -155,12 +150,13 @@ class IKProblem:
             raise ValueError(f"tol_mm must be a positive number, got {self.tol_mm}")
         if not (self.rot_tol_deg > 0 and math.isfinite(self.rot_tol_deg)):
             raise ValueError(f"rot_tol_deg must be a positive number, got {self.rot_tol_deg}")
-        axis = tuple(float(v) for v in self.tool_axis)
-        norm = math.sqrt(sum(v * v for v in axis)) if len(axis) == 3 else 0.0
-        if not (norm > 0 and math.isfinite(norm)):
-            raise ValueError(f"tool_axis must be a non-zero 3-vector, got {self.tool_axis}")
-        object.__setattr__(self, "tool_axis", tuple(v / norm for v in axis))
-        if self.kind == "axis":
+        if self.tool_axis is not _Z_AXIS:
+            axis = tuple(float(v) for v in self.tool_axis)
+            norm = math.sqrt(sum(v * v for v in axis)) if len(axis) == 3 else 0.0
+            if not (norm > 0 and math.isfinite(norm)):
+                raise ValueError(f"tool_axis must be a non-zero 3-vector, got {self.tool_axis}")
+            object.__setattr__(self, "tool_axis", tuple(v / norm for v in axis))
+        if t.ndim == 2 and t.shape[1] == 6:
             length = t[:, 3:].norm(dim=1)
             if not bool((length > 1e-9).all()):
                 bad = (length <= 1e-9).nonzero()[:, 0].tolist()
@@ -229,7 +225,34 @@ class IKProblem:
     def errors(self, q: Tensor) -> tuple[Tensor, Tensor | None]:
         """err_m (B,), rot_err_rad (B,) or None of joint vectors q (B, n), in float64."""
         targets64 = self.targets.detach().to(torch.float64)
-        return pose_errors(self.robot, q.detach().to(torch.float64), targets64, self.axis_tensor())
+        return pose_errors(self.robot, q.detach().to(torch.float64), targets64, self.tool_axis)
+
+    def result_from_host(
+        self,
+        q: np.ndarray,
+        err_m: np.ndarray,
+        rot_rad: np.ndarray | None,
+        success: np.ndarray,
+        iterations: np.ndarray,
+        time_s: float,
+        stage_times_s: dict[str, float],
+        history_m: np.ndarray | None = None,
+    ) -> IKResult:
+        """An `IKResult` from a compiled solver's numpy outputs: q (B, n) [rad], err_m (B,),
+        rot_rad (B,) or None, success (B,) (converged AND within the limits, as the solver
+        checked it), iterations (B,), history_m (T, B) [m]. The errors must be the float64 FK
+        of this very q; nothing is recomputed."""
+        dt = self.targets.dtype
+        return IKResult(
+            q=torch.from_numpy(q),
+            err_mm=torch.from_numpy(err_m * 1000.0).to(dt),
+            success=torch.from_numpy(success),
+            iterations=torch.from_numpy(iterations),
+            time_s=float(time_s),
+            stage_times_s=stage_times_s,
+            history_mm=None if history_m is None else torch.from_numpy(history_m * 1000.0),
+            rot_err_deg=None if rot_rad is None else torch.from_numpy(np.degrees(rot_rad)).to(dt),
+        )
 
     def result(
         self,

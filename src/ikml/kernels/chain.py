@@ -127,6 +127,9 @@ def score_rows(kind, q, targets, axis_local, pre, post, n_threads: int = 1):
     n_rows = q.shape[0]
     err_m = np.empty(n_rows, dtype=q.dtype)
     rot_rad = np.zeros(n_rows, dtype=q.dtype)
+    if n_threads <= 1:
+        _score_range(0, n_rows, kind, q, targets, axis_local, pre, post, err_m, rot_rad)
+        return err_m, rot_rad
     run_chunks(
         lambda lo, hi: _score_range(
             lo, hi, kind, q, targets, axis_local, pre, post, err_m, rot_rad

@@ -193,9 +193,10 @@ def _wrap(x, lo, hi):
 def _solve_range(
     lo_b, hi_b, kind, targets, axis_local, seeds, n_draw, pre, post, limits, refine,
     max_iters, retries, fparams, rng_seed, index_offset,
-    q_out, err_out, rot_out, success_out, iters_out, evals_out, hist,
+    q_out, f_out, i_out, success_out, hist,
 ):  # fmt: skip
-    """Solve targets lo_b..hi_b-1 into the output arrays (see `solve_batch`)."""
+    """Solve targets lo_b..hi_b-1 into the output arrays (see `solve_batch`): q_out (B, n),
+    f_out (2, B) [err_m, rot_rad], i_out (2, B) [steps, evaluations], success_out (B,)."""
     n = post.shape[0]
     k = refine.shape[0]
     s_max = max(seeds.shape[1], n_draw)
@@ -277,11 +278,11 @@ def _solve_range(
         for j in range(n):
             q_out[b, j] = best_q[j]
             inside = inside and limits[j, 0] - 1e-9 <= best_q[j] <= limits[j, 1] + 1e-9
-        err_out[b] = best_err
-        rot_out[b] = best_rot
+        f_out[0, b] = best_err
+        f_out[1, b] = best_rot
+        i_out[0, b] = steps
+        i_out[1, b] = evals
         success_out[b] = best_conv and inside
-        iters_out[b] = steps
-        evals_out[b] = evals
         if record:
             for ev in range(evals, hist.shape[0]):
                 hist[ev, b] = best_err
@@ -334,27 +335,27 @@ def solve_batch(
         evaluations of any target) or None.
     """
     b = targets.shape[0]
-    n = post.shape[0]
     dt = targets.dtype
-    out = {
-        "q": np.empty((b, n), dtype=dt),
-        "err_m": np.empty(b, dtype=dt),
-        "rot_rad": np.empty(b, dtype=dt),
-        "success": np.empty(b, dtype=np.bool_),
-        "iterations": np.empty(b, dtype=np.int64),
-        "evaluations": np.empty(b, dtype=np.int64),
-    }
+    q_out = np.empty((b, post.shape[0]), dtype=dt)
+    f_out = np.empty((2, b), dtype=dt)
+    i_out = np.empty((2, b), dtype=np.int64)
+    success = np.empty(b, dtype=np.bool_)
     t_max = (max_iters + 1) * (1 + retries.shape[0]) if history else 0
     hist = np.empty((t_max, b if history else 0), dtype=dt)
-
-    def chunk(lo: int, hi: int) -> None:
-        _solve_range(
-            lo, hi, kind, targets, axis_local, seeds, n_draw, pre, post, limits, refine,
-            max_iters, retries, fparams, np.uint64(rng_seed), index_offset, out["q"],
-            out["err_m"], out["rot_rad"], out["success"], out["iterations"],
-            out["evaluations"], hist,
-        )  # fmt: skip
-
-    run_chunks(chunk, b, n_threads)
-    out["history"] = hist[: int(out["evaluations"].max())] if history and b else None
-    return out
+    args = (
+        kind, targets, axis_local, seeds, n_draw, pre, post, limits, refine, max_iters, retries,
+        fparams, np.uint64(rng_seed), index_offset, q_out, f_out, i_out, success, hist,
+    )  # fmt: skip
+    if n_threads <= 1:
+        _solve_range(0, b, *args)
+    else:
+        run_chunks(lambda lo, hi: _solve_range(lo, hi, *args), b, n_threads)
+    return {
+        "q": q_out,
+        "err_m": f_out[0],
+        "rot_rad": f_out[1],
+        "success": success,
+        "iterations": i_out[0],
+        "evaluations": i_out[1],
+        "history": hist[: int(i_out[1].max())] if history and b else None,
+    }

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
@@ -32,6 +33,7 @@ __all__ = ["FFNN", "LOSSES", "FFNNModule", "FFNNPredictor", "RowsDataModule"]
 log = logging.getLogger(__name__)
 
 _MODEL_FILE = "model.ckpt"
+_COMPILED_MAX_ROWS = 64  # below this, the compiled row-by-row forward beats torch's fixed costs
 
 
 def _activation_class(path: str) -> type[nn.Module]:
@@ -330,6 +332,7 @@ class FFNNPredictor:
         self.predict_batch = int(predict_batch)
         self.module: FFNNModule | None = None
         self.meta: dict[str, Any] = {}
+        self._compiled = None  # the small-batch compiled forward pass; False: not available
 
     def __repr__(self) -> str:
         return (
@@ -369,6 +372,7 @@ class FFNNPredictor:
         if trainer is None:
             raise ValueError("FFNNPredictor.fit needs a lightning Trainer (conf/trainer)")
         self.module = self.build(data, robot)
+        self._compiled = None
         dm = RowsDataModule(data, self.batch_size, seed=seed)
         log.info(
             "training %r (%d linear layers, loss=%s) on %d rows",
@@ -394,10 +398,46 @@ class FFNNPredictor:
             raise ValueError(f"predictor {self.name!r} is not fitted")
         if pos.ndim != 2 or pos.shape[1] != 3:
             raise ValueError(f"pos must be (B, 3) [m], got {tuple(pos.shape)}")
+        if pos.device.type == "cpu" and pos.shape[0] <= _COMPILED_MAX_ROWS:
+            compiled = self._compiled_forward()
+            if compiled is not None:
+                return torch.from_numpy(compiled(pos.detach().to(torch.float64).numpy()))
         module = self.module.to(pos.device).eval()
         x = pos.detach().to(torch.float32)
         out = [module(chunk) for chunk in x.split(self.predict_batch)]
         return torch.cat(out).to(torch.float64)
+
+    def _compiled_forward(self):
+        """The small-batch forward pass on the compiled MLP (`ikml.kernels.mlp`), or None where
+        numba or the activation is not available. Built once per fitted module."""
+        if self._compiled is not None:
+            return self._compiled or None
+        from ikml import kernels
+
+        self._compiled = False
+        if not kernels.available():
+            return None
+        from ikml.kernels.mlp import ACTIVATIONS, mlp_forward, pack
+
+        act = ACTIVATIONS.get(self.activation)
+        if act is None:
+            return None
+        m = self.module.cpu()
+        layers = [
+            (layer.weight.detach().numpy(), layer.bias.detach().numpy())
+            for layer in m.net.layers
+            if isinstance(layer, nn.Linear)
+        ]
+        params, dims = pack(layers)
+        in_mean, in_std = m.in_mean.double().numpy(), m.in_std.double().numpy()
+        out_mean, out_std = m.out_mean.double().numpy(), m.out_std.double().numpy()
+
+        def forward(pos: np.ndarray) -> np.ndarray:
+            z = mlp_forward((pos - in_mean) / in_std, params, dims, act)
+            return z.astype(np.float64) * out_std + out_mean
+
+        self._compiled = forward
+        return forward
 
     def save(self, folder: Path) -> dict[str, Any]:
         if self.module is None:

@@ -43,6 +43,66 @@ def _estimator_facts(est: Any) -> dict[str, Any]:
     return facts
 
 
+class _Fast:
+    """Prediction on numpy arrays without scikit-learn's per-call overhead.
+
+    ``estimator.predict`` validates its input, and nearest neighbours go through joblib: for one
+    target that costs 20-500 µs, several times the prediction itself. Where the fitted model's
+    public attributes allow it, the same arithmetic runs directly: a tree's ``tree_.predict``
+    (the documented Cython tree), a linear model's ``coef_``/``intercept_``, and for nearest
+    neighbours a scipy ``cKDTree`` over the fitted rows. Anything else calls ``predict``.
+    Normalisation runs on numpy arrays too.
+    """
+
+    def __init__(self, estimator: Any, in_norm: Normalizer, out_norm: Normalizer) -> None:
+        self.in_mean, self.in_std = in_norm.mean.numpy(), in_norm.std.numpy()
+        self.out_mean, self.out_std = out_norm.mean.numpy(), out_norm.std.numpy()
+        self.predict = self._path(estimator)
+
+    @staticmethod
+    def _path(est: Any):
+        from sklearn.linear_model import LinearRegression
+        from sklearn.neighbors import KNeighborsRegressor
+        from sklearn.tree import DecisionTreeRegressor
+
+        if type(est) is DecisionTreeRegressor:
+            tree = est.tree_
+            # the tree was fitted on float32 features (sklearn's DTYPE)
+            return lambda x: tree.predict(np.ascontiguousarray(x, dtype=np.float32))[:, :, 0]
+        if type(est) is LinearRegression:
+            coef, icpt = est.coef_.T, est.intercept_
+            return lambda x: x @ coef + icpt
+        if type(est) is KNeighborsRegressor and est.weights in ("uniform", "distance"):
+            from scipy.spatial import cKDTree
+
+            fit_x, fit_y = np.asarray(est._fit_X, dtype=np.float64), np.asarray(est._y)
+            tree = cKDTree(fit_x)
+            k, distance = int(est.n_neighbors), est.weights == "distance"
+
+            def knn(x: np.ndarray) -> np.ndarray:
+                dist, idx = tree.query(x, k=k)
+                if k == 1:
+                    return fit_y[idx].reshape(x.shape[0], -1)
+                ys = fit_y[idx]  # (B, k, n)
+                if not distance:
+                    return ys.mean(axis=1)
+                # sklearn's rule: an exact match takes all the weight
+                with np.errstate(divide="ignore"):
+                    w = 1.0 / dist
+                exact = ~np.isfinite(w)
+                w = np.where(exact.any(axis=1, keepdims=True), exact.astype(float), w)
+                return (w[..., None] * ys).sum(axis=1) / w.sum(axis=1, keepdims=True)
+
+            return knn
+        return est.predict
+
+    def __call__(self, pos: np.ndarray) -> np.ndarray:
+        """pos (B, 3) float64 [m] -> q (B, n) float64 [rad]."""
+        y = self.predict((pos - self.in_mean) / self.in_std)
+        y = np.asarray(y, dtype=np.float64).reshape(pos.shape[0], -1)
+        return y * self.out_std + self.out_mean
+
+
 class SklearnPredictor:
     """Any scikit-learn regressor as a `Predictor`, with optional standardisation.
 
@@ -73,6 +133,7 @@ class SklearnPredictor:
         self.in_norm: Normalizer | None = None
         self.out_norm: Normalizer | None = None
         self.meta: dict[str, Any] = {}
+        self._fast: _Fast | None = None  # the prediction path, built on first use
 
     def __repr__(self) -> str:
         return f"SklearnPredictor(name={self.name!r}, estimator={self.estimator!r})"
@@ -81,6 +142,7 @@ class SklearnPredictor:
         """Fit on the train split (float64); returns size facts (``tree_depth``, ...)."""
         self.in_norm = Normalizer.fit(data.pos_train, self.normalize_inputs)
         self.out_norm = Normalizer.fit(data.q_train, self.normalize_outputs)
+        self._fast = None
         x = self.in_norm.encode(data.pos_train.to(torch.float64)).cpu().numpy()
         y = self.out_norm.encode(data.q_train.to(torch.float64)).cpu().numpy()
         log.info("fitting %s on %d rows", self.name, x.shape[0])
@@ -95,17 +157,10 @@ class SklearnPredictor:
             raise ValueError(f"predictor {self.name!r} is not fitted")
         if pos.ndim != 2 or pos.shape[1] != 3:
             raise ValueError(f"pos must be (B, 3) [m], got {tuple(pos.shape)}")
-        x = self.in_norm.encode(pos.detach().to("cpu", torch.float64)).numpy()
-        if hasattr(self.estimator, "tree_"):
-            # a tree's own input validation costs more than its prediction for small batches;
-            # check_input=False is its documented bypass for C-contiguous float32 input
-            x32 = np.ascontiguousarray(x, dtype=np.float32)
-            y = self.estimator.predict(x32, check_input=False)
-        else:
-            y = self.estimator.predict(x)
-        y = np.asarray(y, dtype=np.float64).reshape(x.shape[0], -1)
-        q = self.out_norm.decode(torch.from_numpy(y))
-        return q.to(pos.device)
+        if self._fast is None:
+            self._fast = _Fast(self.estimator, self.in_norm, self.out_norm)
+        y = self._fast(pos.detach().to("cpu", torch.float64).numpy())
+        return torch.from_numpy(y).to(pos.device)
 
     def save(self, folder: Path) -> dict[str, Any]:
         import skops.io as sio

@@ -401,20 +401,19 @@ class LeastSquaresRefiner:
             record,
             kernels.threads_for(b * max(seeds_np.shape[1], n_draw), self.threads),
         )
-        q = torch.from_numpy(out["q"])
-        hist = None if out["history"] is None else torch.from_numpy(out["history"] * 1000.0)
         elapsed = time.perf_counter() - start
         times = {self.name: elapsed}
-        iterations = torch.from_numpy(out["iterations"])
         if self.dtype != torch.float64:
             # float32 iterations: score the result in float64 like every other solver
-            return problem.result(q, iterations, elapsed, times, hist)
+            hist = None if out["history"] is None else torch.from_numpy(out["history"] * 1e3)
+            q = torch.from_numpy(out["q"])
+            return problem.result(q, torch.from_numpy(out["iterations"]), elapsed, times, hist)
         # the kernel's errors are the float64 FK of this very q, and its success flag is
         # converged AND within the limits: nothing to recompute
-        rot = None if kind == "position" else torch.from_numpy(out["rot_rad"])
-        errors = (torch.from_numpy(out["err_m"]), rot)
-        success = torch.from_numpy(out["success"])
-        return problem.result(q, iterations, elapsed, times, hist, errors, success)
+        return problem.result_from_host(
+            out["q"], out["err_m"], None if kind == "position" else out["rot_rad"],
+            out["success"], out["iterations"], elapsed, times, out["history"],
+        )  # fmt: skip
 
     # -------------------------------------------------------------- the torch backend
     def _solve_torch(self, problem: IKProblem, seeds, generator) -> IKResult:

@@ -3,23 +3,40 @@
 from __future__ import annotations
 
 import os
+import time
+from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor
 
 from ikml.models.base import Predictor, check_robot, load_predictor
-from ikml.solvers.base import Stopwatch
 from ikml.types import IKProblem, IKResult, pose_errors
 
 __all__ = ["PredictorSolver"]
+
+
+def _stamp(folder: Path) -> tuple:
+    """(name, size, mtime) of every file in a checkpoint folder: changes when one is rewritten.
+    A missing folder stamps as empty (loading it then raises the usual clear error)."""
+    try:
+        entries = sorted(os.scandir(folder), key=lambda e: e.name)
+    except OSError:
+        return ()
+    out = []
+    for e in entries:
+        if e.is_file():
+            st = e.stat()
+            out.append((e.name, st.st_size, st.st_mtime_ns))
+    return tuple(out)
 
 
 class PredictorSolver:
     """Predict q for every target; optionally keep the best of jittered copies.
 
     The predictor is loaded from its checkpoint folder on first use, so building the solver
-    from a config is cheap and a missing checkpoint surfaces as a ValueError from ``solve``.
+    from a config is cheap and a missing checkpoint surfaces as a ValueError from ``solve``; it
+    is loaded again whenever the checkpoint's files change on disk (a retrained model).
 
     Args:
         predictor: a fitted `Predictor`, or the path of its checkpoint folder.
@@ -43,19 +60,26 @@ class PredictorSolver:
             raise ValueError(f"n_samples must be >= 1, got {n_samples}")
         if float(jitter_rad) < 0:
             raise ValueError(f"jitter_rad must be >= 0, got {jitter_rad}")
-        self._predictor = predictor
+        self._path = None if hasattr(predictor, "predict") else Path(predictor)
+        self._predictor = predictor if self._path is None else None
+        self._stamp: tuple | None = None
         self.name = str(name)
         self.n_samples = int(n_samples)
         self.jitter_rad = float(jitter_rad)
 
     @property
     def predictor(self) -> Predictor:
-        if not hasattr(self._predictor, "predict"):
-            self._predictor = load_predictor(self._predictor)
+        """The predictor, (re)loaded from its checkpoint folder when its files changed."""
+        if self._path is not None:
+            stamp = _stamp(self._path)
+            if self._predictor is None or stamp != self._stamp:
+                self._predictor = load_predictor(self._path)
+                self._stamp = stamp
         return self._predictor  # type: ignore[return-value]
 
     def __repr__(self) -> str:
-        return f"PredictorSolver(name={self.name!r}, predictor={self._predictor!r})"
+        shown = self._path if self._predictor is None else self._predictor
+        return f"PredictorSolver(name={self.name!r}, predictor={shown!r})"
 
     def solve(
         self,
@@ -66,25 +90,28 @@ class PredictorSolver:
     ) -> IKResult:
         predictor = self.predictor
         robot = problem.robot
-        meta: dict[str, Any] = getattr(predictor, "meta", {}) or {}
+        meta: dict[str, Any] = getattr(predictor, "meta", None) or {}
         if "robot_hash" in meta:
             check_robot(meta, robot, f"of solver {self.name!r}")
-        targets = problem.targets
-        device = targets.device
-        pos = (targets if targets.ndim == 2 else targets[:, :3, 3]).to(torch.float64)
-        watch = Stopwatch(device)
-        with watch("predict"):
-            q = predictor.predict(pos).to(device=device, dtype=torch.float64)
-            if q.shape != (problem.batch_size, robot.dof):
-                raise ValueError(
-                    f"predictor {self.name!r} returned {tuple(q.shape)}, expected "
-                    f"({problem.batch_size}, {robot.dof})"
-                )
-            q = robot.clamp(q)
+        start = time.perf_counter()
+        q = predictor.predict(problem.positions.to(torch.float64))
+        if q.device != problem.targets.device or q.dtype != torch.float64:
+            q = q.to(device=problem.targets.device, dtype=torch.float64)
+        if q.shape != (problem.batch_size, robot.dof):
+            raise ValueError(
+                f"predictor {self.name!r} returned {tuple(q.shape)}, expected "
+                f"({problem.batch_size}, {robot.dof})"
+            )
+        q = robot.clamp(q)
+        times = {"predict": time.perf_counter() - start}
         if self.n_samples > 1:
-            with watch("jitter"):
-                q = self._best_of_jittered(problem, q, generator)
-        return problem.result(q, 0, watch.total_s, watch.times_s)
+            start = time.perf_counter()
+            q = self._best_of_jittered(problem, q, generator)
+            times["jitter"] = time.perf_counter() - start
+        errors = problem.errors(q)
+        # clamped: inside the limits by construction
+        success = problem.converged(*errors)
+        return problem.result(q, 0, sum(times.values()), times, None, errors, success)
 
     def _best_of_jittered(
         self, problem: IKProblem, q: Tensor, generator: torch.Generator | None
