@@ -9,6 +9,7 @@ its files change on disk. `clear_cache` drops everything (e.g. after editing a c
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
 from typing import Any
 
@@ -25,7 +26,7 @@ __all__ = ["available_methods", "clear_cache", "get_solver", "solve"]
 
 _GROUPS = ("solver", "hybrid")
 _SOLVERS: dict[tuple, Solver] = {}
-_ROBOTS: dict[str, Robot] = {}
+_ROBOTS: dict[tuple, Robot] = {}
 
 
 def clear_cache() -> None:
@@ -68,8 +69,11 @@ def get_solver(method: str = "lm", robot: str = "iiwa7", **overrides: Any) -> So
         robot: the robot config name, for configs that refer to it (checkpoint paths).
         **overrides: config keys of the method, e.g. ``max_iters=50``.
     """
+    # what the config resolves against is part of the key: the artefact root and the cwd
+    # (checkpoint paths), the config folder
+    where = (os.environ.get("IKML_ROOT"), os.environ.get("IKML_CONF"), os.getcwd())
     try:
-        key = (method, robot, _frozen(overrides))
+        key = (method, robot, _frozen(overrides), where)
     except TypeError:  # an unhashable override value: build without caching
         return _build_solver(method, robot, overrides)
     solver = _SOLVERS.get(key)
@@ -126,9 +130,10 @@ def _as_tensor(x: Any, name: str, device: torch.device | str | None) -> Tensor:
 def _robot(robot: str | Robot | Mapping) -> tuple[Robot, str]:
     """The robot and the config name its method configs see (checkpoint paths)."""
     if isinstance(robot, str):
-        hit = _ROBOTS.get(robot)
+        key = (robot, os.environ.get("IKML_CONF"))
+        hit = _ROBOTS.get(key)
         if hit is None:
-            hit = _ROBOTS[robot] = load_robot(robot)
+            hit = _ROBOTS[key] = load_robot(robot)
         return hit, robot
     robot_obj = load_robot(robot)
     return robot_obj, robot_obj.name
