@@ -578,10 +578,10 @@ def load_robot(spec: str | dict | Robot = "iiwa7") -> Robot:
     from hydra.utils import instantiate
     from omegaconf import DictConfig, OmegaConf
 
-    from ikml.paths import conf_dir
+    from ikml.paths import check_name, conf_dir
 
     if isinstance(spec, str):
-        path = conf_dir() / "robot" / f"{spec}.yaml"
+        path = conf_dir() / "robot" / f"{check_name(spec, 'robot')}.yaml"
         if not path.is_file():
             known = sorted(p.stem for p in (conf_dir() / "robot").glob("*.yaml"))
             raise ValueError(f"unknown robot {spec!r}; known: {known}")
