@@ -12,10 +12,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-from ikml.io import write_json_atomic
 from ikml.metrics_ml import fitness_mm, regression_metrics, wrap_to_pi
 from ikml.models import Normalizer, Predictor, TrainData, load_predictor
-from ikml.models.base import FORMAT_VERSION
+from ikml.models.base import save_checkpoint
 from ikml.models.ffnn import FFNN, FFNNPredictor
 from ikml.models.sklearn import PolynomialPredictor
 from ikml.paths import conf_dir
@@ -208,12 +207,15 @@ def test_tree_records_its_depth(iiwa7, data):
 
 # ---------------------------------------------------------------------------- checkpoints
 def save(predictor: Predictor, robot, folder: Path, name: str) -> Path:
-    meta = {"format_version": FORMAT_VERSION, "name": name, "kind": predictor.kind,
+    meta = {"name": name, "kind": predictor.kind,
             "class": f"{type(predictor).__module__}.{type(predictor).__qualname__}",
-            "robot": robot.name, "robot_hash": robot.hash}
-    meta.update(predictor.save(folder))
-    write_json_atomic(folder / "meta.json", meta)
+            "robot": robot.name, "robot_hash": robot.hash, "dof": robot.dof}
+    save_checkpoint(predictor, folder, meta)
     return folder
+
+
+def model_path(folder: Path) -> Path:
+    return folder / json.loads((folder / "meta.json").read_text())["file"]
 
 
 @pytest.mark.parametrize("name", ["linear", "poly", "tree", "knn", "ffnn"])
@@ -250,7 +252,7 @@ def test_missing_checkpoint_names_the_training_command(iiwa7, tmp_path):
 
 def test_corrupt_checkpoints_raise_value_errors(fitted, iiwa7, tmp_path):
     folder = save(fitted["tree"], iiwa7, tmp_path / "tree", "tree")
-    (folder / "model.skops").write_bytes(b"not a zip file")
+    model_path(folder).write_bytes(b"not a zip file")
     with pytest.raises(ValueError, match="corrupt"):
         load_predictor(folder)
     (folder / "meta.json").write_text("{ not json")
@@ -260,7 +262,7 @@ def test_corrupt_checkpoints_raise_value_errors(fitted, iiwa7, tmp_path):
     with pytest.raises(ValueError, match="missing keys"):
         load_predictor(folder)
     ffnn = save(fitted["ffnn"], iiwa7, tmp_path / "ffnn", "ffnn")
-    (ffnn / "model.ckpt").write_bytes(b"\x00" * 64)
+    model_path(ffnn).write_bytes(b"\x00" * 64)
     with pytest.raises(ValueError, match="corrupt"):
         load_predictor(ffnn)
 

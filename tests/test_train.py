@@ -67,7 +67,7 @@ def test_train_writes_checkpoint_meta_and_metrics(tree_metrics, root, iiwa7):
     for key in ("r2", "r2_abs", "r2_angle", "mse_rad2", "fitness_mm", "train_time_s",
                 "infer_time_s_per_1e4", "peak_rss_mb"):
         assert key in tree_metrics
-    assert (folder / "model.skops").is_file()
+    assert (folder / meta["file"]).is_file() and meta["file"].endswith(".skops")
     run_metrics = json.loads((root / "outputs" / "tree" / "metrics.json").read_text())
     assert run_metrics["fitness_mm"] == pytest.approx(tree_metrics["fitness_mm"])
 

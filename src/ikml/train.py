@@ -30,7 +30,7 @@ import ikml
 import ikml.paths
 from ikml.io import upsert_csv, write_json_atomic
 from ikml.metrics_ml import fitness_mm, fitness_targets, regression_metrics
-from ikml.models.base import FORMAT_VERSION, Predictor, TrainData
+from ikml.models.base import Predictor, TrainData, save_checkpoint
 from ikml.robot import Robot, load_robot
 
 __all__ = ["TABLE4_COLUMNS", "main", "train", "upsert_table4"]
@@ -143,7 +143,6 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     metrics.update({k: v for k, v in facts.items() if isinstance(v, int | float)})
 
     meta = {
-        "format_version": FORMAT_VERSION,
         "ikml_version": ikml.__version__,
         "name": str(cfg.label),
         "kind": predictor.kind,
@@ -163,10 +162,8 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         "model_config": OmegaConf.to_container(cfg.model, resolve=True),
         "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
-    # a checkpoint folder without meta.json reads as "missing", never as a half-written model
-    (save_dir / "meta.json").unlink(missing_ok=True)
-    meta.update(predictor.save(save_dir))
-    write_json_atomic(save_dir / "meta.json", meta)
+    # the previous checkpoint stays loadable until the new one is committed whole
+    meta = save_checkpoint(predictor, save_dir, meta)
     log.info("saved %s to %s", cfg.label, save_dir)
 
     scalars = {f"table4/{k}": float(v) for k, v in metrics.items() if isinstance(v, int | float)}

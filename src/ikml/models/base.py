@@ -2,14 +2,24 @@
 
 A checkpoint is a folder ``<ckpt_dir>/<robot>/<model>/`` holding ``meta.json`` (kind, class,
 dataset id, robot hash, normalisation, metrics, format version) and the model file it names
-(``model.skops`` for scikit-learn, ``model.ckpt`` for Lightning). `load_predictor` restores any
-kind from the class recorded in ``meta.json``.
+(``model.<hash>.skops`` for scikit-learn, ``model.<hash>.ckpt`` for Lightning). `load_predictor`
+restores any kind from the class recorded in ``meta.json``.
+
+Checkpoints are data, never code (see the README's trust model): the class comes from a closed
+registry, the model file must be a plain name inside the folder, its SHA-256 and a hash of the
+fields a load reads (``content_sha256``) must match, and each kind parses its file with an
+allowlist of exact types and bounded sizes. ``meta.json`` is the commit point: a new model file is
+written under its own content-addressed name first, then ``meta.json`` is replaced atomically, so
+an interrupted retrain leaves the previous checkpoint loadable.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -17,19 +27,42 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
+from ikml.io import file_lock, file_sha256, write_json_atomic
 from ikml.robot import Robot
 
 __all__ = [
     "FORMAT_VERSION",
+    "PREDICTOR_CLASSES",
     "Normalizer",
     "Predictor",
     "TrainData",
+    "content_sha256",
     "load_predictor",
+    "model_file",
     "read_meta",
+    "save_checkpoint",
 ]
 
-FORMAT_VERSION = 1
-_ALLOWED_CLASS_PREFIX = "ikml.models."
+FORMAT_VERSION = 2
+# the only classes a meta.json may name (module, class): nothing else is ever imported
+PREDICTOR_CLASSES = {
+    "ikml.models.sklearn.SklearnPredictor": ("ikml.models.sklearn", "SklearnPredictor"),
+    "ikml.models.sklearn.PolynomialPredictor": ("ikml.models.sklearn", "PolynomialPredictor"),
+    "ikml.models.ffnn.FFNNPredictor": ("ikml.models.ffnn", "FFNNPredictor"),
+}
+# the meta.json fields that decide what a load builds; content_sha256 covers them
+_LOAD_FIELDS = (
+    "format_version",
+    "kind",
+    "class",
+    "robot_hash",
+    "dof",
+    "file",
+    "file_sha256",
+    "init",
+    "normalization",
+)
+_MODEL_FILE = re.compile(r"model(\.[0-9a-f]{12})?\.(skops|ckpt)")
 
 
 @dataclass(frozen=True)
@@ -93,14 +126,19 @@ class Normalizer:
         return {"mean": self.mean.tolist(), "std": self.std.tolist()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> Normalizer:
+    def from_dict(cls, d: dict[str, Any], dim: int | None = None) -> Normalizer:
+        """From ``to_dict``'s record; ``dim``: the required length (ValueError otherwise)."""
         try:
             mean = torch.tensor(d["mean"], dtype=torch.float64)
             std = torch.tensor(d["std"], dtype=torch.float64)
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise ValueError(f"bad normaliser record {d!r}: {exc}") from exc
         if mean.shape != std.shape or mean.ndim != 1:
             raise ValueError(f"bad normaliser record {d!r}: mean, std must be equal-length lists")
+        if dim is not None and mean.shape[0] != dim:
+            raise ValueError(f"bad normaliser record: {mean.shape[0]} columns, expected {dim}")
+        if not (bool(torch.isfinite(mean).all()) and bool((torch.isfinite(std) & (std > 0)).all())):
+            raise ValueError(f"bad normaliser record {d!r}: needs finite means and stds > 0")
         return cls(mean, std)
 
 
@@ -143,7 +181,7 @@ def read_meta(path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
         )
     try:
         meta = json.loads(meta_path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(
             f"corrupt checkpoint metadata {meta_path}: {exc}; {_train_hint(folder)}"
         ) from exc
@@ -157,7 +195,58 @@ def read_meta(path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
             f"checkpoint {folder} has format_version {meta['format_version']}, this ikml reads "
             f"{FORMAT_VERSION}; {_train_hint(folder)}"
         )
+    missing = [k for k in ("file", "file_sha256", "content_sha256", "init") if k not in meta]
+    if missing:
+        raise ValueError(f"corrupt checkpoint metadata {meta_path}: missing keys {missing}")
     return folder, meta
+
+
+def content_sha256(meta: dict[str, Any]) -> str:
+    """Hex SHA-256 of the load fields of a checkpoint meta (canonical JSON)."""
+    fields = {k: meta[k] for k in _LOAD_FIELDS if k in meta}
+    # the hash must survive the JSON round trip of meta.json: hash what JSON will give back
+    fields = json.loads(json.dumps(fields, default=str))
+    blob = json.dumps(fields, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def model_file(folder: str | os.PathLike, meta: dict[str, Any]) -> Path:
+    """The model file ``meta["file"]`` names, confined to ``folder``; ValueError for anything
+    else (a path, a link out of the folder, a missing file)."""
+    folder = Path(folder)
+    name = meta.get("file")
+    if not isinstance(name, str) or _MODEL_FILE.fullmatch(name) is None:
+        raise ValueError(
+            f"checkpoint {folder}: meta.json names model file {name!r}; only a plain "
+            "'model.<hash>.skops' or 'model.<hash>.ckpt' inside the folder is read"
+        )
+    path = folder / name
+    if not path.is_file():
+        raise ValueError(
+            f"checkpoint {folder} has meta.json but no {name}; retrain it "
+            f"with `python -m ikml.train model={meta.get('name', folder.name)}`"
+        )
+    if path.resolve().parent != folder.resolve():
+        raise ValueError(f"checkpoint {folder}: {name} links outside its folder; refusing it")
+    return path
+
+
+def _check_integrity(folder: Path, meta: dict[str, Any]) -> Path:
+    """ValueError unless meta's load fields and its model file are the ones saved together."""
+    if meta.get("content_sha256") != content_sha256(meta):
+        raise ValueError(
+            f"corrupt checkpoint {folder}: meta.json's load fields (normalization, init, file, "
+            f"...) do not match its content_sha256 (edited by hand?); {_train_hint(folder)}"
+        )
+    path = model_file(folder, meta)
+    digest = file_sha256(path)
+    if digest != meta.get("file_sha256"):
+        raise ValueError(
+            f"corrupt checkpoint {folder}: {path.name} has sha256 {digest[:12]}..., meta.json "
+            f"records {str(meta.get('file_sha256'))[:12]}... (replaced or damaged); "
+            f"{_train_hint(folder)}"
+        )
+    return path
 
 
 def check_robot(meta: dict[str, Any], robot: Robot, where: str) -> None:
@@ -171,33 +260,37 @@ def check_robot(meta: dict[str, Any], robot: Robot, where: str) -> None:
         )
 
 
+def _predictor_class(folder: Path, cls_path: Any) -> type:
+    import importlib
+
+    if cls_path not in PREDICTOR_CLASSES:
+        raise ValueError(
+            f"checkpoint {folder}: refusing to load class {cls_path!r} "
+            f"(known: {sorted(PREDICTOR_CLASSES)})"
+        )
+    module, name = PREDICTOR_CLASSES[cls_path]
+    return getattr(importlib.import_module(module), name)
+
+
 def load_predictor(path: str | os.PathLike, robot: Robot | str | None = None) -> Predictor:
-    """Restore a saved predictor of any kind.
+    """Restore a saved predictor of any kind. Loading never runs code from the checkpoint.
 
     Args:
         path: the checkpoint folder (``checkpoints/<robot>/<model>``) or a file in it.
         robot: if given, the checkpoint must have been trained on this robot.
 
     Raises:
-        ValueError: missing, corrupt, other-version or other-robot checkpoint.
+        ValueError: missing, corrupt, edited, other-version, other-robot or untrusted checkpoint.
     """
-    from hydra.utils import get_class
-
     from ikml.robot import load_robot
 
     folder, meta = read_meta(path)
+    cls = _predictor_class(folder, meta["class"])
+    _check_integrity(folder, meta)
     if robot is not None:
         check_robot(meta, load_robot(robot), str(folder))
-    cls_path = str(meta["class"])
-    if not cls_path.startswith(_ALLOWED_CLASS_PREFIX):
-        raise ValueError(
-            f"checkpoint {folder}: refusing to load class {cls_path!r} "
-            f"(only {_ALLOWED_CLASS_PREFIX}*)"
-        )
-    try:
-        cls = get_class(cls_path)
-    except Exception as exc:
-        raise ValueError(f"checkpoint {folder}: unknown predictor class {cls_path!r}") from exc
+    if not isinstance(meta["init"], dict):
+        raise ValueError(f"corrupt checkpoint {folder}: meta.json 'init' is not an object")
     try:
         predictor = cls.load(folder, meta)
     except ValueError:
@@ -207,3 +300,47 @@ def load_predictor(path: str | os.PathLike, robot: Robot | str | None = None) ->
             f"corrupt checkpoint {folder}: {type(exc).__name__}: {exc}; {_train_hint(folder)}"
         ) from exc
     return predictor
+
+
+# ---------------------------------------------------------------------------- saving
+def save_checkpoint(predictor: Predictor, folder: str | os.PathLike, meta: dict[str, Any]) -> dict:
+    """Save ``predictor`` into ``folder`` with ``meta`` (its descriptive fields) and commit it.
+
+    The model file gets a new content-addressed name, then ``meta.json`` (with the file's hash
+    and ``content_sha256``) replaces the old one atomically; files of older versions are pruned
+    except the one the previous ``meta.json`` named (a reader that read it may still open it).
+
+    Returns the full meta written.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    meta = {**meta, "format_version": FORMAT_VERSION}
+    meta.update(predictor.save(folder))
+    meta["content_sha256"] = content_sha256(meta)
+    meta_path = folder / "meta.json"
+    with file_lock(meta_path):
+        previous = None
+        try:
+            previous = json.loads(meta_path.read_text()).get("file")
+        except (OSError, ValueError, AttributeError):
+            pass
+        write_json_atomic(meta_path, meta)
+        keep = {meta["file"], previous}
+        for stale in folder.iterdir():
+            if stale.is_file() and _MODEL_FILE.fullmatch(stale.name) and stale.name not in keep:
+                stale.unlink(missing_ok=True)
+    return meta
+
+
+def bounded_int(value: Any, what: str, low: int, high: int) -> int:
+    """An integer in [low, high] from an untrusted record; ValueError naming ``what``."""
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ValueError(f"{what} must be an integer in [{low}, {high}], got {value!r}")
+    return value
+
+
+def finite_float(value: Any, what: str) -> float:
+    """A finite number from an untrusted record; ValueError naming ``what``."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{what} must be a finite number, got {value!r}")
+    return float(value)

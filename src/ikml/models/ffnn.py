@@ -23,27 +23,69 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
 
-from ikml.io import atomic_path
-from ikml.models.base import Normalizer, TrainData
+from ikml.io import write_content_addressed
+from ikml.models.base import Normalizer, TrainData, bounded_int, finite_float, model_file
 from ikml.robot import Robot
 
-__all__ = ["FFNN", "LOSSES", "FFNNModule", "FFNNPredictor", "RowsDataModule"]
+__all__ = ["ACTIVATIONS", "FFNN", "LOSSES", "FFNNModule", "FFNNPredictor", "RowsDataModule"]
 
 log = logging.getLogger(__name__)
 
-_MODEL_FILE = "model.ckpt"
+# the closed set of activations a config or a checkpoint may name: nothing else is imported
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    f"torch.nn.{cls.__name__}": cls
+    for cls in (
+        nn.SiLU,
+        nn.ReLU,
+        nn.GELU,
+        nn.Tanh,
+        nn.ELU,
+        nn.LeakyReLU,
+        nn.Sigmoid,
+        nn.Softplus,
+        nn.Mish,
+    )
+}
+# bounds on a layout, checked before anything is allocated (the paper's net: 12 x <= 128)
+_MAX_WIDTH = 8192
+_MAX_HIDDEN_LAYERS = 64
+_MAX_PARAMETERS = 50_000_000  # 200 MB of float32
+_HPARAM_KEYS = frozenset(
+    {
+        "hidden",
+        "activation",
+        "in_mean",
+        "in_std",
+        "out_mean",
+        "out_std",
+        "limits",
+        "loss",
+        "limit_weight",
+    }
+)
 
 
-def _activation_class(path: str) -> type[nn.Module]:
-    from hydra.utils import get_class
+def _activation_class(name: str) -> type[nn.Module]:
+    if name not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {name!r}")
+    return ACTIVATIONS[name]
 
-    try:
-        cls = get_class(path)
-    except Exception as exc:
-        raise ValueError(f"activation {path!r} is not an importable class") from exc
-    if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
-        raise ValueError(f"activation {path!r} is not a torch.nn.Module class")
-    return cls
+
+def check_layout(hidden: Sequence[Any], in_dim: int = 3, out_dim: int = 7) -> list[int]:
+    """Validated hidden widths: integers in [1, 8192], at most 64 layers, at most 5e7
+    parameters in all; ValueError naming the bound otherwise."""
+    if isinstance(hidden, str | bytes) or not isinstance(hidden, Sequence):
+        raise ValueError(f"hidden must be a list of layer widths, got {hidden!r}")
+    if not 1 <= len(hidden) <= _MAX_HIDDEN_LAYERS:
+        raise ValueError(f"hidden must have 1 to {_MAX_HIDDEN_LAYERS} widths, got {len(hidden)}")
+    widths = [bounded_int(h, "hidden width", 1, _MAX_WIDTH) for h in hidden]
+    dims = [in_dim, *widths, out_dim]
+    n_params = sum((a + 1) * b for a, b in itertools.pairwise(dims))
+    if n_params > _MAX_PARAMETERS:
+        raise ValueError(
+            f"hidden={widths} has {n_params:,} parameters, more than {_MAX_PARAMETERS:,}"
+        )
+    return widths
 
 
 class FFNN(nn.Module):
@@ -51,7 +93,7 @@ class FFNN(nn.Module):
 
     Args:
         hidden: widths of the hidden layers (12 widths give the paper's 13 layers).
-        activation: import path of the activation class (``"torch.nn.SiLU"``).
+        activation: a key of `ACTIVATIONS` (``"torch.nn.SiLU"``).
         in_dim: inputs (3: x, y, z). out_dim: outputs (7 joints).
 
     Shapes: x (B, in_dim) -> (B, out_dim).
@@ -65,7 +107,7 @@ class FFNN(nn.Module):
         out_dim: int = 7,
     ) -> None:
         super().__init__()
-        widths = [int(in_dim), *(int(h) for h in hidden), int(out_dim)]
+        widths = [int(in_dim), *check_layout(hidden, int(in_dim), int(out_dim)), int(out_dim)]
         if any(w < 1 for w in widths):
             raise ValueError(f"layer widths must be positive, got {widths}")
         act = _activation_class(activation)
@@ -316,18 +358,21 @@ class FFNNPredictor:
         if loss not in LOSSES:
             raise ValueError(f"unknown loss {loss!r}; choose one of {sorted(LOSSES)}")
         self.name, self.kind = str(name), str(kind)
-        self.hidden = [int(h) for h in hidden]
+        self.hidden = check_layout(list(hidden) if not isinstance(hidden, str) else hidden)
         self.activation = str(activation)
         _activation_class(self.activation)
         self.optimizer, self.scheduler = optimizer, scheduler
-        self.loss, self.limit_weight = loss, float(limit_weight)
-        self.batch_size = int(batch_size)
+        self.loss = loss
+        self.limit_weight = finite_float(limit_weight, "limit_weight")
+        if self.limit_weight < 0:
+            raise ValueError(f"limit_weight must be >= 0, got {limit_weight}")
+        self.batch_size = bounded_int(batch_size, "batch_size", 1, 1 << 24)
         self.normalize_inputs, self.normalize_outputs = (
             bool(normalize_inputs),
             bool(normalize_outputs),
         )
         self.max_epochs = max_epochs
-        self.predict_batch = int(predict_batch)
+        self.predict_batch = bounded_int(predict_batch, "predict_batch", 1, 1 << 24)
         self.module: FFNNModule | None = None
         self.meta: dict[str, Any] = {}
 
@@ -402,17 +447,19 @@ class FFNNPredictor:
     def save(self, folder: Path) -> dict[str, Any]:
         if self.module is None:
             raise ValueError(f"predictor {self.name!r} is not fitted; nothing to save")
-        # a minimal Lightning checkpoint: FFNNModule.load_from_checkpoint reads it as is
+        # a minimal Lightning checkpoint (FFNNModule.load_from_checkpoint reads it as is)
         ckpt = {
             "state_dict": {k: v.detach().cpu() for k, v in self.module.state_dict().items()},
             "hyper_parameters": dict(self.module.hparams),
             "pytorch-lightning_version": L.__version__,
         }
-        with atomic_path(Path(folder) / _MODEL_FILE) as tmp:
-            torch.save(ckpt, tmp)
+        name, digest = write_content_addressed(
+            folder, "model", ".ckpt", lambda tmp: torch.save(ckpt, tmp)
+        )
         hp = self.module.hparams
         return {
-            "file": _MODEL_FILE,
+            "file": name,
+            "file_sha256": digest,
             "normalization": {
                 "input": {"mean": hp.in_mean, "std": hp.in_std},
                 "output": {"mean": hp.out_mean, "std": hp.out_std},
@@ -433,14 +480,88 @@ class FFNNPredictor:
 
     @classmethod
     def load(cls, folder: Path, meta: dict[str, Any]) -> FFNNPredictor:
-        file = Path(folder) / meta.get("file", _MODEL_FILE)
-        if not file.is_file():
-            raise ValueError(
-                f"checkpoint {folder} has meta.json but no {file.name}; retrain it "
-                f"with `python -m ikml.train model={meta.get('name')}`"
-            )
+        """Restore from a checkpoint folder. The file is read with torch's weights-only
+        unpickler, its layout is validated and matched against the stored tensors before the
+        network is allocated.
+
+        Raises:
+            ValueError: naming the field that is out of bounds or inconsistent.
+        """
+        file = model_file(folder, meta)
         obj = cls(**meta["init"])
-        obj.module = FFNNModule.load_from_checkpoint(file, map_location="cpu", weights_only=True)
-        obj.module.eval()
+        ckpt = torch.load(file, map_location="cpu", weights_only=True)
+        if not isinstance(ckpt, dict) or not isinstance(ckpt.get("state_dict"), dict):
+            raise ValueError(f"corrupt checkpoint {folder}: {file.name} has no state_dict")
+        hp = _checked_hparams(ckpt.get("hyper_parameters"), obj, meta.get("dof"))
+        _check_state_dict(ckpt["state_dict"], hp)
+        module = FFNNModule(**hp)
+        module.load_state_dict(ckpt["state_dict"], strict=True)
+        obj.module = module.eval()
         obj.meta = dict(meta)
         return obj
+
+
+def _checked_hparams(hp: Any, predictor: FFNNPredictor, dof: Any) -> dict[str, Any]:
+    """The FFNNModule arguments of a checkpoint, bounded and consistent with meta's init."""
+    if not isinstance(hp, dict) or set(hp) != _HPARAM_KEYS:
+        keys = sorted(hp) if isinstance(hp, dict) else hp
+        raise ValueError(
+            f"checkpoint hyper_parameters must have keys {sorted(_HPARAM_KEYS)}, got {keys}"
+        )
+    hidden = check_layout(hp["hidden"])
+    if hidden != predictor.hidden or hp["activation"] != predictor.activation:
+        raise ValueError(
+            f"checkpoint layout {hidden}/{hp['activation']} differs from meta.json's "
+            f"{predictor.hidden}/{predictor.activation}"
+        )
+    _activation_class(hp["activation"])
+    if hp["loss"] not in LOSSES:
+        raise ValueError(f"checkpoint loss {hp['loss']!r} is not one of {sorted(LOSSES)}")
+    n_out = len(hp["out_mean"]) if isinstance(hp["out_mean"], list) else -1
+    if dof is not None and n_out != dof:
+        raise ValueError(f"checkpoint predicts {n_out} joints, meta.json says dof={dof}")
+    vectors = {"in_mean": 3, "in_std": 3, "out_mean": n_out, "out_std": n_out}
+    for key, length in vectors.items():
+        values = hp[key]
+        if not isinstance(values, list) or len(values) != length or length < 1:
+            raise ValueError(f"checkpoint {key} must be a list of {length} numbers")
+        for v in values:
+            finite_float(v, f"checkpoint {key}")
+    limits = hp["limits"]
+    if not isinstance(limits, list) or len(limits) != n_out:
+        raise ValueError(f"checkpoint limits must be ({n_out}, 2)")
+    for row in limits:
+        if not isinstance(row, list) or len(row) != 2:
+            raise ValueError(f"checkpoint limits must be ({n_out}, 2)")
+        for v in row:
+            finite_float(v, "checkpoint limits")
+    finite_float(hp["limit_weight"], "checkpoint limit_weight")
+    return dict(hp)
+
+
+def _check_state_dict(state: dict[str, Any], hp: dict[str, Any]) -> None:
+    """Every stored tensor has exactly the shape the validated layout gives it."""
+    dims = [3, *hp["hidden"], len(hp["out_mean"])]
+    expected: dict[str, tuple[int, ...]] = {}
+    for i, (a, b) in enumerate(itertools.pairwise(dims)):
+        expected[f"net.layers.{2 * i}.weight"] = (b, a)
+        expected[f"net.layers.{2 * i}.bias"] = (b,)
+    n = dims[-1]
+    expected |= {
+        "in_mean": (3,),
+        "in_std": (3,),
+        "out_mean": (n,),
+        "out_std": (n,),
+        "limits": (n, 2),
+    }
+    if set(state) != set(expected):
+        extra, missing = sorted(set(state) - set(expected)), sorted(set(expected) - set(state))
+        raise ValueError(
+            f"checkpoint state_dict keys differ from the layout: extra {extra[:5]}, "
+            f"missing {missing[:5]}"
+        )
+    for key, shape in expected.items():
+        tensor = state[key]
+        if not isinstance(tensor, Tensor) or tuple(tensor.shape) != shape:
+            got = tuple(tensor.shape) if isinstance(tensor, Tensor) else type(tensor).__name__
+            raise ValueError(f"checkpoint tensor {key} is {got}, the layout needs {shape}")

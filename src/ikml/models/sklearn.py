@@ -1,12 +1,20 @@
 """scikit-learn predictors: linear, polynomial, decision tree, nearest neighbours.
 
-One adapter class wraps any multi-output scikit-learn regressor built by the config
+One adapter class wraps the multi-output scikit-learn regressors the configs build
 (``conf/model/{linear,poly,tree,knn}.yaml``). The arrays cross to numpy only at this boundary.
+
+Saved models are ``skops`` files, read as data: before anything is constructed, every type and
+node kind in the file must be on `SKOPS_ALLOWLIST` for its top-level estimator (exact names, not
+module prefixes), and the uncompressed size is bounded. After loading, the index arrays sklearn
+walks without bounds checks (tree nodes, KD-tree indices) are checked. Trusting another estimator
+is a code change: add its exact types to `SKOPS_ALLOWLIST`.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -14,17 +22,161 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.io import atomic_path
-from ikml.models.base import Normalizer, TrainData
+from ikml.io import write_content_addressed
+from ikml.models.base import Normalizer, TrainData, bounded_int, model_file
 from ikml.robot import Robot
 
-__all__ = ["PolynomialPredictor", "SklearnPredictor"]
+__all__ = ["SKOPS_ALLOWLIST", "PolynomialPredictor", "SklearnPredictor", "audit_skops"]
 
 log = logging.getLogger(__name__)
 
-_MODEL_FILE = "model.skops"
-# Types a saved model may contain; anything else in a .skops file is refused at load time.
-_TRUSTED_PREFIXES = ("sklearn.", "numpy.", "builtins.", "scipy.")
+_CONTAINERS = frozenset(
+    {"builtins.dict", "builtins.list", "builtins.str", "builtins.tuple", "numpy.ndarray"}
+)
+_LINEAR = "sklearn.linear_model._base.LinearRegression"
+# top-level estimator type -> the exact types its skops file may hold (containers aside)
+SKOPS_ALLOWLIST: dict[str, frozenset[str]] = {
+    _LINEAR: frozenset({_LINEAR}),
+    "sklearn.pipeline.Pipeline": frozenset(
+        {
+            "sklearn.pipeline.Pipeline",
+            "sklearn.preprocessing._polynomial.PolynomialFeatures",
+            _LINEAR,
+        }
+    ),
+    "sklearn.tree._classes.DecisionTreeRegressor": frozenset(
+        {"sklearn.tree._classes.DecisionTreeRegressor", "sklearn.tree._tree.Tree"}
+    ),
+    "sklearn.neighbors._regression.KNeighborsRegressor": frozenset(
+        {
+            "sklearn.neighbors._regression.KNeighborsRegressor",
+            "sklearn.neighbors._kd_tree.KDTree",
+            "sklearn.neighbors._ball_tree.BallTree",
+            "sklearn.metrics._dist_metrics.EuclideanDistance64",
+        }
+    ),
+}
+# skops node kinds that only rebuild containers, arrays and allowlisted objects; no node that
+# calls a function, a method or a partial is ever needed by these estimators
+_SKOPS_LOADERS = frozenset(
+    {
+        "DictNode",
+        "ListNode",
+        "TupleNode",
+        "JsonNode",
+        "NdArrayNode",
+        "ObjectNode",
+        "TreeNode",
+        "TypeNode",
+        "CachedNode",
+    }
+)
+_MAX_UNCOMPRESSED_BYTES = 4 << 30  # ~10x a full-depth tree on the paper's 1.6M training rows
+_MAX_POLY_DEGREE = 20  # C(23, 3) = 1771 features; the paper sweeps 4-10
+
+
+def _type_name(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def _check_estimator_type(estimator: Any) -> None:
+    """ValueError unless the estimator (and a pipeline's steps) can be saved and loaded back."""
+    top = _type_name(type(estimator))
+    allowed = SKOPS_ALLOWLIST.get(top)
+    if allowed is None:
+        raise ValueError(
+            f"estimator {top} is not on ikml's skops allowlist (known: {sorted(SKOPS_ALLOWLIST)}); "
+            "add its exact types to ikml.models.sklearn.SKOPS_ALLOWLIST to trust it"
+        )
+    for _, step in getattr(estimator, "steps", []):
+        if _type_name(type(step)) not in allowed:
+            raise ValueError(f"pipeline step {_type_name(type(step))} is not allowlisted for {top}")
+
+
+def _schema_types(node: Any, types: set[str], loaders: set[str]) -> None:
+    if isinstance(node, dict):
+        if "__class__" in node and "__module__" in node:
+            types.add(f"{node['__module__']}.{node['__class__']}")
+        if "__loader__" in node:
+            loaders.add(str(node["__loader__"]))
+        for value in node.values():
+            _schema_types(value, types, loaders)
+    elif isinstance(node, list):
+        for value in node:
+            _schema_types(value, types, loaders)
+
+
+def audit_skops(file: Path) -> list[str]:
+    """Check a skops file against `SKOPS_ALLOWLIST` without constructing anything.
+
+    Every type named anywhere in its schema (including the ones skops trusts by default) must be
+    allowlisted for the file's top-level estimator, and so must every type skops'
+    ``get_untrusted_types`` reports. Returns the latter, to pass to ``skops.io.load``.
+
+    Raises:
+        ValueError: naming the first types or node kinds that are not allowlisted.
+    """
+    import skops.io as sio
+
+    with zipfile.ZipFile(file) as zf:
+        size = sum(info.file_size for info in zf.infolist())
+        if size > _MAX_UNCOMPRESSED_BYTES:
+            raise ValueError(
+                f"{file.name} unpacks to {size:,} bytes, over the {_MAX_UNCOMPRESSED_BYTES:,} limit"
+            )
+        schema = json.loads(zf.read("schema.json"))
+    if not isinstance(schema, dict):
+        raise ValueError(f"{file.name}: schema.json is not an object")
+    top = f"{schema.get('__module__')}.{schema.get('__class__')}"
+    allowed = SKOPS_ALLOWLIST.get(top)
+    if allowed is None:
+        raise ValueError(f"{file.name}: top-level type {top} is not an allowlisted estimator")
+    types: set[str] = set()
+    loaders: set[str] = set()
+    _schema_types(schema, types, loaders)
+    untrusted = set(sio.get_untrusted_types(file=file))
+    bad = sorted((types | untrusted) - allowed - _CONTAINERS)
+    if bad:
+        raise ValueError(f"{file.name} contains types not allowlisted for {top}: {bad}")
+    bad_loaders = sorted(loaders - _SKOPS_LOADERS)
+    if bad_loaders:
+        raise ValueError(f"{file.name} contains skops node kinds {bad_loaders}; refusing them")
+    return sorted(untrusted)
+
+
+def _check_fitted_arrays(estimator: Any, n_out: int) -> None:
+    """The index arrays sklearn's C code follows unchecked must point inside their arrays."""
+    final = estimator.steps[-1][1] if hasattr(estimator, "steps") else estimator
+    tree = getattr(final, "tree_", None)
+    if tree is not None:
+        n = int(tree.node_count)
+        left, right, feature = tree.children_left, tree.children_right, tree.feature
+        leaf = left == -1
+        ok = (
+            left.shape == right.shape == feature.shape == (n,)
+            and bool(((left >= 1) & (left < n) | leaf).all())
+            and bool(((right >= 1) & (right < n) | leaf).all())
+            and bool(((right == -1) == leaf).all())
+            and bool(((feature >= 0) & (feature < int(tree.n_features)) | leaf).all())
+            and tree.value.shape[:2] == (n, n_out)
+            and int(tree.n_features) == 3
+        )
+        if not ok:
+            raise ValueError("decision tree arrays are inconsistent (indices out of range)")
+    index = getattr(final, "_tree", None)
+    if index is not None and hasattr(index, "get_arrays"):
+        data, idx, node_data, _ = index.get_arrays()
+        m = data.shape[0]
+        starts, ends = node_data["idx_start"], node_data["idx_end"]
+        ok = (
+            idx.shape == (m,)
+            and bool(((idx >= 0) & (idx < m)).all())
+            and bool(((starts >= 0) & (starts <= ends) & (ends <= m)).all())
+            and data.ndim == 2
+            and data.shape[1] == 3
+        )
+        if not ok:
+            raise ValueError("neighbour index arrays are inconsistent (indices out of range)")
 
 
 def _estimator_facts(est: Any) -> dict[str, Any]:
@@ -65,6 +217,7 @@ class SklearnPredictor:
     ) -> None:
         if not (hasattr(estimator, "fit") and hasattr(estimator, "predict")):
             raise ValueError(f"estimator must be a scikit-learn regressor, got {estimator!r}")
+        _check_estimator_type(estimator)
         self.estimator = estimator
         self.name = str(name)
         self.kind = str(kind)
@@ -112,10 +265,16 @@ class SklearnPredictor:
 
         if self.in_norm is None or self.out_norm is None:
             raise ValueError(f"predictor {self.name!r} is not fitted; nothing to save")
-        with atomic_path(Path(folder) / _MODEL_FILE) as tmp:
+
+        def dump(tmp: Path) -> None:
             sio.dump(self.estimator, tmp)
+            audit_skops(tmp)  # what cannot be loaded back is refused before it is committed
+
+        name, digest = write_content_addressed(folder, "model", ".skops", dump)
         return {
-            "file": _MODEL_FILE,
+            "file": name,
+            "file_sha256": digest,
+            "estimator": _type_name(type(self.estimator)),
             "normalization": {"input": self.in_norm.to_dict(), "output": self.out_norm.to_dict()},
             "init": {
                 "name": self.name,
@@ -131,23 +290,36 @@ class SklearnPredictor:
 
     @classmethod
     def load(cls, folder: Path, meta: dict[str, Any]) -> SklearnPredictor:
+        """Restore from a checkpoint folder; the skops file is audited before anything is built.
+
+        Raises:
+            ValueError: naming the non-allowlisted type, or the inconsistent field.
+        """
         import skops.io as sio
 
-        file = Path(folder) / meta.get("file", _MODEL_FILE)
-        if not file.is_file():
+        file = model_file(folder, meta)
+        try:
+            trusted = audit_skops(file)
+        except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ValueError(f"corrupt checkpoint {folder}: {file.name}: {exc}") from exc
+        except ValueError as exc:
+            raise ValueError(f"checkpoint {folder}: refusing to load: {exc}") from exc
+        try:
+            norm = meta["normalization"]
+            in_norm = Normalizer.from_dict(norm["input"], dim=3)
+            out_norm = Normalizer.from_dict(norm["output"], dim=meta.get("dof"))
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"corrupt checkpoint {folder}: bad normalization: {exc}") from exc
+        estimator = sio.load(file, trusted=trusted)
+        top = _type_name(type(estimator))
+        if meta.get("estimator", top) != top:
             raise ValueError(
-                f"checkpoint {folder} has meta.json but no {file.name}; retrain it "
-                f"with `python -m ikml.train model={meta.get('name')}`"
+                f"checkpoint {folder}: {file.name} holds a {top}, meta.json says "
+                f"{meta.get('estimator')}"
             )
-        untrusted = sio.get_untrusted_types(file=file)
-        bad = [t for t in untrusted if not t.startswith(_TRUSTED_PREFIXES)]
-        if bad:
-            raise ValueError(f"checkpoint {file} contains untrusted types {bad}; refusing to load")
-        estimator = sio.load(file, trusted=untrusted)
+        _check_fitted_arrays(estimator, out_norm.mean.shape[0])
         obj = cls._restore(estimator, dict(meta["init"]))
-        norm = meta["normalization"]
-        obj.in_norm = Normalizer.from_dict(norm["input"])
-        obj.out_norm = Normalizer.from_dict(norm["output"])
+        obj.in_norm, obj.out_norm = in_norm, out_norm
         obj.meta = dict(meta)
         return obj
 
@@ -173,9 +345,7 @@ class PolynomialPredictor(SklearnPredictor):
         from sklearn.pipeline import make_pipeline
         from sklearn.preprocessing import PolynomialFeatures
 
-        if int(degree) < 1:
-            raise ValueError(f"degree must be >= 1, got {degree}")
-        self.degree = int(degree)
+        self.degree = bounded_int(degree, "degree", 1, _MAX_POLY_DEGREE)
         # the constant column comes from the intercept, so the features omit it
         estimator = make_pipeline(
             PolynomialFeatures(self.degree, include_bias=False), LinearRegression()
