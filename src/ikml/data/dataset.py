@@ -11,8 +11,11 @@ On disk, ``<data_dir>/<robot.name>/<data.name>/`` holds ``q.npy`` (M, 7) float64
 ``pos.npy`` (M, 3) float64 [m], ``split.npy`` (M,) bool (True = test row) and ``meta.json``.
 Writing is atomic: everything goes into a temporary sibling directory, ``meta.json`` last, and
 the directory is renamed into place last, so an interrupted run never leaves a directory that
-looks complete. A complete dataset whose meta matches the robot hash and the data config is
-reused.
+looks complete; the next run removes what a killed one left (temporary directories of dead
+writers) and puts back a previous dataset a kill left moved aside. ``meta.json`` records the
+SHA-256 of each array file and every load checks them, so a permuted, swapped or truncated file
+is refused (regenerate with ``force=true``). A complete dataset whose meta matches the robot hash
+and the data config is reused.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ikml.io import file_sha256, glob_escape, is_stale, remove_stale, writer_tag
+from ikml.paths import check_name, valid_name
 from ikml.robot import Robot, load_robot
 
 __all__ = [
@@ -54,7 +59,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _F64 = torch.float64
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: meta.json records the files' SHA-256
 FK_CHECK_ROWS = 2000
 FK_CHECK_TOL_M = 1e-9
 _FILES = ("q.npy", "pos.npy", "split.npy")
@@ -104,7 +109,7 @@ def data_spec(data_cfg: Mapping[str, Any]) -> dict[str, Any]:
         return float(value)
 
     name = data_cfg["name"]
-    if not isinstance(name, str) or not name or "/" in name or name.startswith("."):
+    if not valid_name(name):
         raise ValueError(f"data.name must be a plain directory name, got {name!r}")
     noise_rad = number("noise_rad")
     if noise_rad < 0:
@@ -131,7 +136,11 @@ def _config_hash(spec: Mapping[str, Any]) -> str:
 
 def dataset_dir(robot: Robot, data_cfg: Mapping[str, Any], data_dir: str | Path) -> Path:
     """``<data_dir>/<robot.name>/<data.name>``: where a dataset lives."""
-    return Path(data_dir) / robot.name / data_spec(data_cfg)["name"]
+    return _path(robot, data_spec(data_cfg), data_dir)
+
+
+def _path(robot: Robot, spec: Mapping[str, Any], data_dir: str | Path) -> Path:
+    return Path(data_dir) / check_name(robot.name, "robot") / spec["name"]
 
 
 # ---------------------------------------------------------------------------- generation
@@ -272,19 +281,23 @@ def _write_json(path: Path, obj: Any) -> None:
 
 
 def _write_atomic(path: Path, q: Tensor, pos: Tensor, is_test: Tensor, meta: dict) -> None:
-    """Write into a temporary sibling directory, meta.json last, then rename it into place."""
+    """Write into a temporary sibling directory, meta.json last (with the files' SHA-256, also
+    recorded in ``meta``), then rename it into place."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    tag = writer_tag()
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-{tag}-", dir=path.parent))
     os.chmod(tmp, 0o755)  # mkdtemp makes it private; a dataset is meant to be shared
     old = None
     try:
         np.save(tmp / "q.npy", q.numpy())
         np.save(tmp / "pos.npy", pos.numpy())
         np.save(tmp / "split.npy", is_test.numpy())
+        for name in _FILES:
+            meta["files"][name]["sha256"] = file_sha256(tmp / name)
         _write_json(tmp / "meta.json", meta)
         # POSIX cannot rename over a non-empty directory: move the old one aside first
         if path.exists():
-            old = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
+            old = path.with_name(f".{path.name}.old-{tag}-{uuid.uuid4().hex[:8]}")
             os.replace(path, old)
         os.replace(tmp, path)
     except BaseException:
@@ -294,6 +307,25 @@ def _write_atomic(path: Path, q: Tensor, pos: Tensor, is_test: Tensor, meta: dic
         raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def _clean_leftovers(path: Path) -> None:
+    """Undo what killed writers of ``path`` left: put a previous dataset that was moved aside
+    back when ``path`` is gone, then delete their temporary and old directories."""
+    parent, pattern = path.parent, glob_escape(path.name)
+    if not parent.is_dir():
+        return
+    if not path.exists():
+        olds = [
+            p for p in parent.glob(f".{pattern}.old-*") if is_stale(p) and _read_meta(p) is not None
+        ]
+        if olds:
+            newest = max(olds, key=lambda p: p.stat().st_mtime)
+            os.replace(newest, path)
+            log.warning("restored dataset %s, left moved aside by an interrupted run", path)
+    removed = remove_stale(parent, f".{pattern}.tmp-*") + remove_stale(parent, f".{pattern}.old-*")
+    if removed:
+        log.info("removed %d leftovers of interrupted runs: %s", len(removed), removed)
 
 
 def _read_meta(path: Path) -> dict | None:
@@ -384,7 +416,7 @@ def load_dataset(
     """
     robot = load_robot(robot)
     spec = data_spec(data_cfg)
-    path = Path(data_dir) / robot.name / spec["name"]
+    path = _path(robot, spec, data_dir)
     meta = _read_meta(path)
     if meta is None:
         raise ValueError(
@@ -396,9 +428,21 @@ def load_dataset(
             f"dataset {str(path)!r} does not match: {why}; regenerate it with "
             f"{_hint(robot, spec)[:-1]} force=true`"
         )
-    q = torch.from_numpy(np.load(path / "q.npy"))
-    pos = torch.from_numpy(np.load(path / "pos.npy"))
-    is_test = torch.from_numpy(np.load(path / "split.npy"))
+    regenerate = f"regenerate it with {_hint(robot, spec)[:-1]} force=true`"
+    for name in _FILES:
+        want = meta.get("files", {}).get(name, {}).get("sha256")
+        have = file_sha256(path / name)
+        if have != want:
+            raise ValueError(
+                f"dataset {str(path)!r} is corrupt: {name} has sha256 {have[:12]}..., meta.json "
+                f"records {str(want)[:12]}... (edited, swapped or truncated); {regenerate}"
+            )
+    try:
+        q = torch.from_numpy(np.load(path / "q.npy"))
+        pos = torch.from_numpy(np.load(path / "pos.npy"))
+        is_test = torch.from_numpy(np.load(path / "split.npy"))
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"dataset {str(path)!r} is corrupt: {exc}; {regenerate}") from exc
     rows = meta.get("rows")
     if (
         q.shape != (rows, robot.dof)
@@ -411,7 +455,7 @@ def load_dataset(
         raise ValueError(
             f"dataset {str(path)!r} is corrupt: meta says {rows} rows but q {tuple(q.shape)} "
             f"{q.dtype}, pos {tuple(pos.shape)} {pos.dtype}, split {tuple(is_test.shape)} "
-            f"{is_test.dtype}; regenerate it with {_hint(robot, spec)[:-1]} force=true`"
+            f"{is_test.dtype}; {regenerate}"
         )
     return _from_arrays(q, pos, is_test, meta, path)
 
@@ -426,7 +470,8 @@ def prepare_dataset(
     """`ensure_dataset`, also telling whether it generated: returns (dataset, generated)."""
     robot = load_robot(robot)
     spec = data_spec(data_cfg)
-    path = Path(data_dir) / robot.name / spec["name"]
+    path = _path(robot, spec, data_dir)
+    _clean_leftovers(path)
     before = _read_meta(path)
     meta = None if force else before
     if meta is not None:

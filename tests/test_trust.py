@@ -1,0 +1,373 @@
+"""Checkpoints and datasets are data, never code: what a hostile or careless file can do.
+
+Each test crafts the file an attacker (or an accident) would leave, with its hashes made
+consistent where the point is that the parser, not the integrity check, refuses it.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import ikml
+from ikml.data import ensure_dataset, load_dataset
+from ikml.io import file_sha256, write_json_atomic
+from ikml.models.base import TrainData, content_sha256, load_predictor, save_checkpoint
+from ikml.models.ffnn import FFNNPredictor
+from ikml.models.sklearn import SklearnPredictor
+
+TINY = {"name": "tiny", "grid_per_joint": 3, "noise_rad": 0.1, "test_fraction": 0.25, "seed": 0}
+
+
+def _data(robot, n: int = 300, seed: int = 0) -> TrainData:
+    gen = torch.Generator().manual_seed(seed)
+    q = robot.sample_q(n, gen)
+    pos = robot.fk(q)
+    return TrainData(pos[: n - 50], q[: n - 50], pos[n - 50 :], q[n - 50 :])
+
+
+def _meta(robot, predictor, name: str) -> dict:
+    cls = type(predictor)
+    return {
+        "name": name,
+        "kind": predictor.kind,
+        "class": f"{cls.__module__}.{cls.__qualname__}",
+        "robot": robot.name,
+        "robot_hash": robot.hash,
+        "dof": robot.dof,
+    }
+
+
+def _linear(robot, folder: Path, seed: int = 0) -> SklearnPredictor:
+    from sklearn.linear_model import LinearRegression
+
+    predictor = SklearnPredictor(LinearRegression(), name="linear")
+    predictor.fit(_data(robot, seed=seed), robot=robot)
+    save_checkpoint(predictor, folder, _meta(robot, predictor, "linear"))
+    return predictor
+
+
+def _read(folder: Path) -> dict:
+    return json.loads((folder / "meta.json").read_text())
+
+
+def _rehash(folder: Path, meta: dict) -> None:
+    """What a careful attacker does: make meta.json's hashes match the crafted content."""
+    meta["file_sha256"] = file_sha256(folder / meta["file"])
+    meta["content_sha256"] = content_sha256(meta)
+    write_json_atomic(folder / "meta.json", meta)
+
+
+def _rewrite_schema(file: Path, edit) -> None:
+    with zipfile.ZipFile(file) as zf:
+        files = {n: zf.read(n) for n in zf.namelist()}
+    schema = json.loads(files["schema.json"])
+    edit(schema)
+    files["schema.json"] = json.dumps(schema).encode()
+    with zipfile.ZipFile(file, "w") as zf:
+        for name, blob in files.items():
+            zf.writestr(name, blob)
+
+
+# ---------------------------------------------------------------------------- code in a file
+def test_exec_payload_in_a_skops_file_never_runs_and_is_refused(iiwa7, tmp_path):
+    folder = tmp_path / "ckpt" / "iiwa7" / "lrnr"
+    _linear(iiwa7, folder)
+    meta = _read(folder)
+    marker = tmp_path / "PWNED"
+
+    def plant(schema):
+        # skops rebuilds a ConstructorFromReduceNode as module.class(*content): here exec(code)
+        code = f"open({str(marker)!r}, 'w').write('ran')"
+        schema["content"]["content"]["evil_"] = {
+            "__class__": "exec",
+            "__module__": "builtins",
+            "__loader__": "ConstructorFromReduceNode",
+            "content": {
+                "__class__": "tuple",
+                "__module__": "builtins",
+                "__loader__": "TupleNode",
+                "content": [
+                    {
+                        "__class__": "str",
+                        "__module__": "builtins",
+                        "__loader__": "JsonNode",
+                        "content": json.dumps(code),
+                        "is_json": True,
+                    }
+                ],
+            },
+        }
+        schema["content"]["key_types"]["content"].append(
+            {"__class__": "str", "__module__": "builtins", "__loader__": "TypeNode"}
+        )
+
+    _rewrite_schema(folder / meta["file"], plant)
+    _rehash(folder, meta)
+    with pytest.raises(ValueError, match=r"builtins\.exec"):
+        load_predictor(folder)
+    assert not marker.exists()
+    # through the public API, from a working directory holding the planted checkpoint
+    solver = ikml.solvers.PredictorSolver(str(folder), name="lr")
+    with pytest.raises(ValueError, match="refusing"):
+        solver.solve(ikml.IKProblem(iiwa7, iiwa7.fk(iiwa7.sample_q(2))))
+    assert not marker.exists()
+
+
+def test_default_trusted_but_foreign_estimator_is_refused(iiwa7, tmp_path):
+    """skops trusts every sklearn estimator by default; the allowlist is exact per kind."""
+    folder = tmp_path / "linear"
+    _linear(iiwa7, folder)
+    meta = _read(folder)
+    _rewrite_schema(
+        folder / meta["file"],
+        lambda s: s.update(
+            {"__module__": "sklearn.ensemble._forest", "__class__": "RandomForestRegressor"}
+        ),
+    )
+    _rehash(folder, meta)
+    with pytest.raises(ValueError, match="RandomForestRegressor"):
+        load_predictor(folder)
+
+
+def test_untrusted_estimator_is_refused_before_training(iiwa7):
+    from sklearn.ensemble import RandomForestRegressor
+
+    with pytest.raises(ValueError, match=r"RandomForestRegressor.*allowlist"):
+        SklearnPredictor(RandomForestRegressor(), name="forest")
+
+
+def test_out_of_range_tree_indices_are_refused(iiwa7, tmp_path):
+    from sklearn.tree import DecisionTreeRegressor
+
+    predictor = SklearnPredictor(DecisionTreeRegressor(max_depth=4, random_state=0), name="tree")
+    predictor.fit(_data(iiwa7), robot=iiwa7)
+    folder = tmp_path / "tree"
+    save_checkpoint(predictor, folder, _meta(iiwa7, predictor, "tree"))
+    assert load_predictor(folder).predict(torch.zeros(2, 3, dtype=torch.float64)).shape == (2, 7)
+    meta = _read(folder)
+    with zipfile.ZipFile(folder / meta["file"]) as zf:
+        files = {n: zf.read(n) for n in zf.namelist()}
+    nodes_file = None
+    # the tree's node records are the npy with a structured dtype holding 'left_child'
+    for name, blob in files.items():
+        if name.endswith(".npy"):
+            arr = np.load(io.BytesIO(blob), allow_pickle=False)
+            if arr.dtype.names and "left_child" in arr.dtype.names:
+                arr["left_child"][0] = 10**6  # a child index far past the node array
+                out = io.BytesIO()
+                np.save(out, arr)
+                files[name] = out.getvalue()
+                nodes_file = name
+    assert nodes_file is not None
+    with zipfile.ZipFile(folder / meta["file"], "w") as zf:
+        for name, blob in files.items():
+            zf.writestr(name, blob)
+    _rehash(folder, meta)
+    with pytest.raises(ValueError, match="out of range"):
+        load_predictor(folder)
+
+
+def test_activation_is_a_closed_set_never_an_import(iiwa7, tmp_path):
+    with pytest.raises(ValueError, match="activation must be one of"):
+        FFNNPredictor(name="x", hidden=[8], activation="os.system")
+    predictor = FFNNPredictor(name="ffnn", hidden=[8, 8])
+    predictor.module = predictor.build(_data(iiwa7), iiwa7)
+    folder = tmp_path / "ffnn"
+    save_checkpoint(predictor, folder, _meta(iiwa7, predictor, "ffnn"))
+    assert load_predictor(folder).predict(torch.zeros(1, 3, dtype=torch.float64)).shape == (1, 7)
+    meta = _read(folder)
+    meta["init"]["activation"] = "subprocess.Popen"
+    _rehash(folder, meta)
+    with pytest.raises(ValueError, match="activation must be one of"):
+        load_predictor(folder)
+
+
+@pytest.mark.parametrize(
+    ("hidden", "why"), [([15000, 15000], "hidden width"), ([8000, 8000, 8000], "parameters")]
+)
+def test_huge_layout_is_refused_before_allocation(iiwa7, tmp_path, hidden, why):
+    import resource
+
+    predictor = FFNNPredictor(name="ffnn", hidden=[8, 8])
+    predictor.module = predictor.build(_data(iiwa7), iiwa7)
+    folder = tmp_path / "ffnn"
+    save_checkpoint(predictor, folder, _meta(iiwa7, predictor, "ffnn"))
+    meta = _read(folder)
+    ckpt = torch.load(folder / meta["file"], weights_only=True)
+    ckpt["hyper_parameters"]["hidden"] = hidden  # 2e8 weights or more, ~900 MB
+    torch.save(ckpt, folder / meta["file"])
+    meta["init"]["hidden"] = hidden
+    _rehash(folder, meta)
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(ValueError, match=why):
+        load_predictor(folder)
+    grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024
+    assert grown_mb < 200
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["../../elsewhere/model.skops", "/etc/passwd", "meta.json", "model.0123456789ab.skops/../../x"],
+)
+def test_meta_file_paths_are_confined_to_the_folder(iiwa7, tmp_path, name):
+    folder = tmp_path / "ckpt" / "linear"
+    _linear(iiwa7, folder)
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (outside / "model.skops").write_bytes((folder / _read(folder)["file"]).read_bytes())
+    meta = _read(folder)
+    meta["file"] = name
+    meta["content_sha256"] = content_sha256(meta)
+    write_json_atomic(folder / "meta.json", meta)
+    with pytest.raises(ValueError, match="model file"):
+        load_predictor(folder)
+
+
+def test_a_link_out_of_the_folder_is_refused(iiwa7, tmp_path):
+    folder = tmp_path / "linear"
+    _linear(iiwa7, folder)
+    meta = _read(folder)
+    real = folder / meta["file"]
+    moved = tmp_path / "outside.skops"
+    real.rename(moved)
+    real.symlink_to(moved)
+    with pytest.raises(ValueError, match="outside"):
+        load_predictor(folder)
+
+
+# ---------------------------------------------------------------------------- corruption
+def test_edited_normaliser_is_detected(iiwa7, tmp_path):
+    folder = tmp_path / "linear"
+    _linear(iiwa7, folder)
+    meta = _read(folder)
+    meta["normalization"]["input"]["std"] = [10 * v for v in meta["normalization"]["input"]["std"]]
+    write_json_atomic(folder / "meta.json", meta)
+    with pytest.raises(ValueError, match="content_sha256"):
+        load_predictor(folder)
+
+
+def test_another_models_file_is_detected(iiwa7, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    _linear(iiwa7, a, seed=0)
+    _linear(iiwa7, b, seed=1)
+    (a / _read(a)["file"]).write_bytes((b / _read(b)["file"]).read_bytes())
+    with pytest.raises(ValueError, match="sha256"):
+        load_predictor(a)
+
+
+def test_old_format_checkpoints_name_the_retraining(iiwa7, tmp_path):
+    folder = tmp_path / "tree"
+    _linear(iiwa7, folder)
+    meta = _read(folder)
+    meta["format_version"] = 1
+    write_json_atomic(folder / "meta.json", meta)
+    with pytest.raises(ValueError, match=r"format_version 1.*python -m ikml.train model=tree"):
+        load_predictor(folder)
+
+
+def test_permuted_dataset_rows_are_detected(iiwa7, tmp_path):
+    ds = ensure_dataset(iiwa7, TINY, tmp_path)
+    q_path = ds.path / "q.npy"
+    q = np.load(q_path)
+    np.save(q_path, q[np.random.default_rng(0).permutation(q.shape[0])])
+    with pytest.raises(ValueError, match=r"q\.npy.*sha256.*force=true"):
+        load_dataset(iiwa7, TINY, tmp_path)
+    with pytest.raises(ValueError, match="corrupt"):
+        ensure_dataset(iiwa7, TINY, tmp_path)  # never silently trained on
+    again = ensure_dataset(iiwa7, TINY, tmp_path, force=True)
+    torch.testing.assert_close(again.q_train, ds.q_train, rtol=0, atol=0)
+
+
+def test_truncated_dataset_file_names_the_fix(iiwa7, tmp_path):
+    ds = ensure_dataset(iiwa7, TINY, tmp_path)
+    blob = (ds.path / "pos.npy").read_bytes()
+    (ds.path / "pos.npy").write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(ValueError, match=r"pos\.npy.*force=true"):
+        load_dataset(iiwa7, TINY, tmp_path)
+
+
+# ---------------------------------------------------------------------------- interrupted retrain
+def test_a_retrain_that_dies_before_its_commit_keeps_the_old_checkpoint(
+    iiwa7, tmp_path, monkeypatch
+):
+    import ikml.models.base as base
+
+    folder = tmp_path / "linear"
+    old = _linear(iiwa7, folder, seed=0)
+    x = torch.rand(20, 3, dtype=torch.float64)
+
+    def die(*_args, **_kwargs):
+        raise KeyboardInterrupt  # the process dies between writing the model and the meta
+
+    monkeypatch.setattr(base, "write_json_atomic", die)
+    with pytest.raises(KeyboardInterrupt):
+        _linear(iiwa7, folder, seed=1)
+    monkeypatch.undo()
+    assert torch.equal(load_predictor(folder).predict(x), old.predict(x))
+    # the next save commits and prunes the orphan of the interrupted one
+    new = _linear(iiwa7, folder, seed=2)
+    assert torch.equal(load_predictor(folder).predict(x), new.predict(x))
+    files = sorted(p.name for p in folder.glob("model.*"))
+    assert len(files) == 2  # the committed file and the one the previous meta named
+
+
+@pytest.mark.slow
+def test_kill_9_during_a_retrain_leaves_the_previous_checkpoint_loadable(tmp_path):
+    """Retrain the tree with `python -m ikml.train` and SIGKILL it at the moment it starts
+    writing into the checkpoint folder, several times; every time the old model still loads."""
+    env = {**os.environ, "IKML_ROOT": str(tmp_path)}
+    args = [
+        sys.executable,
+        "-m",
+        "ikml.train",
+        "model=tree",
+        "data=tiny",
+        "logger=none",
+        "callbacks=none",
+        "n_fitness_targets=200",
+    ]
+    subprocess.run(args, cwd=tmp_path, env=env, check=True, capture_output=True, timeout=300)
+    folder = tmp_path / "checkpoints" / "iiwa7" / "tree"
+    x = torch.rand(50, 3, dtype=torch.float64)
+    before = load_predictor(folder).predict(x)
+    killed = 0
+    for attempt in range(3):
+        names = {p.name for p in folder.iterdir()}
+        meta_mtime = (folder / "meta.json").stat().st_mtime_ns
+        proc = subprocess.Popen(
+            [*args, f"seed={attempt + 1}"],
+            cwd=tmp_path,
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        deadline = time.monotonic() + 120
+        while proc.poll() is None and time.monotonic() < deadline:
+            now = {p.name for p in folder.iterdir()} if folder.is_dir() else set()
+            meta = folder / "meta.json"
+            changed = not meta.exists() or meta.stat().st_mtime_ns != meta_mtime
+            if now - names or changed:
+                proc.send_signal(signal.SIGKILL)
+                killed += 1
+                break
+            time.sleep(0.001)
+        proc.wait(timeout=60)
+        assert torch.equal(load_predictor(folder).predict(x), before) or proc.returncode == 0
+        if proc.returncode == 0:  # it finished first: its new model is the reference now
+            before = load_predictor(folder).predict(x)
+    assert killed >= 1
+    # the next complete run removes the killed runs' temporary files
+    subprocess.run(args, cwd=tmp_path, env=env, check=True, capture_output=True, timeout=300)
+    assert not [p.name for p in folder.iterdir() if p.name.endswith(".tmp")]
