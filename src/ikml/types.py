@@ -10,7 +10,54 @@ from torch import Tensor
 
 from ikml.robot import Robot
 
-__all__ = ["IKProblem", "IKResult", "pose_errors"]
+__all__ = ["MAX_ABS_POSITION_M", "POSE_TOL", "IKProblem", "IKResult", "pose_errors"]
+
+# a rigid pose: rotation block R with max |RᵀR - I| <= POSE_TOL and |det R - 1| <= POSE_TOL, bottom
+# row within POSE_TOL of [0 0 0 1]. 1e-5 admits float32 poses (an FK chain in float32 drifts by
+# ~1e-6) and changes no orientation error by more than ~6e-4 degrees.
+POSE_TOL = 1e-5
+# positions are refused beyond 1000 km: far past any arm's reach, and squared errors of
+# anything below it stay finite even in float32 (whose squares overflow near 1.8e19)
+MAX_ABS_POSITION_M = 1e6
+
+
+def _check_targets(t: Tensor) -> None:
+    """ValueError naming the first offending rows of (B, 3) or (B, 4, 4) targets."""
+    b = t.shape[0]
+    finite = torch.isfinite(t).reshape(b, -1).all(dim=1)
+    if not bool(finite.all()):
+        bad = (~finite).nonzero()[:, 0].tolist()
+        raise ValueError(f"targets has non-finite values in rows {bad[:10]}")
+    pos = t if t.ndim == 2 else t[:, :3, 3]
+    huge = pos.abs().amax(dim=1) > MAX_ABS_POSITION_M
+    if bool(huge.any()):
+        bad = huge.nonzero()[:, 0].tolist()
+        raise ValueError(
+            f"targets has positions beyond {MAX_ABS_POSITION_M:g} m in rows {bad[:10]} "
+            "(positions are in metres)"
+        )
+    if t.ndim == 2:
+        return
+    t64 = t.detach().to(torch.float64)
+    rot = t64[:, :3, :3]
+    eye = torch.eye(3, dtype=torch.float64, device=t.device)
+    ortho_dev = (rot.transpose(1, 2) @ rot - eye).abs().amax(dim=(1, 2))
+    det_dev = (torch.linalg.det(rot) - 1.0).abs()
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=t.device)
+    bottom_dev = (t64[:, 3, :] - bottom).abs().amax(dim=1)
+    checks = (
+        (bottom_dev, "bottom row is not [0 0 0 1] (max deviation"),
+        (ortho_dev, "rotation block is not orthonormal (max |RᵀR - I|"),
+        (det_dev, "rotation block is not a proper rotation (|det R - 1|"),
+    )
+    for dev, what in checks:
+        bad = dev > POSE_TOL
+        if bool(bad.any()):
+            rows = bad.nonzero()[:, 0].tolist()
+            raise ValueError(
+                f"targets[{rows[0]}] is not a rigid pose: {what} = {float(dev[rows[0]]):.3g} > "
+                f"{POSE_TOL:g}); bad rows {rows[:10]}"
+            )
 
 
 def pose_errors(robot: Robot, q: Tensor, targets: Tensor) -> tuple[Tensor, Tensor | None]:
@@ -41,7 +88,8 @@ class IKProblem:
 
     Args:
         robot: the arm.
-        targets: (B, 3) flange positions [m] (the paper's problem), or (B, 4, 4) flange poses.
+        targets: (B, 3) flange positions [m] (the paper's problem), or (B, 4, 4) flange poses:
+            rigid transforms (see `POSE_TOL`); |position| <= `MAX_ABS_POSITION_M` per axis.
         tol_mm: success threshold on position error [mm] (the paper's 1 mm).
         rot_tol_deg: success threshold on orientation error [deg], full-pose targets only.
     """
@@ -63,10 +111,7 @@ class IKProblem:
             )
         if t.shape[0] == 0:
             raise ValueError("targets is empty (B = 0)")
-        finite = torch.isfinite(t).reshape(t.shape[0], -1).all(dim=1)
-        if not bool(finite.all()):
-            bad = (~finite).nonzero()[:, 0].tolist()
-            raise ValueError(f"targets has non-finite values in rows {bad[:10]}")
+        _check_targets(t)
         if not (self.tol_mm > 0 and math.isfinite(self.tol_mm)):
             raise ValueError(f"tol_mm must be a positive number, got {self.tol_mm}")
         if not (self.rot_tol_deg > 0 and math.isfinite(self.rot_tol_deg)):
