@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
+import numbers
 import time
 from collections.abc import Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import replace
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
@@ -18,7 +20,10 @@ __all__ = [
     "Solver",
     "Stopwatch",
     "check_generator",
+    "check_inputs",
     "check_seeds",
+    "option_float",
+    "option_int",
     "parse_dtype",
     "require_positions",
     "start_points",
@@ -32,7 +37,9 @@ class Solver(Protocol):
 
     ``solve`` must not mutate its inputs and returns tensors on ``problem.targets``' device.
     ``seeds`` (B, S, n) or (B, n) [rad] are initial configurations (an initial population for
-    population methods); solvers that cannot use them ignore them.
+    population methods). Every solver validates seeds and generator through `check_inputs`.
+    A solver that cannot start from seeds sets ``uses_seeds = False`` (a `Pipeline` then hands
+    them on to its next stage as well).
     """
 
     name: str
@@ -88,10 +95,70 @@ def parse_dtype(name: str) -> torch.dtype:
 
 
 def check_generator(problem: IKProblem, generator: torch.Generator | None) -> None:
-    """Refuse a generator on another device than the targets (torch would fail deep inside)."""
+    """Refuse anything but a ``torch.Generator`` (or None) on the targets' device (torch would
+    fail deep inside)."""
+    if generator is None:
+        return
+    if not isinstance(generator, torch.Generator):
+        raise TypeError(
+            f"generator must be a torch.Generator or None, got {type(generator).__name__}; "
+            "e.g. torch.Generator().manual_seed(0)"
+        )
     dev = problem.targets.device
-    if generator is not None and generator.device != dev:
+    if generator.device != dev:
         raise ValueError(f"generator is on {generator.device}, targets on {dev}")
+
+
+def check_inputs(
+    problem: IKProblem,
+    seeds: Tensor | None,
+    generator: torch.Generator | None,
+    dtype: torch.dtype,
+) -> Tensor | None:
+    """The one input check every solver runs first: the generator (`check_generator`) and the
+    seeds (`check_seeds`); returns the seeds as (B, S, n) in ``dtype``, or None."""
+    check_generator(problem, generator)
+    return check_seeds(problem, seeds, dtype)
+
+
+def option_int(name: str, value: Any, low: int | None = None) -> int:
+    """A constructor option that must be an integer (>= ``low``); ValueError naming it.
+
+    Integral floats (``30.0``, as sweeps produce) pass; ``0.5``, bools and NaN do not."""
+    ok = isinstance(value, numbers.Integral) or (
+        isinstance(value, float) and math.isfinite(value) and value.is_integer()
+    )
+    if isinstance(value, bool) or not ok or (low is not None and value < low):
+        bound = "" if low is None else f" >= {low}"
+        raise ValueError(f"{name} must be an integer{bound}, got {value!r}")
+    return int(value)
+
+
+def option_float(
+    name: str,
+    value: Any,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+) -> float:
+    """A constructor option that must be a finite number in [low, high] (``low_open``: > low);
+    ValueError naming it. NaN, infinities and bools never pass."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if ok:
+        value = float(value)
+        ok = math.isfinite(value)
+        if ok and low is not None:
+            ok = value > low if low_open else value >= low
+        if ok and high is not None:
+            ok = value <= high
+    if not ok:
+        lo = "" if low is None else f"{'>' if low_open else '>='} {low:g}"
+        hi = "" if high is None else f"<= {high:g}"
+        bounds = " and ".join(b for b in (lo, hi) if b)
+        raise ValueError(
+            f"{name} must be a finite number{' ' + bounds if bounds else ''}, got {value!r}"
+        )
+    return value
 
 
 def require_positions(problem: IKProblem, who: str) -> None:
@@ -118,7 +185,7 @@ def start_points(
     generator: torch.Generator | None,
 ) -> Tensor:
     """The validated seeds (B, S, n), or ``n_default`` uniform seeds per target without them."""
-    checked = check_seeds(problem, seeds, dtype)
+    checked = check_inputs(problem, seeds, generator, dtype)
     if checked is None:
         return uniform_seeds(problem, problem.batch_size, n_default, dtype, generator)
     return checked
@@ -156,6 +223,11 @@ class Pipeline:
     Per target, the pipeline keeps the best candidate seen at any stage, so adding a stage never
     makes a target worse. Iterations add up; histories concatenate along T.
 
+    Given seeds (B, S, n) are validated once, shown to the first stage, and, when that stage
+    cannot start from seeds (a predictor, ``uses_seeds = False``), handed on with its best q to
+    the first stage that can: a predictor-plus-refiner hybrid refines the prediction and the
+    given seeds together, and a seed that already solves its target comes back with 0 iterations.
+
     Args:
         stages: the solvers, first to last; or a mapping ``{"0": first, "1": second, ...}``,
             ordered by its integer keys (how Hydra composes stages from ``solver/`` configs).
@@ -184,18 +256,26 @@ class Pipeline:
         *,
         generator: torch.Generator | None = None,
     ) -> IKResult:
+        pending = check_inputs(problem, seeds, generator, torch.float64)
         watch = Stopwatch(problem.targets.device)
         best: IKResult | None = None
         histories: list[Tensor] = []
         iterations = None
         for i, stage in enumerate(self.stages):
+            if best is None:
+                stage_seeds = pending
+            else:
+                stage_seeds = best.q.detach().to(torch.float64)[:, None, :]
+                if pending is not None:
+                    stage_seeds = torch.cat([stage_seeds, pending], dim=1)
             with watch(f"{i}:{stage.name}"):
-                res = stage.solve(problem, seeds, generator=generator)
+                res = stage.solve(problem, stage_seeds, generator=generator)
+            if getattr(stage, "uses_seeds", True):
+                pending = None
             iterations = res.iterations if iterations is None else iterations + res.iterations
             if res.history_mm is not None:
                 histories.append(res.history_mm)
             best = res if best is None else _better(best, res)
-            seeds = best.q.detach()[:, None, :]
         assert best is not None
         history = torch.cat(histories) if histories else None
         # the merged candidates were already scored by their stages: no FK again

@@ -23,6 +23,7 @@ from torch import Tensor
 
 from ikml.solvers.base import (
     Stopwatch,
+    option_int,
     parse_dtype,
     require_positions,
     start_points,
@@ -99,14 +100,12 @@ class CCD:
         compact: bool = True,
         callback: Callable[[int, Tensor], None] | None = None,
     ) -> None:
-        if int(max_iters) < 1:
-            raise ValueError(f"max_iters must be >= 1, got {max_iters}")
-        if int(n_starts) < 1:
-            raise ValueError(f"n_starts must be >= 1, got {n_starts}")
         if order not in ("backward", "forward"):
             raise ValueError(f"order must be 'backward' or 'forward', got {order!r}")
         self.name = name
-        self.max_iters, self.n_starts, self.order = int(max_iters), int(n_starts), order
+        self.max_iters = option_int("max_iters", max_iters, 1)
+        self.n_starts = option_int("n_starts", n_starts, 1)
+        self.order = order
         self.dtype = parse_dtype(dtype)
         self.compact = bool(compact)
         self.callback = callback

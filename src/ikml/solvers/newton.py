@@ -22,7 +22,14 @@ import torch
 from torch import Tensor
 
 from ikml.robot import Robot
-from ikml.solvers.base import Stopwatch, parse_dtype, start_points, uniform_seeds
+from ikml.solvers.base import (
+    Stopwatch,
+    option_float,
+    option_int,
+    parse_dtype,
+    start_points,
+    uniform_seeds,
+)
 from ikml.types import IKProblem, IKResult
 
 __all__ = [
@@ -165,21 +172,16 @@ class LeastSquaresRefiner:
         callback: Callable[[int, Tensor], None] | None = None,
         compile: bool = False,
     ) -> None:
-        if int(max_iters) < 1:
-            raise ValueError(f"max_iters must be >= 1, got {max_iters}")
-        if n_seeds is not None and int(n_seeds) < 1:
-            raise ValueError(f"n_seeds must be >= 1 or None, got {n_seeds}")
-        retries = [int(r) for r in retries]
-        if any(r < 1 for r in retries):
-            raise ValueError(f"retries must be positive seed counts, got {retries}")
-        if not rot_weight > 0:
-            raise ValueError(f"rot_weight must be > 0, got {rot_weight}")
         self.name = name
-        self.max_iters = int(max_iters)
-        self.n_seeds = None if n_seeds is None else int(n_seeds)
-        self.retries = retries
-        self.refine_joints = None if refine_joints is None else [int(j) for j in refine_joints]
-        self.rot_weight = float(rot_weight)
+        self.max_iters = option_int("max_iters", max_iters, 1)
+        self.n_seeds = None if n_seeds is None else option_int("n_seeds", n_seeds, 1)
+        self.retries = [option_int("retries", r, 1) for r in retries]
+        self.refine_joints = (
+            None
+            if refine_joints is None
+            else [option_int("refine_joints", j, 0) for j in refine_joints]
+        )
+        self.rot_weight = option_float("rot_weight", rot_weight, 0.0, low_open=True)
         self.dtype = parse_dtype(dtype)
         self.differentiable = bool(differentiable)
         self.callback = callback
@@ -447,8 +449,12 @@ class NewtonRaphson(LeastSquaresRefiner):
         **kwargs,
     ) -> None:
         super().__init__(name=name, max_iters=max_iters, **kwargs)
-        self.eps = float(eps)
-        self.max_step_rad = None if max_step_rad is None else float(max_step_rad)
+        self.eps = option_float("eps", eps, 0.0)
+        self.max_step_rad = (
+            None
+            if max_step_rad is None
+            else option_float("max_step_rad", max_step_rad, 0.0, low_open=True)
+        )
 
     def step(self, jac: Tensor, e: Tensor) -> Tensor:
         lam = torch.full(e.shape[1:], self.eps, dtype=e.dtype, device=e.device)
@@ -472,10 +478,8 @@ class LevenbergMarquardt(LeastSquaresRefiner):
         self, name: str = "lm", k: float = 0.1, lambda_min: float = 1e-9, **kwargs
     ) -> None:
         super().__init__(name=name, **kwargs)
-        if not k >= 0 or not lambda_min > 0:
-            raise ValueError(f"need k >= 0 and lambda_min > 0, got k={k}, lambda_min={lambda_min}")
-        self.k = float(k)
-        self.lambda_min = float(lambda_min)
+        self.k = option_float("k", k, 0.0)
+        self.lambda_min = option_float("lambda_min", lambda_min, 0.0, low_open=True)
 
     def step(self, jac: Tensor, e: Tensor) -> Tensor:
         lam = self.k * 0.5 * (e * e).sum(dim=0) + self.lambda_min

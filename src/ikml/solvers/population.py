@@ -30,8 +30,9 @@ from torch import Tensor
 from ikml.robot import Robot
 from ikml.solvers.base import (
     Stopwatch,
-    check_generator,
-    check_seeds,
+    check_inputs,
+    option_float,
+    option_int,
     parse_dtype,
     require_positions,
 )
@@ -130,14 +131,12 @@ def _take(x: Tensor, idx: Tensor) -> Tensor:
 
 def _check_positive(**values: float) -> None:
     for key, value in values.items():
-        if not value > 0:
-            raise ValueError(f"{key} must be > 0, got {value}")
+        option_float(key, value, 0.0, low_open=True)
 
 
 def _check_prob(**values: float) -> None:
     for key, value in values.items():
-        if not 0.0 <= value <= 1.0:
-            raise ValueError(f"{key} must be in [0, 1], got {value}")
+        option_float(key, value, 0.0, 1.0)
 
 
 class PopulationSolver:
@@ -170,13 +169,9 @@ class PopulationSolver:
         compact: bool = True,
         callback: Callable[[int, Tensor], None] | None = None,
     ) -> None:
-        if int(pop_size) < 1:
-            raise ValueError(f"pop_size must be >= 1, got {pop_size}")
-        if int(max_iters) < 1:
-            raise ValueError(f"max_iters must be >= 1, got {max_iters}")
         self.name = name
-        self.pop_size = int(pop_size)
-        self.max_iters = int(max_iters)
+        self.pop_size = option_int("pop_size", pop_size, 1)
+        self.max_iters = option_int("max_iters", max_iters, 1)
         self.dtype = parse_dtype(dtype)
         self.compact = bool(compact)
         self.callback = callback
@@ -226,7 +221,7 @@ class PopulationSolver:
         so far after every iteration, ``history_mm (T + 1, B)`` (row 0 = initial population).
         """
         require_positions(problem, self.name)
-        check_generator(problem, generator)
+        seeds = check_inputs(problem, seeds, generator, self.dtype)
         with torch.no_grad():
             return self._solve(problem, seeds, generator)
 
@@ -234,7 +229,6 @@ class PopulationSolver:
         robot, b, dev = problem.robot, problem.batch_size, problem.targets.device
         watch = Stopwatch(dev)
         with watch(self.name):
-            seeds = check_seeds(problem, seeds, self.dtype)
             targets = problem.targets.to(self.dtype)
             lim = robot.limits.to(device=dev, dtype=self.dtype)
             bounds = Bounds(lim[:, 0].contiguous(), lim[:, 1].contiguous())
@@ -356,9 +350,8 @@ class PSO(PopulationSolver):
         **kwargs,
     ) -> None:
         super().__init__(name, pop_size, max_iters, **kwargs)
-        if not (c1 >= 0 and c2 >= 0):
-            raise ValueError(f"c1 and c2 must be >= 0, got c1={c1}, c2={c2}")
-        self.w, self.c1, self.c2 = float(w), float(c1), float(c2)
+        self.w = option_float("w", w)
+        self.c1, self.c2 = option_float("c1", c1, 0.0), option_float("c2", c2, 0.0)
 
     def init(self, pop, fit, bounds, gen):
         v = 2 * torch.rand(pop.shape, generator=gen, dtype=pop.dtype, device=pop.device) - 1
@@ -474,15 +467,10 @@ class GA(PopulationSolver):
     ) -> None:
         super().__init__(name, pop_size, max_iters, **kwargs)
         _check_prob(mutation_rate=mutation_rate, crossover_rate=crossover_rate)
-        if int(tournament_size) < 1:
-            raise ValueError(f"tournament_size must be >= 1, got {tournament_size}")
-        if not blend_alpha >= 0:
-            raise ValueError(f"blend_alpha must be >= 0, got {blend_alpha}")
         self.mutation_rate, self.crossover_rate = float(mutation_rate), float(crossover_rate)
-        self.tournament_size, self.blend_alpha = int(tournament_size), float(blend_alpha)
-        if int(bits) < 1:
-            raise ValueError(f"bits must be >= 1, got {bits}")
-        self.bits = int(bits)
+        self.tournament_size = option_int("tournament_size", tournament_size, 1)
+        self.blend_alpha = option_float("blend_alpha", blend_alpha, 0.0)
+        self.bits = option_int("bits", bits, 1)
 
     def init(self, pop, fit, bounds, gen):
         return PopState(pop, fit)
@@ -556,8 +544,8 @@ class DE(PopulationSolver):
         if self.pop_size < 4:
             raise ValueError(f"DE needs pop_size >= 4, got {self.pop_size}")
         if isinstance(mutation, int | float):
-            mutation = (float(mutation), float(mutation))
-        mutation = tuple(float(m) for m in mutation)
+            mutation = (mutation, mutation)
+        mutation = tuple(option_float("mutation", m, 0.0, 2.0) for m in mutation)
         if len(mutation) != 2 or not 0 <= mutation[0] <= mutation[1] <= 2:
             raise ValueError(
                 f"mutation must be F or (lo, hi) with 0 <= lo <= hi <= 2, got {mutation}"
@@ -654,14 +642,11 @@ class SA(PopulationSolver):
     ) -> None:
         super().__init__(name, pop_size, max_iters, **kwargs)
         _check_positive(t_max=t_max, t_min=t_min, m=m, quench=quench)
+        option_float("n", n)
         if not t_min < t_max:
             raise ValueError(f"need t_min < t_max, got t_min={t_min}, t_max={t_max}")
-        if int(chain_length) < 1 or int(max_stay_counter) < 0:
-            raise ValueError(
-                f"need chain_length >= 1 and max_stay_counter >= 0, got "
-                f"{chain_length}, {max_stay_counter}"
-            )
-        self.chain_length, self.max_stay_counter = int(chain_length), int(max_stay_counter)
+        self.chain_length = option_int("chain_length", chain_length, 1)
+        self.max_stay_counter = option_int("max_stay_counter", max_stay_counter, 0)
         self.steps_per_iter = self.chain_length
         self.t_max, self.t_min = float(t_max), float(t_min)
         self.quench = float(quench)
@@ -769,10 +754,8 @@ class AFSA(PopulationSolver):
         **kwargs,
     ) -> None:
         super().__init__(name, pop_size, max_iters, **kwargs)
-        if int(max_try_num) < 1:
-            raise ValueError(f"max_try_num must be >= 1, got {max_try_num}")
+        self.max_try_num = option_int("max_try_num", max_try_num, 1)
         _check_positive(step=step, visual=visual, q=q, delta=delta)
-        self.max_try_num = int(max_try_num)
         self.step, self.visual, self.q, self.delta = (
             float(step),
             float(visual),

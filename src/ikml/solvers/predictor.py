@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from ikml.models.base import Predictor, check_robot, load_predictor
-from ikml.solvers.base import Stopwatch
+from ikml.solvers.base import Stopwatch, check_inputs, option_float, option_int
 from ikml.types import IKProblem, IKResult, pose_errors
 
 __all__ = ["PredictorSolver"]
@@ -28,9 +28,14 @@ class PredictorSolver:
             perturbations of it; the one with the lowest position error is returned.
         jitter_rad: standard deviation of those perturbations [rad].
 
-    ``solve`` ignores seeds, reports ``iterations = 0`` and returns q (B, n) float64, clamped to
-    the joint limits, on the targets' device. Full-pose targets are predicted from their position.
+    ``solve`` reports ``iterations = 0`` and returns q (B, n) float64, clamped to the joint
+    limits, on the targets' device. Full-pose targets are predicted from their position. Seeds
+    (validated like every solver's) do not change the prediction, but where the best given seed
+    already solves its target, that seed is returned instead (``uses_seeds`` is False: it does
+    not start from them, so a `Pipeline` also hands them on to its next stage).
     """
+
+    uses_seeds = False
 
     def __init__(
         self,
@@ -39,14 +44,10 @@ class PredictorSolver:
         n_samples: int = 1,
         jitter_rad: float = 0.0,
     ) -> None:
-        if int(n_samples) < 1:
-            raise ValueError(f"n_samples must be >= 1, got {n_samples}")
-        if float(jitter_rad) < 0:
-            raise ValueError(f"jitter_rad must be >= 0, got {jitter_rad}")
+        self.n_samples = option_int("n_samples", n_samples, 1)
+        self.jitter_rad = option_float("jitter_rad", jitter_rad, 0.0)
         self._predictor = predictor
         self.name = str(name)
-        self.n_samples = int(n_samples)
-        self.jitter_rad = float(jitter_rad)
 
     @property
     def predictor(self) -> Predictor:
@@ -64,6 +65,7 @@ class PredictorSolver:
         *,
         generator: torch.Generator | None = None,
     ) -> IKResult:
+        seeds = check_inputs(problem, seeds, generator, torch.float64)
         predictor = self.predictor
         robot = problem.robot
         meta: dict[str, Any] = getattr(predictor, "meta", {}) or {}
@@ -84,6 +86,9 @@ class PredictorSolver:
         if self.n_samples > 1:
             with watch("jitter"):
                 q = self._best_of_jittered(problem, q, generator)
+        if seeds is not None:
+            with watch("seeds"):
+                q = _keep_solving_seeds(problem, q, seeds)
         return problem.result(q, 0, watch.total_s, watch.times_s)
 
     def _best_of_jittered(
@@ -102,3 +107,15 @@ class PredictorSolver:
         score = err_m if rot is None else err_m + rot * 0.1  # 1 rad ~ 100 mm
         best = score.reshape(b, s).argmin(dim=1)
         return cands[torch.arange(b, device=q.device), best]
+
+
+def _keep_solving_seeds(problem: IKProblem, q: Tensor, seeds: Tensor) -> Tensor:
+    """q (B, n) with each target's best seed (B, S, n) put in where that seed already solves it."""
+    b, s, n = seeds.shape
+    targets = problem.targets.to(torch.float64)
+    rep = targets.repeat_interleave(s, dim=0) if s > 1 else targets
+    err_m, rot = pose_errors(problem.robot, seeds.reshape(b * s, n), rep)
+    solved = problem.converged(err_m, rot).reshape(b, s)
+    pick = torch.where(solved, err_m.reshape(b, s), torch.inf).argmin(dim=1)
+    best_seed = seeds[torch.arange(b, device=seeds.device), pick]
+    return torch.where(solved.any(dim=1)[:, None], best_seed, q)

@@ -24,6 +24,8 @@ from torch import Tensor
 from ikml.robot import Robot
 from ikml.solvers.base import (
     Stopwatch,
+    option_float,
+    option_int,
     require_positions,
     start_points,
 )
@@ -116,14 +118,11 @@ class ScipyMinimizer:
         stop_at_tol: bool = True,
         n_workers: int = 1,
     ) -> None:
-        if int(n_starts) < 1:
-            raise ValueError(f"n_starts must be >= 1, got {n_starts}")
-        if int(n_workers) < -1:
-            raise ValueError(f"n_workers must be >= -1, got {n_workers}")
         self.name, self.method = name, str(method)
         self.options = dict(options or {})
-        self.n_starts, self.stop_at_tol = int(n_starts), bool(stop_at_tol)
-        self.n_workers = int(n_workers)
+        self.n_starts = option_int("n_starts", n_starts, 1)
+        self.stop_at_tol = bool(stop_at_tol)
+        self.n_workers = option_int("n_workers", n_workers, -1)
 
     def solve(
         self,
@@ -201,10 +200,10 @@ class NelderMead(ScipyMinimizer):
         **kwargs,
     ) -> None:
         options = {
-            "maxiter": int(max_iters),
+            "maxiter": option_int("max_iters", max_iters, 1),
             "adaptive": bool(adaptive),
-            "xatol": float(xatol),
-            "fatol": float(fatol),
+            "xatol": option_float("xatol", xatol, 0.0, low_open=True),
+            "fatol": option_float("fatol", fatol, 0.0, low_open=True),
         }
         super().__init__(name, "Nelder-Mead", options, **kwargs)
 
@@ -227,5 +226,9 @@ class COBYLA(ScipyMinimizer):
         tol: float = 1e-8,
         **kwargs,
     ) -> None:
-        options = {"maxiter": int(max_iters), "rhobeg": float(rhobeg), "tol": float(tol)}
+        options = {
+            "maxiter": option_int("max_iters", max_iters, 1),
+            "rhobeg": option_float("rhobeg", rhobeg, 0.0, low_open=True),
+            "tol": option_float("tol", tol, 0.0, low_open=True),
+        }
         super().__init__(name, "COBYLA", options, **kwargs)
