@@ -10,7 +10,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.paths import conf_dir
+from ikml.config import build
+from ikml.paths import check_name, conf_dir, valid_name
 from ikml.robot import Robot, load_robot
 from ikml.solvers.base import Solver
 from ikml.types import IKProblem, IKResult
@@ -27,6 +28,7 @@ def available_methods() -> list[str]:
 
 
 def _method_group(method: str) -> str:
+    check_name(method, "method")
     for group in _GROUPS:
         if (conf_dir() / group / f"{method}.yaml").is_file():
             return group
@@ -43,10 +45,10 @@ def get_solver(method: str = "lm", robot: str = "iiwa7", **overrides: Any) -> So
     """
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
-    from hydra.utils import instantiate
     from omegaconf import OmegaConf, open_dict
 
     group = _method_group(method)
+    check_name(robot, "robot")
     if GlobalHydra.instance().is_initialized():
         cfg = compose("solve", overrides=[f"+{group}={method}", f"robot={robot}"])
     else:
@@ -59,7 +61,7 @@ def get_solver(method: str = "lm", robot: str = "iiwa7", **overrides: Any) -> So
                 options = sorted(k for k in node if not str(k).startswith("_"))
                 raise ValueError(f"method {method!r} has no option {key!r}; options: {options}")
             OmegaConf.update(node, key, value, merge=False)
-    solver = instantiate(node, _convert_="partial")
+    solver = build(node, f"method {method!r}", _convert_="partial")
     if not isinstance(solver, Solver):
         raise ValueError(
             f"config {group}/{method}.yaml built a {type(solver).__name__}, not a Solver"
@@ -72,11 +74,16 @@ def _as_tensor(x: Any, name: str, device: torch.device | str | None) -> Tensor:
         t = x
     elif isinstance(x, np.ndarray | list | tuple):
         try:
-            t = torch.as_tensor(np.asarray(x, dtype=np.float64))
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{name} must be numeric: {exc}") from exc
+            arr = np.asarray(x)
+        except (TypeError, ValueError) as exc:  # ragged nested lists
+            raise ValueError(f"{name} must be a numeric array: {exc}") from exc
+        if arr.dtype.kind not in "biuf":  # complex, strings, objects: nothing to cast silently
+            raise ValueError(f"{name} must be real numbers, got dtype {arr.dtype}")
+        t = torch.as_tensor(arr)
     else:
         raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(x).__name__}")
+    if t.is_complex() or t.dtype == torch.bool:
+        raise ValueError(f"{name} must be real numbers, got dtype {t.dtype}")
     if not t.is_floating_point():
         t = t.to(torch.float64)
     return t if device is None else t.to(device)
@@ -113,7 +120,7 @@ def solve(
     problem = IKProblem(robot_obj, targets_t, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
     seeds_t = None if seeds is None else _as_tensor(seeds, "seeds", targets_t.device)
     name = robot if isinstance(robot, str) else robot_obj.name
-    if not (conf_dir() / "robot" / f"{name}.yaml").is_file():
+    if not valid_name(name) or not (conf_dir() / "robot" / f"{name}.yaml").is_file():
         name = "iiwa7"
     solver = get_solver(method, robot=name, **overrides)
     generator = torch.Generator(device=targets_t.device).manual_seed(int(seed))
