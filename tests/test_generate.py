@@ -84,7 +84,7 @@ def test_generate_other_robot_and_seed(tmp_path):
 
 
 def test_bad_figure_count(tmp_path):
-    with pytest.raises(ValueError, match="n_figure_points must be > 0, got 0"):
+    with pytest.raises(ValueError, match="n_figure_points must be an integer >= 1, got 0"):
         generate(_cfg(tmp_path, "n_figure_points=0"))
 
 

@@ -17,26 +17,60 @@ from typing import Any
 import hydra
 import numpy as np
 import torch
-from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
+from ikml import cli
+from ikml.config import build, get_float, get_int
 from ikml.io import atomic_path, upsert_csv, write_json_atomic
 from ikml.metrics import TABLE5_COLUMNS, convergence_curve, pad_histories, table5_row
-from ikml.paths import conf_dir
+from ikml.paths import check_name, conf_dir
 from ikml.robot import Robot
 from ikml.solvers import LevenbergMarquardt, Solver
 from ikml.types import IKProblem
 
-__all__ = ["evaluate", "main"]
+__all__ = ["evaluate", "main", "validate"]
 
 log = logging.getLogger(__name__)
 
 
-def _device(name: str) -> torch.device:
+def _device(name: object) -> torch.device:
+    """``eval.device``: ``auto``, ``cpu``, ``cuda`` or ``cuda:<i>``; ValueError when torch cannot
+    use it here."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    try:
+        device = torch.device(str(name))
+    except (RuntimeError, ValueError) as exc:
+        raise ValueError(f"eval.device must be auto, cpu or cuda[:i], got {name!r}") from exc
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            f"eval.device={name} but torch sees no CUDA device here; use eval.device=auto or cpu"
+        )
+    if device.type == "cuda" and device.index is not None:
+        if device.index >= torch.cuda.device_count():
+            raise ValueError(
+                f"eval.device={name} but there are {torch.cuda.device_count()} CUDA devices"
+            )
+    return device
+
+
+def validate(cfg: DictConfig) -> None:
+    """Every eval option this stage reads, checked before anything runs (ValueError names it)."""
+    _method(cfg)
+    check_name(OmegaConf.select(cfg, "robot.name"), "robot")
+    get_int(cfg, "eval.n_targets", 1)
+    get_int(cfg, "eval.seed", 0)
+    get_int(cfg, "eval.solve_seed", 0)
+    get_int(cfg, "eval.warmup", 0)
+    get_float(cfg, "eval.tol_mm", positive=True)
+    for flag in ("batch", "reference_check"):
+        if not isinstance(cfg.eval.get(flag), bool):
+            raise ValueError(f"eval.{flag} must be true or false, got {cfg.eval.get(flag)!r}")
+    _device(cfg.eval.device)
+    label = cfg.eval.get("label")
+    if label is not None:
+        check_name(label, "eval.label")
 
 
 def _sync(device: torch.device) -> None:
@@ -111,14 +145,15 @@ def _solve_batch(solver: Solver, robot: Robot, targets, cfg) -> dict[str, Any]:
 def evaluate(cfg: DictConfig) -> dict[str, Any]:
     """Run one method under the paper's protocol; write metrics.json, table5.csv, the
     convergence curve and TensorBoard scalars. Returns the flat ``eval/...`` metrics."""
+    validate(cfg)
     group, node = _method(cfg)
     ecfg = cfg.eval
-    device = _device(str(ecfg.device))
-    robot: Robot = instantiate(cfg.robot)
-    solver = instantiate(node, _convert_="partial")
+    device = _device(ecfg.device)
+    robot: Robot = build(cfg.robot, "robot")
+    solver = build(node, f"{group} config", _convert_="partial")
     if not isinstance(solver, Solver):
         raise ValueError(f"{group} config built a {type(solver).__name__}, not a Solver")
-    sampler = instantiate(ecfg.sampler)
+    sampler = build(ecfg.sampler, "eval.sampler")
     targets = sampler.sample(
         robot, int(ecfg.n_targets), generator=torch.Generator().manual_seed(int(ecfg.seed))
     )
@@ -213,10 +248,8 @@ def _tensorboard(log_dir: Path, row: dict, curve: dict | None) -> None:
 
 @hydra.main(config_path=str(conf_dir()), config_name="eval", version_base="1.3")
 def main(cfg: DictConfig) -> float:
-    try:
+    with cli.failures("eval", cfg):  # bad config or missing checkpoint: one line, no traceback
         metrics = evaluate(cfg)
-    except ValueError as exc:  # bad config or missing checkpoint: one clear line, no traceback
-        raise SystemExit(f"ikml.eval: {exc}") from None
     width = max(len(k) for k in metrics)
     for key, value in metrics.items():
         print(
@@ -228,4 +261,4 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main, "eval", "eval", validate)

@@ -14,19 +14,33 @@ from typing import Any
 
 import hydra
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
+from ikml import cli
+from ikml.config import build, get_int
 from ikml.io import write_json_atomic
-from ikml.paths import conf_dir
+from ikml.paths import check_name, conf_dir
 
-__all__ = ["format_summary", "generate", "main"]
+__all__ = ["format_summary", "generate", "main", "validate"]
 
 log = logging.getLogger(__name__)
 
 
-def _figures(cfg: DictConfig, robot, ds, out_dir: Path) -> list[str]:
-    from hydra.utils import instantiate
+def validate(cfg: DictConfig) -> None:
+    """The options this stage reads, checked before anything runs (ValueError names it)."""
+    from ikml.data import data_spec
 
+    check_name(OmegaConf.select(cfg, "robot.name"), "robot")
+    data_spec(cfg.data)
+    get_int(cfg, "n_figure_points", 1)
+    get_int(cfg, "seed", 0)
+    if not isinstance(cfg.get("force"), bool) or not isinstance(cfg.get("figures"), bool):
+        raise ValueError(
+            f"force and figures must be true or false, got {cfg.force!r}, {cfg.figures!r}"
+        )
+
+
+def _figures(cfg: DictConfig, robot, ds, out_dir: Path) -> list[str]:
     from ikml.viz import plot_sampling, plot_task_space
     from ikml.workspace import sample_ball, sample_paper_eq5, sample_sphere
 
@@ -36,7 +50,7 @@ def _figures(cfg: DictConfig, robot, ds, out_dir: Path) -> list[str]:
     gen = torch.Generator().manual_seed(int(cfg.seed))
     pos = torch.cat([ds.pos_train, ds.pos_test])
     pick = torch.randperm(pos.shape[0], generator=gen)[:n]
-    sampler = instantiate(cfg.sampler)
+    sampler = build(cfg.sampler, "sampler")
     reachable = sampler.sample(robot, n, generator=gen)
     fig2 = plot_task_space(robot, pos[pick], out_dir / "fig2_task_space.png", reachable_m=reachable)
     samples = {
@@ -61,6 +75,7 @@ def generate(cfg: DictConfig) -> dict[str, Any]:
     from ikml.robot import load_robot
 
     t0 = time.perf_counter()
+    validate(cfg)
     robot = load_robot(cfg.robot)
     ds, generated = prepare_dataset(robot, cfg.data, cfg.paths.data_dir, force=bool(cfg.force))
     pos = torch.cat([ds.pos_train, ds.pos_test])
@@ -110,8 +125,10 @@ def format_summary(summary: dict[str, Any]) -> str:
 @hydra.main(config_path=str(conf_dir()), config_name="generate", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point: run `generate` and print its summary."""
-    print(format_summary(generate(cfg)))
+    with cli.failures("generate", cfg):  # bad config or data: one line, no traceback
+        summary = generate(cfg)
+    print(format_summary(summary))
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main, "generate", "generate", validate)

@@ -22,14 +22,15 @@ from typing import Any
 import hydra
 import numpy as np
 import torch
-from hydra.utils import instantiate
 from omegaconf import DictConfig
 
+from ikml import cli
+from ikml.config import build
 from ikml.io import atomic_path
 from ikml.paths import conf_dir
 from ikml.robot import Robot
 
-__all__ = ["PAPER_TABLE4", "PAPER_TABLE5", "build_report", "main", "tuning_table"]
+__all__ = ["PAPER_TABLE4", "PAPER_TABLE5", "build_report", "main", "tuning_table", "validate"]
 
 log = logging.getLogger(__name__)
 
@@ -439,13 +440,34 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
     }
 
 
+def check_log_dir(log_dir: Path) -> None:
+    """ValueError unless ``log_dir`` holds something to report (tables or stage runs)."""
+    if not log_dir.is_dir():
+        raise ValueError(f"paths.log_dir {str(log_dir)!r} does not exist; nothing to report")
+    found = [n for n in ("table4.csv", "table5.csv") if (log_dir / n).is_file()]
+    found += [n for n in ("eval", "train", "generate") if any((log_dir / n).glob("**/*.json"))]
+    if not found:
+        raise ValueError(
+            f"paths.log_dir {str(log_dir)!r} has no table4.csv, table5.csv or stage runs; run "
+            "`python -m ikml.train` or `python -m ikml.eval` first"
+        )
+
+
+def validate(cfg: DictConfig) -> None:
+    """Refuse a report of nothing before Hydra makes a run folder."""
+    check_log_dir(Path(cfg.paths.log_dir))
+
+
 @hydra.main(config_path=str(conf_dir()), config_name="report", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    robot = instantiate(cfg.robot)
-    out = build_report(Path(cfg.paths.log_dir), Path(cfg.paths.ckpt_dir), robot, Path(cfg.out_dir))
+    with cli.failures("report", cfg):
+        robot = build(cfg.robot, "robot")
+        log_dir = Path(cfg.paths.log_dir)
+        check_log_dir(log_dir)
+        out = build_report(log_dir, Path(cfg.paths.ckpt_dir), robot, Path(cfg.out_dir))
     print(f"report: {out['html']}\n        {out['markdown']}")
     print(f"tables: {', '.join(out['tables'])}\nfigures: {', '.join(out['figures'])}")
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main, "report", "report", validate)

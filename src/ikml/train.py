@@ -28,12 +28,15 @@ from omegaconf import DictConfig, OmegaConf
 
 import ikml
 import ikml.paths
+from ikml import cli
+from ikml.config import build, get_int
 from ikml.io import upsert_csv, write_json_atomic
 from ikml.metrics_ml import fitness_mm, fitness_targets, regression_metrics
 from ikml.models.base import Predictor, TrainData, save_checkpoint
+from ikml.paths import check_name
 from ikml.robot import Robot, load_robot
 
-__all__ = ["TABLE4_COLUMNS", "main", "train", "upsert_table4"]
+__all__ = ["TABLE4_COLUMNS", "main", "train", "upsert_table4", "validate"]
 
 log = logging.getLogger(__name__)
 
@@ -66,13 +69,27 @@ def upsert_table4(path: Path, row: dict[str, Any]) -> None:
     upsert_csv(path, row, key=("robot", "model"), columns=TABLE4_COLUMNS)
 
 
-def _instantiate_dict(node: DictConfig | None) -> list[Any]:
+def _instantiate_dict(node: DictConfig | None, what: str) -> list[Any]:
     """Every entry of a group like ``callbacks``/``logger`` that has a ``_target_``."""
-    from hydra.utils import instantiate
-
     if not node:
         return []
-    return [instantiate(v) for v in node.values() if isinstance(v, DictConfig) and "_target_" in v]
+    return [
+        build(v, f"{what}.{k}")
+        for k, v in node.items()
+        if isinstance(v, DictConfig) and "_target_" in v
+    ]
+
+
+def validate(cfg: DictConfig) -> None:
+    """The options naming paths and sizes, checked before anything runs (ValueError names it)."""
+    from ikml.data import data_spec
+
+    check_name(cfg.label, "label")
+    check_name(OmegaConf.select(cfg, "robot.name"), "robot")
+    data_spec(cfg.data)
+    get_int(cfg, "n_fitness_targets", 1)
+    get_int(cfg, "fitness_seed", 0)
+    get_int(cfg, "seed", 0)
 
 
 def _inference_time_s(predictor: Predictor, targets: torch.Tensor, repeats: int = 3) -> float:
@@ -104,20 +121,19 @@ def evaluate_predictor(
 
 def train(cfg: DictConfig) -> dict[str, Any]:
     """Train, evaluate and save the model of ``cfg``; returns the flat metric dict."""
-    from hydra.utils import instantiate
-
     from ikml.data import ensure_dataset
 
+    validate(cfg)
     robot = load_robot(cfg.robot)
-    ds = ensure_dataset(robot, cfg.data, cfg.paths.data_dir)
-    data = TrainData(ds.pos_train, ds.q_train, ds.pos_test, ds.q_test)
-    predictor: Predictor = instantiate(cfg.model, _convert_="partial")
+    predictor: Predictor = build(cfg.model, "model", _convert_="partial")
     if not isinstance(predictor, Predictor):
         raise ValueError(f"model config built a {type(predictor).__name__}, not a Predictor")
+    ds = ensure_dataset(robot, cfg.data, cfg.paths.data_dir)
+    data = TrainData(ds.pos_train, ds.q_train, ds.pos_test, ds.q_test)
 
-    loggers = _instantiate_dict(cfg.get("logger"))
-    callbacks = _instantiate_dict(cfg.get("callbacks"))
-    trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    loggers = _instantiate_dict(cfg.get("logger"), "logger")
+    callbacks = _instantiate_dict(cfg.get("callbacks"), "callbacks")
+    trainer = build(cfg.trainer, "trainer", callbacks=callbacks, logger=loggers or False)
 
     save_dir = Path(cfg.save_dir)
     log.info(
@@ -193,11 +209,14 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 def main(cfg: DictConfig) -> float:
     import lightning as L
 
-    if cfg.get("torch_threads"):
-        # per run, not per import: small nets on a shared CPU run faster on fewer threads
-        torch.set_num_threads(int(cfg.torch_threads))
-    L.seed_everything(int(cfg.seed), workers=True)
-    metrics = train(cfg)
+    with cli.failures("train", cfg):  # bad config or data: one line, no traceback
+        if cfg.get("torch_threads"):
+            # per run, not per import: small nets on a shared CPU run faster on fewer threads
+            torch.set_num_threads(get_int(cfg, "torch_threads", 1))
+        # lightning announces the seed on stderr; it belongs in the run's log
+        seed = L.seed_everything(get_int(cfg, "seed", 0), workers=True, verbose=False)
+        log.info("seed set to %d", seed)
+        metrics = train(cfg)
     print(
         f"{cfg.label}: "
         + ", ".join(
@@ -210,4 +229,4 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main, "train", "train", validate)
