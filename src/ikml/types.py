@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -38,26 +39,59 @@ def _check_targets(t: Tensor) -> None:
         )
     if t.ndim == 2:
         return
-    t64 = t.detach().to(torch.float64)
-    rot = t64[:, :3, :3]
-    eye = torch.eye(3, dtype=torch.float64, device=t.device)
-    ortho_dev = (rot.transpose(1, 2) @ rot - eye).abs().amax(dim=(1, 2))
-    det_dev = (torch.linalg.det(rot) - 1.0).abs()
-    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=t.device)
-    bottom_dev = (t64[:, 3, :] - bottom).abs().amax(dim=1)
-    checks = (
-        (bottom_dev, "bottom row is not [0 0 0 1] (max deviation"),
-        (ortho_dev, "rotation block is not orthonormal (max |RᵀR - I|"),
-        (det_dev, "rotation block is not a proper rotation (|det R - 1|"),
-    )
-    for dev, what in checks:
-        bad = dev > POSE_TOL
-        if bool(bad.any()):
-            rows = bad.nonzero()[:, 0].tolist()
+    # entries batch last, m[4 i + j] = T[:, i, j] (16, B); numpy on the CPU, where a few dozen
+    # tiny torch ops would cost more than the solve of one target
+    m = t.detach().to(torch.float64).reshape(b, 16).T
+    if t.device.type == "cpu":
+        m = np.ascontiguousarray(m.numpy())
+        devs = _rigidity_deviations(m, np.maximum)
+    else:
+        devs = tuple(d.cpu().numpy() for d in _rigidity_deviations(m.contiguous(), torch.maximum))
+    for dev, what in zip(
+        devs,
+        (
+            "bottom row is not [0 0 0 1] (max deviation",
+            "rotation block is not orthonormal (max |RᵀR - I|",
+            "rotation block is not a proper rotation (|det R - 1|",
+        ),
+    ):
+        rows = np.flatnonzero(dev > POSE_TOL).tolist()
+        if rows:
             raise ValueError(
                 f"targets[{rows[0]}] is not a rigid pose: {what} = {float(dev[rows[0]]):.3g} > "
                 f"{POSE_TOL:g}); bad rows {rows[:10]}"
             )
+
+
+def _rigidity_deviations(m, maximum) -> tuple:
+    """From the 16 entries of B poses batch last (numpy or torch, (16, B)): the worst deviation
+    of the bottom row from [0 0 0 1], of RᵀR from I and of det R from 1, each (B,)."""
+    c0, c1, c2 = (m[0], m[4], m[8]), (m[1], m[5], m[9]), (m[2], m[6], m[10])
+
+    def dot(u, v):
+        return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+    def worst(*values):
+        out = abs(values[0])
+        for v in values[1:]:
+            out = maximum(out, abs(v))
+        return out
+
+    cross = (
+        c1[1] * c2[2] - c1[2] * c2[1],
+        c1[2] * c2[0] - c1[0] * c2[2],
+        c1[0] * c2[1] - c1[1] * c2[0],
+    )
+    bottom = worst(m[12], m[13], m[14], m[15] - 1.0)
+    ortho = worst(
+        dot(c0, c0) - 1.0,
+        dot(c1, c1) - 1.0,
+        dot(c2, c2) - 1.0,
+        dot(c0, c1),
+        dot(c0, c2),
+        dot(c1, c2),
+    )
+    return bottom, ortho, abs(dot(c0, cross) - 1.0)
 
 
 def pose_errors(robot: Robot, q: Tensor, targets: Tensor) -> tuple[Tensor, Tensor | None]:
