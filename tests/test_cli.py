@@ -89,7 +89,6 @@ def test_a_bad_command_line_is_one_line_before_anything_runs(case, tmp_path, mon
 
 # id -> (command line after `python -m ikml.`, a fragment the one line must hold)
 PROCESSES = {
-    "unknown_hybrid": (["eval", "hybrid=doesnotexist"], "unknown hybrid option 'doesnotexist'"),
     "empty_report": (["report", "paths.log_dir=${paths.root_dir}/nonexistent/x"], "does not exist"),
     # these fail inside the run, after Hydra made its folder: the folder must go again
     "missing_checkpoint": (

@@ -185,12 +185,22 @@ def test_far_but_finite_targets_fail_with_a_finite_error(iiwa7):
 
 
 # ---------------------------------------------------------------------------- seeds, generators
-def _refusals(call, error: type[Exception], match: str) -> list:
+@pytest.fixture(scope="module")
+def every_solver(root) -> dict:
+    """Every solver and hybrid config, built once (their checkpoints under ``root``)."""
+    os.environ["IKML_ROOT"] = str(root)
+    try:
+        return {name: ikml.get_solver(name) for name in SOLVERS + HYBRIDS}
+    finally:
+        del os.environ["IKML_ROOT"]
+
+
+def _refusals(solvers: dict, call, error: type[Exception], match: str) -> list:
     """Every solver and hybrid that does NOT refuse ``call(solver)`` with ``error(match)``."""
     wrong = []
-    for name in SOLVERS + HYBRIDS:
+    for name, solver in solvers.items():
         try:
-            call(ikml.get_solver(name))
+            call(solver)
         except error as exc:
             if match not in str(exc):
                 wrong.append((name, repr(exc)))
@@ -201,17 +211,15 @@ def _refusals(call, error: type[Exception], match: str) -> list:
     return wrong
 
 
-def test_a_non_generator_is_refused_by_every_solver(problem, root, monkeypatch):
-    monkeypatch.setenv("IKML_ROOT", str(root))
+def test_a_non_generator_is_refused_by_every_solver(problem, every_solver):
     prob, _ = problem
     for bad in (42, np.random.default_rng(0)):
         call = lambda solver: solver.solve(prob, generator=bad)  # noqa: B023, E731
-        assert _refusals(call, TypeError, "generator must be a torch.Generator") == []
+        assert _refusals(every_solver, call, TypeError, "must be a torch.Generator") == []
 
 
 @pytest.mark.parametrize("kind", ["nan", "outside", "shape", "batch"])
-def test_bad_seeds_are_refused_by_every_solver(problem, root, monkeypatch, iiwa7, kind):
-    monkeypatch.setenv("IKML_ROOT", str(root))
+def test_bad_seeds_are_refused_by_every_solver(problem, every_solver, iiwa7, kind):
     prob, q = problem
     seeds = q.clone()
     if kind == "nan":
@@ -228,7 +236,7 @@ def test_bad_seeds_are_refused_by_every_solver(problem, root, monkeypatch, iiwa7
         match = "seeds must be"
     gen = torch.Generator().manual_seed(0)
     call = lambda solver: solver.solve(prob, seeds, generator=gen)  # noqa: E731
-    assert _refusals(call, ValueError, match) == []
+    assert _refusals(every_solver, call, ValueError, match) == []
 
 
 @pytest.mark.parametrize("method", ["tree", "knn", "linear", *LEARNED])

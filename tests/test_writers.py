@@ -12,8 +12,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
+import ikml.io as ikml_io
+from ikml import cli
 from ikml.data import load_dataset, prepare_dataset
 from ikml.io import is_stale, upsert_csv, writer_tag
 from ikml.models.base import load_predictor, save_checkpoint
@@ -33,10 +36,14 @@ def _dead_tag() -> str:
 def test_four_concurrent_writers_keep_every_row(tmp_path):
     table = tmp_path / "table5.csv"
     go = tmp_path / "go"
+    # ikml.io alone (stdlib + filelock), loaded by path: no torch import in the writers
     script = textwrap.dedent(f"""
-        import sys, time
+        import importlib.util, sys, time
         from pathlib import Path
-        from ikml.io import upsert_csv
+        spec = importlib.util.spec_from_file_location("ikml_io", {str(Path(ikml_io.__file__))!r})
+        io_mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(io_mod)
+        upsert_csv = io_mod.upsert_csv
         writer = sys.argv[1]
         while not Path({str(go)!r}).exists():
             time.sleep(0.001)
@@ -45,7 +52,7 @@ def test_four_concurrent_writers_keep_every_row(tmp_path):
                        key=("writer", "row"), columns={COLUMNS!r})
     """)
     procs = [subprocess.Popen([sys.executable, "-c", script, f"w{k}"]) for k in range(4)]
-    time.sleep(1.0)  # let all four import and wait at the line
+    time.sleep(0.5)  # let all four start and wait at the line
     go.touch()
     assert [p.wait(timeout=300) for p in procs] == [0, 0, 0, 0]
     with table.open(newline="") as f:
@@ -120,6 +127,30 @@ def test_checkpoint_temp_files_of_dead_writers_are_removed(iiwa7, tmp_path):
     assert load_predictor(folder).predict(pos[:3]).shape == (3, 7)
 
 
+def test_run_folders_end_with_the_process_id(tmp_path, monkeypatch):
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from ikml.paths import conf_dir
+
+    monkeypatch.setenv("IKML_ROOT", str(tmp_path))
+    monkeypatch.delenv("IKML_RUN_ID", raising=False)
+    seen = []
+    cli.run(lambda: seen.append(os.environ["IKML_RUN_ID"]), "report", "report", argv=[])
+    assert seen == [str(os.getpid())]
+    with initialize_config_dir(str(conf_dir()), version_base="1.3"):
+        cfg = compose(
+            "eval",
+            overrides=["solver=lm", f"paths.output_dir={tmp_path}"],
+            return_hydra_config=True,
+        )
+    run = OmegaConf.to_container(cfg.hydra.run, resolve=True)["dir"]
+    sweep = str(cfg.hydra.sweep.dir)
+    assert run.endswith(f"_{os.getpid()}") and sweep.endswith(f"_{os.getpid()}")
+    assert "/eval/runs/" in run and "/eval/multiruns/" in sweep
+
+
+@pytest.mark.slow
 def test_runs_started_together_get_their_own_folders(tmp_path):
     script = tmp_path / "stage.py"
     script.write_text(

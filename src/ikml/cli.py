@@ -112,7 +112,12 @@ def _preflight(config_name: str, argv: list[str], validate: Callable[[Any], None
     log_dir = _log_dir(cfg)
     _STATE["created"] = None if log_dir is None else _first_missing(log_dir)
     if validate is not None:
-        validate(cfg)
+        try:
+            validate(cfg)
+        except ValueError:
+            raise
+        except Exception as exc:  # a node of the wrong kind (eval=null, ...): still one line
+            raise ValueError(f"{type(exc).__name__}: {one_line(exc)}") from exc
 
 
 def run(
