@@ -70,7 +70,8 @@ def _pid_alive(pid: int) -> bool:
 def is_stale(path: Path, max_age_s: float = STALE_AFTER_S) -> bool:
     """Whether the temporary ``path`` was left by a writer that is gone (see the module doc)."""
     match = _TAG.search(path.name)
-    if match and match.group(1) == _host_digest():
+    # os.kill(pid, 0) probes a process on POSIX only (on Windows signal 0 is a Ctrl-C)
+    if match and match.group(1) == _host_digest() and os.name == "posix":
         return not _pid_alive(int(match.group(2)))
     try:
         age_s = time.time() - path.lstat().st_mtime
