@@ -407,8 +407,9 @@ def test_batched_ga_equals_per_target_reference(iiwa7):
 
 
 # ---------------------------------------------------------------------- sweep configs
-SWEEPS = sorted(p.stem for p in (conf_dir() / "sweep").glob("*.yaml")
-                if not p.stem.endswith("_optuna"))
+SWEEPS = sorted(
+    p.stem for p in (conf_dir() / "sweep").glob("*.yaml") if not p.stem.endswith("_optuna")
+)
 OPTUNA_SWEEPS = sorted(p.stem for p in (conf_dir() / "sweep").glob("*_optuna.yaml"))
 
 
@@ -460,9 +461,11 @@ def test_optuna_sweep_composes_with_its_solver(sweep, tmp_path):
 
     method = sweep.split("_")[0]
     with initialize_config_dir(str(conf_dir()), version_base="1.3"):
-        cfg = compose("eval", overrides=[f"solver={method}", f"+sweep={sweep}",
-                                         f"paths.output_dir={tmp_path}"],
-                      return_hydra_config=True)
+        cfg = compose(
+            "eval",
+            overrides=[f"solver={method}", f"+sweep={sweep}", f"paths.output_dir={tmp_path}"],
+            return_hydra_config=True,
+        )
     assert "optuna" in cfg.hydra.sweeper._target_.lower()
     assert "joblib" in cfg.hydra.launcher._target_.lower()
     assert cfg.tuning.solver == cfg.solver.name == method

@@ -13,8 +13,7 @@ from sklearn.tree import DecisionTreeRegressor
 
 import ikml
 from ikml import api
-from ikml.io import write_json_atomic
-from ikml.models.base import FORMAT_VERSION, TrainData, load_predictor
+from ikml.models.base import TrainData, load_predictor, save_checkpoint
 from ikml.models.sklearn import PolynomialPredictor, SklearnPredictor
 from ikml.solvers.predictor import PredictorSolver
 from ikml.types import IKProblem
@@ -108,12 +107,10 @@ def test_cache_follows_the_artefact_root(iiwa7, tmp_path, monkeypatch):
 
 
 def _save_checkpoint(pred, folder, robot) -> None:
-    folder.mkdir(parents=True)
-    meta = {"format_version": FORMAT_VERSION, "kind": pred.kind, "name": pred.name,
+    meta = {"kind": pred.kind, "name": pred.name,
             "class": f"{type(pred).__module__}.{type(pred).__qualname__}",
             "robot": robot.name, "robot_hash": robot.hash}  # fmt: skip
-    meta.update(pred.save(folder))
-    write_json_atomic(folder / "meta.json", meta)
+    save_checkpoint(pred, folder, meta)
 
 
 def test_a_replaced_checkpoint_is_reloaded(data, iiwa7, tmp_path):

@@ -15,22 +15,42 @@ from ikml.train import train
 from ikml.types import IKProblem
 
 HYBRIDS = sorted(p.stem for p in (conf_dir() / "hybrid").glob("*.yaml"))
-TINY_FFNN = ["model.hidden=[16,16,16,16,16,16,16,16,16,16,16,16]", "model.max_epochs=2",
-             "model.batch_size=256", "trainer.enable_progress_bar=false",
-             "trainer.enable_model_summary=false", "logger=none", "callbacks=none"]
+TINY_FFNN = [
+    "model.hidden=[16,16,16,16,16,16,16,16,16,16,16,16]",
+    "model.max_epochs=2",
+    "model.batch_size=256",
+    "trainer.enable_progress_bar=false",
+    "trainer.enable_model_summary=false",
+    "logger=none",
+    "callbacks=none",
+]
 
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory) -> Path:
     """Checkpoints of every model kind the hybrids use, trained on data=tiny."""
     root = tmp_path_factory.mktemp("hybrids")
-    models = {"linear": [], "poly": ["model.degree=3"], "tree": [], "knn": [],
-              "ffnn": TINY_FFNN, "ffnn_fk": TINY_FFNN}
+    models = {
+        "linear": [],
+        "poly": ["model.degree=3"],
+        "tree": [],
+        "knn": [],
+        "ffnn": TINY_FFNN,
+        "ffnn_fk": TINY_FFNN,
+    }
     for model, extra in models.items():
         with initialize_config_dir(str(conf_dir()), version_base="1.3"):
-            cfg = compose("train", overrides=[
-                f"model={model}", "data=tiny", f"paths.root_dir={root}",
-                f"paths.output_dir={root}/outputs/{model}", "n_fitness_targets=500", *extra])
+            cfg = compose(
+                "train",
+                overrides=[
+                    f"model={model}",
+                    "data=tiny",
+                    f"paths.root_dir={root}",
+                    f"paths.output_dir={root}/outputs/{model}",
+                    "n_fitness_targets=500",
+                    *extra,
+                ],
+            )
         train(cfg)
     return root
 

@@ -12,10 +12,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-from ikml.io import write_json_atomic
 from ikml.metrics_ml import fitness_mm, regression_metrics, wrap_to_pi
 from ikml.models import Normalizer, Predictor, TrainData, load_predictor
-from ikml.models.base import FORMAT_VERSION
+from ikml.models.base import save_checkpoint
 from ikml.models.ffnn import FFNN, FFNNPredictor
 from ikml.models.sklearn import PolynomialPredictor
 from ikml.paths import conf_dir
@@ -26,8 +25,11 @@ from ikml.types import IKProblem
 MODEL_NAMES = sorted(p.stem for p in (conf_dir() / "model").glob("*.yaml"))
 # small nets and short schedules so every model trains in seconds on 2 CPU cores
 FAST = {
-    "ffnn": ["model.hidden=[32,32,32,32,32,32,32,32,32,32,32,32]", "model.batch_size=64",
-             "model.max_epochs=8"],
+    "ffnn": [
+        "model.hidden=[32,32,32,32,32,32,32,32,32,32,32,32]",
+        "model.batch_size=64",
+        "model.max_epochs=8",
+    ],
 }
 
 
@@ -70,9 +72,16 @@ def targets(iiwa7) -> torch.Tensor:
 
 
 def make_trainer(max_epochs: int = 1, **kw) -> L.Trainer:
-    return L.Trainer(accelerator="cpu", devices=1, max_epochs=max_epochs, logger=False,
-                     enable_checkpointing=False, enable_progress_bar=False,
-                     enable_model_summary=False, **kw)
+    return L.Trainer(
+        accelerator="cpu",
+        devices=1,
+        max_epochs=max_epochs,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        **kw,
+    )
 
 
 def fit_model(name: str, data: TrainData, robot, extra: list[str] = ()) -> Predictor:
@@ -162,8 +171,10 @@ def test_normalizer_round_trip(gen):
 @pytest.fixture(scope="module")
 def fitted(iiwa7, data) -> dict[str, Predictor]:
     torch.set_num_threads(1)
-    return {name: fit_model(name, data, iiwa7)
-            for name in ("linear", "poly", "tree", "knn", "ffnn", "ffnn_fk")}
+    return {
+        name: fit_model(name, data, iiwa7)
+        for name in ("linear", "poly", "tree", "knn", "ffnn", "ffnn_fk")
+    }
 
 
 def mean_baseline_mm(robot, data, targets) -> float:
@@ -193,8 +204,10 @@ def test_knn_returns_real_solutions_of_nearby_targets(fitted, iiwa7, data):
 
 
 def test_fk_loss_beats_mse_loss_on_position(fitted, iiwa7, targets):
-    err = {n: fitness_mm(iiwa7, fitted[n].predict(targets), targets)["fitness_mm"]
-           for n in ("ffnn", "ffnn_fk")}
+    err = {
+        n: fitness_mm(iiwa7, fitted[n].predict(targets), targets)["fitness_mm"]
+        for n in ("ffnn", "ffnn_fk")
+    }
     assert err["ffnn_fk"] < err["ffnn"]
 
 
@@ -208,17 +221,24 @@ def test_tree_records_its_depth(iiwa7, data):
 
 # ---------------------------------------------------------------------------- checkpoints
 def save(predictor: Predictor, robot, folder: Path, name: str) -> Path:
-    meta = {"format_version": FORMAT_VERSION, "name": name, "kind": predictor.kind,
-            "class": f"{type(predictor).__module__}.{type(predictor).__qualname__}",
-            "robot": robot.name, "robot_hash": robot.hash}
-    meta.update(predictor.save(folder))
-    write_json_atomic(folder / "meta.json", meta)
+    meta = {
+        "name": name,
+        "kind": predictor.kind,
+        "class": f"{type(predictor).__module__}.{type(predictor).__qualname__}",
+        "robot": robot.name,
+        "robot_hash": robot.hash,
+        "dof": robot.dof,
+    }
+    save_checkpoint(predictor, folder, meta)
     return folder
 
 
+def model_path(folder: Path) -> Path:
+    return folder / json.loads((folder / "meta.json").read_text())["file"]
+
+
 @pytest.mark.parametrize("name", ["linear", "poly", "tree", "knn", "ffnn"])
-def test_save_load_round_trip_gives_identical_predictions(name, fitted, iiwa7, targets,
-                                                          tmp_path):
+def test_save_load_round_trip_gives_identical_predictions(name, fitted, iiwa7, targets, tmp_path):
     folder = save(fitted[name], iiwa7, tmp_path / name, name)
     loaded = load_predictor(folder, robot="iiwa7")
     assert type(loaded) is type(fitted[name])
@@ -250,7 +270,7 @@ def test_missing_checkpoint_names_the_training_command(iiwa7, tmp_path):
 
 def test_corrupt_checkpoints_raise_value_errors(fitted, iiwa7, tmp_path):
     folder = save(fitted["tree"], iiwa7, tmp_path / "tree", "tree")
-    (folder / "model.skops").write_bytes(b"not a zip file")
+    model_path(folder).write_bytes(b"not a zip file")
     with pytest.raises(ValueError, match="corrupt"):
         load_predictor(folder)
     (folder / "meta.json").write_text("{ not json")
@@ -260,7 +280,7 @@ def test_corrupt_checkpoints_raise_value_errors(fitted, iiwa7, tmp_path):
     with pytest.raises(ValueError, match="missing keys"):
         load_predictor(folder)
     ffnn = save(fitted["ffnn"], iiwa7, tmp_path / "ffnn", "ffnn")
-    (ffnn / "model.ckpt").write_bytes(b"\x00" * 64)
+    model_path(ffnn).write_bytes(b"\x00" * 64)
     with pytest.raises(ValueError, match="corrupt"):
         load_predictor(ffnn)
 
@@ -302,7 +322,8 @@ def test_jittered_samples_never_do_worse(fitted, iiwa7, targets):
     problem = IKProblem(iiwa7, targets[:200])
     one = PredictorSolver(fitted["knn"]).solve(problem)
     many = PredictorSolver(fitted["knn"], n_samples=16, jitter_rad=0.05).solve(
-        problem, generator=torch.Generator().manual_seed(0))
+        problem, generator=torch.Generator().manual_seed(0)
+    )
     assert bool((many.err_mm <= one.err_mm + 1e-9).all())
     assert float(many.err_mm.mean()) < float(one.err_mm.mean())
 

@@ -20,8 +20,12 @@ from ikml.models import load_predictor
 from ikml.paths import conf_dir
 from ikml.train import TABLE4_COLUMNS, train, upsert_table4
 
-SMALL_FFNN = ["model.hidden=[16,16,16,16,16,16,16,16,16,16,16,16]", "model.batch_size=256",
-              "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false"]
+SMALL_FFNN = [
+    "model.hidden=[16,16,16,16,16,16,16,16,16,16,16,16]",
+    "model.batch_size=256",
+    "trainer.enable_progress_bar=false",
+    "trainer.enable_model_summary=false",
+]
 
 
 @pytest.fixture(autouse=True)
@@ -40,9 +44,16 @@ def root(tmp_path_factory) -> Path:
 
 def cfg_for(root: Path, overrides: list[str], run: str = "run"):
     with initialize_config_dir(str(conf_dir()), version_base="1.3"):
-        return compose("train", overrides=[
-            "data=tiny", f"paths.root_dir={root}", f"paths.output_dir={root}/outputs/{run}",
-            "n_fitness_targets=2000", *overrides])
+        return compose(
+            "train",
+            overrides=[
+                "data=tiny",
+                f"paths.root_dir={root}",
+                f"paths.output_dir={root}/outputs/{run}",
+                "n_fitness_targets=2000",
+                *overrides,
+            ],
+        )
 
 
 def read_table4(root: Path) -> list[dict[str, str]]:
@@ -64,10 +75,18 @@ def test_train_writes_checkpoint_meta_and_metrics(tree_metrics, root, iiwa7):
     assert set(meta["normalization"]) == {"input", "output"}
     assert meta["metrics"]["fitness_mm"] == pytest.approx(tree_metrics["fitness_mm"])
     assert meta["fit"]["tree_depth"] == tree_metrics["tree_depth"] > 3
-    for key in ("r2", "r2_abs", "r2_angle", "mse_rad2", "fitness_mm", "train_time_s",
-                "infer_time_s_per_1e4", "peak_rss_mb"):
+    for key in (
+        "r2",
+        "r2_abs",
+        "r2_angle",
+        "mse_rad2",
+        "fitness_mm",
+        "train_time_s",
+        "infer_time_s_per_1e4",
+        "peak_rss_mb",
+    ):
         assert key in tree_metrics
-    assert (folder / "model.skops").is_file()
+    assert (folder / meta["file"]).is_file() and meta["file"].endswith(".skops")
     run_metrics = json.loads((root / "outputs" / "tree" / "metrics.json").read_text())
     assert run_metrics["fitness_mm"] == pytest.approx(tree_metrics["fitness_mm"])
 
@@ -88,8 +107,9 @@ def test_tensorboard_gets_the_table4_scalars(tree_metrics, root):
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
     assert {"table4/fitness_mm", "table4/r2", "table4/mse_rad2"} <= tags
-    assert acc.Scalars("table4/fitness_mm")[0].value == pytest.approx(tree_metrics["fitness_mm"],
-                                                                      rel=1e-6)
+    assert acc.Scalars("table4/fitness_mm")[0].value == pytest.approx(
+        tree_metrics["fitness_mm"], rel=1e-6
+    )
 
 
 def test_table4_has_one_row_per_model_upserted(tree_metrics, root):
@@ -121,8 +141,9 @@ def test_solve_api_uses_the_trained_checkpoint(tree_metrics, root, iiwa7, monkey
     assert res.q.shape == (100, 7) and int(res.iterations.sum()) == 0
     predictor = load_predictor(root / "checkpoints" / "iiwa7" / "tree")
     assert torch.equal(res.q, iiwa7.clamp(predictor.predict(targets)))
-    assert torch.allclose(res.err_mm.double(),
-                          torch.linalg.norm(iiwa7.fk(res.q) - targets, dim=-1) * 1e3)
+    assert torch.allclose(
+        res.err_mm.double(), torch.linalg.norm(iiwa7.fk(res.q) - targets, dim=-1) * 1e3
+    )
 
 
 def test_solve_api_without_a_checkpoint_says_how_to_train(tmp_path, iiwa7, monkeypatch):
@@ -132,8 +153,11 @@ def test_solve_api_without_a_checkpoint_says_how_to_train(tmp_path, iiwa7, monke
 
 
 def test_ffnn_fast_dev_run(root):
-    cfg = cfg_for(root, ["model=ffnn", "trainer.fast_dev_run=true", "label=ffnn_dev",
-                         *SMALL_FFNN], run="ffnn_dev")
+    cfg = cfg_for(
+        root,
+        ["model=ffnn", "trainer.fast_dev_run=true", "label=ffnn_dev", *SMALL_FFNN],
+        run="ffnn_dev",
+    )
     metrics = train(cfg)
     assert metrics["global_steps"] == 1
     predictor = load_predictor(root / "checkpoints" / "iiwa7" / "ffnn_dev")
@@ -142,8 +166,14 @@ def test_ffnn_fast_dev_run(root):
 
 
 def test_ffnn_resumes_from_the_last_lightning_checkpoint(root):
-    base = ["model=ffnn", "label=ffnn_resume", "model.max_epochs=1", "logger=none",
-            "callbacks=checkpoint", *SMALL_FFNN]
+    base = [
+        "model=ffnn",
+        "label=ffnn_resume",
+        "model.max_epochs=1",
+        "logger=none",
+        "callbacks=checkpoint",
+        *SMALL_FFNN,
+    ]
     m1 = train(cfg_for(root, base, run="r1"))
     folder = root / "checkpoints" / "iiwa7" / "ffnn_resume"
     assert (folder / "lightning" / "last.ckpt").is_file()
@@ -154,9 +184,20 @@ def test_ffnn_resumes_from_the_last_lightning_checkpoint(root):
     assert metrics["epochs"] == 1
     assert torch.equal(load_predictor(folder).predict(x), first.predict(x))
     # one more epoch continues from there
-    metrics = train(cfg_for(root, [*base[:2], "model.max_epochs=2", "logger=none",
-                                   "callbacks=checkpoint", *SMALL_FFNN,
-                                   "ckpt_path=last"], run="r3"))
+    metrics = train(
+        cfg_for(
+            root,
+            [
+                *base[:2],
+                "model.max_epochs=2",
+                "logger=none",
+                "callbacks=checkpoint",
+                *SMALL_FFNN,
+                "ckpt_path=last",
+            ],
+            run="r3",
+        )
+    )
     assert metrics["epochs"] == 2
     assert metrics["global_steps"] == 2 * m1["global_steps"] > 0
 
@@ -164,9 +205,22 @@ def test_ffnn_resumes_from_the_last_lightning_checkpoint(root):
 def test_entry_point_runs_under_hydra(tmp_path):
     env = {**os.environ, "IKML_ROOT": str(tmp_path)}
     proc = subprocess.run(
-        [sys.executable, "-m", "ikml.train", "model=linear", "data=tiny", "n_fitness_targets=500",
-         "logger=none", "callbacks=none"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+        [
+            sys.executable,
+            "-m",
+            "ikml.train",
+            "model=linear",
+            "data=tiny",
+            "n_fitness_targets=500",
+            "logger=none",
+            "callbacks=none",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "linear: r2=" in proc.stdout
     assert (tmp_path / "checkpoints" / "iiwa7" / "linear" / "meta.json").is_file()

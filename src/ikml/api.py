@@ -17,7 +17,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.paths import conf_dir
+from ikml.config import build
+from ikml.paths import check_name, conf_dir
 from ikml.robot import Robot, load_robot
 from ikml.solvers.base import Solver
 from ikml.types import IKProblem, IKResult
@@ -52,6 +53,7 @@ def available_methods() -> list[str]:
 
 
 def _method_group(method: str) -> str:
+    check_name(method, "method")
     for group in _GROUPS:
         if (conf_dir() / group / f"{method}.yaml").is_file():
             return group
@@ -85,10 +87,10 @@ def get_solver(method: str = "lm", robot: str = "iiwa7", **overrides: Any) -> So
 def _build_solver(method: str, robot: str, overrides: Mapping[str, Any]) -> Solver:
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
-    from hydra.utils import instantiate
     from omegaconf import OmegaConf, open_dict
 
     group = _method_group(method)
+    check_name(robot, "robot")
     # a robot without a config (a Robot object) still names its checkpoint folders
     has_config = (conf_dir() / "robot" / f"{robot}.yaml").is_file()
     args = [f"+{group}={method}", f"robot={robot}" if has_config else f"robot.name={robot}"]
@@ -104,7 +106,7 @@ def _build_solver(method: str, robot: str, overrides: Mapping[str, Any]) -> Solv
                 options = sorted(k for k in node if not str(k).startswith("_"))
                 raise ValueError(f"method {method!r} has no option {key!r}; options: {options}")
             OmegaConf.update(node, key, value, merge=False)
-    solver = instantiate(node, _convert_="partial")
+    solver = build(node, f"method {method!r}", _convert_="partial")
     if not isinstance(solver, Solver):
         raise ValueError(
             f"config {group}/{method}.yaml built a {type(solver).__name__}, not a Solver"
@@ -117,11 +119,16 @@ def _as_tensor(x: Any, name: str, device: torch.device | str | None) -> Tensor:
         t = x
     elif isinstance(x, np.ndarray | list | tuple):
         try:
-            t = torch.as_tensor(np.asarray(x, dtype=np.float64))
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{name} must be numeric: {exc}") from exc
+            arr = np.asarray(x)
+        except (TypeError, ValueError) as exc:  # ragged nested lists
+            raise ValueError(f"{name} must be a numeric array: {exc}") from exc
+        if arr.dtype.kind not in "biuf":  # complex, strings, objects: nothing to cast silently
+            raise ValueError(f"{name} must be real numbers, got dtype {arr.dtype}")
+        t = torch.as_tensor(arr)
     else:
         raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(x).__name__}")
+    if t.is_complex() or t.dtype == torch.bool:
+        raise ValueError(f"{name} must be real numbers, got dtype {t.dtype}")
     if not t.is_floating_point():
         t = t.to(torch.float64)
     return t if device is None else t.to(device)

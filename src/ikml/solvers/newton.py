@@ -43,6 +43,8 @@ from ikml.solvers.base import (
     Stopwatch,
     check_generator,
     check_seeds,
+    option_float,
+    option_int,
     parse_dtype,
     start_points,
     uniform_seeds,
@@ -237,31 +239,24 @@ class LeastSquaresRefiner:
         backend: str = "auto",
         threads: int | None = None,
     ) -> None:
-        if int(max_iters) < 1:
-            raise ValueError(f"max_iters must be >= 1, got {max_iters}")
-        if n_seeds is not None and int(n_seeds) < 1:
-            raise ValueError(f"n_seeds must be >= 1 or None, got {n_seeds}")
-        retries = [int(r) for r in retries]
-        if any(r < 1 for r in retries):
-            raise ValueError(f"retries must be positive seed counts, got {retries}")
-        if not (rot_weight > 0 and math.isfinite(rot_weight)):
-            raise ValueError(f"rot_weight must be a positive number, got {rot_weight}")
         if backend not in _BACKENDS:
             raise ValueError(f"backend must be one of {list(_BACKENDS)}, got {backend!r}")
-        if threads is not None and int(threads) < 1:
-            raise ValueError(f"threads must be >= 1 or None, got {threads}")
         self.name = name
-        self.max_iters = int(max_iters)
-        self.n_seeds = None if n_seeds is None else int(n_seeds)
-        self.retries = retries
-        self.refine_joints = None if refine_joints is None else [int(j) for j in refine_joints]
-        self.rot_weight = float(rot_weight)
+        self.max_iters = option_int("max_iters", max_iters, 1)
+        self.n_seeds = None if n_seeds is None else option_int("n_seeds", n_seeds, 1)
+        self.retries = [option_int("retries", r, 1) for r in retries]
+        self.refine_joints = (
+            None
+            if refine_joints is None
+            else [option_int("refine_joints", j, 0) for j in refine_joints]
+        )
+        self.rot_weight = option_float("rot_weight", rot_weight, 0.0, low_open=True)
         self.dtype = parse_dtype(dtype)
         self.differentiable = bool(differentiable)
         self.callback = callback
         self.compile = bool(compile)
         self.backend = backend
-        self.threads = None if threads is None else int(threads)
+        self.threads = None if threads is None else option_int("threads", threads, 1)
         self._compiled = None
         self._const_cache: dict[tuple, tuple] = {}
 
@@ -715,12 +710,12 @@ class NewtonRaphson(LeastSquaresRefiner):
         **kwargs,
     ) -> None:
         super().__init__(name=name, max_iters=max_iters, **kwargs)
-        if not (eps >= 0 and math.isfinite(eps)):
-            raise ValueError(f"eps must be a finite number >= 0, got {eps}")
-        if max_step_rad is not None and not (max_step_rad > 0 and math.isfinite(max_step_rad)):
-            raise ValueError(f"max_step_rad must be a positive number or None, got {max_step_rad}")
-        self.eps = float(eps)
-        self.max_step_rad = None if max_step_rad is None else float(max_step_rad)
+        self.eps = option_float("eps", eps, 0.0)
+        self.max_step_rad = (
+            None
+            if max_step_rad is None
+            else option_float("max_step_rad", max_step_rad, 0.0, low_open=True)
+        )
 
     def damping(self) -> tuple[float, float, float | None]:
         return self.eps, 0.0, self.max_step_rad
@@ -739,10 +734,8 @@ class LevenbergMarquardt(LeastSquaresRefiner):
         self, name: str = "lm", k: float = 0.1, lambda_min: float = 1e-9, **kwargs
     ) -> None:
         super().__init__(name=name, **kwargs)
-        if not (k >= 0 and math.isfinite(k)) or not (lambda_min > 0 and math.isfinite(lambda_min)):
-            raise ValueError(f"need k >= 0 and lambda_min > 0, got k={k}, lambda_min={lambda_min}")
-        self.k = float(k)
-        self.lambda_min = float(lambda_min)
+        self.k = option_float("k", k, 0.0)
+        self.lambda_min = option_float("lambda_min", lambda_min, 0.0, low_open=True)
 
     def damping(self) -> tuple[float, float, float | None]:
         return self.lambda_min, self.k, None
