@@ -62,7 +62,7 @@ def _easy_problem(robot, gen, b=8, s=30, noise_rad=0.05):
     population near the solution; one such seed alone is 10-20 mm off)."""
     q_true = robot.sample_q(b, gen)
     noise = noise_rad * (2 * torch.rand(b, s, 7, generator=gen, dtype=torch.float64) - 1)
-    return IKProblem(robot, robot.fk(q_true)), robot.clamp(q_true[:, None] + noise)
+    return IKProblem(robot, robot.fk(q_true), history=True), robot.clamp(q_true[:, None] + noise)
 
 
 # ---------------------------------------------------------------------- configs and API
@@ -140,7 +140,7 @@ def test_compaction_keeps_the_bookkeeping(iiwa7, gen, method):
     q = iiwa7.sample_q(8, gen)
     seeds = iiwa7.sample_q(8, gen)
     seeds[::2] = q[::2]
-    problem = IKProblem(iiwa7, iiwa7.fk(q))
+    problem = IKProblem(iiwa7, iiwa7.fk(q), history=True)
     for compact in (True, False):
         solver = ikml.get_solver(method, compact=compact, **TINY[method])
         res = solver.solve(problem, seeds, generator=torch.Generator().manual_seed(3))

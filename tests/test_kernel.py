@@ -262,9 +262,9 @@ def test_compiled_code_is_cached_on_disk(tmp_path):
 
 
 def test_large_batches_on_the_torch_path_run_in_chunks(iiwa7, monkeypatch):
-    import ikml.solvers.newton as newton
+    import ikml.solvers.search as search
 
-    monkeypatch.setattr(newton, "_TORCH_CHUNK", 40)
+    monkeypatch.setattr(search, "CHUNK_TARGETS", 40)
     _, targets = _targets(iiwa7, 100, "position", seed=17)
     res = LevenbergMarquardt(backend="torch").solve(
         IKProblem(iiwa7, targets, history=True), generator=torch.Generator().manual_seed(0)

@@ -13,7 +13,14 @@ from torch import Tensor
 from ikml import kernels
 from ikml.robot import Robot
 
-__all__ = ["MAX_ABS_POSITION_M", "POSE_TOL", "IKProblem", "IKResult", "pose_errors"]
+__all__ = [
+    "DEFAULT_ROT_WEIGHT",
+    "MAX_ABS_POSITION_M",
+    "POSE_TOL",
+    "IKProblem",
+    "IKResult",
+    "pose_errors",
+]
 
 # a rigid pose: rotation block R with max |RᵀR - I| <= POSE_TOL and |det R - 1| <= POSE_TOL, bottom
 # row within POSE_TOL of [0 0 0 1]. 1e-5 admits float32 poses (an FK chain in float32 drifts by
@@ -123,6 +130,9 @@ def _rigidity_deviations(m, maximum) -> tuple:
 
 
 _Z_AXIS = (0.0, 0.0, 1.0)
+#: metres of score per radian of orientation error: how every solver ranks pose candidates that
+#: meet the tolerances equally (1 rad ~ 0.5 m, so 1 deg ~ 9 mm)
+DEFAULT_ROT_WEIGHT = 0.5
 _KIND_CODES = {"position": 0, "pose": 1, "axis": 2}  # ikml.kernels.chain.KIND_*
 
 
@@ -291,6 +301,11 @@ class IKProblem:
     def rot_tol_rad(self) -> float:
         return math.radians(self.rot_tol_deg)
 
+    def rows(self, index: slice | Tensor) -> IKProblem:
+        """The same problem on some of its targets (a chunk, the unsolved ones)."""
+        return IKProblem(self.robot, self.targets[index], self.tol_mm, self.rot_tol_deg,
+                         self.tool_axis, self.history)  # fmt: skip
+
     def axis_tensor(self, dtype: torch.dtype = torch.float64) -> Tensor:
         """(3,) `tool_axis` as a tensor on the targets' device."""
         return torch.tensor(self.tool_axis, dtype=dtype, device=self.targets.device)
@@ -417,6 +432,32 @@ class IKResult:
     @property
     def success_rate(self) -> float:
         return float(self.success.double().mean())
+
+    @staticmethod
+    def concat(parts: list[IKResult]) -> IKResult:
+        """Results of consecutive chunks of one batch as one result (histories padded by each
+        target's last value; times added)."""
+        hist = None
+        if all(p.history_mm is not None for p in parts):
+            t_max = max(p.history_mm.shape[0] for p in parts)
+            hist = torch.cat(
+                [torch.cat([h, h[-1:].expand(t_max - h.shape[0], -1)])
+                 for h in (p.history_mm for p in parts)], dim=1)  # fmt: skip
+        rot = None if parts[0].rot_err_deg is None else torch.cat([p.rot_err_deg for p in parts])
+        times: dict[str, float] = {}
+        for p in parts:
+            for k, v in p.stage_times_s.items():
+                times[k] = times.get(k, 0.0) + v
+        return IKResult(
+            q=torch.cat([p.q for p in parts]),
+            err_mm=torch.cat([p.err_mm for p in parts]),
+            success=torch.cat([p.success for p in parts]),
+            iterations=torch.cat([p.iterations for p in parts]),
+            time_s=sum(p.time_s for p in parts),
+            stage_times_s=times,
+            history_mm=hist,
+            rot_err_deg=rot,
+        )
 
     def __repr__(self) -> str:
         return (

@@ -17,18 +17,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
-from ikml.solvers.base import (
-    Stopwatch,
-    option_int,
-    parse_dtype,
-    require_positions,
-    start_points,
-)
-from ikml.types import IKProblem, IKResult
+from ikml.solvers.base import option_int
+from ikml.solvers.search import IterativeSolver
+from ikml.types import IKProblem
 
 __all__ = ["CCD", "ccd_joint_angle"]
 
@@ -67,28 +63,30 @@ def ccd_joint_angle(
     return torch.gather(cands, 1, pick)[:, 0]
 
 
-def _err_mm(pose: Tensor, targets: Tensor) -> Tensor:
-    """(N, 4, 4) poses, (N, 3) targets [m] -> (N,) position error [mm]."""
-    return ((pose[:, :3, 3] - targets) ** 2).sum(dim=-1).sqrt() * 1000.0
+class _State(NamedTuple):
+    q: Tensor  # (B, S, n) [rad]
+    pose: Tensor  # (B, S, 4, 4) flange poses of q
+    jac: Tensor  # (B, S, 6, n) their geometric Jacobians
 
 
-class CCD:
-    """Geometric cyclic coordinate descent for position targets.
+class CCD(IterativeSolver):
+    """Geometric cyclic coordinate descent for position targets, on the search core.
 
     One iteration is a sweep over all joints (last to first by default, the classic order), each
-    set to its best angle in closed form. The recorded curve is the paper's clipped one: the best
-    error so far after each sweep. A target stops when its best start is within tolerance.
+    set to its best angle in closed form; every start of a target descends at once. The recorded
+    curve is the paper's clipped one: the best error so far after each sweep.
 
     Args:
         name: shown in tables.
         max_iters: sweeps at most (the paper's 300).
-        n_starts: random starts per target when no seeds are given (all run at once).
+        n_starts: random starts per target when no seeds are given.
         order: ``"backward"`` (flange to base) or ``"forward"``.
         dtype: ``"float64"`` (default) or ``"float32"``.
-        compact: drop finished targets from the working tensors whenever half of them are done
-            (at most log2 B index_selects), so a few slow targets do not keep B-sized sweeps.
-        callback: ``callback(iteration, best_err_mm (B,))`` after every sweep.
+        compact: drop finished targets from the working tensors whenever half of them are done.
+        callback: ``callback(iteration, best_err_mm (B,))`` per sweep (after the solve).
     """
+
+    kinds = ("position",)
 
     def __init__(
         self,
@@ -102,89 +100,35 @@ class CCD:
     ) -> None:
         if order not in ("backward", "forward"):
             raise ValueError(f"order must be 'backward' or 'forward', got {order!r}")
-        self.name = name
-        self.max_iters = option_int("max_iters", max_iters, 1)
-        self.n_starts = option_int("n_starts", n_starts, 1)
+        super().__init__(name, max_iters, option_int("n_starts", n_starts, 1), (), dtype=dtype,
+                         compact=compact, callback=callback)  # fmt: skip
+        self.n_starts = self.n_seeds
         self.order = order
-        self.dtype = parse_dtype(dtype)
-        self.compact = bool(compact)
-        self.callback = callback
 
-    def solve(
-        self,
-        problem: IKProblem,
-        seeds: Tensor | None = None,
-        *,
-        generator: torch.Generator | None = None,
-    ) -> IKResult:
-        """Descend from seeds (B, S, n) or ``n_starts`` uniform random starts per target."""
-        require_positions(problem, self.name)
-        with torch.no_grad():
-            return self._solve(problem, seeds, generator)
+    def _state(self, robot, q: Tensor) -> _State:
+        b, s, n = q.shape
+        pose, jac = robot.fk_jacobian_unchecked(q.reshape(b * s, n))
+        return _State(q, pose.reshape(b, s, 4, 4), jac.reshape(b, s, 6, n))
 
-    def _solve(self, problem: IKProblem, seeds, gen) -> IKResult:
-        robot, b, dev = problem.robot, problem.batch_size, problem.targets.device
-        watch = Stopwatch(dev)
-        with watch(self.name):
-            seeds = start_points(problem, seeds, self.n_starts, self.dtype, gen)
-            s = seeds.shape[1]
-            q = seeds.reshape(b * s, robot.dof)  # (N, n), N = B S, target-major
-            targets = problem.targets.to(self.dtype).repeat_interleave(s, dim=0)  # (N, 3)
-            limits = robot.limits.tolist()
-            joints = range(robot.dof - 1, -1, -1) if self.order == "backward" else range(robot.dof)
+    def init(self, problem: IKProblem, targets: Tensor, x0: Tensor, gen):
+        return self._state(problem.robot, x0), self.evaluate(problem, targets, x0)
+
+    def step(self, problem: IKProblem, targets: Tensor, state: _State, it: int, gen):
+        robot = problem.robot
+        b, s, n = state.q.shape
+        q = state.q.reshape(b * s, n)
+        pose, jac = state.pose.reshape(b * s, 4, 4), state.jac.reshape(b * s, 6, n)
+        rep = targets.repeat_interleave(s, dim=0) if s > 1 else targets
+        limits = robot.limits.tolist()
+        joints = range(n - 1, -1, -1) if self.order == "backward" else range(n)
+        seen = []
+        for i in joints:
+            lo, hi = limits[i]
+            new_i = ccd_joint_angle(jac[:, :, i], pose[:, :3, 3], rep, q[:, i], lo, hi)
+            q = torch.cat([q[:, :i], new_i[:, None], q[:, i + 1 :]], dim=1)
             pose, jac = robot.fk_jacobian_unchecked(q)
-            best_err, best_q = _err_mm(pose, targets), q  # (N,) [mm], (N, n)
-            tgt_best = best_err.reshape(b, s).min(dim=1).values  # (B,)
-            active_t = tgt_best >= problem.tol_mm
-            iters = torch.zeros(b, dtype=torch.long, device=dev)
-            # working targets: rows_t[i] is the target of working target i; out_* hold all
-            rows_t = torch.arange(b, device=dev)
-            out_err = best_err.reshape(b, s)
-            out_q = best_q.reshape(b, s, robot.dof)
-            out_iters = iters
-            history = [tgt_best]
-            for it in range(self.max_iters):
-                n_active = int(active_t.sum())
-                if n_active == 0:
-                    break
-                bw = active_t.shape[0]
-                if self.compact and 2 * n_active <= bw:
-                    out_err = out_err.index_copy(0, rows_t, best_err.reshape(bw, s))
-                    out_q = out_q.index_copy(0, rows_t, best_q.reshape(bw, s, robot.dof))
-                    out_iters = out_iters.index_copy(0, rows_t, iters)
-                    keep = active_t.nonzero()[:, 0]
-                    keep_rows = (keep[:, None] * s + torch.arange(s, device=dev)).reshape(-1)
-                    rows_t, iters, active_t, tgt_best = (
-                        t[keep] for t in (rows_t, iters, active_t, tgt_best)
-                    )
-                    q, targets, best_err, best_q, pose, jac = (
-                        t[keep_rows] for t in (q, targets, best_err, best_q, pose, jac)
-                    )
-                    bw = n_active
-                active = active_t.repeat_interleave(s)
-                for i in joints:
-                    lo, hi = limits[i]
-                    new_i = ccd_joint_angle(jac[:, :, i], pose[:, :3, 3], targets, q[:, i], lo, hi)
-                    q = torch.where(
-                        active[:, None],
-                        torch.cat([q[:, :i], new_i[:, None], q[:, i + 1 :]], dim=1),
-                        q,
-                    )
-                    pose, jac = robot.fk_jacobian_unchecked(q)
-                    err = _err_mm(pose, targets)
-                    better = active & (err < best_err)
-                    best_err = torch.where(better, err, best_err)
-                    best_q = torch.where(better[:, None], q, best_q)
-                iters = iters + active_t.long()
-                tgt_best = best_err.reshape(bw, s).min(dim=1).values
-                history.append(out_err.min(dim=1).values.index_copy(0, rows_t, tgt_best))
-                if self.callback is not None:
-                    self.callback(it, history[-1])
-                active_t = active_t & (tgt_best >= problem.tol_mm)
-            bw = active_t.shape[0]
-            out_err = out_err.index_copy(0, rows_t, best_err.reshape(bw, s))
-            out_q = out_q.index_copy(0, rows_t, best_q.reshape(bw, s, robot.dof))
-            out_iters = out_iters.index_copy(0, rows_t, iters)
-            pick = out_err.argmin(dim=1)
-            q_best = out_q[torch.arange(b, device=dev), pick]
-        return problem.result(q_best, out_iters, watch.total_s, watch.times_s, torch.stack(history))
+            # every joint update is a candidate: the best of a sweep may come before its end
+            seen.append(q.reshape(b, s, n))
+        cand = torch.cat(seen, dim=1)  # (B, n S, n)
+        state = _State(q.reshape(b, s, n), pose.reshape(b, s, 4, 4), jac.reshape(b, s, 6, n))
+        return state, self.evaluate(problem, targets, cand)

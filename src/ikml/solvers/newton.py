@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -39,17 +40,9 @@ from torch import Tensor
 
 from ikml import kernels
 from ikml.robot import Robot
-from ikml.solvers.base import (
-    Stopwatch,
-    check_generator,
-    check_seeds,
-    option_float,
-    option_int,
-    parse_dtype,
-    start_points,
-    uniform_seeds,
-)
-from ikml.types import IKProblem, IKResult
+from ikml.solvers.base import option_float, option_int
+from ikml.solvers.search import Candidates, IterativeSolver
+from ikml.types import DEFAULT_ROT_WEIGHT, IKProblem, IKResult
 
 __all__ = [
     "LeastSquaresRefiner",
@@ -61,7 +54,6 @@ __all__ = [
 ]
 
 _SMALL_N = 512  # rows below which per-op overhead, not memory traffic, bounds an iteration
-_TORCH_CHUNK = 1 << 16  # targets per torch-path call: bounds its memory (~0.2 GB per chunk)
 _BACKENDS = ("auto", "kernel", "torch")
 
 
@@ -191,14 +183,20 @@ def _cross(a: Tensor, b: Tensor) -> Tensor:
     return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=1)
 
 
-def _loop_targets(problem: IKProblem, dtype: torch.dtype) -> Tensor:
-    """The targets in the loop's layout: (3, N), (4, 3, N) pose columns or (6, N)."""
-    t = problem.targets.to(dtype)
-    return (t.T if t.ndim == 2 else t[:, :3, :].permute(2, 1, 0)).contiguous()
+def _columns(targets: Tensor) -> Tensor:
+    """Targets (N, ...) in the torch loop's batch-last layout: (3, N), (4, 3, N) pose columns
+    or (6, N)."""
+    return (targets.T if targets.ndim == 2 else targets[:, :3, :].permute(2, 1, 0)).contiguous()
 
 
-class LeastSquaresRefiner:
-    """The shared Newton loop; subclasses set the damping (`damping`).
+class _State(NamedTuple):
+    q: Tensor  # (B, S, n) the current point of every seed [rad]
+    e: Tensor  # (B, S, m) its residual
+    jac: Tensor  # (B, S, m, n) the residual's Jacobian
+
+
+class LeastSquaresRefiner(IterativeSolver):
+    """The Newton family on the shared search core; subclasses set the damping (`damping`).
 
     Args:
         name: shown in tables.
@@ -231,7 +229,7 @@ class LeastSquaresRefiner:
         n_seeds: int | None = None,
         retries: Sequence[int] = (4, 16, 64),
         refine_joints: Sequence[int] | None = None,
-        rot_weight: float = 0.5,
+        rot_weight: float = DEFAULT_ROT_WEIGHT,
         dtype: str = "float64",
         differentiable: bool = False,
         callback: Callable[[int, Tensor], None] | None = None,
@@ -239,24 +237,19 @@ class LeastSquaresRefiner:
         backend: str = "auto",
         threads: int | None = None,
     ) -> None:
+        super().__init__(
+            name, max_iters, n_seeds, list(retries), rot_weight, dtype, compact=True,
+            callback=callback, differentiable=differentiable, threads=threads,
+        )  # fmt: skip
         if backend not in _BACKENDS:
             raise ValueError(f"backend must be one of {list(_BACKENDS)}, got {backend!r}")
-        self.name = name
-        self.max_iters = option_int("max_iters", max_iters, 1)
-        self.n_seeds = None if n_seeds is None else option_int("n_seeds", n_seeds, 1)
-        self.retries = [option_int("retries", r, 1) for r in retries]
         self.refine_joints = (
             None
             if refine_joints is None
             else [option_int("refine_joints", j, 0) for j in refine_joints]
         )
-        self.rot_weight = option_float("rot_weight", rot_weight, 0.0, low_open=True)
-        self.dtype = parse_dtype(dtype)
-        self.differentiable = bool(differentiable)
-        self.callback = callback
         self.compile = bool(compile)
         self.backend = backend
-        self.threads = None if threads is None else option_int("threads", threads, 1)
         self._compiled = None
         self._const_cache: dict[tuple, tuple] = {}
 
@@ -265,10 +258,10 @@ class LeastSquaresRefiner:
         """(λ₀, k, max_step_rad or None): the step's damping ``λ = λ₀ + k · ½‖e‖²`` and cap."""
         raise NotImplementedError
 
-    def step(self, jac: Tensor, e: Tensor) -> Tensor:
+    def step_dq(self, jac: Tensor, e: Tensor) -> Tensor:
         """jac (m, k, N) Jacobian of the refined joints, e (m, N) residual -> dq (k, N) [rad].
 
-        Batch last, as the torch loop runs. A subclass that overrides this runs on torch only.
+        Batch last. A subclass that overrides this runs on the torch backend only.
         """
         lam0, k, cap = self.damping()
         lam = lam0 + k * 0.5 * (e * e).sum(dim=0)
@@ -280,7 +273,7 @@ class LeastSquaresRefiner:
     # -------------------------------------------------------------- dispatch
     def backend_for(self, problem: IKProblem) -> str:
         """The backend that solves ``problem`` (``"kernel"`` or ``"torch"``)."""
-        own_step = type(self).step is not LeastSquaresRefiner.step
+        own_step = type(self).step_dq is not LeastSquaresRefiner.step_dq
         needs_torch = self.differentiable or self.compile or own_step
         if self.backend == "kernel":
             kernels.require(self.name)
@@ -305,11 +298,6 @@ class LeastSquaresRefiner:
             )
         return list(self.refine_joints)
 
-    def _auto_seeds(self, batch: int, backend: str) -> int:
-        if self.n_seeds is not None:
-            return self.n_seeds
-        return 1 if backend == "kernel" else min(8, max(1, 64 // batch))
-
     def solve(
         self,
         problem: IKProblem,
@@ -320,18 +308,7 @@ class LeastSquaresRefiner:
         """Refine seeds (B, S, n) or (B, n), or n_seeds uniform random seeds per target, then run
         the restart rounds on the targets still unsolved. Returns the best q per target."""
         self._joints(problem.robot)
-        check_generator(problem, generator)
-        if self.backend_for(problem) == "kernel":
-            res = self._solve_kernel(problem, seeds, generator)
-        else:
-            grad = torch.enable_grad() if self.differentiable else torch.no_grad()
-            n_rows = problem.batch_size * self._auto_seeds(problem.batch_size, "torch")
-            with grad, kernels.torch_threads(kernels.threads_for(n_rows, self.threads)):
-                res = self._solve_torch(problem, seeds, generator)
-        if self.callback is not None and res.history_mm is not None:
-            for it, row in enumerate(res.history_mm):
-                self.callback(it, row)
-        return res
+        return super().solve(problem, seeds, generator=generator)
 
     # -------------------------------------------------------------- the compiled backend
     def _kernel_consts(self, problem: IKProblem, np_dtype: type) -> tuple:
@@ -360,6 +337,12 @@ class LeastSquaresRefiner:
             self._const_cache[key] = hit
         return hit
 
+    def solve_compiled(self, problem: IKProblem, seeds, generator) -> IKResult | None:
+        """The compiled kernel's solve where `backend_for` picks it; None: the torch loop."""
+        if self.backend_for(problem) != "kernel":
+            return None
+        return self._solve_kernel(problem, seeds, generator)
+
     def _solve_kernel(self, problem: IKProblem, seeds, generator) -> IKResult:
         from ikml.kernels.chain import KIND_AXIS, KIND_POS, KIND_POSE
         from ikml.kernels.newton import solve_batch
@@ -368,13 +351,12 @@ class LeastSquaresRefiner:
         robot, b = problem.robot, problem.batch_size
         np_dtype = np.float64 if self.dtype == torch.float64 else np.float32
         pre, post, limits, axis, joints, retries, fparams = self._kernel_consts(problem, np_dtype)
-        checked = check_seeds(problem, seeds, self.dtype)
         seeds_np = (
             np.empty((b, 0, robot.dof), dtype=np_dtype)
-            if checked is None
-            else np.ascontiguousarray(checked.detach().numpy(), dtype=np_dtype)
+            if seeds is None
+            else np.ascontiguousarray(seeds.detach().numpy(), dtype=np_dtype)
         )
-        n_draw = self._auto_seeds(b, "kernel")
+        n_draw = self.n_seeds or 1
         kind = problem.kind
         t = problem.targets.detach()
         tgt = (t[:, :3, :].reshape(b, 12) if kind == "pose" else t).numpy()
@@ -411,285 +393,64 @@ class LeastSquaresRefiner:
         )  # fmt: skip
 
     # -------------------------------------------------------------- the torch backend
-    def _solve_torch(self, problem: IKProblem, seeds, generator) -> IKResult:
-        b = problem.batch_size
-        if b <= _TORCH_CHUNK:
-            return self._solve_torch_chunk(problem, seeds, generator)
-        # large batches in chunks: memory bounded by the chunk, not by B
-        parts = []
-        for lo in range(0, b, _TORCH_CHUNK):
-            hi = min(b, lo + _TORCH_CHUNK)
-            sub = IKProblem(
-                problem.robot, problem.targets[lo:hi], problem.tol_mm, problem.rot_tol_deg,
-                problem.tool_axis, problem.history,
-            )  # fmt: skip
-            parts.append(
-                self._solve_torch_chunk(sub, None if seeds is None else seeds[lo:hi], generator)
-            )
-        hist = None
-        if parts[0].history_mm is not None:
-            t_max = max(p.history_mm.shape[0] for p in parts)
-            hist = torch.cat([_pad_rows(p.history_mm, t_max) for p in parts], dim=1)
-        rot = None if parts[0].rot_err_deg is None else torch.cat([p.rot_err_deg for p in parts])
-        return IKResult(
-            q=torch.cat([p.q for p in parts]),
-            err_mm=torch.cat([p.err_mm for p in parts]),
-            success=torch.cat([p.success for p in parts]),
-            iterations=torch.cat([p.iterations for p in parts]),
-            time_s=sum(p.time_s for p in parts),
-            stage_times_s={self.name: sum(p.time_s for p in parts)},
-            history_mm=hist,
-            rot_err_deg=rot,
-        )
+    def start(self, problem: IKProblem, seeds, gen) -> Tensor:
+        if seeds is not None:
+            return seeds
+        s = self.n_seeds or min(8, max(1, 64 // problem.batch_size))
+        return self.uniform(problem, problem.batch_size, s, gen)
 
-    def _solve_torch_chunk(self, problem: IKProblem, seeds, generator) -> IKResult:
-        robot, b, dev = problem.robot, problem.batch_size, problem.targets.device
-        watch = Stopwatch(dev)
-        record = problem.history or self.callback is not None
-        with watch(self.name):
-            n_seeds = self._auto_seeds(b, "torch")
-            seeds = start_points(problem, seeds, n_seeds, self.dtype, generator)
-            targets = _loop_targets(problem, self.dtype)
-            q, err, rot, iters, trace = self._round(problem, seeds, targets, record)
-            solved = problem.converged(err, rot)
-            history = [torch.stack(trace)] if record else []  # (T, 3, B) [conv, score, err]
-            for k in self.retries:
-                todo = (~solved).nonzero()[:, 0]
-                if todo.numel() == 0:
-                    break
-                fresh = uniform_seeds(problem, todo.numel(), k, self.dtype, generator)
-                if self.refine_joints is not None:
-                    # only the refined joints restart; the others keep the first seed's values
-                    keep = torch.ones(robot.dof, dtype=torch.bool, device=dev)
-                    keep[self.refine_joints] = False
-                    fresh = torch.where(keep, seeds[todo, :1], fresh)
-                q_r, err_r, rot_r, it_r, trace_r = self._round(
-                    problem, fresh, targets[..., todo], record
-                )
-                rot_old = None if rot is None else rot[todo]
-                take = problem.better(err_r, rot_r, err[todo], rot_old, self.rot_weight)
-                idx = todo[take]
-                q = q.index_copy(0, idx, q_r[take])
-                err = err.index_copy(0, idx, err_r[take])
-                if rot is not None:
-                    rot = rot.index_copy(0, idx, rot_r[take])
-                iters = iters.index_add(0, todo, it_r)
-                solved = problem.converged(err, rot)
-                if record:
-                    # every target of this round used all of the last round's evaluations, so
-                    # rounds stack along the iteration axis; the others hold their last value
-                    last = history[-1][-1]  # (3, B)
-                    rows = torch.stack(trace_r)  # (T_r, 3, len(todo))
-                    prev = last[:, todo, None].expand(3, todo.numel(), rows.shape[0])
-                    pick = (
-                        _best_seed(
-                            torch.stack([prev[0], rows[:, 0].T]).permute(1, 2, 0).reshape(-1, 2)
-                            > 0.5,
-                            torch.stack([prev[1], rows[:, 1].T]).permute(1, 2, 0).reshape(-1, 2),
-                        )
-                        .reshape(todo.numel(), rows.shape[0])
-                        .T
-                    )  # (T_r, len(todo)) 0 = old
-                    block = last.expand(rows.shape[0], 3, b).clone()
-                    block[:, :, todo] = torch.where(pick[:, None] == 1, rows,
-                                                    last[None, :, todo])  # fmt: skip
-                    history.append(block)
-        hist_mm = torch.cat(history)[:, 2] * 1000.0 if record else None
-        return problem.result(q, iters, watch.total_s, watch.times_s, hist_mm)
+    def restart(self, problem: IKProblem, first: Tensor, k: int, gen) -> Tensor:
+        fresh = self.uniform(problem, first.shape[0], k, gen)
+        if self.refine_joints is None:
+            return fresh
+        # only the refined joints restart; the others keep the first seed's values
+        keep = torch.ones(problem.robot.dof, dtype=torch.bool, device=first.device)
+        keep[self.refine_joints] = False
+        return torch.where(keep, first[:, None], fresh)
 
-    def _round(
-        self, problem: IKProblem, seeds: Tensor, targets: Tensor, record: bool
-    ) -> tuple[Tensor, Tensor, Tensor | None, Tensor, list[Tensor]]:
-        """Refine seeds (B, S, n) against targets (..., B); keep the best seed per target."""
-        b, s, n = seeds.shape
-        tgt = targets.repeat_interleave(s, dim=-1) if s > 1 else targets
-        q, err, rot, conv, iters, trace = self.refine(
-            problem, seeds.reshape(b * s, n), tgt, group=s, history=record
-        )
-        ar = torch.arange(b, device=seeds.device)
-        flat = ar * s + _best_seed(conv.reshape(b, s), problem.score(err, rot, self.rot_weight)
-                                   .reshape(b, s))  # fmt: skip
-        iters_t = iters.reshape(b, s).amax(dim=1)  # seeds of one target run in lockstep
-        trace_t = []
-        for row in trace:  # (3, N) -> (3, B): each target's best-ranked seed
-            row = row.reshape(3, b, s)
-            trace_t.append(row[:, ar, _best_seed(row[0] > 0.5, row[1])])
-        return (q[flat], err[flat], None if rot is None else rot[flat], iters_t, trace_t)
+    def init(self, problem: IKProblem, targets: Tensor, x0: Tensor, gen):
+        return self._evaluate(problem, targets, x0)
 
-    def _evaluate(
-        self,
-        robot: Robot,
-        q: Tensor,
-        tgt: Tensor,
-        tol_m: float,
-        rot_tol_rad: float,
-        axis: Tensor,
-        best: tuple[Tensor, ...],
-        active: Tensor,
-        group: int = 1,
-    ) -> tuple[tuple[Tensor, ...], Tensor, Tensor, Tensor]:
-        """Evaluate q and fold it into the best-so-far, batch last (no host sync).
+    def step(self, problem: IKProblem, targets: Tensor, state: _State, it: int, gen):
+        advance = self._advance
+        if self.compile:
+            if self._compiled is None:
+                self._compiled = torch.compile(self._advance, dynamic=True)
+            advance = self._compiled
+        return self._evaluate(problem, targets, advance(problem.robot, state))
 
-        Args:
-            q: (n, N) [rad]; tgt: (3, N), (4, 3, N) or (6, N); active: (N,) rows still iterating.
-            best: (q (n, N), converged (N,), score (N,), err_m (N,), rot_rad (N,)).
-            group: consecutive rows that are seeds of one target; all stop when one converges.
-
-        Returns:
-            the new best tuple, the new active mask, the residual e (m, N) and its Jacobian.
-        """
-        best_q, best_conv, best_score, best_err, best_rot = best
-        flange, jac = robot.fk_jacobian_cols(q)
-        e, j, err_m, rot_err = residual(flange, jac, tgt, self.rot_weight, axis)
-        conv = err_m < tol_m
-        score = err_m
-        if rot_err is not None:
-            conv = conv & (rot_err < rot_tol_rad)
-            score = err_m + self.rot_weight * rot_err
-        better = (conv & ~best_conv) | ((conv == best_conv) & (score < best_score))
-        best = (
-            torch.where(better, q, best_q),
-            best_conv | conv,
-            torch.where(better, score, best_score),
-            torch.where(better, err_m, best_err),
-            best_rot if rot_err is None else torch.where(better, rot_err, best_rot),
-        )
-        done = conv if group == 1 else conv.reshape(-1, group).any(1).repeat_interleave(group)
-        return best, active & ~done, e, j
-
-    def _advance(
-        self,
-        robot: Robot,
-        q: Tensor,
-        e: Tensor,
-        jac: Tensor,
-        joints: Tensor | None,
-        active: Tensor,
-    ) -> Tensor:
-        """One step on the active rows, wrapped into the limits: q (n, N) -> (n, N)."""
+    def _advance(self, robot: Robot, state: _State) -> Tensor:
+        """One damped step of every seed, wrapped into the limits: q (B, S, n) -> (B, S, n)."""
+        b, s, n = state.q.shape
+        m = state.e.shape[-1]
+        jac = state.jac.reshape(b * s, m, n).permute(1, 2, 0)  # (m, n, N)
+        e = state.e.reshape(b * s, m).T  # (m, N)
+        joints = self.refine_joints
+        dq = self.step_dq(jac if joints is None else jac[:, joints], e)  # (k, N)
         if joints is not None:
-            jac = jac[:, joints]
-        dq = self.step(jac, e)
-        if joints is not None:
-            dq = torch.zeros_like(q).index_copy(0, joints, dq)
-        return torch.where(active, robot.wrap(q + dq, dim=0), q)
+            dq = torch.zeros(n, b * s, dtype=dq.dtype, device=dq.device).index_copy(
+                0, torch.tensor(joints, device=dq.device), dq
+            )
+        q = state.q.reshape(b * s, n).T + dq
+        return robot.wrap(q, dim=0).T.reshape(b, s, n)
 
-    def refine(
-        self,
-        problem: IKProblem,
-        q0: Tensor,
-        targets: Tensor,
-        history: bool = True,
-        group: int = 1,
-    ) -> tuple[Tensor, Tensor, Tensor | None, Tensor, Tensor, list[Tensor]]:
-        """Run the torch loop from N starting points.
-
-        The loop runs batch last (joint vectors as (n, N) columns): every op is then a contiguous
-        elementwise op or one GEMM, with no tiny batched matrix products.
-
-        Args:
-            problem: supplies the robot and the tolerances.
-            q0: (N, n) [rad] starting joint vectors, inside the limits.
-            targets: (3, N), (4, 3, N) or (6, N): the target of each row in the loop's layout.
-            history: record the best error of every row after every evaluation.
-            group: rows come in consecutive groups of seeds of one target; a group stops as soon
-                as one of its seeds converges.
-
-        Returns:
-            q (N, n) best joint vector seen per row, err_m (N,), rot_err_rad (N,) or None,
-            converged (N,), iters (N,) steps each row took, and the history: per evaluation,
-            (3, N) [converged, score, err_m] of each row's best candidate (empty without
-            ``history``).
-        """
-        robot = problem.robot
-        joints = (
-            None
-            if self.refine_joints is None
-            else torch.tensor(self._joints(robot), device=q0.device)
+    def _evaluate(self, problem: IKProblem, targets: Tensor, q: Tensor):
+        """FK, residual and Jacobian at q (B, S, n), batch last inside (few large ops)."""
+        b, s, n = q.shape
+        flange, jac6 = problem.robot.fk_jacobian_cols(q.reshape(b * s, n).T.contiguous())
+        tgt = _columns(targets.repeat_interleave(s, dim=0) if s > 1 else targets)
+        e, jac, err, rot = residual(
+            flange, jac6, tgt, self.rot_weight, problem.axis_tensor(q.dtype)
         )
-        axis = problem.axis_tensor(q0.dtype)
-        # contiguous, unaliased buffers: one memory layout for every call (and one compiled graph);
-        # the step after the last evaluation is never taken: a target solved by its seed costs
-        # one evaluation
-        tgt = targets.contiguous()
-        q = q0.T.contiguous()
-        n_rows = q.shape[1]
-        inf = torch.full((n_rows,), torch.inf, dtype=q.dtype, device=q.device)
-        no = torch.zeros(n_rows, dtype=torch.bool, device=q.device)
-        best = (q.clone(), no, inf, inf.clone(), inf.clone())
-        active = torch.ones(n_rows, dtype=torch.bool, device=q.device)
-        iters = torch.zeros(n_rows, dtype=torch.long, device=q.device)
-        # Rows that converged are frozen, but still cost a full iteration while they sit in the
-        # batch; whenever at most half the rows are active, the loop moves on with the active
-        # ones only (`idx` maps them to the full batch; their results are written back at the end).
-        full: list | None = None  # [best tuple, iters] of the full batch once compacted
-        idx: Tensor | None = None
-        trace: list[Tensor] = []
-        evaluate, advance = self._kernels()
-
-        def write_back() -> tuple[tuple[Tensor, ...], Tensor]:
-            if full is None:
-                return best, iters
-            fb, fi = full
-            merged = tuple(f.index_copy(-1, idx, b) for f, b in zip(fb, best))
-            return merged, fi.index_copy(0, idx, iters)
-
-        for it in range(self.max_iters + 1):
-            was_active = active
-            best, active, e, jac = evaluate(
-                robot, q, tgt, problem.tol_m, problem.rot_tol_rad, axis, best, active, group
-            )
-            if history:
-                now = (
-                    best[1:4]
-                    if full is None
-                    else tuple(f.index_copy(0, idx, b) for f, b in zip(full[0][1:4], best[1:4]))
-                )
-                trace.append(torch.stack([now[0].to(now[1].dtype), now[1], now[2]]))
-            n_active = int(active.sum())
-            if it == self.max_iters or n_active == 0:
-                break
-            iters = iters + (was_active & active).long()  # rows that take a step
-            q = advance(robot, q, e, jac, joints, active)
-            if n_active <= active.shape[0] // 2:
-                full = list(write_back())
-                keep = active.nonzero()[:, 0]
-                idx = keep if idx is None else idx[keep]
-                q, tgt = q[:, keep], tgt[..., keep]
-                best = tuple(t[..., keep] for t in best)
-                active, iters = active[keep], iters[keep]
-        best, iters = write_back()
-        rot = None if targets.shape[0] == 3 and targets.ndim == 2 else best[4]
-        return best[0].T, best[3], rot, best[1], iters, trace
-
-    def _kernels(self):
-        """The per-iteration functions, fused by torch.compile when ``compile=True``."""
-        if not self.compile:
-            return self._evaluate, self._advance
-        if self._compiled is None:
-            self._compiled = (
-                torch.compile(self._evaluate, dynamic=True),
-                torch.compile(self._advance, dynamic=True),
-            )
-        return self._compiled
-
-
-def _best_seed(conv: Tensor, score: Tensor) -> Tensor:
-    """(B, S) -> (B,) index of each target's best seed: converged first, then the lower score."""
-    return torch.where(conv.any(dim=1, keepdim=True) & ~conv, torch.inf, score).argmin(dim=1)
+        m = e.shape[0]
+        state = _State(q, e.T.reshape(b, s, m), jac.permute(2, 0, 1).reshape(b, s, m, n))
+        return state, Candidates(q, err.reshape(b, s), None if rot is None else rot.reshape(b, s))
 
 
 def _draw_seed(generator: torch.Generator | None) -> int:
     """One 63-bit integer from the generator (torch's default one when None): the compiled
     kernel's seed, so the same generator state gives the same random seeds."""
     return int(torch.randint(0, 2**63 - 1, (1,), generator=generator, dtype=torch.int64))
-
-
-def _pad_rows(hist: Tensor, t_max: int) -> Tensor:
-    """(T, B) -> (t_max, B), repeating the last row (the value each target ended with)."""
-    if hist.shape[0] == t_max:
-        return hist
-    return torch.cat([hist, hist[-1:].expand(t_max - hist.shape[0], -1)])
 
 
 class NewtonRaphson(LeastSquaresRefiner):

@@ -1,0 +1,315 @@
+"""One core for every batched iterative solver: Newton, CCD and the population methods.
+
+The shape is theseus' ``optimize -> _optimize_impl`` with evotorch's ask/tell state: a method
+supplies how a search starts (`IterativeSolver.init`) and one iteration (`IterativeSolver.step`),
+each returning the candidates it evaluated; this class owns everything else, once:
+
+- inputs: validation, seeds -> start points (B, S, n), the generator, grad mode, threads;
+- the working set: targets still searching; when at most half of them are, the finished ones
+  leave the working tensors (one ``index_select`` per halving) and are written back at the end;
+- the ranking: per target the best candidate so far, converged first, then the lower
+  `IKProblem.score`; a target stops when its best is converged (or its method says so);
+- restart rounds (``retries``) on the targets still unsolved, from fresh seeds;
+- the history: the best position error per target after the start and after every iteration,
+  iterations counted across rounds; the callback replays it; iterations (B,) count steps;
+- timing, chunking of very large batches, and the final `IKResult`.
+
+A method's state is a NamedTuple whose tensor fields all lead with the working batch B (that is
+how the core selects rows); everything else lives on the solver. Candidates are evaluated with
+`IterativeSolver.evaluate`, the one error function (`ikml.types.pose_errors`), unless a method
+gets the errors from its own residual (Newton).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from ikml import kernels
+from ikml.solvers.base import Stopwatch, check_inputs, option_float, option_int, parse_dtype
+from ikml.types import DEFAULT_ROT_WEIGHT, IKProblem, IKResult, pose_errors
+
+__all__ = ["Candidates", "IterativeSolver"]
+
+CHUNK_TARGETS = 1 << 16  # targets per pass of the torch loop: bounds its memory, not its speed
+
+
+class Candidates(NamedTuple):
+    """What one iteration evaluated: q (B, K, n) [rad], err_m (B, K), rot_rad (B, K) or None."""
+
+    q: Tensor
+    err_m: Tensor
+    rot_rad: Tensor | None
+
+
+class _Best(NamedTuple):
+    q: Tensor  # (B, n)
+    err_m: Tensor  # (B,)
+    rot_rad: Tensor | None  # (B,)
+    converged: Tensor  # (B,)
+
+
+class IterativeSolver:
+    """The shared loop. Subclasses implement `init` and `step` (and may override `start`,
+    `restart`, `stopped`, `solve_compiled`).
+
+    Args:
+        name: shown in tables.
+        max_iters: iterations per round.
+        n_seeds: start points per target when no seeds are given.
+        retries: start points per target of each restart round on the targets still unsolved
+            (``[]``: single shot).
+        rot_weight: metres of score per radian of orientation error (pose and axis targets).
+        dtype: ``"float64"`` or ``"float32"``: the precision of the search.
+        compact: drop finished targets from the working tensors whenever half of them are done.
+        callback: ``callback(iteration, best_err_mm (B,))`` once per iteration (counted across
+            rounds), replayed from the history after the solve.
+        differentiable: keep the iterations on the autograd graph.
+        threads: torch intra-op threads for the solve; None = the policy of `ikml.kernels`.
+    """
+
+    #: the target kinds this method solves (`IKProblem.kind`)
+    kinds: tuple[str, ...] = ("position", "pose", "axis")
+    #: whether it starts from given seeds (a `Pipeline` hands seeds on to the first that does)
+    uses_seeds = True
+
+    def __init__(
+        self,
+        name: str,
+        max_iters: int,
+        n_seeds: int | None = 1,
+        retries: tuple[int, ...] | list[int] = (),
+        rot_weight: float = DEFAULT_ROT_WEIGHT,
+        dtype: str = "float64",
+        compact: bool = True,
+        callback: Callable[[int, Tensor], None] | None = None,
+        differentiable: bool = False,
+        threads: int | None = None,
+    ) -> None:
+        self.name = name
+        self.max_iters = option_int("max_iters", max_iters, 1)
+        self.n_seeds = None if n_seeds is None else option_int("n_seeds", n_seeds, 1)
+        self.retries = [option_int("retries", r, 1) for r in retries]
+        self.rot_weight = option_float("rot_weight", rot_weight, 0.0, low_open=True)
+        self.dtype = parse_dtype(dtype)
+        self.compact = bool(compact)
+        self.callback = callback
+        self.differentiable = bool(differentiable)
+        self.threads = None if threads is None else option_int("threads", threads, 1)
+
+    # ------------------------------------------------------------------ the method (hooks)
+    def init(
+        self, problem: IKProblem, targets: Tensor, x0: Tensor, gen: torch.Generator | None
+    ) -> tuple[NamedTuple, Candidates]:
+        """The state of a search from x0 (B, S, n) towards targets (B, ...), and the candidates
+        it evaluated (at least the start points)."""
+        raise NotImplementedError
+
+    def step(
+        self,
+        problem: IKProblem,
+        targets: Tensor,
+        state: NamedTuple,
+        it: int,
+        gen: torch.Generator | None,
+    ) -> tuple[NamedTuple, Candidates]:
+        """One iteration (``it`` 0-based within the round) on the working set."""
+        raise NotImplementedError
+
+    def stopped(self, state: NamedTuple) -> Tensor | None:
+        """(B,) bool: targets whose own stopping rule fired (None: only tolerance/max_iters)."""
+        return None
+
+    def start(
+        self, problem: IKProblem, seeds: Tensor | None, gen: torch.Generator | None
+    ) -> Tensor:
+        """The start points (B, S, n): the validated seeds, else uniform within the limits."""
+        if seeds is not None:
+            return seeds
+        return self.uniform(problem, problem.batch_size, self.n_seeds or 1, gen)
+
+    def restart(
+        self, problem: IKProblem, first: Tensor, k: int, gen: torch.Generator | None
+    ) -> Tensor:
+        """Start points (b, k, n) of a restart round for targets whose first start was first."""
+        return self.uniform(problem, first.shape[0], k, gen)
+
+    def solve_compiled(
+        self, problem: IKProblem, seeds: Tensor | None, gen: torch.Generator | None
+    ) -> IKResult | None:
+        """The whole solve in compiled code, where the method has it; None: the torch loop."""
+        return None
+
+    # ------------------------------------------------------------------ helpers for methods
+    def uniform(self, problem: IKProblem, b: int, s: int, gen: torch.Generator | None) -> Tensor:
+        """(b, s, n) joint vectors uniform within the limits, in the solve's dtype."""
+        robot = problem.robot
+        q = robot.sample_q(b * s, gen, dtype=self.dtype, device=problem.targets.device)
+        return q.reshape(b, s, robot.dof)
+
+    def evaluate(self, problem: IKProblem, targets: Tensor, q: Tensor) -> Candidates:
+        """The errors of candidates q (B, K, n) against their targets (B, ...)."""
+        b, k, n = q.shape
+        rep = targets.repeat_interleave(k, dim=0) if k > 1 else targets
+        err, rot = pose_errors(problem.robot, q.reshape(b * k, n), rep, problem.tool_axis)
+        return Candidates(q, err.reshape(b, k), None if rot is None else rot.reshape(b, k))
+
+    # ------------------------------------------------------------------ the loop
+    def solve(
+        self,
+        problem: IKProblem,
+        seeds: Tensor | None = None,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> IKResult:
+        """Search from seeds (B, S, n) or (B, n), or from `start` points; restart the unsolved."""
+        if problem.kind not in self.kinds:
+            shapes = {"position": "(B, 3)", "pose": "(B, 4, 4)", "axis": "(B, 6)"}
+            allowed = " or ".join(f"{k} targets {shapes[k]}" for k in self.kinds)
+            raise ValueError(f"{self.name} solves {allowed} only, got {problem.kind} targets")
+        seeds = check_inputs(problem, seeds, generator, self.dtype)
+        res = self.solve_compiled(problem, seeds, generator)
+        if res is None:
+            rows = problem.batch_size * (seeds.shape[1] if seeds is not None else self.n_seeds or 1)
+            grad = torch.enable_grad() if self.differentiable else torch.no_grad()
+            with grad, kernels.torch_threads(kernels.threads_for(rows, self.threads)):
+                res = self._solve_chunks(problem, seeds, generator)
+        if self.callback is not None and res.history_mm is not None:
+            for it, row in enumerate(res.history_mm):
+                self.callback(it, row)
+        return res
+
+    def _solve_chunks(self, problem: IKProblem, seeds, gen) -> IKResult:
+        b = problem.batch_size
+        if b <= CHUNK_TARGETS:
+            return self._solve_torch(problem, seeds, gen)
+        parts = [
+            self._solve_torch(
+                problem.rows(slice(lo, lo + CHUNK_TARGETS)),
+                None if seeds is None else seeds[lo : lo + CHUNK_TARGETS],
+                gen,
+            )
+            for lo in range(0, b, CHUNK_TARGETS)
+        ]
+        return IKResult.concat(parts)
+
+    def _solve_torch(self, problem: IKProblem, seeds, gen) -> IKResult:
+        watch = Stopwatch(problem.targets.device)
+        record = problem.history or self.callback is not None
+        with watch(self.name):
+            targets = problem.targets.to(self.dtype)
+            x0 = self.start(problem, seeds, gen)
+            best, iters, trace = self._round(problem, targets, x0, gen, record)
+            history = [torch.stack(trace)] if record else []
+            for k in self.retries:
+                todo = (~best.converged).nonzero()[:, 0]
+                if todo.numel() == 0:
+                    break
+                fresh = self.restart(problem, x0[todo, 0], k, gen)
+                sub, it_r, trace_r = self._round(problem, targets[todo], fresh, gen, record)
+                old = _Best(*(None if t is None else t[todo] for t in best))
+                take = problem.better(sub.err_m, sub.rot_rad, old.err_m, old.rot_rad,
+                                      self.rot_weight)  # fmt: skip
+                best = _Best(*(None if t is None else t.index_copy(0, todo[take], s[take])
+                               for t, s in zip(best, sub)))  # fmt: skip
+                iters = iters.index_add(0, todo, it_r)
+                if record:
+                    # every target of this round used all of the last round's iterations, so
+                    # rounds stack along the iteration axis; the others hold their last value
+                    last = history[-1][-1]  # (3, B)
+                    block = last.expand(len(trace_r), -1, -1).clone()
+                    block[:, :, todo] = _ranked_min(last[:, todo], torch.stack(trace_r))
+                    history.append(block)
+        hist_mm = torch.cat(history)[:, 2] * 1000.0 if record else None
+        errors = (best.err_m.detach().double(),
+                  None if best.rot_rad is None else best.rot_rad.detach().double())  # fmt: skip
+        if self.dtype != torch.float64:
+            errors = None  # score float32 searches in float64, like every other result
+        return problem.result(best.q, iters, watch.total_s, watch.times_s, hist_mm, errors)
+
+    def _round(
+        self, problem: IKProblem, targets: Tensor, x0: Tensor, gen, record: bool
+    ) -> tuple[_Best, Tensor, list[Tensor]]:
+        """One search of targets (B, ...) from x0 (B, S, n): the best per target, the steps each
+        took, and after the start and after every iteration the best's (3, B) [converged, score,
+        err_m]."""
+        b, dev = x0.shape[0], x0.device
+        state, cand = self.init(problem, targets, x0, gen)
+        first = _Best(x0[:, 0], *(torch.full((b,), math.inf, dtype=x0.dtype, device=dev),) * 2,
+                      torch.zeros(b, dtype=torch.bool, device=dev))  # fmt: skip
+        if cand.rot_rad is None:
+            first = first._replace(rot_rad=None)
+        ones = torch.ones(b, dtype=torch.bool, device=dev)
+        best = self._fold(problem, first, cand, ones)
+        active = ~best.converged
+        iters = torch.zeros(b, dtype=torch.long, device=dev)
+        # the working set: rows[i] is the target of working row i; `out` holds every target
+        rows, out, out_iters = torch.arange(b, device=dev), best, iters
+        trace = [_trace_row(best, problem, self.rot_weight)] if record else []
+        for it in range(self.max_iters):
+            n_active = int(active.sum())
+            if n_active == 0:
+                break
+            if self.compact and 2 * n_active <= active.shape[0]:
+                out, out_iters = _write_back(out, best, rows), out_iters.index_copy(0, rows, iters)
+                keep = active.nonzero()[:, 0]
+                state = _select(state, keep, active.shape[0])
+                rows, targets, iters, active = (t[keep] for t in (rows, targets, iters, active))
+                best = _Best(*(None if t is None else t[keep] for t in best))
+            state, cand = self.step(problem, targets, state, it, gen)
+            best = self._fold(problem, best, cand, active)
+            iters = iters + active.long()
+            active = active & ~best.converged
+            stop = self.stopped(state)
+            if stop is not None:
+                active = active & ~stop
+            if record:
+                trace.append(_trace_row(_write_back(out, best, rows), problem, self.rot_weight))
+        return _write_back(out, best, rows), out_iters.index_copy(0, rows, iters), trace
+
+    def _fold(self, problem: IKProblem, best: _Best, cand: Candidates, active: Tensor) -> _Best:
+        """Each active target's best candidate of this iteration, if it beats the best so far."""
+        conv = problem.converged(cand.err_m, cand.rot_rad)  # (B, K)
+        score = problem.score(cand.err_m, cand.rot_rad, self.rot_weight)
+        pick = torch.where(conv.any(dim=1, keepdim=True) & ~conv, math.inf, score).argmin(dim=1)
+        ar = torch.arange(pick.shape[0], device=pick.device)
+        q, err = cand.q[ar, pick], cand.err_m[ar, pick]
+        rot = None if cand.rot_rad is None else cand.rot_rad[ar, pick]
+        take = active & problem.better(err, rot, best.err_m, best.rot_rad, self.rot_weight)
+        return _Best(
+            torch.where(take[:, None], q, best.q),
+            torch.where(take, err, best.err_m),
+            None if rot is None else torch.where(take, rot, best.rot_rad),
+            best.converged | (take & conv[ar, pick]),
+        )
+
+
+def _select(state: NamedTuple, keep: Tensor, b: int) -> NamedTuple:
+    """The working rows ``keep`` of a state (every tensor field leads with the batch b)."""
+    fields = [
+        f.index_select(0, keep) if isinstance(f, Tensor) and f.shape[:1] == (b,) else f
+        for f in state
+    ]
+    return type(state)(*fields)
+
+
+def _write_back(out: _Best, best: _Best, rows: Tensor) -> _Best:
+    return _Best(*(None if o is None else o.index_copy(0, rows, w) for o, w in zip(out, best)))
+
+
+def _trace_row(best: _Best, problem: IKProblem, w: float) -> Tensor:
+    """(3, B) [converged, score, err_m]: what a history row needs to combine rounds by rank."""
+    score = problem.score(best.err_m, best.rot_rad, w)
+    return torch.stack([best.converged.to(score.dtype), score, best.err_m])
+
+
+def _ranked_min(prev: Tensor, rows: Tensor) -> Tensor:
+    """Per iteration, the better of a target's previous best prev (3, b) and its row of this
+    round rows (T, 3, b): converged first, then the lower score."""
+    p, r = prev[None], rows
+    take = ((r[:, 0] > p[:, 0]) | ((r[:, 0] == p[:, 0]) & (r[:, 1] < p[:, 1])))[:, None]
+    return torch.where(take, r, p)
