@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 import ikml
-from ikml.solvers.scipy_opt import _fk_factors, numpy_fk
+from ikml.kernels.chain import position_error_m
 from ikml.types import IKProblem
 
 METHODS = ["nm", "cobyla", "ccd", "sa", "ga", "de", "pso", "qpso", "afsa"]
@@ -59,13 +59,14 @@ class Objective:
     """Position error [mm] of one target for the references: counts evaluations, keeps the best
     (of the clipped joint vector) and raises _Solved below the tolerance (as ikml stops)."""
 
-    def __init__(self, factors, target, lo, hi, tol_mm=1.0):
-        self.factors, self.target, self.lo, self.hi, self.tol_mm = factors, target, lo, hi, tol_mm
+    def __init__(self, chain, factors, target, lo, hi, tol_mm=1.0):
+        self.chain, self.target, self.lo, self.hi, self.tol_mm = chain, target, lo, hi, tol_mm
+        self.factors = factors  # P_0 and Mc, Ms, M0 as numpy, for the CCD reference's frames
         self.n_evals, self.best_f, self.best_x = 0, math.inf, None
 
     def __call__(self, x):
         x = np.clip(np.asarray(x, dtype=np.float64), self.lo, self.hi)
-        f = 1000.0 * float(np.linalg.norm(numpy_fk(self.factors, x) - self.target))
+        f = 1000.0 * position_error_m(x, self.target, *self.chain)  # ikml's compiled objective
         self.n_evals += 1
         if f < self.best_f:
             self.best_f, self.best_x = f, x.copy()
@@ -259,11 +260,12 @@ def run_reference(name, cfg, robot, targets, seed):
             import sko  # noqa: F401
         except ImportError:
             return {"reference": label, "skipped": "scikit-opt not installed"}
-    factors = _fk_factors(robot)
+    chain = robot.kernel_chain(np.float64)[:2]
+    factors = tuple(t.numpy() for t in robot.fk_factors())
     lim = robot.limits.numpy()
     errs, evals, times = [], [], []
     for i, target in enumerate(targets.numpy()):
-        obj = Objective(factors, target, lim[:, 0], lim[:, 1])
+        obj = Objective(chain, factors, target, lim[:, 0], lim[:, 1])
         rng = np.random.default_rng(seed + i)
         np.random.seed(seed + i)  # noqa: NPY002  (scikit-opt draws from the global RNG)
         t0 = time.perf_counter()

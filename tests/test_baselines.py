@@ -15,7 +15,6 @@ from ikml.paths import conf_dir
 from ikml.solvers.base import Pipeline, Solver
 from ikml.solvers.ccd import CCD, ccd_joint_angle
 from ikml.solvers.population import GA, PSO, SA, Bounds, reflect
-from ikml.solvers.scipy_opt import _fk_factors, numpy_fk
 from ikml.types import IKProblem
 
 
@@ -231,11 +230,30 @@ def test_ccd_joint_angle_is_the_best_single_joint_move(iiwa7, gen):
 
 
 # ---------------------------------------------------------------------- scipy methods
-def test_numpy_fk_matches_robot(robot, gen):
+def _fk_factors(robot):
+    return tuple(t.numpy() for t in robot.fk_factors())
+
+
+def numpy_fk(factors, q: np.ndarray) -> np.ndarray:
+    """The references' own FK: P_0 Π (cos q_i Mc_i + sin q_i Ms_i + M0_i), one row, numpy."""
+    pre, mc, ms, m0 = factors
+    t = pre
+    for i in range(q.shape[0]):
+        t = t @ (np.cos(q[i]) * mc[i] + np.sin(q[i]) * ms[i] + m0[i])
+    return t[:3, 3]
+
+
+def test_reference_fk_and_the_compiled_objective_match_robot(robot, gen):
+    from ikml.kernels.chain import position_error_m
+
     q = robot.sample_q(5, gen)
     factors = _fk_factors(robot)
     pos = np.stack([numpy_fk(factors, row.numpy()) for row in q])
     np.testing.assert_allclose(pos, robot.fk(q).numpy(), atol=1e-12)
+    pre, post, _ = robot.kernel_chain()
+    target = np.array([0.3, -0.2, 0.5])
+    for row, p in zip(q.numpy(), pos):
+        assert abs(position_error_m(row, target, pre, post) - np.linalg.norm(p - target)) < 1e-12
 
 
 def test_process_pool_matches_serial(iiwa7, gen):

@@ -335,6 +335,15 @@ class IKProblem:
         lower = self.score(err_new, rot_new, rot_weight) < self.score(err_old, rot_old, rot_weight)
         return (c_new & ~c_old) | ((c_new == c_old) & lower)
 
+    def best_of(
+        self, err_m: Tensor, rot_err_rad: Tensor | None, rot_weight: float = DEFAULT_ROT_WEIGHT
+    ) -> Tensor:
+        """(B,) index of each target's best of K candidates with errors (B, K): converged
+        first, then the lower `score` (the same rule as `better`)."""
+        conv = self.converged(err_m, rot_err_rad)
+        score = self.score(err_m, rot_err_rad, rot_weight)
+        return torch.where(conv.any(dim=1, keepdim=True) & ~conv, math.inf, score).argmin(dim=1)
+
     def errors(self, q: Tensor) -> tuple[Tensor, Tensor | None]:
         """err_m (B,), rot_err_rad (B,) or None of joint vectors q (B, n), in float64."""
         targets64 = self.targets.detach().to(torch.float64)

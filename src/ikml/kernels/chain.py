@@ -18,7 +18,15 @@ from numba import njit
 
 from ikml.kernels import run_chunks
 
-__all__ = ["KIND_AXIS", "KIND_POS", "KIND_POSE", "chain_frames", "chain_pose", "score_rows"]
+__all__ = [
+    "KIND_AXIS",
+    "KIND_POS",
+    "KIND_POSE",
+    "chain_frames",
+    "chain_pose",
+    "position_error_m",
+    "score_rows",
+]
 
 KIND_POS, KIND_POSE, KIND_AXIS = 0, 1, 2
 
@@ -106,6 +114,16 @@ def _axis(t, axis_local):
     a1 = t[1, 0] * axis_local[0] + t[1, 1] * axis_local[1] + t[1, 2] * axis_local[2]
     a2 = t[2, 0] * axis_local[0] + t[2, 1] * axis_local[1] + t[2, 2] * axis_local[2]
     return a0, a1, a2
+
+
+@njit(cache=True, nogil=True)
+def position_error_m(q, target, pre, post):
+    """The flange-position error [m] of one joint vector q (n,) against target (3,) [m]: the
+    objective of the one-target-at-a-time minimisers (scipy), a microsecond per call."""
+    t = np.empty((3, 4), dtype=q.dtype)
+    chain_pose(q, pre, post, t)
+    e0, e1, e2 = target[0] - t[0, 3], target[1] - t[1, 3], target[2] - t[2, 3]
+    return math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
 
 
 @njit(cache=True, nogil=True)

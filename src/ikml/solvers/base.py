@@ -13,7 +13,7 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
-from ikml.types import IKProblem, IKResult
+from ikml.types import DEFAULT_ROT_WEIGHT, IKProblem, IKResult
 
 __all__ = [
     "Pipeline",
@@ -21,12 +21,11 @@ __all__ = [
     "Stopwatch",
     "check_generator",
     "check_inputs",
+    "check_kind",
     "check_seeds",
     "option_float",
     "option_int",
     "parse_dtype",
-    "require_positions",
-    "start_points",
     "uniform_seeds",
 ]
 
@@ -161,34 +160,23 @@ def option_float(
     return value
 
 
-def require_positions(problem: IKProblem, who: str) -> None:
-    """For solvers of the paper's position problem: refuse (B, 4, 4) pose targets."""
-    if problem.full_pose:
-        raise ValueError(f"{who} solves position targets (B, 3) only, got (B, 4, 4) poses")
+_SHAPES = {"position": "(B, 3)", "pose": "(B, 4, 4)", "axis": "(B, 6)"}
+
+
+def check_kind(problem: IKProblem, kinds: Sequence[str], who: str) -> None:
+    """ValueError unless the problem's target kind (`IKProblem.kind`) is one of ``kinds``."""
+    if problem.kind not in kinds:
+        allowed = " or ".join(f"{k} targets {_SHAPES[k]}" for k in kinds)
+        raise ValueError(f"{who} solves {allowed} only, got {problem.kind} targets")
 
 
 def uniform_seeds(
     problem: IKProblem, b: int, s: int, dtype: torch.dtype, generator: torch.Generator | None
 ) -> Tensor:
     """(b, s, n) joint vectors uniform within the limits, on the targets' device."""
-    check_generator(problem, generator)
     robot = problem.robot
     q = robot.sample_q(b * s, generator, dtype=dtype, device=problem.targets.device)
     return q.reshape(b, s, robot.dof)
-
-
-def start_points(
-    problem: IKProblem,
-    seeds: Tensor | None,
-    n_default: int,
-    dtype: torch.dtype,
-    generator: torch.Generator | None,
-) -> Tensor:
-    """The validated seeds (B, S, n), or ``n_default`` uniform seeds per target without them."""
-    checked = check_inputs(problem, seeds, generator, dtype)
-    if checked is None:
-        return uniform_seeds(problem, problem.batch_size, n_default, dtype, generator)
-    return checked
 
 
 class Stopwatch:
@@ -275,7 +263,7 @@ class Pipeline:
             iterations = res.iterations if iterations is None else iterations + res.iterations
             if res.history_mm is not None:
                 histories.append(res.history_mm)
-            best = res if best is None else _better(best, res)
+            best = res if best is None else _better(problem, best, res)
         assert best is not None
         history = torch.cat(histories) if histories else None
         # the merged candidates were already scored by their stages: no FK again
@@ -288,10 +276,16 @@ class Pipeline:
         )
 
 
-def _better(old: IKResult, new: IKResult) -> IKResult:
-    """Per target, the candidate that succeeds, else the one with the lower error."""
+def _better(problem: IKProblem, old: IKResult, new: IKResult) -> IKResult:
+    """Per target, the result that succeeds, else the one with the lower `IKProblem.score`
+    (ties go to the later stage)."""
+
+    def score(r: IKResult) -> Tensor:
+        rot = None if r.rot_err_deg is None else torch.deg2rad(r.rot_err_deg.double())
+        return problem.score(r.err_mm.double() / 1000.0, rot, DEFAULT_ROT_WEIGHT)
+
     take_new = (new.success & ~old.success) | (
-        (new.success == old.success) & (new.err_mm <= old.err_mm)
+        (new.success == old.success) & (score(new) <= score(old))
     )
     rot = None
     if new.rot_err_deg is not None and old.rot_err_deg is not None:

@@ -132,9 +132,8 @@ class PredictorSolver:
         cands = problem.robot.clamp(torch.cat([q[:, None], q[:, None] + noise], dim=1))
         targets = problem.targets.to(q.dtype)
         rep = targets.repeat_interleave(s, dim=0)
-        err_m, rot = pose_errors(problem.robot, cands.reshape(b * s, n), rep)
-        score = err_m if rot is None else err_m + rot * 0.1  # 1 rad ~ 100 mm
-        best = score.reshape(b, s).argmin(dim=1)
+        err_m, rot = pose_errors(problem.robot, cands.reshape(b * s, n), rep, problem.tool_axis)
+        best = problem.best_of(err_m.reshape(b, s), None if rot is None else rot.reshape(b, s))
         return cands[torch.arange(b, device=q.device), best]
 
 
@@ -143,8 +142,9 @@ def _keep_solving_seeds(problem: IKProblem, q: Tensor, seeds: Tensor) -> Tensor:
     b, s, n = seeds.shape
     targets = problem.targets.to(torch.float64)
     rep = targets.repeat_interleave(s, dim=0) if s > 1 else targets
-    err_m, rot = pose_errors(problem.robot, seeds.reshape(b * s, n), rep)
-    solved = problem.converged(err_m, rot).reshape(b, s)
-    pick = torch.where(solved, err_m.reshape(b, s), torch.inf).argmin(dim=1)
+    err_m, rot = pose_errors(problem.robot, seeds.reshape(b * s, n), rep, problem.tool_axis)
+    err_m, rot = err_m.reshape(b, s), None if rot is None else rot.reshape(b, s)
+    pick = problem.best_of(err_m, rot)
     best_seed = seeds[torch.arange(b, device=seeds.device), pick]
-    return torch.where(solved.any(dim=1)[:, None], best_seed, q)
+    solved = problem.converged(err_m, rot).any(dim=1)
+    return torch.where(solved[:, None], best_seed, q)

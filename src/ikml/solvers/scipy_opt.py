@@ -2,9 +2,9 @@
 
 These are the one place in ikml with a Python loop over targets: scipy minimises one scalar
 function at a time, so each target (and each of its starts) is one ``scipy.optimize.minimize``
-call on the position error in millimetres. The objective is a small numpy FK (the robot's
-compiled product of fixed transforms and z rotations), far cheaper per call than a torch kernel
-on one row; ``n_workers > 1`` spreads the targets over a process pool.
+call on the position error in millimetres. The objective is the compiled FK of one joint vector
+(`ikml.kernels.chain.position_error_m`, ~1 µs a call), far cheaper than a torch call on one row;
+``n_workers > 1`` spreads the targets over a process pool.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
@@ -21,35 +20,20 @@ import torch
 from scipy.optimize import minimize
 from torch import Tensor
 
-from ikml.robot import Robot
+from ikml import kernels
 from ikml.solvers.base import (
     Stopwatch,
+    check_inputs,
+    check_kind,
     option_float,
     option_int,
-    require_positions,
-    start_points,
+    uniform_seeds,
 )
 from ikml.types import IKProblem, IKResult
 
-__all__ = ["COBYLA", "NelderMead", "ScipyMinimizer", "numpy_fk"]
+__all__ = ["COBYLA", "NelderMead", "ScipyMinimizer"]
 
 log = logging.getLogger(__name__)
-
-
-def _fk_factors(robot: Robot) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The robot's FK factors as float64 numpy: P_0 (4, 4) and Mc, Ms, M0 (n, 4, 4), with
-    T(q) = P_0 Π_i (cos q_i Mc_i + sin q_i Ms_i + M0_i)."""
-    return tuple(t.numpy() for t in robot.fk_factors())
-
-
-def numpy_fk(factors: Sequence[np.ndarray], q: np.ndarray) -> np.ndarray:
-    """Flange position of one joint vector. q (n,) [rad] -> (3,) [m]."""
-    pre, mc, ms, m0 = factors
-    c, s = np.cos(q), np.sin(q)
-    t = pre
-    for i in range(q.shape[0]):
-        t = t @ (c[i] * mc[i] + s[i] * ms[i] + m0[i])
-    return t[:3, 3]
 
 
 class _Solved(Exception):
@@ -62,13 +46,15 @@ def _solve_target(job: tuple) -> tuple[np.ndarray, float, int, list[float]]:
     Returns the best q (n,), its error [mm], the iterations used (all starts) and the best-so-far
     error after every iteration [mm].
     """
-    factors, target, starts, lo, hi, method, options, tol_mm, stop_at_tol = job
+    from ikml.kernels.chain import position_error_m
+
+    (pre, post), target, starts, lo, hi, method, options, tol_mm, stop_at_tol = job
     bounds = list(zip(lo, hi))
     best = {"f": math.inf, "x": starts[0].copy()}
     history: list[float] = []
 
     def objective(q: np.ndarray) -> float:
-        f = 1000.0 * float(np.linalg.norm(numpy_fk(factors, np.clip(q, lo, hi)) - target))
+        f = 1000.0 * position_error_m(np.clip(q, lo, hi), target, pre, post)
         if f < best["f"]:
             best["f"], best["x"] = f, np.clip(q, lo, hi).copy()
         if stop_at_tol and f < tol_mm:
@@ -132,18 +118,20 @@ class ScipyMinimizer:
         generator: torch.Generator | None = None,
     ) -> IKResult:
         """Minimise from seeds (B, S, n) or ``n_starts`` uniform random starts per target."""
-        require_positions(problem, self.name)
+        check_kind(problem, ("position",), self.name)
+        kernels.require(self.name)
         robot, b, dev = problem.robot, problem.batch_size, problem.targets.device
+        seeds = check_inputs(problem, seeds, generator, torch.float64)
         watch = Stopwatch(dev)
         with watch(self.name):
-            seeds = start_points(problem, seeds, self.n_starts, torch.float64, generator)
-            factors = _fk_factors(robot)
+            if seeds is None:
+                seeds = uniform_seeds(problem, b, self.n_starts, torch.float64, generator)
             lim = robot.limits.numpy()
             targets = problem.targets.detach().cpu().numpy().astype(np.float64)
             starts = seeds.cpu().numpy()
             jobs = [
                 (
-                    factors,
+                    robot.kernel_chain(np.float64)[:2],
                     targets[i],
                     starts[i],
                     lim[:, 0],
@@ -163,10 +151,12 @@ class ScipyMinimizer:
                 out = [_solve_target(job) for job in jobs]
         q = torch.as_tensor(np.stack([o[0] for o in out]), dtype=torch.float64, device=dev)
         iters = torch.tensor([o[2] for o in out], dtype=torch.long, device=dev)
-        history = _pad_histories([o[3] for o in out], [o[1] for o in out])
-        return problem.result(
-            q, iters, watch.total_s, watch.times_s, torch.as_tensor(history, device=dev)
-        )
+        history = None
+        if problem.history:
+            history = torch.as_tensor(
+                _pad_histories([o[3] for o in out], [o[1] for o in out]), device=dev
+            )
+        return problem.result(q, iters, watch.total_s, watch.times_s, history)
 
 
 def _pad_histories(histories: list[list[float]], final: list[float]) -> np.ndarray:

@@ -30,7 +30,15 @@ import torch
 from torch import Tensor
 
 from ikml import kernels
-from ikml.solvers.base import Stopwatch, check_inputs, option_float, option_int, parse_dtype
+from ikml.solvers.base import (
+    Stopwatch,
+    check_inputs,
+    check_kind,
+    option_float,
+    option_int,
+    parse_dtype,
+    uniform_seeds,
+)
 from ikml.types import DEFAULT_ROT_WEIGHT, IKProblem, IKResult, pose_errors
 
 __all__ = ["Candidates", "IterativeSolver"]
@@ -147,9 +155,7 @@ class IterativeSolver:
     # ------------------------------------------------------------------ helpers for methods
     def uniform(self, problem: IKProblem, b: int, s: int, gen: torch.Generator | None) -> Tensor:
         """(b, s, n) joint vectors uniform within the limits, in the solve's dtype."""
-        robot = problem.robot
-        q = robot.sample_q(b * s, gen, dtype=self.dtype, device=problem.targets.device)
-        return q.reshape(b, s, robot.dof)
+        return uniform_seeds(problem, b, s, self.dtype, gen)
 
     def evaluate(self, problem: IKProblem, targets: Tensor, q: Tensor) -> Candidates:
         """The errors of candidates q (B, K, n) against their targets (B, ...)."""
@@ -167,10 +173,7 @@ class IterativeSolver:
         generator: torch.Generator | None = None,
     ) -> IKResult:
         """Search from seeds (B, S, n) or (B, n), or from `start` points; restart the unsolved."""
-        if problem.kind not in self.kinds:
-            shapes = {"position": "(B, 3)", "pose": "(B, 4, 4)", "axis": "(B, 6)"}
-            allowed = " or ".join(f"{k} targets {shapes[k]}" for k in self.kinds)
-            raise ValueError(f"{self.name} solves {allowed} only, got {problem.kind} targets")
+        check_kind(problem, self.kinds, self.name)
         seeds = check_inputs(problem, seeds, generator, self.dtype)
         res = self.solve_compiled(problem, seeds, generator)
         if res is None:
@@ -273,9 +276,7 @@ class IterativeSolver:
 
     def _fold(self, problem: IKProblem, best: _Best, cand: Candidates, active: Tensor) -> _Best:
         """Each active target's best candidate of this iteration, if it beats the best so far."""
-        conv = problem.converged(cand.err_m, cand.rot_rad)  # (B, K)
-        score = problem.score(cand.err_m, cand.rot_rad, self.rot_weight)
-        pick = torch.where(conv.any(dim=1, keepdim=True) & ~conv, math.inf, score).argmin(dim=1)
+        pick = problem.best_of(cand.err_m, cand.rot_rad, self.rot_weight)
         ar = torch.arange(pick.shape[0], device=pick.device)
         q, err = cand.q[ar, pick], cand.err_m[ar, pick]
         rot = None if cand.rot_rad is None else cand.rot_rad[ar, pick]
@@ -284,7 +285,7 @@ class IterativeSolver:
             torch.where(take[:, None], q, best.q),
             torch.where(take, err, best.err_m),
             None if rot is None else torch.where(take, rot, best.rot_rad),
-            best.converged | (take & conv[ar, pick]),
+            best.converged | (take & problem.converged(err, rot)),
         )
 
 
