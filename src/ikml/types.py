@@ -36,10 +36,26 @@ def _check_targets(t: Tensor) -> None:
     b = t.shape[0]
     host = t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
     arr = t.detach().numpy() if host else None
+    few = host and b <= 8  # a one-target solve costs microseconds: plain floats for a few rows
+    rows = arr.tolist() if few else None
     pos_of = (lambda x: x[:, :3, 3]) if t.ndim == 3 else (lambda x: x[:, :3])
-    # one numpy pass on the CPU (a one-target solve costs microseconds): NaN fails the bound too
-    if not (host and bool((np.abs(pos_of(arr)) <= MAX_ABS_POSITION_M).all())
-            and bool(np.isfinite(arr).all())):  # fmt: skip
+    if few:
+        flat = [v for row in rows for v in (row if t.ndim == 2 else row[0] + row[1] + row[2])]
+        pos = [row[:3] for row in rows] if t.ndim == 2 else [[r[0][3], r[1][3], r[2][3]]
+                                                              for r in rows]  # fmt: skip
+        ok = all(math.isfinite(v) for v in flat) and all(
+            abs(v) <= MAX_ABS_POSITION_M for p in pos for v in p
+        )
+        if t.ndim == 3:
+            ok = ok and all(math.isfinite(v) for r in rows for v in r[3])
+    else:
+        # one numpy pass on the CPU: NaN fails the bound too
+        ok = (
+            host
+            and bool((np.abs(pos_of(arr)) <= MAX_ABS_POSITION_M).all())
+            and bool(np.isfinite(arr).all())
+        )
+    if not ok:
         finite = torch.isfinite(t).reshape(b, -1).all(dim=1)
         if not bool(finite.all()):
             bad = (~finite).nonzero()[:, 0].tolist()
@@ -53,9 +69,8 @@ def _check_targets(t: Tensor) -> None:
             )
     if t.ndim == 2:
         return
-    if host and b <= 8:
-        # a few poses: plain floats beat any array machinery
-        per_row = [_rigidity_of(row) for row in arr.tolist()]
+    if few:
+        per_row = [_rigidity_of(row) for row in rows]
         if max(max(d) for d in per_row) <= POSE_TOL:
             return
         devs = tuple(np.asarray(d) for d in zip(*per_row))
@@ -365,15 +380,20 @@ class IKProblem:
         checked it), iterations (B,), history_m (T, B) [m]. The errors must be the float64 FK
         of this very q; nothing is recomputed."""
         dt = self.targets.dtype
+
+        def as_dt(a: np.ndarray) -> Tensor:
+            x = torch.from_numpy(a)
+            return x if x.dtype == dt else x.to(dt)
+
         return IKResult(
             q=torch.from_numpy(q),
-            err_mm=torch.from_numpy(err_m * 1000.0).to(dt),
+            err_mm=as_dt(err_m * 1000.0),
             success=torch.from_numpy(success),
             iterations=torch.from_numpy(iterations),
             time_s=float(time_s),
             stage_times_s=stage_times_s,
             history_mm=None if history_m is None else torch.from_numpy(history_m * 1000.0),
-            rot_err_deg=None if rot_rad is None else torch.from_numpy(np.degrees(rot_rad)).to(dt),
+            rot_err_deg=None if rot_rad is None else as_dt(np.degrees(rot_rad)),
         )
 
     def result(

@@ -90,6 +90,8 @@ def _env_threads() -> int | None:
 
 def threads_for(n_rows: int, requested: int | None = None) -> int:
     """Threads for a batch of ``n_rows`` rows under the policy above."""
+    if n_rows <= 1:  # nothing to split
+        return 1
     if requested is not None:
         return int(requested)
     env = _env_threads()

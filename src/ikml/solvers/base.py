@@ -6,10 +6,10 @@ import math
 import numbers
 import time
 from collections.abc import Mapping, Sequence
-from contextlib import contextmanager
 from dataclasses import replace
 from typing import Any, Protocol, runtime_checkable
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -71,7 +71,10 @@ def check_seeds(problem: IKProblem, seeds: Tensor | None, dtype: torch.dtype) ->
         )
     if not seeds.is_floating_point():
         raise ValueError(f"seeds must be a float tensor, got dtype {seeds.dtype}")
-    if not bool(torch.isfinite(seeds).all()):
+    host = seeds.device.type == "cpu" and seeds.dtype in (torch.float32, torch.float64)
+    # numpy's reduction on the CPU: a one-target solve costs microseconds
+    finite = np.isfinite(seeds.detach().numpy()).all() if host else torch.isfinite(seeds).all()
+    if not bool(finite):
         raise ValueError("seeds has non-finite values")
     inside = robot.within_limits(seeds, tol_rad=1e-6)
     if not bool(inside.all()):
@@ -180,25 +183,32 @@ def uniform_seeds(
 
 
 class Stopwatch:
-    """Wall-clock timing that waits for queued CUDA work, so GPU times are real."""
+    """Wall-clock timing that waits for queued CUDA work, so GPU times are real.
+
+    ``with watch("key"): ...`` adds the block's time to ``times_s["key"]``.
+    """
 
     def __init__(self, device: torch.device) -> None:
+        self.cuda = device.type == "cuda"
         self.device = device
         self.times_s: dict[str, float] = {}
+        self._open: list[list] = []  # [key, start] of the blocks being timed (they may nest)
 
-    def _sync(self) -> None:
-        if self.device.type == "cuda":
+    def __call__(self, key: str) -> Stopwatch:
+        self._open.append([key, 0.0])
+        return self
+
+    def __enter__(self) -> Stopwatch:
+        if self.cuda:
             torch.cuda.synchronize(self.device)
+        self._open[-1][1] = time.perf_counter()
+        return self
 
-    @contextmanager
-    def __call__(self, key: str):
-        self._sync()
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            self._sync()
-            self.times_s[key] = self.times_s.get(key, 0.0) + time.perf_counter() - start
+    def __exit__(self, *exc) -> None:
+        if self.cuda:
+            torch.cuda.synchronize(self.device)
+        key, start = self._open.pop()
+        self.times_s[key] = self.times_s.get(key, 0.0) + time.perf_counter() - start
 
     @property
     def total_s(self) -> float:
@@ -287,6 +297,8 @@ def _better(problem: IKProblem, old: IKResult, new: IKResult) -> IKResult:
     take_new = (new.success & ~old.success) | (
         (new.success == old.success) & (score(new) <= score(old))
     )
+    if bool(take_new.all()):  # the usual case: a refiner is never worse than its seeds
+        return new
     rot = None
     if new.rot_err_deg is not None and old.rot_err_deg is not None:
         rot = torch.where(take_new, new.rot_err_deg, old.rot_err_deg)

@@ -42,7 +42,7 @@ from ikml import kernels
 from ikml.robot import Robot
 from ikml.solvers.base import option_float, option_int
 from ikml.solvers.search import Candidates, IterativeSolver
-from ikml.types import DEFAULT_ROT_WEIGHT, IKProblem, IKResult
+from ikml.types import _KIND_CODES, DEFAULT_ROT_WEIGHT, IKProblem, IKResult
 
 __all__ = [
     "LeastSquaresRefiner",
@@ -344,9 +344,7 @@ class LeastSquaresRefiner(IterativeSolver):
         return self._solve_kernel(problem, seeds, generator)
 
     def _solve_kernel(self, problem: IKProblem, seeds, generator) -> IKResult:
-        from ikml.kernels.chain import KIND_AXIS, KIND_POS, KIND_POSE
-        from ikml.kernels.newton import solve_batch
-
+        solve_batch = _compiled_solve()
         start = time.perf_counter()
         robot, b = problem.robot, problem.batch_size
         np_dtype = np.float64 if self.dtype == torch.float64 else np.float32
@@ -362,7 +360,7 @@ class LeastSquaresRefiner(IterativeSolver):
         tgt = (t[:, :3, :].reshape(b, 12) if kind == "pose" else t).numpy()
         record = problem.history or self.callback is not None
         out = solve_batch(
-            {"position": KIND_POS, "pose": KIND_POSE, "axis": KIND_AXIS}[kind],
+            _KIND_CODES[kind],
             np.ascontiguousarray(tgt, dtype=np_dtype),
             axis,
             seeds_np,
@@ -445,6 +443,20 @@ class LeastSquaresRefiner(IterativeSolver):
         m = e.shape[0]
         state = _State(q, e.T.reshape(b, s, m), jac.permute(2, 0, 1).reshape(b, s, m, n))
         return state, Candidates(q, err.reshape(b, s), None if rot is None else rot.reshape(b, s))
+
+
+_SOLVE_BATCH = None
+
+
+def _compiled_solve():
+    """`ikml.kernels.newton.solve_batch`, imported on first use (numba loads then, not with
+    ikml), and kept: an import statement per one-target solve is a measurable share of it."""
+    global _SOLVE_BATCH
+    if _SOLVE_BATCH is None:
+        from ikml.kernels.newton import solve_batch
+
+        _SOLVE_BATCH = solve_batch
+    return _SOLVE_BATCH
 
 
 def _draw_seed(generator: torch.Generator | None) -> int:

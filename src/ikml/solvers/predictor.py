@@ -18,18 +18,14 @@ __all__ = ["PredictorSolver"]
 
 
 def _stamp(folder: Path) -> tuple:
-    """(name, size, mtime) of every file in a checkpoint folder: changes when one is rewritten.
-    A missing folder stamps as empty (loading it then raises the usual clear error)."""
+    """(size, mtime, inode) of the checkpoint's ``meta.json``: a save commits by replacing it
+    atomically (`ikml.models.base.save_checkpoint`), so it changes whenever the model does. One
+    stat per solve; a missing file stamps as empty (loading then raises the usual clear error)."""
     try:
-        entries = sorted(os.scandir(folder), key=lambda e: e.name)
+        st = os.stat(folder / "meta.json")
     except OSError:
         return ()
-    out = []
-    for e in entries:
-        if e.is_file():
-            st = e.stat()
-            out.append((e.name, st.st_size, st.st_mtime_ns))
-    return tuple(out)
+    return st.st_size, st.st_mtime_ns, st.st_ino
 
 
 class PredictorSolver:
