@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -149,6 +149,7 @@ _Z_AXIS = (0.0, 0.0, 1.0)
 #: meet the tolerances equally (1 rad ~ 0.5 m, so 1 deg ~ 9 mm)
 DEFAULT_ROT_WEIGHT = 0.5
 _KIND_CODES = {"position": 0, "pose": 1, "axis": 2}  # ikml.kernels.chain.KIND_*
+_AXIS_Z64 = np.array(_Z_AXIS)
 
 
 def pose_errors(
@@ -175,14 +176,7 @@ def pose_errors(
         [rad], None for position targets.
     """
     kind = _target_kind(targets)
-    if (
-        q.device.type == "cpu"
-        and targets.device.type == "cpu"
-        and q.dtype == torch.float64
-        and targets.dtype == torch.float64
-        and not (q.requires_grad or targets.requires_grad)
-        and kernels.available()
-    ):
+    if _host_scorable(q, targets):
         return _pose_errors_compiled(robot, q, targets, kind, tool_axis)
     if kind == "position":
         return torch.linalg.norm(robot.fk_unchecked(q) - targets, dim=-1), None
@@ -199,6 +193,33 @@ def pose_errors(
     tr = (targets[:, :3, :3] * pose[:, :3, :3]).sum(dim=(-2, -1))
     rot_err = torch.acos(((tr - 1.0) / 2.0).clamp(-1.0, 1.0))
     return err_m, rot_err
+
+
+def _host_scorable(q: Tensor, targets: Tensor) -> bool:
+    """Float64 CPU tensors off the autograd graph, with the compiled FK at hand."""
+    return (
+        q.dtype == torch.float64
+        and targets.dtype == torch.float64
+        and q.device.type == "cpu"
+        and targets.device.type == "cpu"
+        and not (q.requires_grad or targets.requires_grad)
+        and kernels.available()
+    )
+
+
+def _errors_host(problem: IKProblem, q: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """`pose_errors` of q (B, n) float64 numpy against the problem's targets, in numpy."""
+    from ikml.kernels.chain import score_rows  # numba loads on first use
+
+    pre, post, _ = problem.robot.kernel_chain(np.float64)
+    kind = problem.kind
+    t = problem.targets.detach()
+    t_np = np.ascontiguousarray((t[:, :3, :].reshape(-1, 12) if kind == "pose" else t).numpy())
+    axis = _AXIS_Z64 if problem.tool_axis is _Z_AXIS else np.asarray(problem.tool_axis)
+    threads = kernels.threads_for(q.shape[0])
+    err, rot = score_rows(_KIND_CODES[kind], np.ascontiguousarray(q), t_np, axis, pre, post,
+                          threads)  # fmt: skip
+    return err, None if kind == "position" else rot
 
 
 def _target_kind(targets: Tensor) -> str:
@@ -218,7 +239,7 @@ def _pose_errors_compiled(
         t_np = np.ascontiguousarray(targets[:, :3, :].numpy()).reshape(-1, 12)
     else:
         t_np = np.ascontiguousarray(targets.numpy())
-    axis = np.asarray(tool_axis, dtype=np.float64)
+    axis = _AXIS_Z64 if tool_axis is _Z_AXIS else np.asarray(tool_axis, dtype=np.float64)
     threads = kernels.threads_for(q_np.shape[0])
     err_m, rot = score_rows(_KIND_CODES[kind], q_np, t_np, axis, pre, post, threads)
     return torch.from_numpy(err_m), None if kind == "position" else torch.from_numpy(rot)
@@ -361,8 +382,13 @@ class IKProblem:
 
     def errors(self, q: Tensor) -> tuple[Tensor, Tensor | None]:
         """err_m (B,), rot_err_rad (B,) or None of joint vectors q (B, n), in float64."""
-        targets64 = self.targets.detach().to(torch.float64)
-        return pose_errors(self.robot, q.detach().to(torch.float64), targets64, self.tool_axis)
+        t, q = self.targets.detach(), q.detach()
+        return pose_errors(
+            self.robot,
+            q if q.dtype == torch.float64 else q.to(torch.float64),
+            t if t.dtype == torch.float64 else t.to(torch.float64),
+            self.tool_axis,
+        )
 
     def result_from_host(
         self,
@@ -417,20 +443,45 @@ class IKProblem:
             success: (B,) with ``errors``: converged and within the limits, if the caller
                 checked exactly that; otherwise it is computed.
         """
+        if errors is None and history_mm is None and _host_scorable(q, self.targets):
+            # small CPU results: score and assemble on numpy arrays (a handful of calls
+            # instead of ~15 torch ops)
+            q_np = q.detach().numpy()
+            err_np, rot_np = _errors_host(self, q_np)
+            ok = err_np < self.tol_m
+            if rot_np is not None:
+                ok &= rot_np < self.rot_tol_rad
+            lim = self.robot.kernel_chain(np.float64)[2]
+            ok &= ((q_np >= lim[:, 0] - 1e-9) & (q_np <= lim[:, 1] + 1e-9)).all(axis=1)
+            it = (
+                np.full(self.batch_size, int(iterations), dtype=np.int64)
+                if not isinstance(iterations, Tensor)
+                else iterations.to(torch.long).numpy()
+            )
+            res = self.result_from_host(q_np, err_np, rot_np, ok, it, time_s,
+                                        dict(stage_times_s or {}))  # fmt: skip
+            return replace(res, q=q)
         err_m, rot = self.errors(q) if errors is None else errors
         if success is None or errors is None:
             success = self.converged(err_m, rot) & self.robot.within_limits(q.detach())
         if not isinstance(iterations, Tensor):
-            iterations = torch.full((self.batch_size,), int(iterations), dtype=torch.long)
+            iterations = torch.full(
+                (self.batch_size,), int(iterations), dtype=torch.long, device=q.device
+            )
+        elif iterations.dtype != torch.long or iterations.device != q.device:
+            iterations = iterations.to(device=q.device, dtype=torch.long)
+        dt = self.targets.dtype
+        err_mm = err_m * 1000.0
+        rot_deg = None if rot is None else torch.rad2deg(rot)
         return IKResult(
             q=q,
-            err_mm=(err_m * 1000.0).to(self.targets.dtype),
+            err_mm=err_mm if err_mm.dtype == dt else err_mm.to(dt),
             success=success,
-            iterations=iterations.to(device=q.device, dtype=torch.long),
+            iterations=iterations,
             time_s=float(time_s),
             stage_times_s=dict(stage_times_s or {}),
             history_mm=history_mm,
-            rot_err_deg=None if rot is None else torch.rad2deg(rot).to(self.targets.dtype),
+            rot_err_deg=rot_deg if rot_deg is None or rot_deg.dtype == dt else rot_deg.to(dt),
         )
 
 

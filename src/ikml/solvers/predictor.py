@@ -17,12 +17,12 @@ from ikml.types import IKProblem, IKResult, pose_errors
 __all__ = ["PredictorSolver"]
 
 
-def _stamp(folder: Path) -> tuple:
+def _stamp(meta_json: str) -> tuple:
     """(size, mtime, inode) of the checkpoint's ``meta.json``: a save commits by replacing it
     atomically (`ikml.models.base.save_checkpoint`), so it changes whenever the model does. One
     stat per solve; a missing file stamps as empty (loading then raises the usual clear error)."""
     try:
-        st = os.stat(folder / "meta.json")
+        st = os.stat(meta_json)
     except OSError:
         return ()
     return st.st_size, st.st_mtime_ns, st.st_ino
@@ -61,6 +61,7 @@ class PredictorSolver:
         self.n_samples = option_int("n_samples", n_samples, 1)
         self.jitter_rad = option_float("jitter_rad", jitter_rad, 0.0)
         self._path = None if hasattr(predictor, "predict") else Path(predictor)
+        self._meta_json = None if self._path is None else str(self._path / "meta.json")
         self._predictor = predictor if self._path is None else None
         self._stamp: tuple | None = None
         self.name = str(name)
@@ -69,7 +70,7 @@ class PredictorSolver:
     def predictor(self) -> Predictor:
         """The predictor, (re)loaded from its checkpoint folder when its files changed."""
         if self._path is not None:
-            stamp = _stamp(self._path)
+            stamp = _stamp(self._meta_json)
             if self._predictor is None or stamp != self._stamp:
                 self._predictor = load_predictor(self._path)
                 self._stamp = stamp
@@ -93,7 +94,8 @@ class PredictorSolver:
         if "robot_hash" in meta:
             check_robot(meta, robot, f"of solver {self.name!r}")
         start = time.perf_counter()
-        q = predictor.predict(problem.positions.to(torch.float64))
+        pos = problem.positions
+        q = predictor.predict(pos if pos.dtype == torch.float64 else pos.to(torch.float64))
         if q.device != problem.targets.device or q.dtype != torch.float64:
             q = q.to(device=problem.targets.device, dtype=torch.float64)
         if q.shape != (problem.batch_size, robot.dof):
@@ -111,10 +113,7 @@ class PredictorSolver:
             start = time.perf_counter()
             q = _keep_solving_seeds(problem, q, seeds)
             times["seeds"] = time.perf_counter() - start
-        errors = problem.errors(q)
-        # clamped: inside the limits by construction
-        success = problem.converged(*errors)
-        return problem.result(q, 0, sum(times.values()), times, None, errors, success)
+        return problem.result(q, 0, sum(times.values()), times)
 
     def _best_of_jittered(
         self, problem: IKProblem, q: Tensor, generator: torch.Generator | None
