@@ -306,7 +306,7 @@ def main() -> None:
     if args.targets == "reachable":
         targets = robot.fk(robot.sample_q(args.n, gen))
     else:
-        from ikml.workspace import sample_sphere
+        from ikml.targets import sample_sphere
 
         targets = sample_sphere(robot, args.n, gen)
 

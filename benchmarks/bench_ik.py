@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 import ikml
-from ikml.io import write_json_atomic
+from ikml.files import write_json_atomic
 from ikml.solvers import LevenbergMarquardt, NewtonRaphson
 from ikml.types import IKProblem
 

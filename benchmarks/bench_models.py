@@ -29,14 +29,32 @@ PAPER = {
     "tree": {"r2": -0.76185, "mse_rad2": 5.7142, "fitness_mm": 24},
     "ffnn": {"r2": 0.09713, "mse_rad2": 2.9307, "fitness_mm": 665},
 }
-COLUMNS = ["r2", "r2_abs", "r2_angle", "mse_rad2", "fitness_mm", "fitness_mm_p50",
-           "fitness_mm_p95", "train_time_s", "infer_time_s_per_1e4", "peak_rss_mb"]
+COLUMNS = [
+    "r2",
+    "r2_abs",
+    "r2_angle",
+    "mse_rad2",
+    "fitness_mm",
+    "fitness_mm_p50",
+    "fitness_mm_p95",
+    "train_time_s",
+    "infer_time_s_per_1e4",
+    "peak_rss_mb",
+]
 
 
 def run_model(model: str, root: Path, data: str, overrides: list[str], threads: int) -> float:
-    cmd = [sys.executable, "-m", "ikml.train", f"model={model}", f"data={data}",
-           f"paths.root_dir={root}", f"torch_threads={threads}",
-           "trainer.enable_progress_bar=false", *overrides]
+    cmd = [
+        sys.executable,
+        "-m",
+        "ikml.train",
+        f"model={model}",
+        f"data={data}",
+        f"paths.root_dir={root}",
+        f"torch_threads={threads}",
+        "trainer.enable_progress_bar=false",
+        *overrides,
+    ]
     print("$", " ".join(cmd), flush=True)
     start = time.perf_counter()
     subprocess.run(cmd, check=True, cwd=root)
@@ -48,12 +66,13 @@ def mean_baseline(root: Path, data: str, n_targets: int, seed: int) -> dict[str,
 
     from ikml.data import ensure_dataset
     from ikml.metrics_ml import fitness_mm, fitness_targets, regression_metrics
-    from ikml.paths import conf_dir
+    from ikml.registry import conf_dir
     from ikml.robot import load_robot
 
     robot = load_robot("iiwa7")
-    ds = ensure_dataset(robot, OmegaConf.load(conf_dir() / "data" / f"{data}.yaml"),
-                        root / "datasets")
+    ds = ensure_dataset(
+        robot, OmegaConf.load(conf_dir() / "data" / f"{data}.yaml"), root / "datasets"
+    )
     q_mean = ds.q_train.mean(dim=0)
     out = regression_metrics(q_mean.expand_as(ds.q_test), ds.q_test)
     targets = fitness_targets(robot, n_targets, seed)
@@ -83,30 +102,58 @@ def main() -> None:
 
     results: dict[str, dict] = {}
     for model in args.models:
-        wall_s = None if args.collect_only else run_model(model, root, args.data, args.override,
-                                                          args.threads)
+        wall_s = (
+            None
+            if args.collect_only
+            else run_model(model, root, args.data, args.override, args.threads)
+        )
         meta = json.loads((root / "checkpoints" / "iiwa7" / model / "meta.json").read_text())
         row = {k: meta["metrics"].get(k) for k in COLUMNS}
-        row.update(tree_depth=meta["fit"].get("tree_depth"), epochs=meta["fit"].get("epochs"),
-                   dataset_id=meta["dataset_id"], wall_s=wall_s,
-                   n_fitness_targets=meta["fitness"]["n_targets"])
+        row.update(
+            tree_depth=meta["fit"].get("tree_depth"),
+            epochs=meta["fit"].get("epochs"),
+            dataset_id=meta["dataset_id"],
+            wall_s=wall_s,
+            n_fitness_targets=meta["fitness"]["n_targets"],
+        )
         results[model] = row
     first = next(iter(results.values()))
-    fit_seed = json.loads((root / "checkpoints" / "iiwa7" / args.models[0] / "meta.json")
-                          .read_text())["fitness"]["seed"]
-    results["mean (baseline)"] = mean_baseline(root, args.data, first["n_fitness_targets"],
-                                               fit_seed)
+    fit_seed = json.loads(
+        (root / "checkpoints" / "iiwa7" / args.models[0] / "meta.json").read_text()
+    )["fitness"]["seed"]
+    results["mean (baseline)"] = mean_baseline(
+        root, args.data, first["n_fitness_targets"], fit_seed
+    )
 
-    head = ["model", "r2", "|r2|", "r2 angle", "MSE rad²", "fit mean mm", "fit p50 mm",
-            "fit p95 mm", "train s", "infer s/1e4", "peak RSS MB", "depth/epochs",
-            "paper r2", "paper MSE", "paper fit mm"]
+    head = [
+        "model",
+        "r2",
+        "|r2|",
+        "r2 angle",
+        "MSE rad²",
+        "fit mean mm",
+        "fit p50 mm",
+        "fit p95 mm",
+        "train s",
+        "infer s/1e4",
+        "peak RSS MB",
+        "depth/epochs",
+        "paper r2",
+        "paper MSE",
+        "paper fit mm",
+    ]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for model, r in results.items():
         p = PAPER.get(model, {})
-        cells = [model, *(fmt(r.get(k)) for k in COLUMNS),
-                 fmt(r.get("tree_depth") or r.get("epochs")),
-                 fmt(p.get("r2")), fmt(p.get("mse_rad2")), fmt(p.get("fitness_mm"))]
+        cells = [
+            model,
+            *(fmt(r.get(k)) for k in COLUMNS),
+            fmt(r.get("tree_depth") or r.get("epochs")),
+            fmt(p.get("r2")),
+            fmt(p.get("mse_rad2")),
+            fmt(p.get("fitness_mm")),
+        ]
         print("| " + " | ".join(cells) + " |")
     out = args.out or root / "outputs" / "benchmarks" / "bench_models.json"
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -13,4 +13,4 @@ figures: true           # Fig. 2 (task space) and Fig. 3 (sampling) into ${paths
 n_figure_points: 5000   # points per scatter / histogram
 seed: 0                 # figure subsampling and samplers (the dataset has its own data.seed)
 sampler:                # the reachable targets overlaid on Fig. 2
-  _target_: ikml.workspace.ReachableSampler
+  _target_: ikml.targets.ReachableSampler

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import ikml
-from ikml.paths import conf_dir
+from ikml.registry import conf_dir
 from ikml.solvers.base import Pipeline, Solver
 from ikml.solvers.ccd import CCD, ccd_joint_angle
 from ikml.solvers.population import GA, PSO, SA, Bounds, reflect

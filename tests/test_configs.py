@@ -15,7 +15,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ikml.data import data_spec
-from ikml.paths import conf_dir
+from ikml.registry import conf_dir
 from ikml.robot import Robot, load_robot
 
 CONF = conf_dir()

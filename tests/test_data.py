@@ -14,8 +14,8 @@ from scipy import stats
 import ikml.data.dataset as dataset_mod
 from ikml.data import IKDataset, ensure_dataset, load_dataset, prepare_dataset
 from ikml.data.dataset import grid_q
-from ikml.paths import conf_dir
-from ikml.robot import Robot, load_robot
+from ikml.registry import conf_dir
+from ikml.robot import from_dh, load_robot
 
 TINY = {"name": "tiny", "grid_per_joint": 3, "noise_rad": 0.1, "test_fraction": 0.25, "seed": 0}
 ROWS = 3**7
@@ -163,7 +163,7 @@ def test_load_refuses_robot_hash_mismatch(iiwa7, tmp_path):
     ensure_dataset(iiwa7, TINY, tmp_path)
     cfg = dict(iiwa7.source)
     cfg.pop("kind")
-    impostor = Robot.from_dh("iiwa7", **{**cfg, "d_mm": [340, 0, 400, 0, 400, 0, 150]})
+    impostor = from_dh("iiwa7", **{**cfg, "d_mm": [340, 0, 400, 0, 400, 0, 150]})
     with pytest.raises(ValueError, match=rf"hash '{iiwa7.hash}'.*{impostor.hash}.*force=true"):
         load_dataset(impostor, TINY, tmp_path)
 

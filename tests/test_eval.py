@@ -13,7 +13,7 @@ from omegaconf import open_dict
 
 from ikml.eval import evaluate
 from ikml.metrics import convergence_curve, pad_histories, table5_row
-from ikml.paths import conf_dir
+from ikml.registry import conf_dir
 
 
 def test_table5_row_matches_hand_computed_values():
@@ -79,7 +79,7 @@ def test_eval_stage_writes_table5_metrics_and_curves(tmp_path, batch):
         "solver=lm",
         "eval.n_targets=12",
         f"eval.batch={str(batch).lower()}",
-        "eval.sampler._target_=ikml.workspace.ReachableSampler",
+        "eval.sampler._target_=ikml.targets.ReachableSampler",
     )
     metrics = evaluate(cfg)
     assert metrics["eval/success_rate"] >= 0.9

@@ -14,7 +14,7 @@ from hydra.core.global_hydra import GlobalHydra
 
 from ikml.data import load_dataset
 from ikml.generate import format_summary, generate
-from ikml.paths import conf_dir
+from ikml.registry import conf_dir
 from ikml.robot import load_robot
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -9,7 +9,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 import ikml
-from ikml.paths import conf_dir
+from ikml.registry import conf_dir
 from ikml.solvers import Pipeline
 from ikml.train import train
 from ikml.types import IKProblem

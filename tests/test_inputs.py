@@ -15,7 +15,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 import ikml
-from ikml.paths import check_name, conf_dir, valid_name
+from ikml.registry import check_name, conf_dir, valid_name
 from ikml.robot import load_robot
 from ikml.solvers import LevenbergMarquardt, Pipeline, PredictorSolver
 from ikml.train import train

@@ -13,7 +13,7 @@ import torch
 
 import ikml
 from ikml import kernels
-from ikml.robot import Robot, load_robot
+from ikml.robot import Robot, from_urdf, load_robot
 from ikml.solvers import LevenbergMarquardt, NewtonRaphson
 from ikml.types import IKProblem
 
@@ -24,7 +24,7 @@ SOLVERS = {"lm": LevenbergMarquardt, "nr": NewtonRaphson}
 @pytest.fixture(scope="module", params=["iiwa7", "iiwa7_std", "urdf"])
 def arm(request) -> Robot:
     if request.param == "urdf":
-        return Robot.from_urdf(URDF, end_link="tool")
+        return from_urdf(URDF, end_link="tool")
     return load_robot(request.param)
 
 

@@ -17,7 +17,7 @@ from ikml.models import Normalizer, Predictor, TrainData, load_predictor
 from ikml.models.base import save_checkpoint
 from ikml.models.ffnn import FFNN, FFNNPredictor
 from ikml.models.sklearn import PolynomialPredictor
-from ikml.paths import conf_dir
+from ikml.registry import conf_dir
 from ikml.solvers.base import Solver
 from ikml.solvers.predictor import PredictorSolver
 from ikml.types import IKProblem

@@ -6,7 +6,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import open_dict
 
 from ikml.eval import evaluate
-from ikml.paths import conf_dir
+from ikml.registry import conf_dir
 from ikml.report import build_report
 from ikml.robot import load_robot
 from ikml.train import train

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from ikml.robot import Robot, load_robot
+from ikml.robot import Robot, from_dh, from_urdf, load_robot
 
 URDF = Path(__file__).parent / "data" / "arm7.urdf"
 DH_TABLES = {  # copied from the paper / KUKA by hand, not from conf/: an independent oracle
@@ -108,7 +108,7 @@ def test_fk_matches_numpy_dh(robot):
 
 
 def test_fk_matches_numpy_dh_large_batch(robot):
-    q = _q(robot, robot._SMALL_N * 4 + 7)  # the batch-last column kernel
+    q = _q(robot, robot.SMALL_N * 4 + 7)  # the batch-last column kernel
     expected = dh_fk_numpy(q.numpy(), **DH_TABLES[robot.name])
     np.testing.assert_allclose(robot.fk_pose(q).numpy(), expected, rtol=0, atol=1e-12)
 
@@ -150,7 +150,7 @@ def test_fast_path_equals_pytorch_kinematics(robot, n):
 
 def test_chunked_large_batch_equals_pytorch_kinematics(iiwa7, monkeypatch):
     # shrink the chunk on this instance so the chunk loop (and a ragged last chunk) runs cheaply
-    monkeypatch.setattr(iiwa7, "_CHUNK_N", 700)
+    monkeypatch.setattr(iiwa7, "CHUNK_N", 700)
     q = _q(iiwa7, 700 * 3 + 123, seed=5)
     pk_pose = iiwa7.fk_pk(q)
     np.testing.assert_allclose(iiwa7.fk_pose(q).numpy(), pk_pose.numpy(), rtol=0, atol=1e-12)
@@ -161,9 +161,9 @@ def test_chunked_large_batch_equals_pytorch_kinematics(iiwa7, monkeypatch):
 
 
 def test_real_chunk_size_equals_pytorch_kinematics(iiwa7):
-    q = _q(iiwa7, iiwa7._CHUNK_N + 1001, seed=9)
+    q = _q(iiwa7, iiwa7.CHUNK_N + 1001, seed=9)
     idx = torch.randperm(q.shape[0], generator=torch.Generator().manual_seed(0))[:2000]
-    idx = torch.cat([idx, torch.tensor([0, iiwa7._CHUNK_N - 1, iiwa7._CHUNK_N, q.shape[0] - 1])])
+    idx = torch.cat([idx, torch.tensor([0, iiwa7.CHUNK_N - 1, iiwa7.CHUNK_N, q.shape[0] - 1])])
     np.testing.assert_allclose(
         iiwa7.fk(q)[idx].numpy(), iiwa7.fk_pk(q[idx])[:, :3, 3].numpy(), rtol=0, atol=1e-12
     )
@@ -277,7 +277,7 @@ def test_clamp_and_within_limits(iiwa7):
 
 # ----------------------------------------------------------------------------- URDF
 def test_urdf_robot_matches_its_pk_chain():
-    robot = Robot.from_urdf(URDF, "tool")
+    robot = from_urdf(URDF, "tool")
     assert robot.dof == 7 and robot.name == "arm7"
     np.testing.assert_allclose(robot.limits[:, 1].numpy(), [2.9, 2.0, 2.9, 2.0, 2.9, 2.0, 3.0])
     for n in (20, 900):
@@ -288,7 +288,7 @@ def test_urdf_robot_matches_its_pk_chain():
 
 
 def test_urdf_robot_matches_numpy_urdf_fk_off_axis():
-    robot = Robot.from_urdf(URDF, "tool")
+    robot = from_urdf(URDF, "tool")
     q = _q(robot, 200, seed=1)
     np.testing.assert_allclose(
         robot.fk_pose(q).numpy(), urdf_fk_numpy(URDF, q.numpy()), rtol=0, atol=1e-12
@@ -302,7 +302,7 @@ def test_urdf_robot_matches_numpy_urdf_fk(tmp_path):
     text = text.replace('xyz="-0.3 0.7 0.2"', 'xyz="-1 0 0"')
     path = tmp_path / "arm7_axes.urdf"
     path.write_text(text)
-    robot = Robot.from_urdf(path, "tool")
+    robot = from_urdf(path, "tool")
     q = _q(robot, 200, seed=1)
     np.testing.assert_allclose(
         robot.fk_pose(q).numpy(), urdf_fk_numpy(path, q.numpy()), rtol=0, atol=1e-12
@@ -310,7 +310,7 @@ def test_urdf_robot_matches_numpy_urdf_fk(tmp_path):
 
 
 def test_urdf_jacobian_equals_autograd():
-    robot = Robot.from_urdf(URDF, "tool")
+    robot = from_urdf(URDF, "tool")
     q = _q(robot, 3, seed=6)
     jac = robot.jacobian(q)
     for i in range(3):
@@ -323,6 +323,7 @@ def test_urdf_jacobian_equals_autograd():
 
 
 def test_urdf_via_config():
+    # the classmethod spelling of older configs still builds
     robot = load_robot(
         {
             "_target_": "ikml.robot.Robot.from_urdf",
@@ -341,7 +342,7 @@ def test_hash_tracks_parameters(iiwa7, iiwa7_std):
     assert iiwa7.hash != iiwa7_std.hash
     cfg = dict(iiwa7.source)
     cfg.pop("kind")
-    changed = Robot.from_dh("iiwa7", **{**cfg, "d_mm": [340, 0, 400, 0, 400, 0, 127]})
+    changed = from_dh("iiwa7", **{**cfg, "d_mm": [340, 0, 400, 0, 400, 0, 127]})
     assert changed.hash != iiwa7.hash
 
 
@@ -382,26 +383,24 @@ def test_unknown_robot_name():
 def test_missing_urdf(tmp_path):
     missing = tmp_path / "nope.urdf"
     with pytest.raises(ValueError, match=r"nope\.urdf"):
-        Robot.from_urdf(missing, "tool")
+        from_urdf(missing, "tool")
     with pytest.raises(ValueError, match=r"nope\.urdf"):
-        load_robot(
-            {"_target_": "ikml.robot.Robot.from_urdf", "path": str(missing), "end_link": "tool"}
-        )
+        load_robot({"_target_": "ikml.robot.from_urdf", "path": str(missing), "end_link": "tool"})
 
 
 def test_unknown_end_link():
     with pytest.raises(ValueError, match="'flange'"):
-        Robot.from_urdf(URDF, "flange")
+        from_urdf(URDF, "flange")
 
 
 def test_dh_table_with_six_rows():
     six = [0, 0, 0, 0, 0, 0]
     with pytest.raises(ValueError, match="alpha_deg has 6 rows, expected 7"):
-        Robot.from_dh("bad", alpha_deg=six, a_mm=[0] * 7, d_mm=[0] * 7, limits_deg=[[-1, 1]] * 7)
+        from_dh("bad", alpha_deg=six, a_mm=[0] * 7, d_mm=[0] * 7, limits_deg=[[-1, 1]] * 7)
     with pytest.raises(ValueError, match="d_mm has 6 rows"):
         load_robot(
             {
-                "_target_": "ikml.robot.Robot.from_dh",
+                "_target_": "ikml.robot.from_dh",
                 "name": "bad",
                 "alpha_deg": [0] * 7,
                 "a_mm": [0] * 7,
@@ -413,9 +412,7 @@ def test_dh_table_with_six_rows():
 
 def test_bad_limits():
     with pytest.raises(ValueError, match="lower < upper"):
-        Robot.from_dh(
-            "bad", alpha_deg=[0] * 7, a_mm=[0] * 7, d_mm=[0] * 7, limits_deg=[[1, -1]] * 7
-        )
+        from_dh("bad", alpha_deg=[0] * 7, a_mm=[0] * 7, d_mm=[0] * 7, limits_deg=[[1, -1]] * 7)
 
 
 def test_bad_jacobian_part(iiwa7):

@@ -17,7 +17,7 @@ from hydra import compose, initialize_config_dir
 import ikml
 from ikml.metrics_ml import fitness_mm, fitness_targets
 from ikml.models import load_predictor
-from ikml.paths import conf_dir
+from ikml.registry import conf_dir
 from ikml.train import TABLE4_COLUMNS, train, upsert_table4
 
 SMALL_FFNN = [

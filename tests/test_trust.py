@@ -22,7 +22,7 @@ import torch
 
 import ikml
 from ikml.data import ensure_dataset, load_dataset
-from ikml.io import file_sha256, write_json_atomic
+from ikml.files import file_sha256, write_json_atomic
 from ikml.models.base import TrainData, content_sha256, load_predictor, save_checkpoint
 from ikml.models.ffnn import FFNNPredictor
 from ikml.models.sklearn import SklearnPredictor

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import torch
 
-import ikml.io as ikml_io
+import ikml.files as ikml_files
 from ikml import cli
 from ikml.data import load_dataset, prepare_dataset
-from ikml.io import is_stale, upsert_csv, writer_tag
+from ikml.files import is_stale, upsert_csv, writer_tag
 from ikml.models.base import load_predictor, save_checkpoint
 from ikml.models.sklearn import SklearnPredictor
 
@@ -36,14 +36,15 @@ def _dead_tag() -> str:
 def test_four_concurrent_writers_keep_every_row(tmp_path):
     table = tmp_path / "table5.csv"
     go = tmp_path / "go"
-    # ikml.io alone (stdlib + filelock), loaded by path: no torch import in the writers
+    # ikml.files alone (stdlib + filelock), loaded by path: no torch import in the writers
     script = textwrap.dedent(f"""
         import importlib.util, sys, time
         from pathlib import Path
-        spec = importlib.util.spec_from_file_location("ikml_io", {str(Path(ikml_io.__file__))!r})
-        io_mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(io_mod)
-        upsert_csv = io_mod.upsert_csv
+        path = {str(Path(ikml_files.__file__))!r}
+        spec = importlib.util.spec_from_file_location("ikml_files", path)
+        files_mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(files_mod)
+        upsert_csv = files_mod.upsert_csv
         writer = sys.argv[1]
         while not Path({str(go)!r}).exists():
             time.sleep(0.001)
@@ -131,7 +132,7 @@ def test_run_folders_end_with_the_process_id(tmp_path, monkeypatch):
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from ikml.paths import conf_dir
+    from ikml.registry import conf_dir
 
     monkeypatch.setenv("IKML_ROOT", str(tmp_path))
     monkeypatch.delenv("IKML_RUN_ID", raising=False)
@@ -160,7 +161,7 @@ def test_runs_started_together_get_their_own_folders(tmp_path):
         import hydra
         from hydra.core.hydra_config import HydraConfig
         from ikml import cli
-        from ikml.paths import conf_dir
+        from ikml.registry import conf_dir
 
         @hydra.main(config_path=str(conf_dir()), config_name="report", version_base="1.3")
         def main(cfg):

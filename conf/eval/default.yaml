@@ -1,7 +1,7 @@
 # The paper's protocol (section III.B.3): 100 random targets in the workspace sphere, success < 1 mm.
 n_targets: 100
 sampler:
-  _target_: ikml.workspace.SphereSampler
+  _target_: ikml.targets.SphereSampler
 seed: 0              # the targets: the same for every method
 solve_seed: 1        # random seeds / populations of the solver (per target: solve_seed + i)
 tol_mm: 1.0

@@ -4,8 +4,8 @@ from ikml.api import available_methods, get_solver, solve
 from ikml.data import IKDataset, ensure_dataset, load_dataset
 from ikml.models.base import load_predictor
 from ikml.robot import Robot, load_robot
+from ikml.targets import sample_reachable, sample_sphere
 from ikml.types import IKProblem, IKResult
-from ikml.workspace import sample_reachable, sample_sphere
 
 __all__ = [
     "IKDataset",

@@ -1,5 +1,5 @@
 """`ikml.solve`: the one-call Python API. Method names resolve to configs in ``conf/solver/`` and
-``conf/hybrid/``, so registering a method is adding a YAML file.
+``conf/hybrid/`` (`ikml.registry`), so registering a method is adding a YAML file.
 
 Built solvers and robots are cached per process (keyed by method, robot and overrides): composing
 a Hydra config costs ~0.1 s, far more than solving one target. Solvers hold no per-call state, so
@@ -18,14 +18,13 @@ import torch
 from torch import Tensor
 
 from ikml.config import build
-from ikml.paths import check_name, conf_dir
+from ikml.registry import available_methods, available_robots, check_name, conf_dir, method_group
 from ikml.robot import Robot, load_robot
 from ikml.solvers.base import Solver
 from ikml.types import IKProblem, IKResult
 
 __all__ = ["available_methods", "clear_cache", "get_solver", "solve"]
 
-_GROUPS = ("solver", "hybrid")
 _SOLVERS: dict[tuple, Solver] = {}
 _ROBOTS: dict[tuple, Robot] = {}
 
@@ -44,20 +43,6 @@ def _frozen(value: Any) -> Any:
         return tuple(_frozen(v) for v in value)
     hash(value)
     return value
-
-
-def available_methods() -> list[str]:
-    """Every method name `solve` accepts (the config files of ``solver/`` and ``hybrid/``)."""
-    names = {p.stem for g in _GROUPS for p in (conf_dir() / g).glob("*.yaml")}
-    return sorted(names)
-
-
-def _method_group(method: str) -> str:
-    check_name(method, "method")
-    for group in _GROUPS:
-        if (conf_dir() / group / f"{method}.yaml").is_file():
-            return group
-    raise ValueError(f"unknown method {method!r}; available: {available_methods()}")
 
 
 def get_solver(method: str = "lm", robot: str = "iiwa7", **overrides: Any) -> Solver:
@@ -89,10 +74,10 @@ def _build_solver(method: str, robot: str, overrides: Mapping[str, Any]) -> Solv
     from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf, open_dict
 
-    group = _method_group(method)
+    group = method_group(method)
     check_name(robot, "robot")
     # a robot without a config (a Robot object) still names its checkpoint folders
-    has_config = (conf_dir() / "robot" / f"{robot}.yaml").is_file()
+    has_config = robot in available_robots()
     args = [f"+{group}={method}", f"robot={robot}" if has_config else f"robot.name={robot}"]
     if GlobalHydra.instance().is_initialized():
         cfg = compose("solve", overrides=args)

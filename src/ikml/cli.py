@@ -24,7 +24,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from ikml.paths import conf_dir, valid_name
+from ikml.registry import conf_dir, options, valid_name
 
 __all__ = ["failures", "one_line", "run"]
 
@@ -52,13 +52,13 @@ def _check_group_options(overrides: list) -> None:
             values = list(override.sweep_string_iterator())
         else:
             values = [override.value()]
-        options = sorted(p.stem for p in (root / group).glob("*.yaml"))
+        known = options(group)
         for value in values:
             if value is None or str(value) == "null":
                 continue
-            if not valid_name(str(value)) or str(value) not in options:
+            if not valid_name(str(value)) or str(value) not in known:
                 raise ValueError(
-                    f"unknown {group} option {str(value)!r}; valid options: {', '.join(options)}"
+                    f"unknown {group} option {str(value)!r}; valid options: {', '.join(known)}"
                 )
 
 

@@ -22,9 +22,9 @@ from tqdm.auto import tqdm
 
 from ikml import cli
 from ikml.config import build, get_float, get_int
-from ikml.io import atomic_path, upsert_csv, write_json_atomic
+from ikml.files import atomic_path, upsert_csv, write_json_atomic
 from ikml.metrics import TABLE5_COLUMNS, convergence_curve, pad_histories, table5_row
-from ikml.paths import check_name, conf_dir
+from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot
 from ikml.solvers import LevenbergMarquardt, Solver
 from ikml.types import IKProblem

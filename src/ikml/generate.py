@@ -18,8 +18,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from ikml import cli
 from ikml.config import build, get_int
-from ikml.io import write_json_atomic
-from ikml.paths import check_name, conf_dir
+from ikml.files import write_json_atomic
+from ikml.registry import check_name, conf_dir
 
 __all__ = ["format_summary", "generate", "main", "validate"]
 
@@ -41,8 +41,8 @@ def validate(cfg: DictConfig) -> None:
 
 
 def _figures(cfg: DictConfig, robot, ds, out_dir: Path) -> list[str]:
+    from ikml.targets import sample_ball, sample_paper_eq5, sample_sphere
     from ikml.viz import plot_sampling, plot_task_space
-    from ikml.workspace import sample_ball, sample_paper_eq5, sample_sphere
 
     n = int(cfg.n_figure_points)
     if n <= 0:

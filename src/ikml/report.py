@@ -26,8 +26,8 @@ from omegaconf import DictConfig
 
 from ikml import cli
 from ikml.config import build
-from ikml.io import atomic_path
-from ikml.paths import conf_dir
+from ikml.files import atomic_path
+from ikml.registry import conf_dir
 from ikml.robot import Robot
 
 __all__ = ["PAPER_TABLE4", "PAPER_TABLE5", "build_report", "main", "tuning_table", "validate"]

@@ -27,13 +27,13 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 import ikml
-import ikml.paths
+import ikml.registry
 from ikml import cli
 from ikml.config import build, get_int
-from ikml.io import upsert_csv, write_json_atomic
+from ikml.files import upsert_csv, write_json_atomic
 from ikml.metrics_ml import fitness_mm, fitness_targets, regression_metrics
 from ikml.models.base import Predictor, TrainData, save_checkpoint
-from ikml.paths import check_name
+from ikml.registry import check_name
 from ikml.robot import Robot, load_robot
 
 __all__ = ["TABLE4_COLUMNS", "main", "train", "upsert_table4", "validate"]
@@ -205,7 +205,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     return metrics
 
 
-@hydra.main(config_path=str(ikml.paths.conf_dir()), config_name="train", version_base="1.3")
+@hydra.main(config_path=str(ikml.registry.conf_dir()), config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     import lightning as L
 

@@ -39,8 +39,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.io import file_sha256, glob_escape, is_stale, remove_stale, writer_tag
-from ikml.paths import check_name, valid_name
+from ikml.files import file_sha256, glob_escape, is_stale, remove_stale, writer_tag
+from ikml.registry import check_name, valid_name
 from ikml.robot import Robot, load_robot
 
 __all__ = [

@@ -27,7 +27,7 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
-from ikml.io import file_lock, file_sha256, write_json_atomic
+from ikml.files import file_lock, file_sha256, write_json_atomic
 from ikml.robot import Robot
 
 __all__ = [

@@ -24,7 +24,7 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
 
-from ikml.io import write_content_addressed
+from ikml.files import write_content_addressed
 from ikml.models.base import Normalizer, TrainData, bounded_int, finite_float, model_file
 from ikml.robot import Robot
 

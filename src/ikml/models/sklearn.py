@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.io import write_content_addressed
+from ikml.files import write_content_addressed
 from ikml.models.base import Normalizer, TrainData, bounded_int, model_file
 from ikml.robot import Robot
 

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.io import atomic_path
+from ikml.files import atomic_path
 from ikml.robot import Robot
 
 __all__ = ["plot_sampling", "plot_task_space"]

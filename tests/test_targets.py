@@ -1,4 +1,4 @@
-"""Workspace samplers: inside the sphere / the limits, the right radial law, seeded."""
+"""Target samplers: inside the sphere / the limits, the right radial law, seeded."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import torch
 from hydra.utils import instantiate
 from scipy import stats
 
-from ikml.workspace import (
+from ikml.targets import (
     PaperEq5Sampler,
     ReachableSampler,
     Sampler,
@@ -107,9 +107,9 @@ def test_bad_exponent(iiwa7):
 @pytest.mark.parametrize(
     ("target", "name"),
     [
-        ("ikml.workspace.SphereSampler", "sphere"),
-        ("ikml.workspace.ReachableSampler", "reachable"),
-        ("ikml.workspace.PaperEq5Sampler", "paper_eq5"),
+        ("ikml.targets.SphereSampler", "sphere"),
+        ("ikml.targets.ReachableSampler", "reachable"),
+        ("ikml.targets.PaperEq5Sampler", "paper_eq5"),
     ],
 )
 def test_samplers_construct_from_config(iiwa7, target, name):

@@ -1,4 +1,4 @@
-"""Workspace sampling: IK targets in the arm's task space (paper eq. 3-5, Figures 2-3).
+"""IK target samplers: points in the arm's workspace (paper eq. 3-5, Figures 2-3).
 
 The paper bounds the workspace by the sphere centred at the shoulder (0, 0, d1) with radius
 R = d3 + d5 + d7 (eq. 4), and draws targets in it with eq. 5, which takes the radius as

@@ -1,4 +1,4 @@
-"""The robot model: a pytorch-kinematics chain plus a fast batched kernel.
+"""The robot model: a pytorch-kinematics chain compiled into a fast batched kernel.
 
 pytorch-kinematics (pk) is the source of truth for the kinematic structure: every `Robot` holds a
 float64 ``pk.SerialChain``. Its generic tree FK is slow for the hot loops of IK (many small ops per
@@ -12,81 +12,52 @@ batched 4x4 matrix products (few ops: per-op overhead dominates); large ones on 
 columns laid out (4, 3, N), one GEMM per joint, in cache-sized chunks (memory traffic dominates).
 The tests hold both paths to pk to 1e-12 m.
 
-Units: metres and radians in code; millimetres and degrees only in configs and reports.
+Building a robot (DH tables, URDF files, configs by name) is `ikml.robot.build`.
+
+Units: metres and radians throughout; millimetres and degrees only in the builders' arguments
+(configs) and in reports.
 """
 
 from __future__ import annotations
 
 import hashlib
 import math
-import xml.etree.ElementTree as ET
 from collections.abc import Sequence
-from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pytorch_kinematics as pk
 import torch
 from torch import Tensor
 
-__all__ = ["Robot", "load_robot"]
+from ikml.robot.transforms import axis_to_z_frame, homogeneous
+
+__all__ = ["Robot"]
 
 _F64 = torch.float64
 
 
-def _rot_x(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=np.float64)
+class _Consts(NamedTuple):
+    """The compiled chain in one dtype and on one device (cached per (dtype, device))."""
 
-
-def _rot_y(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=np.float64)
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float64)
-
-
-def _homogeneous(rot: np.ndarray | None = None, pos: Sequence[float] | None = None) -> np.ndarray:
-    m = np.eye(4, dtype=np.float64)
-    if rot is not None:
-        m[:3, :3] = rot
-    if pos is not None:
-        m[:3, 3] = np.asarray(pos, dtype=np.float64)
-    return m
-
-
-def _dh_transform(alpha: float, a: float, d: float) -> np.ndarray:
-    """Tz(d) · Tx(a) · Rx(alpha): the fixed part of one standard-DH row [m, rad]."""
-    return (
-        _homogeneous(pos=(0.0, 0.0, d))
-        @ _homogeneous(pos=(a, 0.0, 0.0))
-        @ _homogeneous(_rot_x(alpha))
-    )
-
-
-def _axis_to_z_frame(axis: np.ndarray) -> np.ndarray:
-    """A rotation A (3, 3) with A @ e_z = axis, so that Rot(axis, q) = A · Rz(q) · A^T."""
-    z = axis / np.linalg.norm(axis)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return np.stack([x, y, z], axis=1)
-
-
-def _t3d(m: np.ndarray) -> pk.Transform3d:
-    return pk.Transform3d(matrix=torch.as_tensor(m, dtype=_F64), dtype=_F64)
+    pre: Tensor  # (4, 4) P_0
+    mc: Tensor  # (n, 4, 4) Cz · P_i: the cos q_i part of Rz(q_i) · P_i
+    ms: Tensor  # (n, 4, 4) Sz · P_i: the sin q_i part
+    m0: Tensor  # (n, 4, 4) Ez · P_i: the constant part
+    post_t: Tensor  # (n, 4, 4) P_i^T, for the column layout
+    pre_cols: Tensor  # (4, 3, 1) the columns of P_0's top rows
+    sign: Tensor  # (2, 1, 1) [1, -1]: the column layout's xy rotation
+    limits: Tensor  # (n, 2) [rad]
 
 
 class Robot:
     """A serial arm of revolute joints: FK, poses and geometric Jacobians, batched.
 
-    Build one with :func:`load_robot` or the ``from_*`` constructors. All methods take joint
-    vectors ``q (..., n) [rad]`` of any float dtype and device and return results in the same dtype
-    and on the same device. The public methods validate their input; the ``*_unchecked`` kernels
-    skip validation (no host sync) and are what solvers call inside their loops.
+    Build one with `ikml.robot.load_robot`, `ikml.robot.from_dh` or `ikml.robot.from_urdf`.
+    All methods take joint vectors ``q (..., n) [rad]`` of any float dtype and device and return
+    results in the same dtype and on the same device. The public methods validate their input;
+    the ``*_unchecked`` kernels skip validation (no host sync) and are what solvers call inside
+    their loops.
 
     Args:
         chain: the pytorch-kinematics serial chain (float64), the source of truth.
@@ -128,7 +99,7 @@ class Robot:
         sz = torch.zeros(4, 4, dtype=_F64)
         sz[0, 1], sz[1, 0] = -1.0, 1.0
         self._mc, self._ms, self._m0 = cz @ post_t, sz @ post_t, ez @ post_t
-        self._cache: dict[tuple[torch.dtype, torch.device], tuple[Tensor, ...]] = {}
+        self._cache: dict[tuple[torch.dtype, torch.device], _Consts] = {}
         self._kernel_cache: dict[np.dtype, tuple[np.ndarray, ...]] = {}
         self._hash: str | None = None
 
@@ -150,7 +121,7 @@ class Robot:
                 raise ValueError(
                     f"joint {frame.joint.name!r} is {jtype}; ikml supports revolute joints only"
                 )
-            a = _homogeneous(_axis_to_z_frame(frame.joint.axis.detach().cpu().numpy()))
+            a = homogeneous(axis_to_z_frame(frame.joint.axis.detach().cpu().numpy()))
             acc = acc @ a
             if pre is None:
                 pre = acc
@@ -163,141 +134,18 @@ class Robot:
         return pre, post
 
     @classmethod
-    def from_dh(
-        cls,
-        name: str,
-        alpha_deg: Sequence[float],
-        a_mm: Sequence[float],
-        d_mm: Sequence[float],
-        limits_deg: Sequence[Sequence[float]],
-        theta_offset_deg: Sequence[float] | None = None,
-        dof: int = 7,
-    ) -> Robot:
-        """A robot from a standard DH table, ``T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``.
+    def from_dh(cls, *args, **kwargs) -> Robot:
+        """`ikml.robot.from_dh` (kept for configs that name ``ikml.robot.Robot.from_dh``)."""
+        from ikml.robot.build import from_dh
 
-        Args:
-            name: identifier, e.g. ``"iiwa7"``.
-            alpha_deg, a_mm, d_mm: (n,) link twists [deg], lengths [mm], offsets [mm].
-            limits_deg: (n, 2) joint limits [deg].
-            theta_offset_deg: (n,) constant joint offsets [deg], zero by default.
-            dof: expected number of rows; a table of another length is refused.
-        """
-        offsets = [0.0] * dof if theta_offset_deg is None else list(theta_offset_deg)
-        columns = {
-            "alpha_deg": list(alpha_deg),
-            "a_mm": list(a_mm),
-            "d_mm": list(d_mm),
-            "theta_offset_deg": offsets,
-            "limits_deg": [list(row) for row in limits_deg],
-        }
-        for key, col in columns.items():
-            if len(col) != dof:
-                raise ValueError(
-                    f"robot {name!r}: DH column {key} has {len(col)} rows, expected {dof}"
-                )
-        values = np.array(
-            [columns["alpha_deg"], columns["a_mm"], columns["d_mm"], offsets], dtype=np.float64
-        )
-        if not np.isfinite(values).all():
-            raise ValueError(f"robot {name!r}: DH table has non-finite entries: {values.tolist()}")
-        alpha = np.deg2rad(values[0])
-        a_m, d_m = values[1] / 1000.0, values[2] / 1000.0
-        theta0 = np.deg2rad(values[3])
-
-        root = pk.Frame("base")
-        parent = root
-        fixed_before = np.eye(4)
-        for i in range(dof):
-            # pk applies joint.offset before the joint motion: Rz(theta0) commutes with Rz(q)
-            offset = fixed_before @ _homogeneous(_rot_z(theta0[i]))
-            frame = pk.Frame(
-                f"link{i + 1}",
-                joint=pk.Joint(
-                    f"joint{i + 1}",
-                    offset=_t3d(offset),
-                    joint_type="revolute",
-                    axis=(0.0, 0.0, 1.0),
-                    dtype=_F64,
-                ),
-            )
-            parent.children = [frame]
-            parent = frame
-            fixed_before = _dh_transform(alpha[i], a_m[i], d_m[i])
-        flange = pk.Frame("flange", joint=pk.Joint("flange_fixed", offset=_t3d(fixed_before)))
-        parent.children = [flange]
-        chain = pk.SerialChain(pk.Chain(root, dtype=_F64), "flange", dtype=_F64)
-        limits = np.deg2rad(np.asarray(columns["limits_deg"], dtype=np.float64))
-        source = {"kind": "dh", **columns}
-        return cls(chain, name, limits, source)
+        return from_dh(*args, **kwargs)
 
     @classmethod
-    def from_urdf(
-        cls,
-        path: str | Path,
-        end_link: str,
-        root_link: str = "",
-        name: str | None = None,
-        limits_deg: Sequence[Sequence[float]] | None = None,
-    ) -> Robot:
-        """A robot from a URDF file, parsed by pytorch-kinematics with origins kept in float64.
+    def from_urdf(cls, *args, **kwargs) -> Robot:
+        """`ikml.robot.from_urdf` (kept for configs that name ``ikml.robot.Robot.from_urdf``)."""
+        from ikml.robot.build import from_urdf
 
-        pk converts URDF ``rpy`` through float32 (FK off by ~1e-8 m); the origins are re-read here
-        in float64 and written back into the frames before the chain is built.
-
-        Args:
-            path: the URDF file.
-            end_link: the end-effector link.
-            root_link: the base link (the URDF root by default).
-            name: identifier (the file stem by default).
-            limits_deg: (n, 2) override of the URDF joint limits [deg].
-        """
-        path = Path(path)
-        if not path.is_file():
-            raise ValueError(f"URDF file not found: {str(path)!r}")
-        text = path.read_text()
-        try:
-            root_frame = pk.build_chain_from_urdf(text.encode())._root
-        except Exception as exc:  # pk raises assorted parser errors
-            raise ValueError(f"could not parse URDF {str(path)!r}: {exc}") from exc
-        origins = _urdf_origins_f64(text)
-
-        def patch(frame: pk.Frame) -> None:
-            joint_origin = origins["joint"].get(frame.joint.name)
-            if joint_origin is not None:
-                frame.joint.offset = _t3d(joint_origin)
-            axis = origins["axis"].get(frame.joint.name)
-            # pk normalises axes in float32; off-axis joints need the float64 unit vector
-            frame.joint.axis = (
-                frame.joint.axis.to(_F64)
-                if axis is None
-                else torch.as_tensor(axis / np.linalg.norm(axis), dtype=_F64)
-            )
-            if frame.link.offset is not None:
-                frame.link.offset = frame.link.offset.to(frame.link.offset.device, dtype=_F64)
-            for child in frame.children:
-                patch(child)
-
-        patch(root_frame)
-        full = pk.Chain(root_frame, dtype=_F64)
-        names = set(full.get_frame_names(exclude_fixed=False))
-        for link in (end_link, root_link):
-            if link and link not in names:
-                raise ValueError(f"link {link!r} not in URDF {str(path)!r}; links: {sorted(names)}")
-        chain = pk.SerialChain(full, end_link, root_link, dtype=_F64)
-        if limits_deg is None:
-            low, high = chain.get_joint_limits()
-            limits = np.stack([low, high], axis=1)
-        else:
-            limits = np.deg2rad(np.asarray(limits_deg, dtype=np.float64))
-        digest = hashlib.sha256(text.encode()).hexdigest()
-        source = {
-            "kind": "urdf",
-            "path": str(path),
-            "end_link": end_link,
-            "root_link": root_link,
-            "urdf_sha256": digest,
-        }
-        return cls(chain, name or path.stem, limits, source)
+        return from_urdf(*args, **kwargs)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -388,7 +236,7 @@ class Robot:
         Newton step that carries a joint past +π lands on the same physical pose at -π instead of
         sticking at the limit.
         """
-        lim = self._consts(q.dtype, q.device)[7]
+        lim = self._consts(q.dtype, q.device).limits
         shape = [1] * q.ndim
         shape[dim] = self.dof
         lo, hi = lim[:, 0].reshape(shape), lim[:, 1].reshape(shape)
@@ -423,10 +271,10 @@ class Robot:
     # bound by memory traffic, where batched 4x4 products are slow, so they run on columns laid out
     # (4, 3, N) (each column of the 3x4 transform a contiguous (3, N) block, the fixed factor one
     # GEMM), in chunks that stay in cache.
-    _SMALL_N = 512
-    _CHUNK_N = 65536
+    SMALL_N = 512
+    CHUNK_N = 65536
 
-    def _consts(self, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, ...]:
+    def _consts(self, dtype: torch.dtype, device: torch.device) -> _Consts:
         key = (dtype, device)
         hit = self._cache.get(key)
         if hit is None:
@@ -437,14 +285,15 @@ class Robot:
             pre_cols = pre[:3].T.reshape(4, 3, 1).contiguous()  # (4, 3, 1) columns of P_0
             sign = torch.tensor([1.0, -1.0], dtype=dtype, device=device)[:, None, None]
             limits = self.limits.to(device=device, dtype=dtype)
-            hit = (pre, mc, ms, m0, post_t, pre_cols, sign, limits)
+            hit = _Consts(pre, mc, ms, m0, post_t, pre_cols, sign, limits)
             self._cache[key] = hit
         return hit
 
     def _frames_mat(self, q: Tensor) -> list[Tensor]:
         """q (N, n) -> n + 1 transforms (N, 4, 4): frame k is the pose just before joint k+1's
         rotation (its z column is that joint's axis); frame n is the flange."""
-        pre, mc, ms, m0 = self._consts(q.dtype, q.device)[:4]
+        k = self._consts(q.dtype, q.device)
+        pre, mc, ms, m0 = k.pre, k.mc, k.ms, k.m0
         c, s = torch.cos(q)[..., None, None], torch.sin(q)[..., None, None]
         a = (c * mc + s * ms + m0).unbind(1)  # n x (N, 4, 4): Rz(q_i) · P_i
         t = pre.expand(q.shape[0], 4, 4)
@@ -458,7 +307,8 @@ class Robot:
         """qt (n, N) -> flange columns (4, 3, N), and the pre-joint columns (4, 3, N) of every
         joint when keep_frames (column 2 = joint axis, column 3 = joint origin)."""
         n_rows = qt.shape[1]
-        post_t, cols, sign = self._consts(qt.dtype, qt.device)[4:7]
+        k = self._consts(qt.dtype, qt.device)
+        post_t, cols, sign = k.post_t, k.pre_cols, k.sign
         c, s = torch.cos(qt)[:, None, None], torch.sin(qt)[:, None, None]  # (n, 1, 1, N)
         t = cols.expand(4, 3, n_rows)
         frames = []
@@ -481,7 +331,7 @@ class Robot:
             flange (4, 3, N): the columns x, y, z (rotation) and p (position [m]) of each pose;
             jac (6, n, N): the geometric Jacobian [v; ω], batch last.
         """
-        if qt.shape[1] <= self._SMALL_N:
+        if qt.shape[1] <= self.SMALL_N:
             # few rows: per-op overhead dominates, and the matrix path has a quarter of the ops
             pose, jac = self.fk_jacobian_unchecked(qt.T)
             return pose[:, :3, :].permute(2, 1, 0), jac.permute(1, 2, 0)
@@ -491,9 +341,9 @@ class Robot:
         return t, torch.cat([_cross(z, d, dim=0), z])
 
     def _chunked(self, fn, q: Tensor):
-        if q.shape[0] <= self._CHUNK_N:
+        if q.shape[0] <= self.CHUNK_N:
             return fn(q)
-        parts = [fn(chunk) for chunk in q.split(self._CHUNK_N)]
+        parts = [fn(chunk) for chunk in q.split(self.CHUNK_N)]
         if isinstance(parts[0], tuple):
             return tuple(torch.cat(p) for p in zip(*parts))
         return torch.cat(parts)
@@ -508,20 +358,20 @@ class Robot:
 
     def fk_unchecked(self, q: Tensor) -> Tensor:
         """q (N, n) [rad] -> (N, 3) [m], no validation."""
-        if q.shape[0] <= self._SMALL_N:
+        if q.shape[0] <= self.SMALL_N:
             return self._frames_mat(q)[-1][:, :3, 3]
         return self._chunked(lambda x: self._chain_cols(x.T, False)[0][3].T, q)
 
     def fk_pose_unchecked(self, q: Tensor) -> Tensor:
         """q (N, n) [rad] -> (N, 4, 4) flange poses, no validation."""
-        if q.shape[0] <= self._SMALL_N:
+        if q.shape[0] <= self.SMALL_N:
             return self._frames_mat(q)[-1]
         return self._chunked(lambda x: self._cols_to_pose(self._chain_cols(x.T, False)[0]), q)
 
     def fk_jacobian_unchecked(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """q (N, n) [rad] -> pose (N, 4, 4), geometric Jacobian (N, 6, n) [v; ω] in the base
         frame, no validation. Column i is [z_i x (p_ee - p_i); z_i]."""
-        if q.shape[0] <= self._SMALL_N:
+        if q.shape[0] <= self.SMALL_N:
             frames = self._frames_mat(q)
             stacked = torch.stack(frames[:-1], dim=1)  # (N, n, 4, 4)
             z, p = stacked[:, :, :3, 2], stacked[:, :, :3, 3]  # (N, n, 3) axes, origins
@@ -548,6 +398,15 @@ class Robot:
         """Flange poses. q (..., n) [rad] -> (..., 4, 4) homogeneous transforms [m]."""
         flat, batch = self._flat(q)
         return self.fk_pose_unchecked(flat).reshape(*batch, 4, 4)
+
+    def frames(self, q: Tensor) -> Tensor:
+        """Every joint frame and the flange: q (..., n) [rad] -> (..., n + 1, 4, 4).
+
+        Frame k < n is the pose just before joint k+1's rotation (its z column is that joint's
+        axis, its origin a point on it); frame n is the flange. For drawing the arm.
+        """
+        flat, batch = self._flat(q)
+        return torch.stack(self._frames_mat(flat), dim=1).reshape(*batch, self.dof + 1, 4, 4)
 
     def jacobian(self, q: Tensor, part: str = "full") -> Tensor:
         """Geometric Jacobian of the flange in the base frame.
@@ -595,62 +454,3 @@ def _cross(a: Tensor, b: Tensor, dim: int) -> Tensor:
     a0, a1, a2 = a.unbind(dim)
     b0, b1, b2 = b.unbind(dim)
     return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=dim)
-
-
-def _urdf_origins_f64(text: str) -> dict[str, dict[str, np.ndarray]]:
-    """Joint origins of a URDF as float64 4x4 matrices (xyz, then R = Rz(y) Ry(p) Rx(r)) and
-    joint axes as float64 vectors, by joint name."""
-    out: dict[str, dict[str, np.ndarray]] = {"joint": {}, "axis": {}}
-    root = ET.fromstring(text)
-    for joint in root.iter("joint"):
-        axis = joint.find("axis")
-        if axis is not None:
-            out["axis"][joint.get("name")] = np.array(
-                [float(v) for v in axis.get("xyz", "1 0 0").split()], dtype=np.float64
-            )
-        origin = joint.find("origin")
-        if origin is None:
-            continue
-        xyz = [float(v) for v in origin.get("xyz", "0 0 0").split()]
-        r, p, y = (float(v) for v in origin.get("rpy", "0 0 0").split())
-        out["joint"][joint.get("name")] = _homogeneous(_rot_z(y) @ _rot_y(p) @ _rot_x(r), xyz)
-    return out
-
-
-def load_robot(spec: str | dict | Robot = "iiwa7") -> Robot:
-    """A `Robot` by config name (``"iiwa7"``, ``"iiwa7_std"``), a robot config mapping with a
-    ``_target_``, or a `Robot` (returned as is).
-
-    Names resolve to ``conf/robot/<name>.yaml``.
-    """
-    if isinstance(spec, Robot):
-        return spec
-    from hydra.utils import instantiate
-    from omegaconf import DictConfig, OmegaConf
-
-    from ikml.paths import check_name, conf_dir
-
-    if isinstance(spec, str):
-        path = conf_dir() / "robot" / f"{check_name(spec, 'robot')}.yaml"
-        if not path.is_file():
-            known = sorted(p.stem for p in (conf_dir() / "robot").glob("*.yaml"))
-            raise ValueError(f"unknown robot {spec!r}; known: {known}")
-        cfg = OmegaConf.load(path)
-    elif isinstance(spec, dict | DictConfig):
-        cfg = OmegaConf.create(spec) if isinstance(spec, dict) else spec
-    else:
-        raise TypeError(
-            f"robot spec must be a name, a config or a Robot, got {type(spec).__name__}"
-        )
-    if "_target_" not in cfg:
-        raise ValueError(f"robot config has no _target_: {OmegaConf.to_yaml(cfg)}")
-    try:
-        robot = instantiate(cfg)
-    except Exception as exc:  # Hydra wraps constructor errors; surface the cause
-        cause = exc.__cause__ or exc
-        if isinstance(cause, ValueError | TypeError):
-            raise ValueError(str(cause)) from exc
-        raise
-    if not isinstance(robot, Robot):
-        raise ValueError(f"robot config built a {type(robot).__name__}, not a Robot")
-    return robot

@@ -1,0 +1,7 @@
+"""The arm: `Robot` (FK, Jacobians, limits, sampling, the compiled chain; `ikml.robot.model`) and
+its builders (`from_dh`, `from_urdf`, `load_robot` by config name; `ikml.robot.build`)."""
+
+from ikml.robot.build import from_dh, from_urdf, load_robot
+from ikml.robot.model import Robot
+
+__all__ = ["Robot", "from_dh", "from_urdf", "load_robot"]
