@@ -21,7 +21,6 @@ Prints the tables and writes JSON (default outputs/benchmarks/bench_baselines.js
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -32,23 +31,13 @@ import numpy as np
 import torch
 
 import ikml
+from ikml.files import write_json_atomic
 from ikml.kernels.chain import position_error_m
+from ikml.tables.paper import paper_table5_row
+from ikml.tables.table5 import table5_row
 from ikml.types import IKProblem
 
 METHODS = ["nm", "cobyla", "ccd", "sa", "ga", "de", "pso", "qpso", "afsa"]
-
-# Table 5 of the paper (DELL laptop, Ryzen 5, Python): iterations, average fitness [mm],
-# average time per target [s], success rate [%]. COBYLA is not in the table.
-PAPER = {
-    "nm": (799, 0.01426, 0.1648, 94),
-    "sa": (321, 0.01207, 2.2358, 92),
-    "pso": (20, 0.00041, 1.5648, 94),
-    "qpso": (302, 0.02350, 0.8720, 84),
-    "ccd": (300, 0.03000, 5.4192, 41),
-    "afsa": (41, 0.06696, 0.8155, 47),
-    "ga": (100, 0.01764, 22.751, 100),
-    "de": (100, 0.14773, 22.565, 99),
-}
 
 
 class _Solved(Exception):
@@ -216,20 +205,6 @@ REFERENCES = {
 
 
 # ---------------------------------------------------------------------- runs
-def table5_row(res, b: int) -> dict:
-    err = res.err_mm.double()
-    return {
-        "iterations_mean": float(res.iterations.double().mean()),
-        "best_fitness_mm": float(err.min()),
-        "worst_fitness_mm": float(err.max()),
-        "avg_fitness_mm": float(err.mean()),
-        "avg_fitness_success_mm": float(err[res.success].mean()) if res.success.any() else None,
-        "sd_mm": float(err.std()),
-        "success_rate": res.success_rate,
-        "time_per_target_s": res.time_s / b,
-    }
-
-
 def run_method(name, robot, targets, n_latency, seed):
     solver = ikml.get_solver(name)
     problem = IKProblem(robot, targets)
@@ -238,7 +213,14 @@ def run_method(name, robot, targets, n_latency, seed):
         generator=torch.Generator().manual_seed(seed),
     )
     res = solver.solve(problem, generator=torch.Generator().manual_seed(seed))
-    row = table5_row(res, targets.shape[0])
+    # one batched call: per-target time = the call's time / B (avg_time_s)
+    row = table5_row(
+        res.err_mm,
+        res.success,
+        res.iterations,
+        torch.tensor([res.time_s], dtype=torch.float64),
+        robot.within_limits(res.q),
+    )
     lat = []
     for i in range(n_latency):
         t0 = time.perf_counter()
@@ -280,8 +262,8 @@ def run_reference(name, cfg, robot, targets, seed):
     return {
         "reference": label,
         "success_rate": float((errs < 1.0).mean()),
-        "avg_fitness_mm": float(errs.mean()),
-        "median_fitness_mm": float(np.median(errs)),
+        "mean_err_mm": float(errs.mean()),
+        "median_err_mm": float(np.median(errs)),
         "evals_mean": float(np.mean(evals)),
         "time_per_target_s": float(np.mean(times)),
     }
@@ -326,45 +308,50 @@ def main() -> None:
             checks[name] = {
                 **ref,
                 "ours_success_rate": float(ours.success.double().mean()),
-                "ours_avg_fitness_mm": float(ours.err_mm.double().mean()),
-                "ours_time_per_target_s": rows[name]["time_per_target_s"],
+                "ours_mean_err_mm": float(ours.err_mm.double().mean()),
+                "ours_time_per_target_s": rows[name]["avg_time_s"],
                 "ours_time_per_target_s_on_subset": ours.time_s / args.n_ref,
                 "subset_err_from_full_run_mm": float(sub_err.mean()),
             }
             if "time_per_target_s" in ref:
-                checks[name]["speedup"] = ref["time_per_target_s"] / rows[name]["time_per_target_s"]
+                checks[name]["speedup"] = ref["time_per_target_s"] / rows[name]["avg_time_s"]
             print(f"        reference {ref.get('reference')} done", flush=True)
 
     hdr = (
-        f"{'method':7s} {'iters':>6s} {'best mm':>9s} {'worst mm':>9s} {'avg mm':>9s} "
+        f"{'method':7s} {'iters':>6s} {'best mm':>9s} {'worst mm':>9s} {'avg mm*':>9s} "
         f"{'SD mm':>8s} {'SR %':>5s} {'t/target ms':>11s} {'lat best':>8s} {'lat worst':>9s}"
         f" | paper: {'iters':>5s} {'avg mm':>8s} {'t s':>7s} {'SR':>4s}"
     )
     print(
         f"\nTable 5 on this machine ({args.n} {args.targets} targets, iiwa7, float64, "
-        f"{args.threads} thread(s); latency = one-target call [ms])"
+        f"{args.threads} thread(s); latency = one-target call [ms]; *over the successful "
+        "targets, as the paper)"
     )
     print(hdr)
     for name, r in rows.items():
-        p = PAPER.get(name)
+        p = paper_table5_row(name)
         paper = (
-            f"{p[0]:5d} {p[1]:8.3g} {p[2]:7.3f} {p[3]:4d}" if p else "    -        -       -    -"
+            f"{p['iterations']:5d} {p['avg_fitness_mm']:8.3g} {p['avg_time_s']:7.3f} "
+            f"{100 * p['success_rate']:4.0f}"
+            if p
+            else "    -        -       -    -"
         )
         print(
-            f"{name:7s} {r['iterations_mean']:6.1f} {r['best_fitness_mm']:9.2e} "
+            f"{name:7s} {r['iterations']:6.1f} {r['best_fitness_mm']:9.2e} "
             f"{r['worst_fitness_mm']:9.3g} {r['avg_fitness_mm']:9.3g} {r['sd_mm']:8.3g} "
-            f"{100 * r['success_rate']:5.0f} {1e3 * r['time_per_target_s']:11.2f} "
+            f"{100 * r['success_rate']:5.0f} {1e3 * r['avg_time_s']:11.2f} "
             f"{1e3 * r.get('latency_best_s', math.nan):8.1f} "
             f"{1e3 * r.get('latency_worst_s', math.nan):9.1f} | paper: {paper}"
         )
     if checks:
         print(
             f"\nCross-check on the first {args.n_ref} targets, same population and budget, "
-            "both stopping at 1 mm (time per target; ours = the batched run over all targets)"
+            "both stopping at 1 mm (mean error over all targets [mm]; time per target; ours = the "
+            "batched run over all targets)"
         )
         print(
-            f"{'method':7s} {'reference':30s} {'ref SR':>6s} {'ours SR':>7s} {'ref avg':>9s} "
-            f"{'ours avg':>9s} {'ref evals':>9s} {'ref ms':>8s} {'ours ms':>8s} {'ratio':>7s}"
+            f"{'method':7s} {'reference':30s} {'ref SR':>6s} {'ours SR':>7s} {'ref mean':>9s} "
+            f"{'ours mean':>9s} {'ref evals':>9s} {'ref ms':>8s} {'ours ms':>8s} {'ratio':>7s}"
         )
         for name, c in checks.items():
             if "skipped" in c:
@@ -372,8 +359,8 @@ def main() -> None:
                 continue
             print(
                 f"{name:7s} {c['reference']:30s} {100 * c['success_rate']:6.0f} "
-                f"{100 * c['ours_success_rate']:7.0f} {c['avg_fitness_mm']:9.3g} "
-                f"{c['ours_avg_fitness_mm']:9.3g} {c['evals_mean']:9.0f} "
+                f"{100 * c['ours_success_rate']:7.0f} {c['mean_err_mm']:9.3g} "
+                f"{c['ours_mean_err_mm']:9.3g} {c['evals_mean']:9.0f} "
                 f"{1e3 * c['time_per_target_s']:8.2f} {1e3 * c['ours_time_per_target_s']:8.3f} "
                 f"{c['speedup']:6.0f}x"
             )
@@ -384,16 +371,10 @@ def main() -> None:
         "cpu_count": os.cpu_count(),
         "torch": torch.__version__,
         "table5": rows,
-        "paper_table5": {
-            k: dict(zip(["iterations", "avg_fitness_mm", "avg_time_s", "success_pct"], v))
-            for k, v in PAPER.items()
-        },
+        "paper_table5": {m: paper_table5_row(m) for m in rows if paper_table5_row(m)},
         "cross_check": checks,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    os.replace(tmp, args.out)
+    write_json_atomic(args.out, result)
     print(f"\nwrote {args.out}")
 
 

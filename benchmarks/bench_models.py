@@ -22,13 +22,9 @@ import sys
 import time
 from pathlib import Path
 
-# The paper's Table 4 (r², MSE [rad²], average fitness [mm]) and its decision-tree depth.
-PAPER = {
-    "linear": {"r2": 0.00752, "mse_rad2": 3.2210, "fitness_mm": 782},
-    "poly": {"r2": -0.03298, "mse_rad2": 3.3524, "fitness_mm": 719},
-    "tree": {"r2": -0.76185, "mse_rad2": 5.7142, "fitness_mm": 24},
-    "ffnn": {"r2": 0.09713, "mse_rad2": 2.9307, "fitness_mm": 665},
-}
+from ikml.files import write_json_atomic
+from ikml.tables.paper import paper_table4_row
+
 COLUMNS = [
     "r2",
     "r2_abs",
@@ -65,14 +61,12 @@ def mean_baseline(root: Path, data: str, n_targets: int, seed: int) -> dict[str,
     from omegaconf import OmegaConf
 
     from ikml.data import ensure_dataset
-    from ikml.metrics_ml import fitness_mm, fitness_targets, regression_metrics
-    from ikml.registry import conf_dir
+    from ikml.registry import config_file
     from ikml.robot import load_robot
+    from ikml.tables.table4 import fitness_mm, fitness_targets, regression_metrics
 
     robot = load_robot("iiwa7")
-    ds = ensure_dataset(
-        robot, OmegaConf.load(conf_dir() / "data" / f"{data}.yaml"), root / "datasets"
-    )
+    ds = ensure_dataset(robot, OmegaConf.load(config_file("data", data)), root / "datasets")
     q_mean = ds.q_train.mean(dim=0)
     out = regression_metrics(q_mean.expand_as(ds.q_test), ds.q_test)
     targets = fitness_targets(robot, n_targets, seed)
@@ -145,7 +139,7 @@ def main() -> None:
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for model, r in results.items():
-        p = PAPER.get(model, {})
+        p = paper_table4_row(model)
         cells = [
             model,
             *(fmt(r.get(k)) for k in COLUMNS),
@@ -156,10 +150,8 @@ def main() -> None:
         ]
         print("| " + " | ".join(cells) + " |")
     out = args.out or root / "outputs" / "benchmarks" / "bench_models.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"data": args.data, "results": results, "paper": PAPER}, indent=2))
-    os.replace(tmp, out)
+    paper = {m: paper_table4_row(m) for m in results if paper_table4_row(m)}
+    write_json_atomic(out, {"data": args.data, "results": results, "paper": paper})
     print(f"wrote {out}")
 
 

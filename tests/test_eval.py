@@ -12,8 +12,8 @@ from hydra import compose, initialize_config_dir
 from omegaconf import open_dict
 
 from ikml.eval import evaluate
-from ikml.metrics import convergence_curve, pad_histories, table5_row
 from ikml.registry import conf_dir
+from ikml.tables.table5 import convergence_curve, pad_histories, table5_row
 
 
 def test_table5_row_matches_hand_computed_values():

@@ -12,7 +12,6 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-from ikml.metrics_ml import fitness_mm, regression_metrics, wrap_to_pi
 from ikml.models import Normalizer, Predictor, TrainData, load_predictor
 from ikml.models.base import save_checkpoint
 from ikml.models.ffnn import FFNN, FFNNPredictor
@@ -20,6 +19,7 @@ from ikml.models.sklearn import PolynomialPredictor
 from ikml.registry import conf_dir
 from ikml.solvers.base import Solver
 from ikml.solvers.predictor import PredictorSolver
+from ikml.tables.table4 import fitness_mm, regression_metrics, wrap_to_pi
 from ikml.types import IKProblem
 
 MODEL_NAMES = sorted(p.stem for p in (conf_dir() / "model").glob("*.yaml"))

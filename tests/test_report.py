@@ -86,3 +86,33 @@ def test_tuning_table_takes_best_fitness_and_mean_of_best_two_times(tmp_path):
     assert rows["10"]["best_fitness_mm"] == 1.0 and rows["10"]["runs"] == 3
     assert rows["10"]["time_s"] == 1.5  # mean of the two fastest runs (1.0 s, 2.0 s)
     assert rows["20"]["best_fitness_mm"] == 0.5 and rows["20"]["time_s"] == 4.0
+
+
+def test_paper_numbers_use_our_column_names():
+    from ikml.tables.paper import paper_table4_row, paper_table5_row, paper_tables
+    from ikml.tables.table4 import TABLE4_COLUMNS
+    from ikml.tables.table5 import TABLE5_COLUMNS
+
+    tables = paper_tables()
+    for method in tables["table5"]:
+        row = paper_table5_row(method)
+        assert set(row) <= set(TABLE5_COLUMNS) and len(row) == 10, method
+        assert 0.0 <= row["success_rate"] <= 1.0
+    for model in tables["table4"]:
+        assert set(paper_table4_row(model)) <= set(TABLE4_COLUMNS), model
+    # the Appendix 1 sweep's labels (conf/model/poly.yaml) find their rows
+    assert paper_table4_row("poly_d8") == tables["appendix1_poly_degree"]["8"]
+    assert paper_table5_row("dtnr_paper") == paper_table5_row("dtnr")
+    assert paper_table5_row("cobyla") == {}
+
+
+def test_shipped_sa_and_afsa_are_the_papers_tuned_values():
+    from omegaconf import OmegaConf
+
+    from ikml.registry import config_file
+    from ikml.tables.paper import paper_tables
+
+    tables = paper_tables()
+    for method, table in (("sa", "table2_sa"), ("afsa", "table3_afsa")):
+        cfg = OmegaConf.load(config_file("solver", method))
+        assert {k: cfg[k] for k in tables[table]} == tables[table], method

@@ -15,10 +15,10 @@ import torch
 from hydra import compose, initialize_config_dir
 
 import ikml
-from ikml.metrics_ml import fitness_mm, fitness_targets
 from ikml.models import load_predictor
 from ikml.registry import conf_dir
-from ikml.train import TABLE4_COLUMNS, train, upsert_table4
+from ikml.tables.table4 import TABLE4_COLUMNS, fitness_mm, fitness_targets
+from ikml.train import train, upsert_table4
 
 SMALL_FFNN = [
     "model.hidden=[16,16,16,16,16,16,16,16,16,16,16,16]",

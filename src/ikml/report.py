@@ -4,8 +4,9 @@ It collects Table 4 (``outputs/table4.csv``, written by ``ikml.train``), Table 5
 (``outputs/table5.csv``, written by ``ikml.eval``) beside the paper's numbers, the average
 convergence graphs with SD bands (``convergence.json`` of the newest eval run of each method),
 the tuning graphs of the ``conf/sweep/`` multiruns when they exist (time in green, fitness in
-blue), a 3-D plot of the arm in a solved pose, the decision tree's
-first three layers, and the workspace figures of the newest ``ikml.generate`` run.
+blue), a 3-D plot of the arm in a solved pose, the decision tree's first three layers, and the
+workspace figures of the newest ``ikml.generate`` run. The paper's numbers come from
+`ikml.tables.paper`, the figures from `ikml.viz`. Units as the tables: mm and s.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from __future__ import annotations
 import base64
 import csv
 import html
-import io
 import json
 import logging
 from pathlib import Path
@@ -29,69 +29,11 @@ from ikml.config import build
 from ikml.files import atomic_path
 from ikml.registry import conf_dir
 from ikml.robot import Robot
+from ikml.tables.paper import paper_table4_row, paper_table5_row
 
-__all__ = ["PAPER_TABLE4", "PAPER_TABLE5", "build_report", "main", "tuning_table", "validate"]
+__all__ = ["build_report", "check_log_dir", "main", "tuning_table", "validate"]
 
 log = logging.getLogger(__name__)
-
-# The paper's Table 4 (100,000 random samples): r² on validation, MSE, average fitness [mm].
-PAPER_TABLE4 = {
-    "linear": {"r2": 0.00752, "mse": 3.2210, "avg_fitness_mm": 782},
-    "poly": {"r2": -0.03298, "mse": 3.3524, "avg_fitness_mm": 719},
-    "tree": {"r2": -0.76185, "mse": 5.7142, "avg_fitness_mm": 24},
-    "ffnn": {"r2": 0.09713, "mse": 2.9307, "avg_fitness_mm": 665},
-}
-
-# The paper's Table 5 (100 targets): iterations, worst fitness [mm], average time [s], success.
-PAPER_TABLE5 = {
-    "dtnr": {
-        "iterations": 15,
-        "worst_fitness_mm": 1051,
-        "avg_time_s": 0.0075,
-        "success_rate": 0.84,
-    },
-    "nr": {"iterations": 30, "worst_fitness_mm": 424, "avg_time_s": 0.0279, "success_rate": 0.99},
-    "nm": {"iterations": 799, "worst_fitness_mm": 84.5, "avg_time_s": 0.1648, "success_rate": 0.94},
-    "sa": {"iterations": 321, "worst_fitness_mm": 36.8, "avg_time_s": 2.2358, "success_rate": 0.92},
-    "pso": {"iterations": 20, "worst_fitness_mm": 71.9, "avg_time_s": 1.5648, "success_rate": 0.94},
-    "qpso": {
-        "iterations": 302,
-        "worst_fitness_mm": 13.9,
-        "avg_time_s": 0.8720,
-        "success_rate": 0.84,
-    },
-    "ccd": {
-        "iterations": 300,
-        "worst_fitness_mm": 213.2,
-        "avg_time_s": 5.4192,
-        "success_rate": 0.41,
-    },
-    "afsa": {
-        "iterations": 41,
-        "worst_fitness_mm": 212.8,
-        "avg_time_s": 0.8155,
-        "success_rate": 0.47,
-    },
-    "ga": {"iterations": 100, "worst_fitness_mm": 0.778, "avg_time_s": 22.751, "success_rate": 1.0},
-    "de": {
-        "iterations": 100,
-        "worst_fitness_mm": 1.132,
-        "avg_time_s": 22.565,
-        "success_rate": 0.99,
-    },
-}
-_PAPER_ALIASES = {"dtnr_paper": "dtnr", "lm": "nr"}
-# Appendix 1: polynomial degree sweep (r², MSE, average fitness [mm]).
-for _deg, (_r2, _mse, _fit) in {
-    4: (0.04502, 3.0975, 683),
-    5: (0.04531, 3.0965, 684),
-    6: (0.05501, 3.0651, 667),
-    7: (0.05265, 3.0727, 652),
-    8: (0.03326, 3.1356, 650),
-    9: (0.04330, 3.1031, 690),
-    10: (-0.5960, 5.1749, 698),
-}.items():
-    PAPER_TABLE4[f"poly_d{_deg}"] = {"r2": _r2, "mse": _mse, "avg_fitness_mm": _fit}
 
 # (header, our column, the paper's key): a cell shows ours when the column is set, else the paper's
 T4_COLUMNS = [
@@ -101,10 +43,10 @@ T4_COLUMNS = [
     ("abs r² (paper's quirk)", "r2_abs", None),
     ("r² angle-wrapped", "r2_angle", None),
     ("MSE rad²", "mse_rad2", None),
-    ("MSE (paper)", None, "mse"),
+    ("MSE (paper)", None, "mse_rad2"),
     ("avg fitness mm", "fitness_mm", None),
     ("p50 mm", "fitness_mm_p50", None),
-    ("avg fitness mm (paper)", None, "avg_fitness_mm"),
+    ("avg fitness mm (paper)", None, "fitness_mm"),
     ("train s", "train_time_s", None),
     ("infer s / 10⁴", "infer_time_s_per_1e4", None),
     ("tree depth", "tree_depth", None),
@@ -172,78 +114,25 @@ def _newest_runs(log_dir: Path, task: str) -> dict[str, Path]:
     return {k: v[1] for k, v in sorted(found.items())}
 
 
-def _png(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    return buf.getvalue()
-
-
-def _arm_figure(robot: Robot, q: torch.Tensor, target: torch.Tensor, title: str):
-    """3-D stick figure of the arm at q (n,) [rad] reaching target (3,) [m] (paper Fig. 10/11)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    frames = robot._frames_mat(q.reshape(1, -1).double())
-    pts = torch.stack([f[0, :3, 3] for f in frames]).numpy()
-    pts = np.vstack([np.zeros(3), pts])
-    fig = Figure(figsize=(5.0, 5.0), layout="constrained")
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(projection="3d")
-    ax.plot(pts[:, 0], pts[:, 1], pts[:, 2], "-o", color="tab:blue", lw=3, ms=4, label="arm")
-    t = target.double().numpy()
-    ax.scatter([t[0]], [t[1]], [t[2]], color="tab:red", s=60, marker="x", label="target")
-    reach = robot.reach_m + float(robot.shoulder_m[2].abs())
-    for setter in (ax.set_xlim, ax.set_ylim):
-        setter(-reach, reach)
-    ax.set_zlim(-reach, reach)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_zlabel("z [m]")
-    ax.set_title(title, fontsize="small")
-    ax.legend(fontsize="small")
-    return fig
-
-
 def _tree_figure(ckpt_dir: Path, robot: Robot):
-    """The fitted decision tree's first three layers (paper Fig. 20), or None without one."""
+    """The fitted decision tree's first three layers, or None without a tree checkpoint."""
     folder = ckpt_dir / robot.name / "tree"
     if not (folder / "meta.json").is_file():
         return None
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    from sklearn.tree import plot_tree
-
     from ikml.models import load_predictor
+    from ikml.viz.tree import plot_tree_layers
 
-    predictor = load_predictor(folder, robot)
-    est = getattr(predictor, "estimator", None)
-    scaled = bool(getattr(predictor, "normalize_inputs", False))
-    est = est.steps[-1][1] if hasattr(est, "steps") else est
-    if not hasattr(est, "tree_"):
-        return None
-    fig = Figure(figsize=(12, 5), layout="constrained")
-    FigureCanvasAgg(fig)
-    names = ["x (std.)", "y (std.)", "z (std.)"] if scaled else ["x [m]", "y [m]", "z [m]"]
-    plot_tree(
-        est,
-        max_depth=2,
-        feature_names=names,
-        filled=True,
-        fontsize=6,
-        ax=fig.add_subplot(),
-        impurity=False,
-        precision=2,
-    )
-    fig.suptitle(f"decision tree, first 3 layers (depth {est.get_depth()})")
-    return fig
+    return plot_tree_layers(load_predictor(folder, robot))
 
 
 def tuning_table(log_dir: Path) -> dict[str, list[dict[str, Any]]]:
     """Aggregate the section III.A tuning sweeps (``conf/sweep/``) from their multirun jobs.
 
     Jobs of one multirun that differ only in ``eval.solve_seed`` are the repeated runs of one
-    node. Per node, as the paper: the best fitness of the runs (a run's fitness is its mean final
-    error over the targets [mm]) and the mean time of the best two runs [s].
+    node (the sweeps run five: ``conf/sweep/_base/tuning.yaml``). Per node, the paper's rule,
+    stated here and nowhere else (the sweep configs carry no aggregation keys): the best fitness
+    of the runs (a run's fitness is its mean final error over the targets [mm]) and the mean
+    time of the fastest two runs [s]. Jobs are recognised by the ``tuning`` node a sweep adds.
 
     Returns:
         sweep name -> rows ``{params: {key: value}, best_fitness_mm, time_s, runs}``.
@@ -261,7 +150,7 @@ def tuning_table(log_dir: Path) -> dict[str, list[dict[str, Any]]]:
                 key, _, value = o.partition("=")
                 if key.startswith("+sweep"):
                     name = value
-                elif key.startswith("solver.") and key != "eval.solve_seed":
+                elif key.startswith("solver."):
                     params[key.removeprefix("solver.")] = value
             node = nodes.setdefault(tuple(sorted(params.items())), {"params": params, "runs": []})
             node["runs"].append((float(np.mean(m["err_mm"])), float(m["row"]["time_s"])))
@@ -283,50 +172,6 @@ def tuning_table(log_dir: Path) -> dict[str, list[dict[str, Any]]]:
     return out
 
 
-def _tuning_figures(log_dir: Path) -> dict[str, Any]:
-    """One graph per sweep: time in green, best fitness in blue (log), against the first swept
-    parameter; a second swept parameter gives one line per value."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    figs = {}
-    for name, rows in tuning_table(log_dir).items():
-        keys = sorted({k for r in rows for k in r["params"]})
-        if not keys:
-            continue
-        x_key, line_key = keys[0], (keys[1] if len(keys) > 1 else None)
-        fig = Figure(figsize=(6.0, 3.4), layout="constrained")
-        FigureCanvasAgg(fig)
-        ax = fig.add_subplot()
-        ax2 = ax.twinx()
-        groups: dict[str, list] = {}
-        for r in rows:
-            groups.setdefault(r["params"].get(line_key, "") if line_key else "", []).append(r)
-        for label, grp in sorted(groups.items()):
-            grp.sort(key=lambda r: float(r["params"][x_key]))
-            x = [float(r["params"][x_key]) for r in grp]
-            tag = f" {line_key}={label}" if line_key else ""
-            ax.plot(x, [r["time_s"] for r in grp], "-o", color="tab:green", ms=3, alpha=0.8)
-            ax2.plot(
-                x,
-                [r["best_fitness_mm"] for r in grp],
-                "-s",
-                color="tab:blue",
-                ms=3,
-                alpha=0.8,
-                label=tag.strip() or None,
-            )
-        ax.set_xlabel(x_key)
-        ax.set_ylabel("time [s] (mean of best 2)", color="tab:green")
-        ax2.set_ylabel("best fitness [mm] (best of runs)", color="tab:blue")
-        ax2.set_yscale("log")
-        if line_key:
-            ax2.legend(fontsize="x-small")
-        ax.set_title(f"tuning: {name}")
-        figs[f"tuning: {name}"] = fig
-    return figs
-
-
 def _table(headers: list[str], rows: list[list[Any]]) -> tuple[str, str]:
     """(html, markdown) of one table."""
     h = "<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in headers) + "</tr>"
@@ -345,7 +190,7 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
     figures: dict[str, bytes] = {}
 
     t4 = [r for r in _read_csv(log_dir / "table4.csv") if r.get("robot", robot.name) == robot.name]
-    rows4 = [_row(T4_COLUMNS, r, PAPER_TABLE4.get(r.get("model", ""), {})) for r in t4]
+    rows4 = [_row(T4_COLUMNS, r, paper_table4_row(r.get("model", ""))) for r in t4]
     sections.append(
         ("Table 4: learned predictors", *_table([c[0] for c in T4_COLUMNS], rows4))
         if rows4
@@ -358,10 +203,7 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
 
     t5 = [r for r in _read_csv(log_dir / "table5.csv") if r.get("robot", robot.name) == robot.name]
     t5.sort(key=lambda r: (r["mode"] != "per_target", r["method"]))
-    rows5 = [
-        _row(T5_COLUMNS, r, PAPER_TABLE5.get(_PAPER_ALIASES.get(r["method"], r["method"]), {}))
-        for r in t5
-    ]
+    rows5 = [_row(T5_COLUMNS, r, paper_table5_row(r["method"])) for r in t5]
     sections.append(
         ("Table 5: methods on the paper's protocol", *_table([c[0] for c in T5_COLUMNS], rows5))
         if rows5
@@ -372,7 +214,10 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
         )
     )
 
+    from ikml.viz.arm import plot_arm
+    from ikml.viz.canvas import png_bytes
     from ikml.viz.convergence import plot_convergence_grid
+    from ikml.viz.tuning import plot_tuning
 
     runs = _newest_runs(log_dir, "eval")
     curves = {}
@@ -388,7 +233,7 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
         if k.endswith("(per_target)") or k.removesuffix(" (batch)") not in per_target
     }
     if curves:
-        figures["convergence"] = _png(plot_convergence_grid(curves))
+        figures["convergence"] = png_bytes(plot_convergence_grid(curves))
 
     solved = None
     for run in runs.values():
@@ -399,14 +244,16 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
             solved = (m["row"]["method"], torch.tensor(q[i]), torch.tensor(m["targets_m"][i]))
             break
     if solved is not None:
-        figures["arm"] = _png(
-            _arm_figure(robot, solved[1], solved[2], f"{solved[0]}: a solved target")
+        figures["arm"] = png_bytes(
+            plot_arm(robot, solved[1], solved[2], f"{solved[0]}: a solved target")
         )
     tree = _tree_figure(ckpt_dir, robot)
     if tree is not None:
-        figures["tree"] = _png(tree)
-    for name, fig in _tuning_figures(log_dir).items():
-        figures[name] = _png(fig)
+        figures["tree"] = png_bytes(tree)
+    for name, rows in tuning_table(log_dir).items():
+        fig = plot_tuning(name, rows)
+        if fig is not None:
+            figures[f"tuning: {name}"] = png_bytes(fig)
     gen = sorted((log_dir / "generate").glob("**/figures/*.png"), key=lambda p: p.stat().st_mtime)
     for png in {p.stem: p for p in gen}.values():
         figures[f"workspace: {png.stem}"] = png.read_bytes()

@@ -27,41 +27,17 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 import ikml
-import ikml.registry
 from ikml import cli
 from ikml.config import build, get_int
 from ikml.files import upsert_csv, write_json_atomic
-from ikml.metrics_ml import fitness_mm, fitness_targets, regression_metrics
 from ikml.models.base import Predictor, TrainData, save_checkpoint
-from ikml.registry import check_name
+from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot, load_robot
+from ikml.tables.table4 import TABLE4_COLUMNS, fitness_mm, fitness_targets, regression_metrics
 
-__all__ = ["TABLE4_COLUMNS", "main", "train", "upsert_table4", "validate"]
+__all__ = ["main", "train", "upsert_table4", "validate"]
 
 log = logging.getLogger(__name__)
-
-TABLE4_COLUMNS = [
-    "robot",
-    "model",
-    "kind",
-    "r2",
-    "r2_abs",
-    "r2_angle",
-    "mse_rad2",
-    "fitness_mm",
-    "fitness_mm_p50",
-    "fitness_mm_p95",
-    "outside_limits_rate",
-    "train_time_s",
-    "infer_time_s_per_1e4",
-    "peak_rss_mb",
-    "tree_depth",
-    "epochs",
-    "n_fitness_targets",
-    "dataset_id",
-    "checkpoint",
-    "updated_utc",
-]
 
 
 def upsert_table4(path: Path, row: dict[str, Any]) -> None:
@@ -205,7 +181,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     return metrics
 
 
-@hydra.main(config_path=str(ikml.registry.conf_dir()), config_name="train", version_base="1.3")
+@hydra.main(config_path=str(conf_dir()), config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     import lightning as L
 

@@ -1,4 +1,6 @@
-"""Figures (matplotlib Agg canvas, no pyplot state); matplotlib is imported only when drawing."""
+"""Figures (`ikml.viz.canvas`: matplotlib Agg figures, no pyplot state; matplotlib is imported
+only when drawing): workspace and sampling (Figs. 2-3), convergence bands, the arm in a solved
+pose, the decision tree's first layers, the tuning graphs."""
 
 from ikml.viz.workspace import plot_sampling, plot_task_space
 

@@ -6,6 +6,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from ikml.viz.canvas import new_figure
+
 __all__ = ["plot_convergence", "plot_convergence_grid"]
 
 
@@ -13,16 +15,12 @@ def plot_convergence(curves: Mapping[str, Mapping[str, list]], title: str | None
     """One line per method: mean best-so-far error per iteration [mm], ±1 SD band, log scale.
 
     Args:
-        curves: method name -> `ikml.metrics.convergence_curve` output.
+        curves: method name -> `ikml.tables.table5.convergence_curve` output.
 
     Returns:
         a matplotlib Figure (Agg canvas; pyplot is not touched).
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(6.4, 4.0), layout="constrained")
-    FigureCanvasAgg(fig)
+    fig = new_figure((6.4, 4.0))
     ax = fig.add_subplot()
     for name, curve in curves.items():
         it = np.asarray(curve["iteration"])
@@ -44,13 +42,9 @@ def plot_convergence(curves: Mapping[str, Mapping[str, list]], title: str | None
 def plot_convergence_grid(curves: Mapping[str, Mapping[str, list]], cols: int = 4):
     """One small panel per method (as the figures after the paper's Table 5): mean best-so-far
     error per iteration [mm] over the successful targets, ±1 SD band, log scale, 1 mm line."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     names = sorted(curves)
     rows = max(1, -(-len(names) // cols))
-    fig = Figure(figsize=(3.2 * cols, 2.3 * rows), layout="constrained")
-    FigureCanvasAgg(fig)
+    fig = new_figure((3.2 * cols, 2.3 * rows))
     axes = fig.subplots(rows, cols, squeeze=False)
     for ax, name in zip(axes.flat, names):
         curve = curves[name]

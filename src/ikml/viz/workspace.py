@@ -1,7 +1,7 @@
 """Workspace figures: the task space (paper Fig. 2) and uniform vs non-uniform sampling (Fig. 3).
 
-Figures are drawn on a bare `matplotlib.figure.Figure` (Agg canvas), so nothing touches pyplot's
-global state or the user's backend, and written atomically (temp file + rename).
+Drawn on `ikml.viz.canvas` figures (no pyplot state) and written atomically (temp file + rename).
+Positions are in metres, as everywhere in code.
 """
 
 from __future__ import annotations
@@ -14,16 +14,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.files import atomic_path
 from ikml.robot import Robot
+from ikml.viz.canvas import new_figure, save_png
 
 __all__ = ["plot_sampling", "plot_task_space"]
-
-
-def _save(fig, path: Path) -> Path:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    return Path(path)
 
 
 def _np(x: Tensor) -> np.ndarray:
@@ -49,13 +43,11 @@ def plot_task_space(
     Returns:
         The written path.
     """
-    from matplotlib.figure import Figure
-
     p = _np(pos_m)
     c = _np(robot.shoulder_m)
     r_m = robot.reach_m
     dist = np.linalg.norm(p - c, axis=1) / r_m
-    fig = Figure(figsize=(15, 5.2), layout="constrained")
+    fig = new_figure((15, 5.2))
     ax3 = fig.add_subplot(1, 3, 1, projection="3d")
     sc = ax3.scatter(
         p[:, 0],
@@ -117,7 +109,7 @@ def plot_task_space(
         f"Task space of {robot.name}: sphere centred at "
         f"({c[0]:.3f}, {c[1]:.3f}, {c[2]:.3f}) m, radius {r_m:.3f} m"
     )
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 # r = R·U^e gives P(r/R <= x) = x^(1/e), so x = r/R has the density x^(1/e - 1) / e
@@ -144,12 +136,10 @@ def plot_sampling(
     Returns:
         The written path.
     """
-    from matplotlib.figure import Figure
-
     c = _np(robot.shoulder_m)
     r_m = robot.reach_m
     k = len(samples_m)
-    fig = Figure(figsize=(4.6 * k, 8.6), layout="constrained")
+    fig = new_figure((4.6 * k, 8.6))
     axes = fig.subplots(2, k, squeeze=False)
     x = np.linspace(1e-3, 1.0, 200)
     for col, (label, (pts, exponent)) in enumerate(samples_m.items()):
@@ -186,4 +176,4 @@ def plot_sampling(
         f"Target sampling in the workspace sphere of {robot.name} (R = {r_m:.3f} m): "
         "only r = R·U^(1/3) is uniform in volume"
     )
-    return _save(fig, path)
+    return save_png(fig, path)

@@ -8,7 +8,11 @@
 - ``r2_angle``: angle-aware r², residuals and deviations wrapped to (-π, π] and deviations taken
   about the circular mean; equal to ``r2`` when no joint crosses ±π.
 - ``mse_rad2``: mean squared joint error over all joints [rad²] (the paper's MSE).
-- fitness: the FK position error of the predicted (clamped) joints at reachable targets [mm].
+- fitness: the FK position error of the predicted (clamped) joints at reachable targets [mm],
+  by `ikml.types.pose_errors` (the one error function).
+
+Units: errors are computed in metres and reported in millimetres (the ``*_mm`` keys), as the
+columns of ``table4.csv`` (`TABLE4_COLUMNS`, written by ``ikml.train``).
 """
 
 from __future__ import annotations
@@ -19,8 +23,33 @@ import torch
 from torch import Tensor
 
 from ikml.robot import Robot
+from ikml.types import pose_errors
 
-__all__ = ["fitness_mm", "fitness_targets", "regression_metrics", "wrap_to_pi"]
+__all__ = ["TABLE4_COLUMNS", "fitness_mm", "fitness_targets", "regression_metrics", "wrap_to_pi"]
+
+#: the columns of ``outputs/table4.csv``, one row per (robot, model label)
+TABLE4_COLUMNS = [
+    "robot",
+    "model",
+    "kind",
+    "r2",
+    "r2_abs",
+    "r2_angle",
+    "mse_rad2",
+    "fitness_mm",
+    "fitness_mm_p50",
+    "fitness_mm_p95",
+    "outside_limits_rate",
+    "train_time_s",
+    "infer_time_s_per_1e4",
+    "peak_rss_mb",
+    "tree_depth",
+    "epochs",
+    "n_fitness_targets",
+    "dataset_id",
+    "checkpoint",
+    "updated_utc",
+]
 
 
 def wrap_to_pi(a: Tensor) -> Tensor:
@@ -67,7 +96,7 @@ def fitness_mm(robot: Robot, q_pred: Tensor, targets: Tensor) -> dict[str, float
     of raw predictions outside the joint limits.
     """
     q = q_pred.to(torch.float64)
-    err_mm = torch.linalg.norm(robot.fk_unchecked(robot.clamp(q)) - targets.to(q), dim=-1) * 1e3
+    err_mm = pose_errors(robot, robot.clamp(q), targets.to(q))[0] * 1e3
     return {
         "fitness_mm": float(err_mm.mean()),
         "fitness_mm_p50": float(err_mm.median()),

@@ -1,4 +1,9 @@
-"""Table 5 of the paper, and the convergence curves behind its figures.
+"""Table 5 of the paper (one row per method, `table5_row`), and the convergence curves behind its
+figures. The one definition of these columns: ``ikml.eval`` writes them to ``table5.csv`` and the
+benchmarks print them.
+
+Units: inputs and outputs are millimetres and seconds (``err_mm``, ``time_s``), the units of the
+table; the solvers' metres become millimetres in `ikml.types.IKResult.err_mm`.
 
 Definitions (the paper names the columns but not all formulas; ours are these):
 
