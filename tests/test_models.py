@@ -14,7 +14,8 @@ from hydra.utils import instantiate
 
 from ikml.models import Normalizer, Predictor, TrainData, load_predictor
 from ikml.models.base import save_checkpoint
-from ikml.models.ffnn import FFNN, FFNNPredictor
+from ikml.models.ffnn import FFNNPredictor
+from ikml.models.net import FFNN
 from ikml.models.sklearn import PolynomialPredictor
 from ikml.registry import conf_dir
 from ikml.solvers.base import Solver

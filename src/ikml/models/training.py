@@ -1,0 +1,202 @@
+"""Training the FFNN with Lightning: the LightningModule (network + normalisation + steps) and the
+in-memory DataModule of (position, joints) rows.
+
+Units: positions [m] and joints [rad] in float32 (networks train in float32); the validation
+position error is logged in millimetres (``val/pos_err_mm``), computed by `ikml.types.pose_errors`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import lightning as L
+import torch
+from torch import Tensor
+from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
+
+from ikml.models.base import Normalizer, TrainData
+from ikml.models.losses import LOSSES
+from ikml.models.net import FFNN
+from ikml.robot import Robot
+from ikml.types import pose_errors
+
+__all__ = ["FFNNModule", "RowsDataModule"]
+
+
+class FFNNModule(L.LightningModule):
+    """The network, its normalisation and its training step.
+
+    Args:
+        hidden, activation: the `FFNN` layout.
+        in_mean, in_std: (3,) input standardisation [m]. out_mean, out_std: (n,) [rad].
+        limits: (n, 2) joint limits [rad] (limit penalty, clamped validation error).
+        loss: a key of `LOSSES` (``"mse"`` or ``"fk"``).
+        limit_weight: weight of the limit penalty of the ``fk`` loss [1/rad^2 in m].
+        optimizer: ``torch.optim`` class partial (``_partial_: true``), called with the params.
+        scheduler: optional ``lr_scheduler`` partial, called with the optimizer (stepped per epoch).
+        robot: the arm, needed for the ``fk`` loss and the validation position error.
+    """
+
+    def __init__(
+        self,
+        hidden: Sequence[int],
+        activation: str,
+        in_mean: Sequence[float],
+        in_std: Sequence[float],
+        out_mean: Sequence[float],
+        out_std: Sequence[float],
+        limits: Sequence[Sequence[float]],
+        loss: str = "mse",
+        limit_weight: float = 1.0,
+        optimizer: Callable[..., torch.optim.Optimizer] | None = None,
+        scheduler: Callable[..., Any] | None = None,
+        robot: Robot | None = None,
+    ) -> None:
+        super().__init__()
+        if loss not in LOSSES:
+            raise ValueError(f"unknown loss {loss!r}; choose one of {sorted(LOSSES)}")
+        hidden = [int(h) for h in hidden]
+        self.save_hyperparameters(
+            {
+                "hidden": hidden,
+                "activation": str(activation),
+                "in_mean": list(in_mean),
+                "in_std": list(in_std),
+                "out_mean": list(out_mean),
+                "out_std": list(out_std),
+                "limits": [list(row) for row in limits],
+                "loss": loss,
+                "limit_weight": float(limit_weight),
+            }
+        )
+        self.net = FFNN(hidden, activation, in_dim=len(in_mean), out_dim=len(out_mean))
+        f32 = torch.float32
+        self.register_buffer("in_mean", torch.tensor(list(in_mean), dtype=f32))
+        self.register_buffer("in_std", torch.tensor(list(in_std), dtype=f32))
+        self.register_buffer("out_mean", torch.tensor(list(out_mean), dtype=f32))
+        self.register_buffer("out_std", torch.tensor(list(out_std), dtype=f32))
+        self.register_buffer("limits", torch.tensor([list(r) for r in limits], dtype=f32))
+        self.loss_fn = LOSSES[loss]
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = scheduler
+        self.robot = robot
+
+    @property
+    def in_norm(self) -> Normalizer:
+        """The input standardisation (views of the buffers, so it follows ``.to(device)``)."""
+        return Normalizer(self.in_mean, self.in_std)
+
+    @property
+    def out_norm(self) -> Normalizer:
+        """The output (joint) standardisation."""
+        return Normalizer(self.out_mean, self.out_std)
+
+    def encode_q(self, q: Tensor) -> Tensor:
+        return self.out_norm.encode(q)
+
+    def decode_q(self, z: Tensor) -> Tensor:
+        return self.out_norm.decode(z)
+
+    def forward(self, pos: Tensor) -> Tensor:
+        """pos (B, 3) [m] -> q (B, n) [rad], unclamped."""
+        return self.decode_q(self.net(self.in_norm.encode(pos)))
+
+    def _step(self, batch: tuple[Tensor, Tensor], stage: str) -> Tensor:
+        pos, q = batch
+        z = self.net(self.in_norm.encode(pos))
+        loss = self.loss_fn(self, z, q, pos)
+        self.log(
+            f"{stage}/loss",
+            loss,
+            prog_bar=True,
+            on_step=stage == "train",
+            on_epoch=True,
+            batch_size=pos.shape[0],
+            sync_dist=stage != "train",
+        )
+        if stage == "val":
+            q_pred = self.decode_q(z)
+            self.log(
+                "val/mse_rad2",
+                torch.mean((q_pred - q) ** 2),
+                batch_size=pos.shape[0],
+                sync_dist=True,
+            )
+            if self.robot is not None:
+                err_mm = pose_errors(self.robot, self.robot.clamp(q_pred), pos)[0] * 1e3
+                self.log(
+                    "val/pos_err_mm",
+                    err_mm.mean(),
+                    prog_bar=True,
+                    batch_size=pos.shape[0],
+                    sync_dist=True,
+                )
+        return loss
+
+    def training_step(self, batch: tuple[Tensor, Tensor], batch_idx: int) -> Tensor:
+        return self._step(batch, "train")
+
+    def validation_step(self, batch: tuple[Tensor, Tensor], batch_idx: int) -> Tensor:
+        return self._step(batch, "val")
+
+    def configure_optimizers(self):
+        factory = self.optimizer_factory or torch.optim.Adam
+        opt = factory(params=self.parameters())
+        if self.scheduler_factory is None:
+            return opt
+        return {
+            "optimizer": opt,
+            "lr_scheduler": {
+                "scheduler": self.scheduler_factory(optimizer=opt),
+                "interval": "epoch",
+            },
+        }
+
+
+class _Rows(Dataset):
+    """Rows of (pos, q) served a whole batch of indices at a time (no per-row collation)."""
+
+    def __init__(self, pos: Tensor, q: Tensor) -> None:
+        self.pos, self.q = pos, q
+
+    def __len__(self) -> int:
+        return self.pos.shape[0]
+
+    def __getitem__(self, idx: list[int]) -> tuple[Tensor, Tensor]:
+        idx_t = torch.as_tensor(idx)
+        return self.pos[idx_t], self.q[idx_t]
+
+
+class RowsDataModule(L.LightningDataModule):
+    """In-memory float32 (pos [m], q [rad]) train/val rows, shuffled batches for training.
+
+    Args:
+        data: the split. batch_size: rows per step. seed: the shuffling generator's seed.
+    """
+
+    def __init__(self, data: TrainData, batch_size: int, seed: int = 0) -> None:
+        super().__init__()
+        if int(batch_size) < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        f32 = torch.float32
+        self.train_rows = _Rows(data.pos_train.to(f32), data.q_train.to(f32))
+        self.val_rows = _Rows(data.pos_val.to(f32), data.q_val.to(f32))
+        self.batch_size = int(batch_size)
+        self.seed = int(seed)
+
+    def _loader(self, rows: _Rows, shuffle: bool) -> DataLoader:
+        base = (
+            RandomSampler(rows, generator=torch.Generator().manual_seed(self.seed))
+            if shuffle
+            else SequentialSampler(rows)
+        )
+        return DataLoader(
+            rows, sampler=BatchSampler(base, self.batch_size, drop_last=False), batch_size=None
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.train_rows, True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.val_rows, False)
