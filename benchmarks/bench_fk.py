@@ -27,25 +27,34 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ikml.files import write_json_atomic
+from ikml.registry import robot_config
 from ikml.robot import load_robot
 
-DH = {  # the paper's Table 1 (iiwa7.yaml): alpha [rad], d [m], a = 0
-    "alpha": np.deg2rad([-90, -90, -90, 90, -90, 90, 0]),
-    "d": np.array([340, 0, 400, 0, 400, 0, 126]) / 1000.0,
-}
+
+def dh_table(name: str = "iiwa7") -> dict[str, np.ndarray]:
+    """The robot config's DH table (conf/robot/<name>.yaml) in metres and radians: the numpy
+    oracle below shares the table with ikml, not the code that builds the chain from it."""
+    cfg = robot_config(name)
+    return {
+        "alpha": np.deg2rad(np.asarray(cfg.alpha_deg, dtype=np.float64)),
+        "a": np.asarray(cfg.a_mm, dtype=np.float64) / 1000.0,
+        "d": np.asarray(cfg.d_mm, dtype=np.float64) / 1000.0,
+    }
 
 
-def numpy_dh_fk(q: np.ndarray) -> np.ndarray:
-    """q (N, 7) -> (N, 3): T_i = Rz(θ) Tz(d) Rx(α) (a = 0), batched 4x4 products in q's dtype."""
+def numpy_dh_fk(q: np.ndarray, dh: dict[str, np.ndarray]) -> np.ndarray:
+    """q (N, n) -> (N, 3): T_i = Rz(θ) Tz(d) Tx(a) Rx(α), batched 4x4 products in q's dtype."""
     dtype = q.dtype
     t = np.broadcast_to(np.eye(4, dtype=dtype), (q.shape[0], 4, 4))
     for i in range(q.shape[1]):
         ct, st = np.cos(q[:, i]), np.sin(q[:, i])
-        ca, sa = dtype.type(np.cos(DH["alpha"][i])), dtype.type(np.sin(DH["alpha"][i]))
+        ca, sa = dtype.type(np.cos(dh["alpha"][i])), dtype.type(np.sin(dh["alpha"][i]))
+        a, d = dtype.type(dh["a"][i]), dtype.type(dh["d"][i])
         a_i = np.zeros((q.shape[0], 4, 4), dtype=dtype)
-        a_i[:, 0, 0], a_i[:, 0, 1], a_i[:, 0, 2] = ct, -st * ca, st * sa
-        a_i[:, 1, 0], a_i[:, 1, 1], a_i[:, 1, 2] = st, ct * ca, -ct * sa
-        a_i[:, 2, 1], a_i[:, 2, 2], a_i[:, 2, 3] = sa, ca, dtype.type(DH["d"][i])
+        a_i[:, 0, 0], a_i[:, 0, 1], a_i[:, 0, 2], a_i[:, 0, 3] = ct, -st * ca, st * sa, a * ct
+        a_i[:, 1, 0], a_i[:, 1, 1], a_i[:, 1, 2], a_i[:, 1, 3] = st, ct * ca, -ct * sa, a * st
+        a_i[:, 2, 1], a_i[:, 2, 2], a_i[:, 2, 3] = sa, ca, d
         a_i[:, 3, 3] = 1
         t = t @ a_i
     return t[:, :3, 3]
@@ -62,6 +71,7 @@ def _best_time(fn, repeats: int) -> tuple[float, object]:
 
 def bench_fk(n: int, repeats: int, pk_repeats: int) -> list[dict]:
     robot = load_robot("iiwa7")
+    dh = dh_table("iiwa7")
     q64 = robot.sample_q(n, torch.Generator().manual_seed(0))
     ref = robot.fk_pk(q64[:2000])[:, :3, 3]
     rows = []
@@ -75,7 +85,10 @@ def bench_fk(n: int, repeats: int, pk_repeats: int) -> list[dict]:
                 lambda q=q, c=chain: c.forward_kinematics(q).get_matrix()[:, :3, 3],
                 pk_repeats,
             ),
-            "numpy DH": (lambda qn=qn: torch.from_numpy(numpy_dh_fk(qn)), max(1, repeats - 1)),
+            "numpy DH": (
+                lambda qn=qn: torch.from_numpy(numpy_dh_fk(qn, dh)),
+                max(1, repeats - 1),
+            ),
         }
         # warm-up (allocator, kernel dispatch, first GEMM of each shape); pk on a slice: it is slow
         robot.fk_unchecked(q)
@@ -123,6 +136,8 @@ _CHILD = (
 import json, sys, time
 t0 = time.perf_counter()
 from ikml.data import prepare_dataset
+from ikml.files import write_json_atomic
+from ikml.registry import robot_config
 from ikml.robot import load_robot
 import_s = time.perf_counter() - t0
 robot = load_robot("iiwa7")
@@ -236,10 +251,7 @@ def main() -> None:
         "dataset": dataset,
         "created_unix": time.time(),
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(f".{args.out.name}.tmp")
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    os.replace(tmp, args.out)
+    write_json_atomic(args.out, result)
     print(f"wrote {args.out}")
 
 

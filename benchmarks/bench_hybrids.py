@@ -10,14 +10,13 @@ solved alone, as the paper's protocol) and the batched throughput.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 from pathlib import Path
 
 import torch
 
 import ikml
+from ikml.files import write_json_atomic
 from ikml.solvers import NewtonRaphson, Pipeline
 from ikml.solvers.predictor import PredictorSolver
 from ikml.types import IKProblem
@@ -111,12 +110,7 @@ def main() -> None:
             f"{r['latency_ms']:10.3f}"
         )
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(
-        json.dumps({"n": args.n, "threads": torch.get_num_threads(), "rows": rows}, indent=2)
-    )
-    os.replace(tmp, out)
+    write_json_atomic(out, {"n": args.n, "threads": torch.get_num_threads(), "rows": rows})
     print(f"\nwrote {out}")
 
 
