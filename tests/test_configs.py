@@ -22,7 +22,6 @@ CONF = conf_dir()
 URDF = Path(__file__).parent / "data" / "arm7.urdf"
 # groups a primary config does not list in its defaults, added with `+group=option` to this one
 FALLBACK_PRIMARY = "solve"
-SKIP_GROUPS = {"local"}  # per-machine, git-ignored
 
 
 def _primaries() -> list[str]:
@@ -41,10 +40,12 @@ def _defaults(primary: str) -> list[str]:
 
 
 def _group_options() -> list[tuple[str, str]]:
+    """(group, option) of every config file in a group; ``_base/`` templates are not options
+    (they are composed through the options that extend them)."""
     out = []
     for path in sorted(CONF.rglob("*.yaml")):
         rel = path.relative_to(CONF)
-        if len(rel.parts) < 2 or rel.parts[0] in SKIP_GROUPS:
+        if len(rel.parts) < 2 or any(part.startswith("_") for part in rel.parts):
             continue
         out.append(("/".join(rel.parts[:-1]), path.stem))
     return out

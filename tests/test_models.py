@@ -12,6 +12,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
+import ikml
 from ikml.models import Normalizer, Predictor, TrainData, load_predictor
 from ikml.models.base import save_checkpoint
 from ikml.models.ffnn import FFNNPredictor
@@ -336,10 +337,16 @@ def test_predictor_solver_validates_options():
         PredictorSolver("x", jitter_rad=-1.0)
 
 
-def test_solver_configs_point_at_checkpoints():
-    from omegaconf import OmegaConf
+def test_solver_configs_point_at_checkpoints(tmp_path):
+    """Every predictor solver extends one template: its name picks its checkpoint folder."""
+    from hydra import compose, initialize_config_dir
 
-    for name in ("linear", "poly", "tree", "knn", "ffnn"):
-        node = OmegaConf.to_container(OmegaConf.load(conf_dir() / "solver" / f"{name}.yaml"))
-        assert node["_target_"] == "ikml.solvers.predictor.PredictorSolver"
-        assert node["predictor"] == f"${{paths.ckpt_dir}}/${{robot.name}}/{name}"
+    for name in ("linear", "poly", "tree", "knn", "ffnn", "ffnn_fk"):
+        with initialize_config_dir(str(conf_dir()), version_base="1.3"):
+            cfg = compose("solve", overrides=[f"+solver={name}", f"paths.root_dir={tmp_path}"])
+        assert cfg.solver._target_ == "ikml.solvers.predictor.PredictorSolver"
+        assert cfg.solver.predictor == f"{tmp_path}/checkpoints/iiwa7/{name}"
+        assert cfg.solver.name == name
+    # an Appendix 1 label (python -m ikml.train model=poly label=poly_d6) is the same method
+    solver = ikml.get_solver("poly", name="poly_d6")
+    assert solver.name == "poly_d6" and "iiwa7/poly_d6" in repr(solver)

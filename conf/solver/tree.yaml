@@ -1,6 +1,6 @@
 # One-shot prediction by the trained "tree" model (train it: python -m ikml.train model=tree).
-_target_: ikml.solvers.predictor.PredictorSolver
+defaults:
+  - _base/predictor@_here_
+  - _self_
+
 name: tree
-predictor: ${paths.ckpt_dir}/${robot.name}/tree
-n_samples: 1
-jitter_rad: 0.0

@@ -1,22 +1,13 @@
 # @package _global_
-# PSO: population size (Figure 15): the section III.A tuning.
-#   python -m ikml.eval solver=pso +sweep=pso_pop      (a multirun: hydra.mode below)
-# Every node runs 5 times (eval.solve_seed 1-5: new populations, the same eval targets) and
-# records time and best fitness in its metrics.json; the tuning report takes per node the best
-# fitness of the 5 runs and the mean time of the best 2 (the paper's rule) and draws time in
-# green, fitness in blue. Nodes solve all targets in one batched call (eval.batch). The swept
-# keys are keys of the `solver` node, so this composes with any primary config that holds one
-# solver at `solver` (conf/eval.yaml; the tests also compose it against conf/solve.yaml).
+# PSO: population size (Figure 15), section III.A.
+#   python -m ikml.eval solver=pso +sweep=pso_pop
+defaults:
+  - _base/tuning
+  - _self_
+
 tuning:
   solver: pso
-  runs_per_node: 5
-  aggregate: {fitness: best_of_runs, time: mean_of_best_2}
-eval:
-  batch: true
-  solve_seed: 1
 hydra:
-  mode: MULTIRUN
   sweeper:
     params:
       solver.pop_size: range(5,101,5)
-      eval.solve_seed: range(1,6)

@@ -48,7 +48,6 @@ __all__ = [
     "FK_CHECK_TOL_M",
     "IKDataset",
     "data_spec",
-    "dataset_dir",
     "ensure_dataset",
     "grid_q",
     "load_dataset",
@@ -132,11 +131,6 @@ def data_spec(data_cfg: Mapping[str, Any]) -> dict[str, Any]:
 def _config_hash(spec: Mapping[str, Any]) -> str:
     content = {k: spec[k] for k in _CONTENT_KEYS} | {"format": FORMAT_VERSION}
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:8]
-
-
-def dataset_dir(robot: Robot, data_cfg: Mapping[str, Any], data_dir: str | Path) -> Path:
-    """``<data_dir>/<robot.name>/<data.name>``: where a dataset lives."""
-    return _path(robot, data_spec(data_cfg), data_dir)
 
 
 def _path(robot: Robot, spec: Mapping[str, Any], data_dir: str | Path) -> Path:

@@ -1,4 +1,17 @@
-"""Solvers: everything that maps targets (+ optional seeds) to joint configurations."""
+"""Solvers: everything that maps targets (+ optional seeds) to joint configurations.
+
+- `base`: the `Solver` protocol, input checks, `Pipeline` (hybrids), `Stopwatch`.
+- `search`: `IterativeSolver`, the one batched-search core (working set, ranking, restarts,
+  history) that `newton`, `ccd` and `population` supply init/step to.
+- `predictor`: `PredictorSolver`, a learned predictor as a one-shot solver.
+- `scipy_opt`: Nelder-Mead and COBYLA through scipy, one target at a time.
+
+"Candidates per target" (S in ``(B, S, n)``) has one meaning and four config names, each the
+name its family uses: ``n_seeds`` (Newton: random seeds per target, and the core's own name),
+``n_starts`` (CCD, Nelder-Mead, COBYLA: random starts), ``pop_size`` (population methods:
+individuals, P) and ``n_samples`` (predictors: the prediction and its jittered copies). All four
+apply only when no seeds are given; given seeds (B, S, n) set S themselves.
+"""
 
 from ikml.solvers.base import Pipeline, Solver, Stopwatch, check_seeds
 from ikml.solvers.ccd import CCD
