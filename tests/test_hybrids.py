@@ -2,57 +2,16 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
 import ikml
-from ikml.registry import conf_dir
+from ikml.registry import conf_dir, options
 from ikml.solvers import Pipeline
-from ikml.train import train
 from ikml.types import IKProblem
 
-HYBRIDS = sorted(p.stem for p in (conf_dir() / "hybrid").glob("*.yaml"))
-TINY_FFNN = [
-    "model.hidden=[16,16,16,16,16,16,16,16,16,16,16,16]",
-    "model.max_epochs=2",
-    "model.batch_size=256",
-    "trainer.enable_progress_bar=false",
-    "trainer.enable_model_summary=false",
-    "logger=none",
-    "callbacks=none",
-]
-
-
-@pytest.fixture(scope="module")
-def root(tmp_path_factory) -> Path:
-    """Checkpoints of every model kind the hybrids use, trained on data=tiny."""
-    root = tmp_path_factory.mktemp("hybrids")
-    models = {
-        "linear": [],
-        "poly": ["model.degree=3"],
-        "tree": [],
-        "knn": [],
-        "ffnn": TINY_FFNN,
-        "ffnn_fk": TINY_FFNN,
-    }
-    for model, extra in models.items():
-        with initialize_config_dir(str(conf_dir()), version_base="1.3"):
-            cfg = compose(
-                "train",
-                overrides=[
-                    f"model={model}",
-                    "data=tiny",
-                    f"paths.root_dir={root}",
-                    f"paths.output_dir={root}/outputs/{model}",
-                    "n_fitness_targets=500",
-                    *extra,
-                ],
-            )
-        train(cfg)
-    return root
+HYBRIDS = options("hybrid")
 
 
 @pytest.fixture
@@ -62,8 +21,8 @@ def targets(iiwa7):
 
 
 @pytest.mark.parametrize("name", HYBRIDS)
-def test_hybrid_solves_reachable_targets(name, root, targets, iiwa7, monkeypatch):
-    monkeypatch.setenv("IKML_ROOT", str(root))
+def test_hybrid_solves_reachable_targets(name, tiny_checkpoints, targets, iiwa7, monkeypatch):
+    monkeypatch.setenv("IKML_ROOT", str(tiny_checkpoints))
     solver = ikml.get_solver(name)
     assert isinstance(solver, Pipeline) and solver.name == name
     problem = IKProblem(iiwa7, targets)
@@ -78,8 +37,8 @@ def test_hybrid_solves_reachable_targets(name, root, targets, iiwa7, monkeypatch
     assert set(res.stage_times_s) == {f"0:{solver.stages[0].name}", f"1:{solver.stages[1].name}"}
 
 
-def test_dtnr_paper_moves_only_joints_1_to_3(root, targets, iiwa7, monkeypatch):
-    monkeypatch.setenv("IKML_ROOT", str(root))
+def test_dtnr_paper_moves_only_joints_1_to_3(tiny_checkpoints, targets, iiwa7, monkeypatch):
+    monkeypatch.setenv("IKML_ROOT", str(tiny_checkpoints))
     solver = ikml.get_solver("dtnr_paper")
     problem = IKProblem(iiwa7, targets)
     tree_q = solver.stages[0].solve(problem).q
@@ -88,8 +47,10 @@ def test_dtnr_paper_moves_only_joints_1_to_3(root, targets, iiwa7, monkeypatch):
     assert bool((res.q[:, :3] != tree_q[:, :3]).any())
 
 
-def test_single_shot_override_reproduces_the_papers_behaviour(root, targets, iiwa7, monkeypatch):
-    monkeypatch.setenv("IKML_ROOT", str(root))
+def test_single_shot_override_reproduces_the_papers_behaviour(
+    tiny_checkpoints, targets, iiwa7, monkeypatch
+):
+    monkeypatch.setenv("IKML_ROOT", str(tiny_checkpoints))
     problem = IKProblem(iiwa7, targets)
     gen = torch.Generator().manual_seed(0)
     single = ikml.get_solver("dtnr", **{"stages.1.retries": []}).solve(problem, generator=gen)

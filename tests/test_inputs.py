@@ -15,37 +15,15 @@ import torch
 from hydra import compose, initialize_config_dir
 
 import ikml
-from ikml.registry import check_name, conf_dir, valid_name
+from ikml.registry import check_name, conf_dir, options, valid_name
 from ikml.robot import load_robot
 from ikml.solvers import LevenbergMarquardt, Pipeline, PredictorSolver
 from ikml.train import train
 from ikml.types import POSE_TOL, IKProblem
 
-SOLVERS = sorted(p.stem for p in (conf_dir() / "solver").glob("*.yaml"))
-HYBRIDS = sorted(p.stem for p in (conf_dir() / "hybrid").glob("*.yaml"))
+SOLVERS = options("solver")
+HYBRIDS = options("hybrid")
 LEARNED = {"dtnr": "tree", "knnnr": "knn", "lrnr": "linear"}
-
-
-@pytest.fixture(scope="module")
-def root(tmp_path_factory) -> Path:
-    """Tiny tree, knn and linear checkpoints (the predictors of dtnr, knnnr, lrnr)."""
-    root = tmp_path_factory.mktemp("inputs")
-    for model in ("tree", "knn", "linear"):
-        with initialize_config_dir(str(conf_dir()), version_base="1.3"):
-            cfg = compose(
-                "train",
-                overrides=[
-                    f"model={model}",
-                    "data=tiny",
-                    f"paths.root_dir={root}",
-                    "logger=none",
-                    "callbacks=none",
-                    f"paths.output_dir={root}/outputs/{model}",
-                    "n_fitness_targets=200",
-                ],
-            )
-        train(cfg)
-    return root
 
 
 @pytest.fixture
@@ -113,7 +91,7 @@ def test_train_label_cannot_write_outside_checkpoints(tmp_path):
             overrides=[
                 "model=linear",
                 "data=tiny",
-                f"paths.root_dir={tmp_path / 'root'}",
+                f"paths.root_dir={tmp_path / 'tiny_checkpoints'}",
                 "logger=none",
                 "callbacks=none",
                 f"paths.output_dir={tmp_path}/out",
@@ -186,9 +164,9 @@ def test_far_but_finite_targets_fail_with_a_finite_error(iiwa7):
 
 # ---------------------------------------------------------------------------- seeds, generators
 @pytest.fixture(scope="module")
-def every_solver(root) -> dict:
-    """Every solver and hybrid config, built once (their checkpoints under ``root``)."""
-    os.environ["IKML_ROOT"] = str(root)
+def every_solver(tiny_checkpoints) -> dict:
+    """Every solver and hybrid config, built once (their checkpoints under ``tiny_checkpoints``)."""
+    os.environ["IKML_ROOT"] = str(tiny_checkpoints)
     try:
         return {name: ikml.get_solver(name) for name in SOLVERS + HYBRIDS}
     finally:
@@ -241,9 +219,9 @@ def test_bad_seeds_are_refused_by_every_solver(problem, every_solver, iiwa7, kin
 
 @pytest.mark.parametrize("method", ["tree", "knn", "linear", *LEARNED])
 def test_a_seed_that_already_solves_is_returned_with_zero_iterations(
-    problem, root, monkeypatch, method
+    problem, tiny_checkpoints, monkeypatch, method
 ):
-    monkeypatch.setenv("IKML_ROOT", str(root))
+    monkeypatch.setenv("IKML_ROOT", str(tiny_checkpoints))
     prob, q = problem
     res = ikml.get_solver(method).solve(prob, q, generator=torch.Generator().manual_seed(0))
     assert res.success_rate == 1.0
@@ -258,10 +236,10 @@ def test_lm_returns_solving_seeds_with_zero_iterations_too(problem):
 
 
 @pytest.mark.parametrize("hybrid", sorted(LEARNED))
-def test_a_hybrid_refines_the_given_seeds(problem, root, monkeypatch, iiwa7, hybrid):
+def test_a_hybrid_refines_the_given_seeds(problem, tiny_checkpoints, monkeypatch, iiwa7, hybrid):
     """Seeds a few mm off one solution branch: the hybrid lands on that branch, not on
     wherever the (tiny, poor) predictor points."""
-    monkeypatch.setenv("IKML_ROOT", str(root))
+    monkeypatch.setenv("IKML_ROOT", str(tiny_checkpoints))
     prob, q = problem
     seeds = iiwa7.clamp(q + 0.01)
     solver = ikml.get_solver(hybrid, **{"stages.1.retries": []})
