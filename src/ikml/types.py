@@ -1,4 +1,9 @@
-"""The problem and result types every solver shares."""
+"""The problem and result types every solver shares, and the one error function (`pose_errors`).
+
+Units: metres and radians in every computation. This module is also the API's edge: the
+tolerances a caller gives (`IKProblem.tol_mm`, ``rot_tol_deg``) and the errors a result reports
+(`IKResult.err_mm`, ``history_mm``, ``rot_err_deg``) are millimetres and degrees, converted here.
+"""
 
 from __future__ import annotations
 
