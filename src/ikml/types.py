@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -397,7 +397,7 @@ class IKProblem:
 
     def result_from_host(
         self,
-        q: np.ndarray,
+        q: np.ndarray | Tensor,
         err_m: np.ndarray,
         rot_rad: np.ndarray | None,
         success: np.ndarray,
@@ -417,7 +417,7 @@ class IKProblem:
             return x if x.dtype == dt else x.to(dt)
 
         return IKResult(
-            q=torch.from_numpy(q),
+            q=q if isinstance(q, Tensor) else torch.from_numpy(q),
             err_mm=as_dt(err_m * 1000.0),
             success=torch.from_numpy(success),
             iterations=torch.from_numpy(iterations),
@@ -463,9 +463,8 @@ class IKProblem:
                 if not isinstance(iterations, Tensor)
                 else iterations.to(torch.long).numpy()
             )
-            res = self.result_from_host(q_np, err_np, rot_np, ok, it, time_s,
-                                        dict(stage_times_s or {}))  # fmt: skip
-            return replace(res, q=q)
+            return self.result_from_host(q, err_np, rot_np, ok, it, time_s,
+                                         dict(stage_times_s or {}))  # fmt: skip
         err_m, rot = self.errors(q) if errors is None else errors
         if success is None or errors is None:
             success = self.converged(err_m, rot) & self.robot.within_limits(q.detach())

@@ -221,6 +221,8 @@ class Pipeline:
     Per target, the pipeline keeps the best candidate seen at any stage, so adding a stage never
     makes a target worse. Iterations add up; histories concatenate along T.
 
+    Solvers declare two optional attributes: ``uses_seeds`` (it starts from given seeds) and
+    ``keeps_seeds`` (its result is never worse than its best seed).
     Given seeds (B, S, n) are validated once, shown to the first stage, and, when that stage
     cannot start from seeds (a predictor, ``uses_seeds = False``), handed on with its best q to
     the first stage that can: a predictor-plus-refiner hybrid refines the prediction and the
@@ -273,7 +275,10 @@ class Pipeline:
             iterations = res.iterations if iterations is None else iterations + res.iterations
             if res.history_mm is not None:
                 histories.append(res.history_mm)
-            best = res if best is None else _better(problem, best, res)
+            # a stage that scored the best so far among its seeds already holds the merge
+            keeps = getattr(stage, "keeps_seeds", False) and getattr(stage, "uses_seeds", True)
+            merged = best is None or keeps
+            best = res if merged else _better(problem, best, res)
         assert best is not None
         history = torch.cat(histories) if histories else None
         # the merged candidates were already scored by their stages: no FK again

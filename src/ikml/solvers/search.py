@@ -84,6 +84,9 @@ class IterativeSolver:
     kinds: tuple[str, ...] = ("position", "pose", "axis")
     #: whether it starts from given seeds (a `Pipeline` hands seeds on to the first that does)
     uses_seeds = True
+    #: whether its result is never worse than its best seed (every start point is scored as a
+    #: candidate): a `Pipeline` then needs no merge with the stage before
+    keeps_seeds = True
 
     def __init__(
         self,

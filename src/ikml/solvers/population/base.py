@@ -90,6 +90,8 @@ class PopulationSolver(IterativeSolver):
     """
 
     kinds = ("position",)
+    # seeds beyond pop_size do not enter the population
+    keeps_seeds = False
     #: ask/tell rounds (FK calls) per iteration; SA runs a Markov chain per temperature level,
     #: AFSA a probe and a move for each of its two behaviours.
     steps_per_iter = 1
