@@ -212,19 +212,23 @@ def _host_scorable(q: Tensor, targets: Tensor) -> bool:
     )
 
 
-def _errors_host(problem: IKProblem, q: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """`pose_errors` of q (B, n) float64 numpy against the problem's targets, in numpy."""
-    from ikml.kernels.chain import score_rows  # numba loads on first use
+def _check_host(
+    problem: IKProblem, q: np.ndarray
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """Errors and success (converged, inside the limits) of q (B, n) float64 numpy against the
+    problem's targets, in one compiled call."""
+    from ikml.kernels.chain import check_rows  # numba loads on first use
 
-    pre, post, _ = problem.robot.kernel_chain(np.float64)
+    pre, post, limits = problem.robot.kernel_chain(np.float64)
     kind = problem.kind
     t = problem.targets.detach()
     t_np = np.ascontiguousarray((t[:, :3, :].reshape(-1, 12) if kind == "pose" else t).numpy())
     axis = _AXIS_Z64 if problem.tool_axis is _Z_AXIS else np.asarray(problem.tool_axis)
+    tols = np.array([problem.tol_m, problem.rot_tol_rad])
     threads = kernels.threads_for(q.shape[0])
-    err, rot = score_rows(_KIND_CODES[kind], np.ascontiguousarray(q), t_np, axis, pre, post,
-                          threads)  # fmt: skip
-    return err, None if kind == "position" else rot
+    err, rot, ok = check_rows(_KIND_CODES[kind], np.ascontiguousarray(q), t_np, axis, pre, post,
+                              limits, tols, threads)  # fmt: skip
+    return err, None if kind == "position" else rot, ok
 
 
 def _target_kind(targets: Tensor) -> str:
@@ -332,7 +336,9 @@ class IKProblem:
     def positions(self) -> Tensor:
         """(B, 3) the target positions [m], whatever the kind."""
         t = self.targets
-        return t[:, :3, 3] if t.ndim == 3 else t[:, :3]
+        if t.ndim == 3:
+            return t[:, :3, 3]
+        return t if t.shape[1] == 3 else t[:, :3]
 
     @property
     def tol_m(self) -> float:
@@ -451,13 +457,7 @@ class IKProblem:
         if errors is None and history_mm is None and _host_scorable(q, self.targets):
             # small CPU results: score and assemble on numpy arrays (a handful of calls
             # instead of ~15 torch ops)
-            q_np = q.detach().numpy()
-            err_np, rot_np = _errors_host(self, q_np)
-            ok = err_np < self.tol_m
-            if rot_np is not None:
-                ok &= rot_np < self.rot_tol_rad
-            lim = self.robot.kernel_chain(np.float64)[2]
-            ok &= ((q_np >= lim[:, 0] - 1e-9) & (q_np <= lim[:, 1] + 1e-9)).all(axis=1)
+            err_np, rot_np, ok = _check_host(self, q.detach().numpy())
             it = (
                 np.full(self.batch_size, int(iterations), dtype=np.int64)
                 if not isinstance(iterations, Tensor)

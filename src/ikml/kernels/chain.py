@@ -24,6 +24,7 @@ __all__ = [
     "KIND_POSE",
     "chain_frames",
     "chain_pose",
+    "check_rows",
     "position_error_m",
     "score_rows",
 ]
@@ -132,6 +133,32 @@ def _score_range(lo, hi, kind, q, targets, axis_local, pre, post, err_m, rot_rad
     for i in range(lo, hi):
         chain_pose(q[i], pre, post, t)
         err_m[i], rot_rad[i] = target_errors(kind, t, targets[i], axis_local)
+
+
+@njit(cache=True, nogil=True)
+def _check_range(lo, hi, kind, q, targets, axis_local, pre, post, limits, tols, err_m, rot_rad, ok):
+    """`_score_range` plus each row's success: converged (tols = [tol_m, rot_tol_rad]) and
+    inside the limits (with 1e-9 rad of slack)."""
+    _score_range(lo, hi, kind, q, targets, axis_local, pre, post, err_m, rot_rad)
+    for i in range(lo, hi):
+        good = err_m[i] < tols[0] and (kind == KIND_POS or rot_rad[i] < tols[1])
+        for j in range(q.shape[1]):
+            good = good and limits[j, 0] - 1e-9 <= q[i, j] <= limits[j, 1] + 1e-9
+        ok[i] = good
+
+
+def check_rows(kind, q, targets, axis_local, pre, post, limits, tols, n_threads: int = 1):
+    """`score_rows` and the success of every row: err_m (N,), rot_rad (N,), success (N,)."""
+    n_rows = q.shape[0]
+    err_m = np.empty(n_rows, dtype=q.dtype)
+    rot_rad = np.zeros(n_rows, dtype=q.dtype)
+    ok = np.empty(n_rows, dtype=np.bool_)
+    args = (kind, q, targets, axis_local, pre, post, limits, tols, err_m, rot_rad, ok)
+    if n_threads <= 1:
+        _check_range(0, n_rows, *args)
+    else:
+        run_chunks(lambda lo, hi: _check_range(lo, hi, *args), n_rows, n_threads)
+    return err_m, rot_rad, ok
 
 
 def score_rows(kind, q, targets, axis_local, pre, post, n_threads: int = 1):

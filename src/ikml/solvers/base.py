@@ -71,19 +71,35 @@ def check_seeds(problem: IKProblem, seeds: Tensor | None, dtype: torch.dtype) ->
         )
     if not seeds.is_floating_point():
         raise ValueError(f"seeds must be a float tensor, got dtype {seeds.dtype}")
-    host = seeds.device.type == "cpu" and seeds.dtype in (torch.float32, torch.float64)
-    # numpy's reduction on the CPU: a one-target solve costs microseconds
-    finite = np.isfinite(seeds.detach().numpy()).all() if host else torch.isfinite(seeds).all()
-    if not bool(finite):
+    dev = problem.targets.device
+    if seeds.device.type == "cpu" == dev.type and seeds.dtype in _HOST and not seeds.requires_grad:
+        # one numpy pass: a one-target solve costs microseconds, a torch op one or two
+        arr = seeds.numpy()
+        lim = robot.kernel_chain(arr.dtype)[2]
+        if not np.isfinite(arr).all():
+            raise ValueError("seeds has non-finite values")
+        inside = ((arr >= lim[:, 0] - 1e-6) & (arr <= lim[:, 1] + 1e-6)).all(axis=-1)
+        if not inside.all():
+            _outside(robot, seeds, torch.from_numpy(inside))
+        clamped = torch.from_numpy(np.clip(arr, lim[:, 0], lim[:, 1]))
+        return clamped if clamped.dtype == dtype else clamped.to(dtype)
+    if not bool(torch.isfinite(seeds).all()):
         raise ValueError("seeds has non-finite values")
     inside = robot.within_limits(seeds, tol_rad=1e-6)
     if not bool(inside.all()):
-        bt, st = (~inside).nonzero()[0].tolist()
-        raise ValueError(
-            f"seeds[{bt}, {st}] = {seeds[bt, st].tolist()} is outside the joint limits "
-            f"{robot.limits.tolist()}"
-        )
-    return robot.clamp(seeds.to(device=problem.targets.device, dtype=dtype))
+        _outside(robot, seeds, inside)
+    return robot.clamp(seeds.to(device=dev, dtype=dtype))
+
+
+_HOST = (torch.float32, torch.float64)
+
+
+def _outside(robot, seeds: Tensor, inside: Tensor) -> None:
+    bt, st = (~inside).nonzero()[0].tolist()
+    raise ValueError(
+        f"seeds[{bt}, {st}] = {seeds[bt, st].tolist()} is outside the joint limits "
+        f"{robot.limits.tolist()}"
+    )
 
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
@@ -248,6 +264,7 @@ class Pipeline:
                 raise TypeError(f"stage {i} ({type(stage).__name__}) is not a Solver")
         self.stages = list(stages)
         self.name = name
+        self._keys = [f"{i}:{stage.name}" for i, stage in enumerate(self.stages)]
 
     def solve(
         self,
@@ -261,23 +278,24 @@ class Pipeline:
         best: IKResult | None = None
         histories: list[Tensor] = []
         iterations = None
-        for i, stage in enumerate(self.stages):
+        for key, stage in zip(self._keys, self.stages):
             if best is None:
                 stage_seeds = pending
             else:
-                stage_seeds = best.q.detach().to(torch.float64)[:, None, :]
+                q = best.q.detach()
+                stage_seeds = (q if q.dtype == torch.float64 else q.to(torch.float64))[:, None]
                 if pending is not None:
                     stage_seeds = torch.cat([stage_seeds, pending], dim=1)
-            with watch(f"{i}:{stage.name}"):
+            with watch(key):
                 res = stage.solve(problem, stage_seeds, generator=generator)
-            if getattr(stage, "uses_seeds", True):
+            uses = getattr(stage, "uses_seeds", True)
+            if uses:
                 pending = None
             iterations = res.iterations if iterations is None else iterations + res.iterations
             if res.history_mm is not None:
                 histories.append(res.history_mm)
             # a stage that scored the best so far among its seeds already holds the merge
-            keeps = getattr(stage, "keeps_seeds", False) and getattr(stage, "uses_seeds", True)
-            merged = best is None or keeps
+            merged = best is None or (uses and getattr(stage, "keeps_seeds", False))
             best = res if merged else _better(problem, best, res)
         assert best is not None
         history = torch.cat(histories) if histories else None
