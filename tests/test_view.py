@@ -1,0 +1,279 @@
+"""The viewer: a viser server on a free local port, driven through viser (server API and a
+websocket client speaking viser's protocol, as the browser does), and a headless Chromium
+screenshot that shows the arm."""
+
+from __future__ import annotations
+
+import asyncio
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from ikml.paths import conf_dir
+
+viser = pytest.importorskip("viser", reason="the viewer needs pip install -e '.[view]'")
+
+from ikml.view import ARM_RGB, BEST_EFFORT_RGB, build_viewer  # noqa: E402
+
+
+def cfg_for(root: Path, *overrides: str):
+    with initialize_config_dir(str(conf_dir()), version_base="1.3"):
+        return compose("view", overrides=[
+            "view.port=0", "view.n_workspace_points=3000", "view.n_dataset_points=2000",
+            f"paths.root_dir={root}", *overrides])
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory) -> Path:
+    """A root with the tiny dataset and a tree trained on it (for the dtnr hybrid)."""
+    from ikml.train import train
+
+    root = tmp_path_factory.mktemp("view_root")
+    with initialize_config_dir(str(conf_dir()), version_base="1.3"):
+        cfg = compose("train", overrides=[
+            "data=tiny", "model=tree", f"paths.root_dir={root}",
+            f"paths.output_dir={root}/outputs/tree", "n_fitness_targets=500", "logger=none",
+            "callbacks=none"])
+    train(cfg)
+    return root
+
+
+@pytest.fixture
+def lm_viewer(tmp_path):
+    viewer = build_viewer(cfg_for(tmp_path, "solver=lm"))
+    yield viewer
+    viewer.close()
+
+
+def client_send(port: int, messages) -> None:
+    """Connect to the server as viser's browser client does (its protocol version, then its
+    camera, which is what makes it a connected client) and send ``messages``."""
+    import msgspec
+    import websockets
+    from viser import _messages as vm
+
+    camera = vm.ViewerCameraMessage(
+        wxyz=(1.0, 0.0, 0.0, 0.0), position=(2.0, -2.0, 1.0), fov=0.8, near=0.01, far=100.0,
+        image_height=600, image_width=800, look_at=(0.0, 0.0, 0.3), up_direction=(0.0, 0.0, 1.0))
+
+    async def go():
+        async with websockets.connect(
+            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None,
+        ) as ws:
+            async def drain():
+                while True:
+                    await ws.recv()
+
+            reader = asyncio.create_task(drain())
+            await asyncio.sleep(0.3)
+            for message in [camera, *messages]:
+                await ws.send(msgspec.msgpack.encode(message.as_serializable_dict()))
+            await asyncio.sleep(0.5)
+            reader.cancel()
+
+    asyncio.run(go())
+
+
+def test_set_target_solves_and_draws_the_solution(lm_viewer, iiwa7):
+    target = iiwa7.fk(torch.tensor([[0.4, 0.8, -0.3, -1.1, 0.2, 0.7, 0.1]],
+                                   dtype=torch.float64))[0].numpy()
+    sol = lm_viewer.set_target(target)
+    assert sol.success and sol.err_mm < 1.0 and sol.iterations > 0 and sol.time_s > 0
+    q = torch.as_tensor(sol.q)[None]
+    assert np.linalg.norm(iiwa7.fk(q)[0].numpy() - target) < 1e-3
+    assert bool(iiwa7.within_limits(q)[0])
+    # the scene shows that q: the flange frame sits on the target, the joint sliders read q
+    assert np.linalg.norm(np.asarray(lm_viewer.arm.frames[-1].position) - target) < 1e-3
+    assert np.allclose([s.value for s in lm_viewer.joint_sliders], np.degrees(sol.q), atol=0.06)
+    assert tuple(lm_viewer.arm.cylinders[0].color) == ARM_RGB
+    assert np.allclose(lm_viewer.gizmo.position, target)
+    assert "reached" in lm_viewer.status_md.content
+    assert f"{sol.iterations} iterations" in lm_viewer.status_md.content
+    assert not lm_viewer.gap.visible
+    # the sliders are limited to the joint limits
+    lim = np.degrees(iiwa7.limits.numpy())
+    assert [(s.min, s.max) for s in lm_viewer.joint_sliders] == [
+        (round(lo, 1), round(hi, 1)) for lo, hi in lim]
+
+
+def test_unreachable_target_shows_the_best_effort_in_red(lm_viewer, iiwa7):
+    far = iiwa7.shoulder_m.numpy() + np.array([1.5, 0.0, 0.0])
+    sol = lm_viewer.set_target(far)
+    assert not sol.success
+    assert sol.err_mm > (1.5 - iiwa7.reach_m) * 1e3 - 1.0
+    flange = iiwa7.fk(torch.as_tensor(sol.q)[None])[0].numpy()
+    assert sol.err_mm == pytest.approx(np.linalg.norm(flange - far) * 1e3, rel=1e-6)
+    assert all(tuple(c.color) == BEST_EFFORT_RGB for c in lm_viewer.arm.cylinders)
+    assert lm_viewer.gap.visible
+    assert np.allclose(np.asarray(lm_viewer.gap.points)[0], [flange, far], atol=1e-6)
+    assert "unreachable" in lm_viewer.status_md.content
+    # it keeps working: a reachable target afterwards is solved and drawn in the normal colour
+    back = lm_viewer.set_target(iiwa7.fk(iiwa7.sample_q(1, torch.Generator().manual_seed(2)))[0])
+    assert back.success and tuple(lm_viewer.arm.cylinders[0].color) == ARM_RGB
+
+
+def test_a_drag_from_a_client_is_solved_live(lm_viewer, iiwa7):
+    from viser import _messages as vm
+
+    target = iiwa7.fk(torch.tensor([[-0.5, 0.6, 0.4, -1.3, -0.2, 0.9, 0.0]],
+                                   dtype=torch.float64))[0].numpy()
+    before = lm_viewer.solution.serial
+    client_send(lm_viewer.port, [
+        vm.TransformControlsDragStartMessage(name="/target"),
+        vm.TransformControlsUpdateMessage(name="/target", wxyz=(1.0, 0.0, 0.0, 0.0),
+                                          position=tuple(float(v) for v in target)),
+        vm.TransformControlsDragEndMessage(name="/target"),
+    ])
+    sol = lm_viewer.wait_for(before)
+    assert np.allclose(sol.target_m, target)
+    assert sol.success
+    assert np.linalg.norm(iiwa7.fk(torch.as_tensor(sol.q)[None])[0].numpy() - target) < 1e-3
+    # a joint slider moved in the client moves the arm, and the target follows the flange
+    slider = lm_viewer.joint_sliders[0]
+    before = lm_viewer.solution.serial
+    client_send(lm_viewer.port, [vm.GuiUpdateMessage(slider._impl.uuid, {"value": 30.0})])
+    sol = lm_viewer.wait_for(before)
+    assert sol.q[0] == pytest.approx(np.radians(30.0)) and sol.iterations == 0
+    flange = iiwa7.fk(torch.as_tensor(sol.q)[None])[0].numpy()
+    assert np.allclose(lm_viewer.gizmo.position, flange, atol=1e-9)
+
+
+def test_full_pose_targets_use_the_gizmo_orientation(tmp_path, iiwa7):
+    from viser.transforms import SO3
+
+    viewer = build_viewer(cfg_for(tmp_path, "solver=lm", "view.full_pose=true"))
+    try:
+        assert not viewer.gizmo.disable_rotations
+        pose = iiwa7.fk_pose(iiwa7.sample_q(1, torch.Generator().manual_seed(4)))[0].numpy()
+        sol = viewer.set_target(pose[:3, 3], SO3.from_matrix(pose[:3, :3]).wxyz)
+        assert sol.success and sol.rot_err_deg is not None and sol.rot_err_deg < 1.0
+        got = iiwa7.fk_pose(torch.as_tensor(sol.q)[None])[0].numpy()
+        angle = np.degrees(np.arccos(np.clip((np.trace(got[:3, :3].T @ pose[:3, :3]) - 1) / 2,
+                                             -1, 1)))
+        assert angle < 1.0
+    finally:
+        viewer.close()
+
+
+def test_hybrid_shows_its_learned_seed_and_the_point_clouds(root, iiwa7):
+    viewer = build_viewer(cfg_for(root, "hybrid=dtnr", "data=tiny"))
+    try:
+        target = iiwa7.fk(iiwa7.sample_q(1, torch.Generator().manual_seed(8)))[0].numpy()
+        sol = viewer.set_target(target)
+        tree = viewer.solver.stages[0]
+        seed = tree.solve(__import__("ikml").IKProblem(iiwa7, torch.as_tensor(target)[None]))
+        assert np.allclose(sol.seed_q, seed.q[0].numpy())
+        assert sol.seed_err_mm == pytest.approx(float(seed.err_mm[0]))
+        assert sol.success and sol.err_mm < sol.seed_err_mm
+        assert all(c.opacity == pytest.approx(0.3) for c in viewer.seed_arm.cylinders)
+        assert all(c.visible for c in viewer.seed_arm.cylinders)
+        assert "learned seed (tree" in viewer.seed_md.content
+        assert "before refinement" in viewer.seed_md.content
+        # the seed drawing is at the seed's configuration
+        seed_flange = iiwa7.fk(torch.as_tensor(sol.seed_q)[None])[0].numpy()
+        assert np.allclose(viewer.seed_arm.joints[-1].position, seed_flange, atol=1e-6)
+        # toggles: the dataset's reachable set is the dataset's positions
+        from ikml.data import load_dataset
+
+        with initialize_config_dir(str(conf_dir()), version_base="1.3"):
+            data_cfg = compose("view", overrides=["data=tiny"]).data
+        ds = load_dataset(iiwa7, data_cfg, root / "datasets")
+        pos = torch.cat([ds.pos_train, ds.pos_test]).numpy().astype(np.float32)
+        cloud = np.asarray(viewer.dataset_cloud.points, dtype=np.float32)
+        assert cloud.shape == (2000, 3)
+        assert not viewer.dataset_cloud.visible and not viewer.workspace_cloud.visible
+        viewer.show_dataset(True)
+        viewer.show_workspace(True)
+        assert viewer.dataset_cloud.visible and viewer.show_dataset_gui.value
+        assert viewer.workspace_cloud.visible and viewer.show_workspace_gui.value
+        dist = np.linalg.norm(cloud[:50, None, :] - pos[None, :, :], axis=-1).min(axis=1)
+        assert dist.max() < 1e-3  # float16 transport rounds to about 0.5 mm
+        shoulder = iiwa7.shoulder_m.numpy()
+        ws = np.asarray(viewer.workspace_cloud.points, dtype=np.float64)
+        assert np.linalg.norm(ws - shoulder, axis=1).max() <= iiwa7.reach_m + 2e-3
+    finally:
+        viewer.close()
+
+
+def test_missing_dataset_disables_its_toggle_and_says_how_to_make_it(lm_viewer):
+    assert lm_viewer.dataset_cloud is None
+    assert lm_viewer.show_dataset_gui.disabled
+    assert "python -m ikml.generate" in (lm_viewer.show_dataset_gui.hint or "")
+    assert not lm_viewer.show_seed_gui.value  # lm has no learned stage
+
+
+def test_urdf_visuals_are_drawn_and_outside_names_refused(tmp_path, caplog):
+    import trimesh
+
+    pkg = tmp_path / "arm_pkg"
+    (pkg / "urdf").mkdir(parents=True)
+    (pkg / "meshes").mkdir()
+    trimesh.creation.box(extents=(0.05, 0.05, 0.2)).export(pkg / "meshes" / "link.stl")
+    secret = tmp_path / "secret.stl"
+    trimesh.creation.box(extents=(1, 1, 1)).export(secret)
+    text = (Path(__file__).parent / "data" / "arm7.urdf").read_text()
+    text = text.replace('<link name="l2"/>', (
+        '<link name="l2"><visual><geometry><mesh filename="package://arm_pkg/meshes/link.stl"/>'
+        '</geometry></visual></link>'))
+    text = text.replace('<link name="l3"/>', (
+        '<link name="l3"><visual><geometry><mesh filename="../../secret.stl"/></geometry>'
+        '</visual></link>'))
+    text = text.replace('<link name="l4"/>', (
+        '<link name="l4"><visual><geometry><cylinder radius="0.03" length="0.2"/></geometry>'
+        '</visual></link>'))
+    (pkg / "urdf" / "arm.urdf").write_text(text)
+    viewer = build_viewer(cfg_for(tmp_path, "solver=lm", "robot=urdf",
+                                  f"robot.path={pkg / 'urdf' / 'arm.urdf'}",
+                                  "robot.end_link=tool", "view.n_workspace_points=0"))
+    try:
+        names = sorted(m.name for m in viewer.arm.meshes)
+        assert names == ["/arm/frames/l2/visual0", "/arm/frames/l4/visual0"]
+        assert "secret.stl" in caplog.text and "skipped" in caplog.text
+        assert viewer.workspace_cloud is None and viewer.show_workspace_gui.disabled
+        assert viewer.solution.success
+    finally:
+        viewer.close()
+
+
+def test_entry_point_refuses_a_missing_method_in_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "ikml.view", "view.port=0"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "ikml.view: pick exactly one method" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def _arm_pixels(png: Path) -> tuple[int, float]:
+    """(pixels of the arm's orange in the scene part of the shot, pixel standard deviation)."""
+    from matplotlib.colors import rgb_to_hsv
+    from PIL import Image
+
+    img = np.asarray(Image.open(png).convert("RGB")).astype(float) / 255.0
+    hsv = rgb_to_hsv(img[:, :780])  # the GUI panel is on the right
+    hue_deg = 360.0 * hsv[..., 0]
+    # the arm's orange (hue 26°) under any shading; not the best effort's red, nor the gizmo's
+    orange = (hue_deg > 15) & (hue_deg < 40) & (hsv[..., 1] > 0.5) & (hsv[..., 2] > 0.3)
+    return int(orange.sum()), float(255 * img.std())
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None,
+                    reason="needs Debian's chromium (apt-get install chromium)")
+def test_headless_chromium_screenshot_shows_the_arm(lm_viewer, tmp_path):
+    from ikml.viz.browser import screenshot
+
+    url = f"http://127.0.0.1:{lm_viewer.port}/"
+    shot = screenshot(url, tmp_path / "arm.png", wait_text="Joints", settle_s=4.0)
+    n_arm, spread = _arm_pixels(shot)
+    assert spread > 10  # not blank (a white page: 0)
+    assert n_arm > 2000
+    lm_viewer.show_arm(False)
+    hidden = screenshot(url, tmp_path / "no_arm.png", wait_text="Joints", settle_s=4.0)
+    n_hidden, spread_hidden = _arm_pixels(hidden)
+    assert spread_hidden > 10  # the grid and the GUI are still there
+    assert n_hidden < 0.05 * n_arm  # the orange pixels were the arm
