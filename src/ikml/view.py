@@ -357,8 +357,8 @@ class IKViewer:
         forward /= np.linalg.norm(forward)
         right = np.cross(forward, [0.0, 0.0, 1.0])
         right /= np.linalg.norm(right)
-        centre = shoulder - np.array([0.0, 0.0, 0.3 * reach]) + 0.3 * reach * right
-        self.server.initial_camera.position = tuple(centre - 2.3 * reach * forward)
+        centre = shoulder - np.array([0.0, 0.0, 0.15 * reach]) + 0.3 * reach * right
+        self.server.initial_camera.position = tuple(centre - 2.5 * reach * forward)
         self.server.initial_camera.look_at = tuple(centre)
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
         self.server.initial_camera.fov = math.radians(45.0)
