@@ -22,6 +22,8 @@ CONF = conf_dir()
 URDF = Path(__file__).parent / "data" / "arm7.urdf"
 # groups a primary config does not list in its defaults, added with `+group=option` to this one
 FALLBACK_PRIMARY = "solve"
+# launcher presets extend plugins of the cluster extra; tests/test_distributed.py composes them
+SKIP_SUBGROUPS = {"hydra/launcher"}
 
 
 def _primaries() -> list[str]:
@@ -45,9 +47,12 @@ def _group_options() -> list[tuple[str, str]]:
     out = []
     for path in sorted(CONF.rglob("*.yaml")):
         rel = path.relative_to(CONF)
+        group = "/".join(rel.parts[:-1])
         if len(rel.parts) < 2 or any(part.startswith("_") for part in rel.parts):
             continue
-        out.append(("/".join(rel.parts[:-1]), path.stem))
+        if group in SKIP_SUBGROUPS:
+            continue
+        out.append((group, path.stem))
     return out
 
 
