@@ -242,6 +242,18 @@ def test_urdf_visuals_are_drawn_and_outside_names_refused(tmp_path, caplog):
         viewer.close()
 
 
+def test_missing_checkpoint_is_a_clear_error_and_leaves_no_server(tmp_path):
+    import threading
+    import time
+
+    before = set(threading.enumerate())
+    with pytest.raises(ValueError, match=r"python -m ikml\.train model=tree"):
+        build_viewer(cfg_for(tmp_path, "hybrid=dtnr"))
+    time.sleep(0.5)
+    left = [t for t in threading.enumerate() if t not in before and t.is_alive()]
+    assert not [t.name for t in left if not t.daemon]
+
+
 def test_entry_point_refuses_a_missing_method_in_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "ikml.view", "view.port=0"], cwd=tmp_path,
                           capture_output=True, text=True, timeout=120)

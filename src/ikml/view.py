@@ -294,20 +294,23 @@ class IKViewer:
 
         self.server = viser.ViserServer(host=host, port=int(port), label="ikml", verbose=False)
         self.host = host
-        lim = robot.limits.numpy()
-        q_home = self._home_q()
-        self._build_scene(q_home, workspace_m, dataset_m)
-        self._build_gui(lim, dataset_m is not None, dataset_note)
-        self.show_workspace(show_workspace)
-        self.show_dataset(show_dataset)
         self._worker = threading.Thread(target=self._loop, name="ikml-view-solver", daemon=True)
         self._worker.start()
-        start = (np.asarray(target_m, dtype=np.float64) if target_m is not None
-                 else robot.fk(torch.as_tensor(q_home)[None])[0].numpy())
-        # first calls load checkpoints and warm caches: keep that out of the time on screen
-        self.solver.solve(IKProblem(robot, self._targets(start, np.array([1.0, 0, 0, 0]))),
-                          generator=torch.Generator().manual_seed(self.seed))
-        self.set_target(start)
+        try:
+            q_home = self._home_q()
+            self._build_scene(q_home, workspace_m, dataset_m)
+            self._build_gui(robot.limits.numpy(), dataset_m is not None, dataset_note)
+            self.show_workspace(show_workspace)
+            self.show_dataset(show_dataset)
+            start = (np.asarray(target_m, dtype=np.float64) if target_m is not None
+                     else robot.fk(torch.as_tensor(q_home)[None])[0].numpy())
+            # first calls load checkpoints and warm caches: keep that out of the time on screen
+            self.solver.solve(IKProblem(robot, self._targets(start, np.array([1.0, 0, 0, 0]))),
+                              generator=torch.Generator().manual_seed(self.seed))
+            self.set_target(start)
+        except BaseException:
+            self.close()  # a missing checkpoint must not leave a server running
+            raise
 
     # ------------------------------------------------------------------ construction
     def _home_q(self) -> np.ndarray:
