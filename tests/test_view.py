@@ -280,8 +280,11 @@ def test_headless_chromium_screenshot_shows_the_arm(lm_viewer, tmp_path):
     from ikml.viz.browser import screenshot
 
     url = f"http://127.0.0.1:{lm_viewer.port}/"
-    shot = screenshot(url, tmp_path / "arm.png", wait_text="Joints", settle_s=4.0)
-    n_arm, spread = _arm_pixels(shot)
+    for attempt in range(3):  # software WebGL on a busy machine can take longer to draw
+        shot = screenshot(url, tmp_path / "arm.png", wait_text="Joints", settle_s=4.0 + 4 * attempt)
+        n_arm, spread = _arm_pixels(shot)
+        if n_arm > 2000:
+            break
     assert spread > 10  # not blank (a white page: 0)
     assert n_arm > 2000
     lm_viewer.show_arm(False)
