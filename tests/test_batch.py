@@ -88,41 +88,48 @@ def test_npy_batch_is_in_input_order_and_equals_chunk_solves(tmp_path, targets, 
     assert "2,500 targets with lm" in line and "success" in line and str(out) in line
 
 
-def test_csv_parquet_and_fortran_npy_give_the_npy_results(tmp_path, targets):
-    small = targets[:700]
-    ref_in = tmp_path / "ref.npy"
-    np.save(ref_in, small)
-    common = ["solver=lm", "batch.chunk_size=300", "solver.retries=[]"]
-    run_batch(cfg_for(f"batch.input={ref_in}", f"batch.output={tmp_path / 'ref'}", *common))
-    ref = load_outputs(tmp_path / "ref")
+COMMON = ["solver=lm", "batch.chunk_size=300", "solver.retries=[]"]
 
-    inputs = {}
+
+def _same_as_npy(tmp_path, rows: np.ndarray, inputs: dict[str, Path]) -> None:
+    """Each input file gives exactly the outputs of the same rows read from a .npy."""
+    np.save(tmp_path / "ref.npy", rows)
+    run_batch(cfg_for(f"batch.input={tmp_path / 'ref.npy'}", f"batch.output={tmp_path / 'ref'}",
+                      *COMMON))
+    ref = load_outputs(tmp_path / "ref")
+    for name, path in inputs.items():
+        out = tmp_path / name
+        run_batch(cfg_for(f"batch.input={path}", f"batch.output={out}", *COMMON))
+        got = load_outputs(out)
+        for key in OUTPUTS:
+            assert np.array_equal(got[key], ref[key]), (name, key)
+
+
+def test_csv_and_fortran_npy_give_the_npy_results(tmp_path, targets):
+    small = targets[:700]
     np.save(tmp_path / "f.npy", np.asfortranarray(small))
-    inputs["fortran"] = tmp_path / "f.npy"
     with (tmp_path / "h.csv").open("w") as f:
         f.write("id,X,y,z\n")
         for i, (x, y, z) in enumerate(small):
             f.write(f"{i},{x:.17g},{y:.17g},{z:.17g}\n")
             if i == 400:
                 f.write("\n")  # blank lines are skipped
-    inputs["csv_header"] = tmp_path / "h.csv"
     np.savetxt(tmp_path / "n.csv", small, delimiter=",", fmt="%.17g")
-    inputs["csv_plain"] = tmp_path / "n.csv"
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
+    _same_as_npy(tmp_path, small, {"fortran": tmp_path / "f.npy",
+                                   "csv_header": tmp_path / "h.csv",
+                                   "csv_plain": tmp_path / "n.csv"})
 
-        table = pa.table({"x_m": small[:, 0], "y_m": small[:, 1], "z_m": small[:, 2]})
-        pq.write_table(table, tmp_path / "p.parquet", row_group_size=128)
-        inputs["parquet"] = tmp_path / "p.parquet"
-    except ImportError:
-        pass
-    for name, path in inputs.items():
-        out = tmp_path / name
-        run_batch(cfg_for(f"batch.input={path}", f"batch.output={out}", *common))
-        got = load_outputs(out)
-        for key in OUTPUTS:
-            assert np.array_equal(got[key], ref[key]), (name, key)
+
+def test_parquet_gives_the_npy_results(tmp_path, targets):
+    pa = pytest.importorskip("pyarrow", reason=".parquet input needs pip install -e '.[cluster]'")
+    import pyarrow.parquet as pq
+
+    small = targets[:700]
+    # row groups of 128 rows: chunks of 300 start and end inside them
+    table = pa.table({"x_m": small[:, 0], "y_m": small[:, 1], "z_m": small[:, 2],
+                      "label": np.arange(700)})
+    pq.write_table(table, tmp_path / "p.parquet", row_group_size=128)
+    _same_as_npy(tmp_path, small, {"parquet": tmp_path / "p.parquet"})
 
 
 def test_parquet_without_pyarrow_names_the_extra(tmp_path, monkeypatch):
