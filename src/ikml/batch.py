@@ -33,6 +33,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
 import time
 import warnings
 from collections.abc import Iterable, Iterator
@@ -386,6 +387,12 @@ class ChunkSolver:
 
         if spec.torch_threads:
             torch.set_num_threads(int(spec.torch_threads))
+            # compiled CPU kernels have their own pool; a worker given one CPU must not start
+            # a thread per core
+            numba = sys.modules.get("numba")
+            if numba is not None:
+                numba.set_num_threads(min(int(spec.torch_threads),
+                                          int(numba.config.NUMBA_NUM_THREADS)))
         self.spec = spec
         self.device = _device(spec.device)
         self.robot = load_robot(dict(spec.robot))
