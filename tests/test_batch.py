@@ -196,7 +196,12 @@ def test_sampler_targets_are_written_and_reproducible(tmp_path, iiwa7):
         (lambda d: None, ["batch.sampler={{_target_:ikml.workspace.SphereSampler}}"],
          r"needs batch.n_targets"),
         (lambda d: np.save(d / "t.npy", np.zeros((2, 3))),
-         ["batch.input={d}/t.npy", "batch.chunk_size=0"], r"chunk_size must be >= 1"),
+         ["batch.input={d}/t.npy", "batch.chunk_size=0"],
+         r"batch\.chunk_size must be an integer >= 1, got 0"),
+        (lambda d: np.save(d / "t.npy", np.zeros((2, 3))),
+         ["batch.input={d}/t.npy", "batch.tol_mm=-1"], r"batch\.tol_mm must be a positive"),
+        (lambda d: np.save(d / "t.npy", np.zeros((2, 3))),
+         ["batch.input={d}/t.npy", "batch.device=tpu"], r"batch\.device must be auto"),
     ],
 )
 def test_bad_input_is_refused_with_a_clear_message(tmp_path, setup, overrides, message):
@@ -205,6 +210,39 @@ def test_bad_input_is_refused_with_a_clear_message(tmp_path, setup, overrides, m
                   "solver=lm")
     with pytest.raises(ValueError, match=message):
         run_batch(cfg)
+
+
+def test_a_second_run_into_the_same_output_is_refused_while_the_first_runs(tmp_path, targets):
+    from filelock import FileLock
+
+    np.save(tmp_path / "t.npy", targets[:50])
+    out = tmp_path / "o"
+    out.mkdir()
+    with FileLock(str(out / ".batch.lock")):  # what a running ikml.batch holds
+        with pytest.raises(ValueError, match=r"being written by another ikml\.batch run"):
+            run_batch(cfg_for(f"batch.input={tmp_path / 't.npy'}", f"batch.output={out}",
+                              "solver=lm"))
+    assert not (out / "batch.json").exists()
+
+
+@pytest.mark.parametrize(("args", "fragment"), [
+    (["solver=nope", "batch.output=o"], "ikml.batch: unknown solver option 'nope'"),
+    (["solver=lm"], "ikml.batch: batch.output is required"),
+    (["solver=lm", "batch.output=o", "batch.input=t.npy", "batch.chunk_size=x"],
+     "ikml.batch: batch.chunk_size must be an integer >= 1, got 'x'"),
+    (["solver=lm", "batch.output=o", "engine=spark"], "ikml.batch: unknown engine option"),
+])
+def test_a_bad_command_line_is_one_line_before_anything_runs(args, fragment, capsys):
+    from ikml import cli
+
+    def main():
+        pytest.fail("the stage ran on a bad command line")
+
+    with pytest.raises(SystemExit) as exc:
+        cli.run(main, "batch", "batch", batch_mod.validate, argv=args)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and fragment in err[0]
 
 
 def test_output_and_method_are_required(tmp_path):

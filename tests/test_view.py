@@ -16,6 +16,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from ikml.paths import conf_dir
+from ikml.types import IKProblem
 
 viser = pytest.importorskip("viser", reason="the viewer needs pip install -e '.[view]'")
 
@@ -168,7 +169,7 @@ def test_hybrid_shows_its_learned_seed_and_the_point_clouds(root, iiwa7):
         target = iiwa7.fk(iiwa7.sample_q(1, torch.Generator().manual_seed(8)))[0].numpy()
         sol = viewer.set_target(target)
         tree = viewer.solver.stages[0]
-        seed = tree.solve(__import__("ikml").IKProblem(iiwa7, torch.as_tensor(target)[None]))
+        seed = tree.solve(IKProblem(iiwa7, torch.as_tensor(target)[None]))
         assert np.allclose(sol.seed_q, seed.q[0].numpy())
         assert sol.seed_err_mm == pytest.approx(float(seed.err_mm[0]))
         assert sol.success and sol.err_mm < sol.seed_err_mm
@@ -252,6 +253,25 @@ def test_missing_checkpoint_is_a_clear_error_and_leaves_no_server(tmp_path):
     time.sleep(0.5)
     left = [t for t in threading.enumerate() if t not in before and t.is_alive()]
     assert not [t.name for t in left if not t.daemon]
+
+
+@pytest.mark.parametrize(("args", "fragment"), [
+    (["solver=lm", "view.port=70000"], "view.port must be an integer in 0..65535"),
+    (["solver=lm", "view.target=[1,2]"], "view.target must be [x, y, z]"),
+    (["hybrid=nope"], "unknown hybrid option 'nope'"),
+])
+def test_a_bad_command_line_is_one_line_before_anything_runs(args, fragment, capsys):
+    from ikml import cli
+    from ikml.view import validate
+
+    def main():
+        pytest.fail("the stage ran on a bad command line")
+
+    with pytest.raises(SystemExit) as exc:
+        cli.run(main, "view", "view", validate, argv=args)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ikml.view: ") and fragment in err[0]
 
 
 def test_entry_point_refuses_a_missing_method_in_one_line(tmp_path):

@@ -47,10 +47,12 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from ikml import cli
+from ikml.config import build, get_float, get_int
 from ikml.extras import MissingExtra, require
-from ikml.io import atomic_path, write_json_atomic
+from ikml.io import atomic_path, remove_stale, write_json_atomic
 from ikml.method import pick_method
-from ikml.paths import conf_dir
+from ikml.paths import check_name, conf_dir
 from ikml.robot import Robot
 
 __all__ = [
@@ -66,6 +68,7 @@ __all__ = [
     "main",
     "open_source",
     "run_batch",
+    "validate",
 ]
 
 log = logging.getLogger(__name__)
@@ -326,9 +329,7 @@ def open_source(bcfg: DictConfig, robot: Robot) -> tuple[TargetSource, bool]:
             "'batch.sampler={_target_:ikml.workspace.ReachableSampler}' batch.n_targets=N"
         )
     if has_sampler:
-        from hydra.utils import instantiate
-
-        sampler = instantiate(bcfg.sampler)
+        sampler = build(bcfg.sampler, "batch.sampler")
         if not hasattr(sampler, "sample"):
             raise ValueError(f"batch.sampler built a {type(sampler).__name__}, not a sampler")
         if bcfg.get("n_targets") is None:
@@ -370,7 +371,13 @@ class ChunkSpec:
 def _device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"batch.device must be auto, cpu or cuda[:i], got {name!r}") from exc
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"batch.device={name} but torch sees no CUDA device")
+    return device
 
 
 class ChunkSolver:
@@ -380,8 +387,6 @@ class ChunkSolver:
     """
 
     def __init__(self, spec: ChunkSpec) -> None:
-        from hydra.utils import instantiate
-
         from ikml.robot import load_robot
         from ikml.solvers import Solver
 
@@ -396,7 +401,7 @@ class ChunkSolver:
         self.spec = spec
         self.device = _device(spec.device)
         self.robot = load_robot(dict(spec.robot))
-        self.solver = instantiate(OmegaConf.create(spec.method), _convert_="partial")
+        self.solver = build(OmegaConf.create(spec.method), "method", _convert_="partial")
         if not isinstance(self.solver, Solver):
             raise ValueError(f"method config built a {type(self.solver).__name__}, not a Solver")
 
@@ -568,8 +573,7 @@ def _finished(out: Path, n_chunks: int, chunk_size: int, n_rows: int) -> set[int
     chunk_dir = out / "chunks"
     if not chunk_dir.is_dir():
         return done
-    for stale in chunk_dir.glob(".*.tmp"):
-        stale.unlink(missing_ok=True)
+    remove_stale(chunk_dir, ".*.tmp")  # a killed writer's; a live writer's are left alone
     for i in range(n_chunks):
         path = _chunk_path(out, i)
         if not path.is_file():
@@ -690,6 +694,39 @@ def _to_container(node: DictConfig) -> dict:
     return OmegaConf.to_container(node, resolve=True)  # type: ignore[return-value]
 
 
+def validate(cfg: DictConfig) -> None:
+    """Every batch option this stage reads, checked before anything runs (ValueError names it)."""
+    pick_method(cfg, "batch")
+    check_name(OmegaConf.select(cfg, "robot.name"), "robot")
+    bcfg = cfg.get("batch")
+    if not isinstance(bcfg, DictConfig):
+        raise ValueError(f"batch must be a mapping of options, got {bcfg!r}")
+    if bcfg.get("output") is None:
+        raise ValueError(
+            "batch.output is required: python -m ikml.batch batch.input=targets.npy "
+            "batch.output=DIR solver=lm"
+        )
+    if (bcfg.get("input") is None) == (bcfg.get("sampler") is None):
+        raise ValueError(
+            "give exactly one of batch.input=<file.npy|.csv|.parquet> or "
+            "'batch.sampler={_target_:ikml.workspace.ReachableSampler}' batch.n_targets=N"
+        )
+    if bcfg.get("sampler") is not None:
+        if bcfg.get("n_targets") is None:
+            raise ValueError("a sampler needs batch.n_targets=N")
+        get_int(cfg, "batch.n_targets", 1)
+    get_int(cfg, "batch.chunk_size", 1)
+    get_int(cfg, "batch.seed", 0)
+    get_float(cfg, "batch.tol_mm", positive=True)
+    get_float(cfg, "batch.rot_tol_deg", positive=True)
+    for flag in ("overwrite", "keep_chunks", "progress"):
+        if not isinstance(bcfg.get(flag), bool):
+            raise ValueError(f"batch.{flag} must be true or false, got {bcfg.get(flag)!r}")
+    _device(str(bcfg.device))
+    if cfg.get("torch_threads") is not None:
+        get_int(cfg, "torch_threads", 1)
+
+
 def run_batch(cfg: DictConfig) -> dict[str, Any]:
     """Solve every chunk not yet finished in ``cfg.batch.output``, assemble, summarise.
 
@@ -699,17 +736,34 @@ def run_batch(cfg: DictConfig) -> dict[str, Any]:
         ``time_s`` (this run's wall time), ``targets_per_s`` (rows solved by this run per
         second), ``engine``, ``method``, ``output``.
     """
-    from hydra.utils import instantiate
+    from filelock import FileLock, Timeout
+
+    validate(cfg)
+    bcfg = cfg.batch
+    out = Path(str(bcfg.output)).expanduser().resolve()
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"batch.output {str(out)!r} exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    # one run per output: a second one would interleave chunks and assemble half-written files
+    lock = FileLock(str(out / ".batch.lock"), timeout=1.0)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise ValueError(
+            f"batch.output {str(out)!r} is being written by another ikml.batch run"
+        ) from None
+    try:
+        return _run_batch(cfg, out)
+    finally:
+        lock.release()
+
+
+def _run_batch(cfg: DictConfig, out: Path) -> dict[str, Any]:
     from tqdm.auto import tqdm
 
     from ikml.robot import load_robot
 
     bcfg = cfg.batch
-    if bcfg.get("output") is None:
-        raise ValueError(
-            "batch.output is required: python -m ikml.batch batch.input=targets.npy "
-            "batch.output=DIR solver=lm"
-        )
     # checkpoint paths must mean the same on every worker: make the root absolute first
     OmegaConf.update(cfg, "paths.root_dir", str(Path(str(cfg.paths.root_dir)).resolve()))
     group, node = pick_method(cfg, "batch")
@@ -732,8 +786,7 @@ def run_batch(cfg: DictConfig) -> dict[str, Any]:
         "tol_mm": float(bcfg.tol_mm),
         "rot_tol_deg": float(bcfg.rot_tol_deg),
     }
-    out = Path(str(bcfg.output)).expanduser().resolve()
-    engine = instantiate(cfg.engine)
+    engine = build(cfg.engine, "engine")
     method_name = str(method_cfg.get("name", group))
     complete = _prepare_output(out, manifest, bool(bcfg.overwrite))
     if complete and (out / "summary.json").is_file():
@@ -845,13 +898,14 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 @hydra.main(config_path=str(conf_dir()), config_name="batch", version_base="1.3")
 def main(cfg: DictConfig) -> float:
-    try:
-        summary = run_batch(cfg)
-    except (ValueError, MissingExtra) as exc:
-        raise SystemExit(f"ikml.batch: {exc}") from None
+    with cli.failures("batch", cfg):  # bad input or config: one line, no traceback
+        try:
+            summary = run_batch(cfg)
+        except MissingExtra as exc:
+            raise ValueError(str(exc)) from None
     print(format_summary(summary))
     return float(summary["success_rate"])
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main, "batch", "batch", validate)

@@ -29,16 +29,18 @@ from pathlib import Path
 import hydra
 import numpy as np
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
+from ikml import cli
+from ikml.config import build, get_float, get_int
 from ikml.extras import MissingExtra, require
 from ikml.method import pick_method
-from ikml.paths import conf_dir
+from ikml.paths import check_name, conf_dir
 from ikml.robot import Robot
 from ikml.solvers.base import Solver
 from ikml.types import IKProblem
 
-__all__ = ["IKViewer", "ViewSolution", "build_viewer", "main"]
+__all__ = ["IKViewer", "ViewSolution", "build_viewer", "main", "validate"]
 
 log = logging.getLogger(__name__)
 
@@ -638,17 +640,50 @@ def _dataset_points(cfg: DictConfig, robot: Robot, n: int, gen: torch.Generator)
     return pos[pick].numpy(), f"dataset {ds.id}"
 
 
+def validate(cfg: DictConfig) -> None:
+    """Every view option this stage reads, checked before anything runs (ValueError names it)."""
+    pick_method(cfg, "view")
+    check_name(OmegaConf.select(cfg, "robot.name"), "robot")
+    vcfg = cfg.get("view")
+    if not isinstance(vcfg, DictConfig):
+        raise ValueError(f"view must be a mapping of options, got {vcfg!r}")
+    if not isinstance(vcfg.get("host"), str) or not vcfg.host:
+        raise ValueError(f"view.host must be a host name or address, got {vcfg.get('host')!r}")
+    port = get_int(cfg, "view.port", 0)
+    if port > 65535:
+        raise ValueError(f"view.port must be an integer in 0..65535, got {port}")
+    get_int(cfg, "view.seed", 0)
+    get_int(cfg, "view.n_workspace_points", 0)
+    get_int(cfg, "view.n_dataset_points", 0)
+    get_float(cfg, "view.tol_mm", positive=True)
+    get_float(cfg, "view.rot_tol_deg", positive=True)
+    get_float(cfg, "view.screenshot_settle_s")
+    for flag in ("full_pose", "warm_start", "show_workspace", "show_dataset"):
+        if not isinstance(vcfg.get(flag), bool):
+            raise ValueError(f"view.{flag} must be true or false, got {vcfg.get(flag)!r}")
+    target = vcfg.get("target")
+    if target is not None:
+        values = list(target) if not isinstance(target, str | int | float) else [target]
+        if len(values) != 3 or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in values
+        ):
+            raise ValueError(f"view.target must be [x, y, z] in metres, got {target!r}")
+    size = list(vcfg.get("screenshot_size") or [])
+    if len(size) != 2 or not all(isinstance(v, int) and v > 0 for v in size):
+        raise ValueError(f"view.screenshot_size must be [width, height] in pixels, got {size}")
+
+
 def build_viewer(cfg: DictConfig) -> IKViewer:
     """The viewer of a ``view`` config: robot, method, server options, point clouds."""
-    from hydra.utils import instantiate
-
     from ikml.workspace import sample_reachable
 
     require("viser", "view", "ikml.view")
+    validate(cfg)
     group, node = pick_method(cfg, "view")
     vcfg = cfg.view
-    robot: Robot = instantiate(cfg.robot)
-    solver = instantiate(node, _convert_="partial")
+    robot: Robot = build(cfg.robot, "robot")
+    solver = build(node, group, _convert_="partial")
     if not isinstance(solver, Solver):
         raise ValueError(f"{group} config built a {type(solver).__name__}, not a Solver")
     gen = torch.Generator().manual_seed(int(vcfg.seed))
@@ -668,10 +703,11 @@ def build_viewer(cfg: DictConfig) -> IKViewer:
 
 @hydra.main(config_path=str(conf_dir()), config_name="view", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    try:
-        viewer = build_viewer(cfg)
-    except (ValueError, MissingExtra) as exc:
-        raise SystemExit(f"ikml.view: {exc}") from None
+    with cli.failures("view", cfg):  # bad config or missing checkpoint: one line, no traceback
+        try:
+            viewer = build_viewer(cfg)
+        except MissingExtra as exc:
+            raise ValueError(str(exc)) from None
     try:
         if cfg.view.get("screenshot"):
             from ikml.viz.browser import screenshot
@@ -692,4 +728,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main, "view", "view", validate)
