@@ -37,6 +37,7 @@ import sys
 import time
 import warnings
 from collections.abc import Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -623,24 +624,29 @@ def _prepare_output(out: Path, manifest: dict, overwrite: bool) -> bool:
 
 
 class _Histogram:
-    """Streaming log-spaced histogram of errors [mm] for percentiles in bounded memory (bins of
-    0.5 % relative width from 1e-9 mm to 1e5 mm)."""
+    """Streaming histogram of errors [mm] on a log scale, for percentiles in bounded memory:
+    bins of 0.5 % relative width from 1e-9 mm to 1e5 mm (plus one below and one above)."""
+
+    _LO, _HI, _BINS = -9.0, 5.0, 6400
 
     def __init__(self) -> None:
-        self.edges = np.geomspace(1e-9, 1e5, 6400)
-        self.counts = np.zeros(self.edges.size + 1, dtype=np.int64)
+        self.counts = np.zeros(self._BINS + 2, dtype=np.int64)
 
     def add(self, err_mm: np.ndarray) -> None:
-        self.counts += np.bincount(
-            np.searchsorted(self.edges, err_mm), minlength=self.counts.size
-        )
+        # the bin index from the logarithm directly: a search over the edges costs 10x more
+        x = np.log10(np.maximum(np.asarray(err_mm, dtype=np.float64), 1e-300))
+        scaled = (x - self._LO) * (self._BINS / (self._HI - self._LO))
+        idx = np.clip(np.floor(scaled), -1, self._BINS).astype(np.int64) + 1
+        self.counts += np.bincount(idx, minlength=self.counts.size)
 
     def percentile(self, p: float) -> float:
+        """The upper edge of the bin holding the p-th percentile [mm]."""
         total = int(self.counts.sum())
         if total == 0:
             return float("nan")
         k = int(np.searchsorted(np.cumsum(self.counts), math.ceil(p / 100 * total)))
-        return float(self.edges[min(k, self.edges.size - 1)])
+        k = min(max(k, 1), self._BINS)
+        return float(10.0 ** (self._LO + k * (self._HI - self._LO) / self._BINS))
 
 
 def _assemble(out: Path, source: TargetSource, n_chunks: int, sampled: bool) -> dict[str, Any]:
@@ -682,8 +688,8 @@ def _assemble(out: Path, source: TargetSource, n_chunks: int, sampled: bool) -> 
         "n_targets": n,
         "n_success": n_success,
         "success_rate": n_success / n,
-        "err_mm_p50": hist.percentile(50),
-        "err_mm_p95": hist.percentile(95),
+        "err_mm_p50": min(hist.percentile(50), err_max),
+        "err_mm_p95": min(hist.percentile(95), err_max),
         "err_mm_max": err_max,
         "iterations_mean": iterations_sum / n,
         "solve_time_s": solve_time_s,
@@ -828,7 +834,10 @@ def _run_batch(cfg: DictConfig, out: Path) -> dict[str, Any]:
     solved_rows = 0
     success_rows = 0
     start = time.perf_counter()
-    with tqdm(
+    # chunk files are written by one thread while the next chunk is solved (the kernels release
+    # the GIL); at most two writes wait, so memory stays at a few chunks
+    writes: list[Future] = []
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="ikml-batch-writer") as pool, tqdm(
         total=source.n_rows,
         initial=sum(rows(i) for i in done),
         unit="target",
@@ -839,11 +848,15 @@ def _run_batch(cfg: DictConfig, out: Path) -> dict[str, Any]:
         for index, arrays in engine.map(spec, tasks()):
             if sampled:
                 arrays = {**arrays, "targets": in_flight.pop(index)}
-            _write_chunk(out, index, arrays)
+            writes.append(pool.submit(_write_chunk, out, index, arrays))
+            while len(writes) > 2:
+                writes.pop(0).result()
             solved_rows += rows(index)
             success_rows += int(arrays["success"].sum())
             bar.update(rows(index))
             bar.set_postfix(success=f"{success_rows / max(solved_rows, 1):.4f}")
+        for write in writes:
+            write.result()
     elapsed = time.perf_counter() - start
 
     stats = _assemble(out, source, n_chunks, sampled)
