@@ -68,7 +68,7 @@ def _worker(args) -> dict:
     from hydra import compose, initialize_config_dir
 
     from ikml.batch import run_batch
-    from ikml.paths import conf_dir
+    from ikml.registry import conf_dir
 
     overrides = [f"batch.input={args.input}", f"batch.output={args.output}",
                  f"solver={args.method}", f"batch.chunk_size={args.chunk}",

@@ -15,7 +15,7 @@ solver: null
 torch_threads: null    # intra-op threads of this process (local engine); e.g. 1 on a busy CPU
 batch:
   input: null          # .npy (N, 3) [m] or (N, 4, 4); .csv / .parquet with columns x, y, z [m]
-  sampler: null        # instead of input: 'batch.sampler={_target_:ikml.workspace.ReachableSampler}'
+  sampler: null        # instead of input: 'batch.sampler={_target_:ikml.targets.ReachableSampler}'
   n_targets: null      # rows to draw from the sampler
   output: null         # DIR: q.npy, err_mm.npy, success.npy, iterations.npy, summary.json
   chunk_size: 65536    # rows per chunk: bounds memory, and the work lost to a kill

@@ -20,8 +20,8 @@ from omegaconf import OmegaConf
 from ikml import batch as batch_mod
 from ikml.batch import ChunkSolver, ChunkSpec, chunk_seed, format_summary, run_batch
 from ikml.extras import MissingExtra
-from ikml.paths import conf_dir
-from ikml.workspace import sample_reachable, sample_sphere
+from ikml.registry import conf_dir
+from ikml.targets import sample_reachable, sample_sphere
 
 OUTPUTS = ("q", "err_mm", "success", "iterations")
 
@@ -157,7 +157,7 @@ def test_pose_targets_get_rotation_errors(tmp_path, iiwa7):
 
 def test_sampler_targets_are_written_and_reproducible(tmp_path, iiwa7):
     out = tmp_path / "s"
-    overrides = ["batch.sampler={_target_:ikml.workspace.SphereSampler}", "batch.n_targets=1200",
+    overrides = ["batch.sampler={_target_:ikml.targets.SphereSampler}", "batch.n_targets=1200",
                  f"batch.output={out}", "solver=lm", "batch.chunk_size=500", "batch.seed=7"]
     first = run_batch(cfg_for(*overrides))
     t = np.load(out / "targets.npy")
@@ -191,9 +191,9 @@ def test_sampler_targets_are_written_and_reproducible(tmp_path, iiwa7):
          r"unknown file type '.txt'"),
         (lambda d: None, ["batch.input={d}/missing.npy"], r"no such file"),
         (lambda d: np.save(d / "t.npy", np.zeros((2, 3))),
-         ["batch.input={d}/t.npy", "batch.sampler={{_target_:ikml.workspace.SphereSampler}}"],
+         ["batch.input={d}/t.npy", "batch.sampler={{_target_:ikml.targets.SphereSampler}}"],
          r"exactly one of batch.input"),
-        (lambda d: None, ["batch.sampler={{_target_:ikml.workspace.SphereSampler}}"],
+        (lambda d: None, ["batch.sampler={{_target_:ikml.targets.SphereSampler}}"],
          r"needs batch.n_targets"),
         (lambda d: np.save(d / "t.npy", np.zeros((2, 3))),
          ["batch.input={d}/t.npy", "batch.chunk_size=0"],

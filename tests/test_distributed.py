@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-from ikml.paths import conf_dir
+from ikml.registry import conf_dir
 
 SMALL_FFNN = ["model.hidden=[16,16,16,16,16,16,16,16,16,16,16,16]", "model.batch_size=256",
               "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false"]

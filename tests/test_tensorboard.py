@@ -14,7 +14,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import open_dict
 
 from ikml.eval import evaluate
-from ikml.paths import conf_dir
+from ikml.registry import conf_dir
 from ikml.train import train
 
 README = Path(__file__).resolve().parents[1] / "README.md"

@@ -3,12 +3,12 @@
 Examples:
     python -m ikml.batch batch.input=targets.npy batch.output=out/ solver=lm
     python -m ikml.batch batch.input=targets.csv batch.output=out/ hybrid=dtnr engine=ray
-    python -m ikml.batch 'batch.sampler={_target_:ikml.workspace.ReachableSampler}' \\
+    python -m ikml.batch 'batch.sampler={_target_:ikml.targets.ReachableSampler}' \\
         batch.n_targets=1000000 batch.output=out/ solver=lm
 
 Input: a ``.npy`` of (N, 3) positions [m] or (N, 4, 4) poses, a ``.csv`` or ``.parquet`` with
 columns ``x, y, z`` [m] (a CSV without a header: exactly three columns), or a sampler from
-`ikml.workspace` with ``batch.n_targets``. Rows are split into chunks of ``batch.chunk_size``;
+`ikml.targets` with ``batch.n_targets``. Rows are split into chunks of ``batch.chunk_size``;
 chunk i is solved with a generator seeded from (``batch.seed``, i) alone, so a chunk's result
 does not depend on which engine or worker solved it, nor on the order.
 
@@ -51,9 +51,9 @@ from omegaconf import DictConfig, OmegaConf
 from ikml import cli
 from ikml.config import build, get_float, get_int
 from ikml.extras import MissingExtra, require
-from ikml.io import atomic_path, remove_stale, write_json_atomic
+from ikml.files import atomic_path, remove_stale, write_json_atomic
 from ikml.method import pick_method
-from ikml.paths import check_name, conf_dir
+from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot
 
 __all__ = [
@@ -293,7 +293,7 @@ class ParquetSource:
 
 
 class SamplerSource:
-    """``n_rows`` targets from a `ikml.workspace` sampler, chunk i drawn from its own seeded
+    """``n_rows`` targets from a `ikml.targets` sampler, chunk i drawn from its own seeded
     generator: reproducible chunk by chunk, never held in memory as a whole."""
 
     def __init__(
@@ -327,7 +327,7 @@ def open_source(bcfg: DictConfig, robot: Robot) -> tuple[TargetSource, bool]:
     if has_input == has_sampler:
         raise ValueError(
             "give exactly one of batch.input=<file.npy|.csv|.parquet> or "
-            "'batch.sampler={_target_:ikml.workspace.ReachableSampler}' batch.n_targets=N"
+            "'batch.sampler={_target_:ikml.targets.ReachableSampler}' batch.n_targets=N"
         )
     if has_sampler:
         sampler = build(bcfg.sampler, "batch.sampler")
@@ -715,7 +715,7 @@ def validate(cfg: DictConfig) -> None:
     if (bcfg.get("input") is None) == (bcfg.get("sampler") is None):
         raise ValueError(
             "give exactly one of batch.input=<file.npy|.csv|.parquet> or "
-            "'batch.sampler={_target_:ikml.workspace.ReachableSampler}' batch.n_targets=N"
+            "'batch.sampler={_target_:ikml.targets.ReachableSampler}' batch.n_targets=N"
         )
     if bcfg.get("sampler") is not None:
         if bcfg.get("n_targets") is None:

@@ -35,7 +35,7 @@ from ikml import cli
 from ikml.config import build, get_float, get_int
 from ikml.extras import MissingExtra, require
 from ikml.method import pick_method
-from ikml.paths import check_name, conf_dir
+from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot
 from ikml.solvers.base import Solver
 from ikml.types import IKProblem
@@ -676,7 +676,7 @@ def validate(cfg: DictConfig) -> None:
 
 def build_viewer(cfg: DictConfig) -> IKViewer:
     """The viewer of a ``view`` config: robot, method, server options, point clouds."""
-    from ikml.workspace import sample_reachable
+    from ikml.targets import sample_reachable
 
     require("viser", "view", "ikml.view")
     validate(cfg)

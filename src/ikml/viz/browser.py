@@ -86,7 +86,7 @@ def screenshot(
                    hide_notifications)
         )
         path.parent.mkdir(parents=True, exist_ok=True)
-        from ikml.io import atomic_path
+        from ikml.files import atomic_path
 
         with atomic_path(path) as tmp:
             tmp.write_bytes(png)
