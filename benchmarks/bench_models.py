@@ -24,19 +24,12 @@ from pathlib import Path
 
 from ikml.files import write_json_atomic
 from ikml.tables.paper import paper_table4_row
+from ikml.tables.table4 import TABLE4_COLUMNS
 
-COLUMNS = [
-    "r2",
-    "r2_abs",
-    "r2_angle",
-    "mse_rad2",
-    "fitness_mm",
-    "fitness_mm_p50",
-    "fitness_mm_p95",
-    "train_time_s",
-    "infer_time_s_per_1e4",
-    "peak_rss_mb",
-]
+_BOOKKEEPING = {"robot", "model", "kind", "tree_depth", "epochs", "n_fitness_targets",
+                "dataset_id", "checkpoint", "updated_utc", "outside_limits_rate"}  # fmt: skip
+# Table 4's metric columns
+COLUMNS = [c for c in TABLE4_COLUMNS if c not in _BOOKKEEPING]
 
 
 def run_model(model: str, root: Path, data: str, overrides: list[str], threads: int) -> float:

@@ -82,3 +82,13 @@ def tiny_checkpoints(tmp_path_factory) -> Path:
             )
         train(cfg)
     return root
+
+
+@pytest.fixture
+def one_thread():
+    """One torch intra-op thread for a test: many tiny tensor ops on a shared 2-core box, where
+    extra threads only spin (opt in with ``pytestmark = pytest.mark.usefixtures("one_thread")``)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -17,14 +17,7 @@ from ikml.solvers.ccd import CCD, ccd_joint_angle
 from ikml.solvers.population import GA, PSO, SA, Bounds, reflect
 from ikml.types import IKProblem
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Many tiny tensor ops: on a shared 2-core box extra intra-op threads only spin."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 METHODS = ["nm", "cobyla", "ccd", "sa", "ga", "de", "pso", "qpso", "afsa"]

@@ -26,12 +26,7 @@ from ikml.targets import sample_reachable, sample_sphere
 OUTPUTS = ("q", "err_mm", "success", "iterations")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def cfg_for(*overrides: str):
