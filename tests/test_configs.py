@@ -126,8 +126,13 @@ def test_group_option_composes(group, option, tmp_path):
         spec = data_spec(cfg.data)
         assert spec["name"] == option  # the directory name matches the config name
     if group == "robot" and option != "urdf":
-        robot = load_robot(cfg.robot)
-        assert robot.name == option and robot.dof == 7
+        try:
+            robot = load_robot(cfg.robot)
+        except ValueError as exc:
+            if "ikml[robots]" not in str(exc):
+                raise
+            pytest.skip(f"robot {option}: {exc}")
+        assert robot.name == option and robot.dof in (6, 7)
 
 
 def test_urdf_robot_config_instantiates(tmp_path):

@@ -1,17 +1,21 @@
 """Building a `Robot`: from a standard DH table, from a URDF file, or from a config by name.
 
 `from_dh` and `from_urdf` build the float64 pytorch-kinematics chain that every `Robot` holds (the
-source of truth); `load_robot` resolves a name through `ikml.registry` (``conf/robot/<name>.yaml``)
-and instantiates it. The builders take millimetres and degrees (the units of DH tables and
-configs) and hand metres and radians to the model.
+source of truth); `from_package_urdf` finds the URDF inside an installed data package first (the
+real arms of ``conf/robot/``, from ``example-robot-data``: the ``[robots]`` extra); `load_robot`
+resolves a name through `ikml.registry` (``conf/robot/<name>.yaml``) and instantiates it. The
+builders take millimetres and degrees (the units of DH tables and configs) and hand metres and
+radians to the model.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import logging
 import xml.etree.ElementTree as ET
-from collections.abc import Sequence
-from pathlib import Path
+from collections.abc import Iterator, Sequence
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 import pytorch_kinematics as pk
@@ -20,9 +24,16 @@ import torch
 from ikml.robot.model import Robot
 from ikml.robot.transforms import homogeneous, rot_x, rot_y, rot_z
 
-__all__ = ["from_dh", "from_urdf", "load_robot"]
+__all__ = ["find_package_urdf", "from_dh", "from_package_urdf", "from_urdf", "load_robot"]
+
+log = logging.getLogger(__name__)
 
 _F64 = torch.float64
+#: the data packages whose URDFs the robot configs may name -> the pip extra that installs them
+#: and the folder (inside the installed files) that relative URDF paths start from
+URDF_PACKAGES = {
+    "example-robot-data": ("robots", "cmeel.prefix/share/example-robot-data/robots"),
+}
 
 
 def _dh_transform(alpha: float, a: float, d: float) -> np.ndarray:
@@ -125,7 +136,8 @@ def from_urdf(
         raise ValueError(f"URDF file not found: {str(path)!r}")
     text = path.read_text()
     try:
-        root_frame = pk.build_chain_from_urdf(text.encode())._root
+        with _parser_messages_logged():
+            root_frame = pk.build_chain_from_urdf(text.encode())._root
     except Exception as exc:  # pk raises assorted parser errors
         raise ValueError(f"could not parse URDF {str(path)!r}: {exc}") from exc
     origins = _urdf_origins_f64(text)
@@ -167,6 +179,89 @@ def from_urdf(
         "urdf_sha256": digest,
     }
     return Robot(chain, name or path.stem, limits, source)
+
+
+@contextlib.contextmanager
+def _parser_messages_logged() -> Iterator[None]:
+    """Route the URDF parser's complaints about tags it does not model (``<dynamics D=...>``,
+    ``<ros2_control>``: harmless for kinematics) to the debug log instead of stderr."""
+    from pytorch_kinematics.urdf_parser_py.xml_reflection import core
+
+    previous = core.on_error
+    core.on_error = lambda message: log.debug("URDF parser: %s", message)
+    try:
+        yield
+    finally:
+        core.on_error = previous
+
+
+def find_package_urdf(package: str, urdf: str) -> Path:
+    """The URDF file ``urdf`` (relative to the package's robots folder, e.g.
+    ``"panda_description/urdf/panda.urdf"``) inside the installed data package ``package``.
+
+    Found through the package's installed-files record (``importlib.metadata``), so it works for
+    any install location (venv, user site, conda) without importing the package.
+
+    Raises:
+        ValueError: the package is not one of `URDF_PACKAGES`, is not installed (the message
+            names the pip extra that installs it), or does not ship that file.
+    """
+    from importlib import metadata
+
+    if package not in URDF_PACKAGES:
+        raise ValueError(f"unknown URDF package {package!r}; known: {sorted(URDF_PACKAGES)}")
+    extra, folder = URDF_PACKAGES[package]
+    rel = PurePosixPath(urdf)
+    if rel.is_absolute() or ".." in rel.parts or rel.suffix != ".urdf":
+        raise ValueError(f"urdf must be a relative path to a .urdf file in {package}, got {urdf!r}")
+    try:
+        dist = metadata.distribution(package)
+    except metadata.PackageNotFoundError:
+        raise ValueError(
+            f"this robot is built from the URDF {urdf} of the {package} package, which is not "
+            f"installed; install it with `pip install 'ikml[{extra}]'` (or `pip install {package}`)"
+        ) from None
+    wanted = f"{folder}/{rel}"
+    for file in dist.files or ():
+        if str(PurePosixPath(*Path(str(file)).parts)) == wanted:
+            path = Path(dist.locate_file(file))
+            if path.is_file():
+                return path
+            break
+    shipped = sorted(
+        str(f)[len(folder) + 1 :]
+        for f in dist.files or ()
+        if str(f).endswith(".urdf") and str(f).startswith(folder)
+    )
+    raise ValueError(
+        f"{package} {dist.version} has no {urdf} (installed files incomplete?); it ships "
+        f"{len(shipped)} URDFs, e.g. {shipped[:5]}"
+    )
+
+
+def from_package_urdf(
+    package: str,
+    urdf: str,
+    end_link: str,
+    name: str,
+    root_link: str = "",
+    limits_deg: Sequence[Sequence[float]] | None = None,
+) -> Robot:
+    """A robot from a URDF shipped by an installed data package (`find_package_urdf`), built by
+    `from_urdf`. The robot's ``source`` names the package, its version and the relative path.
+
+    Args:
+        package: ``"example-robot-data"`` (the ``[robots]`` extra).
+        urdf: the file, relative to the package's robots folder.
+        end_link, root_link, name, limits_deg: as `from_urdf`.
+    """
+    from importlib import metadata
+
+    robot = from_urdf(find_package_urdf(package, urdf), end_link, root_link, name, limits_deg)
+    robot.source.update(
+        {"package": package, "package_version": metadata.version(package), "urdf": urdf}
+    )
+    return robot
 
 
 def _urdf_origins_f64(text: str) -> dict[str, dict[str, np.ndarray]]:

@@ -1,0 +1,156 @@
+"""The real arms of ``conf/robot/`` (panda, ur5, xarm7), from the URDFs that example-robot-data
+ships (the ``[robots]`` extra): FK held to pytorch-kinematics parsing the same file on its own and
+to roboticstoolbox's own Panda model, limits from the URDF, joints past the end link ignored, and a
+clear error naming the extra when the package is missing."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import math
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+import pytorch_kinematics as pk
+import torch
+
+from ikml.robot import find_package_urdf, from_package_urdf, load_robot
+
+ARMS = {  # config name -> (URDF in example-robot-data, end link, root link, dof)
+    "panda": ("panda_description/urdf/panda.urdf", "panda_link8", "panda_link0", 7),
+    "ur5": ("ur_description/urdf/ur5_robot.urdf", "tool0", "base_link", 6),
+    "xarm7": ("xarm_description/urdf/xarm7.urdf", "link_eef", "link_base", 7),
+}
+
+
+def _installed(dist: str) -> bool:
+    try:
+        importlib.metadata.distribution(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return False
+    return True
+
+
+needs_robots = pytest.mark.skipif(
+    not _installed("example-robot-data"),
+    reason="example-robot-data is not installed (the arms' URDFs): pip install -e '.[robots]'",
+)
+
+
+def _q(robot, n: int, seed: int) -> torch.Tensor:
+    return robot.sample_q(n, torch.Generator().manual_seed(seed))
+
+
+@needs_robots
+@pytest.mark.parametrize("name", sorted(ARMS))
+def test_arm_fk_matches_pytorch_kinematics_on_the_same_urdf(name):
+    urdf, end, root, dof = ARMS[name]
+    robot = load_robot(name)
+    assert robot.name == name and robot.dof == dof
+    path = find_package_urdf("example-robot-data", urdf)
+    # pk's own parse (rpy through float32: ~1e-8 m), independent of ikml's float64 re-read
+    oracle = pk.build_serial_chain_from_urdf(path.read_bytes(), end, root).to(dtype=torch.float64)
+    q = _q(robot, 256, 0)
+    ours = robot.fk_pose(q)
+    theirs = oracle.forward_kinematics(q).get_matrix()
+    torch.testing.assert_close(ours, theirs, atol=1e-6, rtol=0)
+    # the compiled chain against ikml's own float64 pk chain: exact to rounding
+    torch.testing.assert_close(ours, robot.fk_pk(q), atol=1e-12, rtol=0)
+    torch.testing.assert_close(robot.fk(q), ours[:, :3, 3], atol=1e-12, rtol=0)
+
+
+@needs_robots
+@pytest.mark.parametrize("name", sorted(ARMS))
+def test_arm_limits_come_from_the_urdf(name):
+    urdf, *_ = ARMS[name]
+    robot = load_robot(name)
+    root = ET.parse(find_package_urdf("example-robot-data", urdf)).getroot()
+    limits = {
+        j.get("name"): (float(j.find("limit").get("lower")), float(j.find("limit").get("upper")))
+        for j in root.iter("joint")
+        if j.get("type") == "revolute"
+    }
+    names = robot.chain.get_joint_parameter_names()
+    expected = torch.tensor([limits[n] for n in names], dtype=torch.float64)
+    torch.testing.assert_close(robot.limits, expected, atol=0, rtol=0)
+    q = _q(robot, 1000, 1)
+    assert bool(robot.within_limits(q).all())
+
+
+@needs_robots
+def test_panda_matches_roboticstoolbox_panda_model():
+    rtb = pytest.importorskip(
+        "roboticstoolbox", reason="roboticstoolbox-python not installed: pip install -e '.[bench]'"
+    )
+    model = rtb.models.Panda()  # its own xacro (rtb-data), not example-robot-data's file
+    q = _q(load_robot("panda"), 64, 2)
+    for end_link in ("panda_link8", "panda_hand_tcp"):
+        robot = load_robot({**_panda_cfg(), "end_link": end_link})
+        ets = model.ets(end="panda_link8")
+        ref = np.stack([ets.fkine(qi).A for qi in q.numpy()])
+        if end_link == "panda_hand_tcp":
+            # rtb's gripper frame: the hand (-45° about z) and 103.4 mm along its z
+            c, s = math.cos(-math.pi / 4), math.sin(-math.pi / 4)
+            tcp = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0.1034], [0, 0, 0, 1]])
+            ref = ref @ tcp
+        np.testing.assert_allclose(robot.fk_pose(q).numpy(), ref, atol=1e-9, rtol=0)
+
+
+def _panda_cfg() -> dict:
+    urdf, end, root, _ = ARMS["panda"]
+    return {
+        "_target_": "ikml.robot.from_package_urdf",
+        "name": "panda",
+        "package": "example-robot-data",
+        "urdf": urdf,
+        "end_link": end,
+        "root_link": root,
+    }
+
+
+@needs_robots
+def test_joints_past_the_end_link_are_ignored_and_prismatic_ones_before_it_refused():
+    hand = load_robot({**_panda_cfg(), "end_link": "panda_hand"})
+    assert hand.dof == 7  # the two prismatic fingers hang off the hand
+    flange = load_robot("panda")
+    q = _q(flange, 8, 3)
+    # the hand frame is the flange turned -45° about its z axis
+    rz = torch.tensor(
+        [[math.cos(-math.pi / 4), -math.sin(-math.pi / 4), 0.0],
+         [math.sin(-math.pi / 4), math.cos(-math.pi / 4), 0.0],
+         [0.0, 0.0, 1.0]], dtype=torch.float64)  # fmt: skip
+    torch.testing.assert_close(hand.fk_pose(q)[:, :3, :3], flange.fk_pose(q)[:, :3, :3] @ rz)
+    with pytest.raises(ValueError, match=r"prismatic.*revolute joints only"):
+        load_robot({**_panda_cfg(), "end_link": "panda_leftfinger"})
+
+
+@needs_robots
+def test_robot_hash_tells_the_arms_and_their_end_links_apart():
+    hashes = {load_robot(n).hash for n in ARMS} | {
+        load_robot({**_panda_cfg(), "end_link": "panda_hand_tcp"}).hash
+    }
+    assert len(hashes) == len(ARMS) + 1
+
+
+@needs_robots
+def test_package_urdf_path_must_stay_inside_the_package():
+    for bad in ("../../etc/passwd.urdf", "/abs/arm.urdf", "panda_description/urdf/panda.xml"):
+        with pytest.raises(ValueError, match="relative path"):
+            find_package_urdf("example-robot-data", bad)
+    with pytest.raises(ValueError, match=r"has no nothing/here\.urdf"):
+        find_package_urdf("example-robot-data", "nothing/here.urdf")
+
+
+def test_missing_package_names_the_extra(monkeypatch):
+    def missing(name):
+        raise importlib.metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(importlib.metadata, "distribution", missing)
+    with pytest.raises(ValueError, match=r"pip install 'ikml\[robots\]'"):
+        from_package_urdf("example-robot-data", "panda_description/urdf/panda.urdf",
+                          "panda_link8", "panda")  # fmt: skip
+    # through the config name too, as every stage builds it
+    with pytest.raises(ValueError, match=r"ikml\[robots\]"):
+        load_robot("panda")
+    with pytest.raises(ValueError, match="unknown URDF package"):
+        find_package_urdf("nope", "a.urdf")
