@@ -52,6 +52,27 @@ def test_grid_is_the_full_cartesian_product(iiwa7):
     assert grid_q(iiwa7, 8).shape == (8**7, 7)  # the paper's 2,097,152 rows
 
 
+def test_grid_takes_distinct_angles_of_one_turn_on_full_turn_joints():
+    from ikml.data.dataset import full_turn_joints
+    from ikml.robot import from_dh
+
+    # a 6-DOF arm whose joints 1 and 4 turn ±360° (as UR's): linspace would repeat -2π, 0, 2π
+    limits = [[-360, 360], [-90, 90], [-150, 150], [-360, 360], [-90, 90], [-180, 180]]
+    robot = from_dh("wide", [90, 0, 0, 90, -90, 0], [0, 400, 390, 0, 0, 0],
+                    [90, 0, 0, 110, 95, 80], limits, dof=6)  # fmt: skip
+    assert full_turn_joints(robot) == [0, 3, 5]  # ±180° is a full turn too
+    grid = grid_q(robot, 4)
+    assert grid.shape == (4**6, 6)
+    for j in (0, 3, 5):
+        values = torch.unique(grid[:, j])
+        assert values.numel() == 4
+        # one turn, evenly spaced, centred in the range: no two are the same physical angle
+        np.testing.assert_allclose(values.numpy(), np.pi * np.array([-0.75, -0.25, 0.25, 0.75]))
+    lo, hi = robot.limits[1].tolist()
+    np.testing.assert_allclose(torch.unique(grid[:, 1]).numpy(), np.linspace(lo, hi, 4))
+    assert bool(robot.within_limits(grid).all())
+
+
 def test_shapes_dtypes_and_split_sizes(tiny):
     assert tiny.q_train.shape == (1640, 7) and tiny.pos_train.shape == (1640, 3)
     assert tiny.q_test.shape == (547, 7) and tiny.pos_test.shape == (547, 3)  # round(0.25 * 2187)

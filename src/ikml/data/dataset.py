@@ -1,13 +1,15 @@
 """The paper's dataset: a joint-space grid with noise, its FK, a seeded train/test split.
 
-Rows are (θ1..θ7, x, y, z): ``grid_per_joint`` values per joint over its limits (linspace; 8 gives
-8^7 = 2,097,152 rows, the paper's "2,097,157"), plus uniform noise in ±``noise_rad`` on every angle,
-clipped back into the limits, then FK in float64 through the robot's fast kernel. A seeded random
-subsample of the rows is re-done through pytorch-kinematics (the source of truth) and the dataset
-is refused if the two disagree by more than `FK_CHECK_TOL_M`. One ``torch.Generator(data.seed)``
-draws, in this order, the noise, the ``max_rows`` subsample, the split and the check rows.
+Rows are (θ1..θn, x, y, z): ``grid_per_joint`` values per joint over its limits (linspace; 8 gives
+8^7 = 2,097,152 rows for a 7-DOF arm, the paper's "2,097,157"; 8^6 for a 6-DOF one; a joint that
+turns a full turn or more takes distinct angles of one turn, see `grid_q`), plus uniform noise in
+±``noise_rad`` on every angle, clipped back into the limits, then FK in float64 through the robot's
+fast kernel. A seeded random subsample of the rows is re-done through pytorch-kinematics (the source
+of truth) and the dataset is refused if the two disagree by more than `FK_CHECK_TOL_M`. One
+``torch.Generator(data.seed)`` draws, in this order, the noise, the ``max_rows`` subsample, the
+split and the check rows.
 
-On disk, ``<data_dir>/<robot.name>/<data.name>/`` holds ``q.npy`` (M, 7) float64 [rad],
+On disk, ``<data_dir>/<robot.name>/<data.name>/`` holds ``q.npy`` (M, n) float64 [rad],
 ``pos.npy`` (M, 3) float64 [m], ``split.npy`` (M,) bool (True = test row) and ``meta.json``.
 Writing is atomic: everything goes into a temporary sibling directory, ``meta.json`` last, and
 the directory is renamed into place last, so an interrupted run never leaves a directory that
@@ -49,6 +51,7 @@ __all__ = [
     "IKDataset",
     "data_spec",
     "ensure_dataset",
+    "full_turn_joints",
     "grid_q",
     "load_dataset",
     "make_dataset",
@@ -138,13 +141,30 @@ def _path(robot: Robot, spec: Mapping[str, Any], data_dir: str | Path) -> Path:
 
 
 # ---------------------------------------------------------------------------- generation
+def full_turn_joints(robot: Robot) -> list[int]:
+    """0-based indices of the joints whose range spans a full turn or more (UR's ±2π)."""
+    span = robot.limits[:, 1] - robot.limits[:, 0]
+    return [int(j) for j in torch.nonzero(span >= 2 * math.pi - 1e-9).flatten()]
+
+
 def grid_q(robot: Robot, grid_per_joint: int) -> Tensor:
-    """The full joint grid: (grid_per_joint ** dof, dof) float64 [rad], linspace over each joint's
-    limits, the last joint varying fastest."""
-    axes = [
-        torch.linspace(float(lo), float(hi), grid_per_joint, dtype=_F64)
-        for lo, hi in robot.limits.tolist()
-    ]
+    """The full joint grid: (grid_per_joint ** dof, dof) float64 [rad], the last joint varying
+    fastest.
+
+    Each joint takes ``grid_per_joint`` values: linspace over its limits (the paper's grid), or,
+    for a joint whose range spans a full turn (`full_turn_joints`), that many distinct angles of
+    one turn centred in the range (a linspace over [-2π, 2π] would repeat one angle at -2π, 0 and
+    2π, and at 3 values give a single pose).
+    """
+    wide = set(full_turn_joints(robot))
+    axes = []
+    for j, (lo, hi) in enumerate(robot.limits.tolist()):
+        if j in wide:
+            mid = 0.5 * (lo + hi)
+            frac = (torch.arange(grid_per_joint, dtype=_F64) + 0.5) / grid_per_joint - 0.5
+            axes.append(mid + 2 * math.pi * frac)
+        else:
+            axes.append(torch.linspace(float(lo), float(hi), grid_per_joint, dtype=_F64))
     grid = torch.cartesian_prod(*axes)
     return grid.reshape(-1, robot.dof)  # cartesian_prod of one axis is 1-D
 
@@ -239,6 +259,7 @@ def _meta(
         "grid": {
             "per_joint": spec["grid_per_joint"],
             "full_rows": spec["grid_per_joint"] ** robot.dof,
+            "full_turn_joints": full_turn_joints(robot),
         },
         "noise": {
             "kind": "uniform",
@@ -341,6 +362,10 @@ def _mismatch(robot: Robot, spec: dict, meta: dict) -> str | None:
             f"it was generated for robot {meta.get('robot', {}).get('name')!r} with hash "
             f"{have!r}, but the configured robot {robot.name!r} has hash {robot.hash!r}"
         )
+    # datasets written before the full-turn rule lack the key: for them it was []
+    turns = meta.get("grid", {}).get("full_turn_joints", [])
+    if turns != full_turn_joints(robot):
+        return f"its grid treats joints {turns} as full turns, this ikml {full_turn_joints(robot)}"
     data = meta.get("data", {})
     diff = {k: (data.get(k), spec[k]) for k in _CONTENT_KEYS if data.get(k) != spec[k]}
     if diff or data.get("config_hash") != _config_hash(spec):
