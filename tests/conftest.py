@@ -25,6 +25,8 @@ TINY_MODELS = {
     "knn": [],
     "ffnn": TINY_FFNN,
     "ffnn_fk": TINY_FFNN,
+    "knn_pose": [],
+    "ffnn_pose": TINY_FFNN,
 }
 
 

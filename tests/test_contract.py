@@ -9,6 +9,9 @@
 - other target kinds: pose (B, 4, 4) and axis (B, 6) targets are solved, or refused by a
   ValueError that names the kind before any work is done.
 
+Methods built on a pose predictor (``knn_pose``, ``ffnn_pose`` and their hybrids) take pose targets
+where the others take positions, and refuse position targets by name.
+
 Budgets are cut to a few iterations through each method's own options (the checks are about the
 contract, not about how well a method solves), and the learned predictors and hybrids load tiny
 checkpoints trained on data=tiny (`tiny_checkpoints` in conftest).
@@ -20,7 +23,9 @@ import pytest
 import torch
 
 import ikml
+from ikml.models.base import input_kind
 from ikml.registry import conf_dir, method_group
+from ikml.solvers import Pipeline
 from ikml.types import IKProblem
 
 METHODS = ikml.available_methods()
@@ -65,6 +70,14 @@ def _problem(robot, kind: str, dtype=torch.float64, device="cpu") -> tuple[IKPro
     return IKProblem(robot, targets.to(dtype), history=True), q
 
 
+def _native_kind(solver) -> str:
+    """The target kind a method is held to first: a pose predictor's (or its hybrid's) poses,
+    else positions."""
+    first = solver.stages[0] if isinstance(solver, Pipeline) else solver
+    predictor = getattr(first, "predictor", None)
+    return "pose" if predictor is not None and input_kind(predictor) == "pose" else "position"
+
+
 def _seeds(robot, device="cpu") -> torch.Tensor:
     return robot.sample_q(B * 2, torch.Generator().manual_seed(5)).reshape(B, 2, -1).to(device)
 
@@ -75,23 +88,33 @@ def test_every_method_is_covered():
 
 @pytest.mark.parametrize("method", METHODS)
 def test_result_shapes_dtypes_limits_and_honest_errors(method, solvers, iiwa7, device):
-    problem, _ = _problem(iiwa7, "position", device=device)
+    kind = _native_kind(solvers[method])
+    problem, _ = _problem(iiwa7, kind, device=device)
     res = solvers[method].solve(problem, generator=torch.Generator(device).manual_seed(0))
     n = iiwa7.dof
     assert res.q.shape == (B, n) and res.q.dtype == torch.float64
     assert res.err_mm.shape == (B,) and res.err_mm.dtype == problem.targets.dtype
     assert res.success.shape == (B,) and res.success.dtype == torch.bool
     assert res.iterations.shape == (B,) and not res.iterations.is_floating_point()
-    assert res.rot_err_deg is None
+    assert (res.rot_err_deg is None) == (kind == "position")
     for t in (res.q, res.err_mm, res.success, res.iterations):
         assert t.device == problem.targets.device
     if res.history_mm is not None:
         assert res.history_mm.ndim == 2 and res.history_mm.shape[1] == B
     assert bool(iiwa7.within_limits(res.q).all())
     assert res.time_s >= 0.0 and all(v >= 0.0 for v in res.stage_times_s.values())
-    err_m, _ = problem.errors(res.q)
+    err_m, rot_rad = problem.errors(res.q)
     torch.testing.assert_close(res.err_mm.double(), err_m * 1000.0, rtol=1e-9, atol=1e-9)
-    assert torch.equal(res.success, problem.converged(err_m, None))
+    assert torch.equal(res.success, problem.converged(err_m, rot_rad))
+
+
+def test_pose_predictor_methods_refuse_position_targets_by_name(solvers, iiwa7):
+    pose_methods = [m for m in METHODS if _native_kind(solvers[m]) == "pose"]
+    assert {"knn_pose", "ffnn_pose", "knn_pose_lm", "ffnn_pose_lm"} <= set(pose_methods)
+    problem, _ = _problem(iiwa7, "position")
+    for method in pose_methods:
+        with pytest.raises(ValueError, match=r"pose targets \(B, 4, 4\) only, got position"):
+            solvers[method].solve(problem, generator=torch.Generator().manual_seed(0))
 
 
 def test_float32_targets_give_float32_errors(solvers, iiwa7):
@@ -103,7 +126,7 @@ def test_float32_targets_give_float32_errors(solvers, iiwa7):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_seeded_runs_repeat_and_inputs_stay_untouched(method, solvers, iiwa7):
-    problem, _ = _problem(iiwa7, "position")
+    problem, _ = _problem(iiwa7, _native_kind(solvers[method]))
     targets_before = problem.targets.clone()
     for seeds in (None, _seeds(iiwa7)):
         seeds_before = None if seeds is None else seeds.clone()

@@ -7,6 +7,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 import ikml
+from ikml.models.base import input_kind
 from ikml.registry import conf_dir, options
 from ikml.solvers import Pipeline
 from ikml.types import IKProblem
@@ -25,6 +26,8 @@ def test_hybrid_solves_reachable_targets(name, tiny_checkpoints, targets, iiwa7,
     monkeypatch.setenv("IKML_ROOT", str(tiny_checkpoints))
     solver = ikml.get_solver(name)
     assert isinstance(solver, Pipeline) and solver.name == name
+    if input_kind(solver.stages[0].predictor) == "pose":  # a full-pose hybrid: pose targets
+        targets = iiwa7.fk_pose(iiwa7.sample_q(48, torch.Generator().manual_seed(77)))
     problem = IKProblem(iiwa7, targets)
     res = solver.solve(problem, generator=torch.Generator().manual_seed(0))
     if solver.stages[1].refine_joints is not None:

@@ -5,6 +5,10 @@ method, success = error < 1 mm. Per-target mode times each target alone, as the 
 ``eval.batch=true`` solves all targets in one batched call and reports throughput. Sphere targets
 that even a strong reference solve cannot reach are counted (``n_unreachable``): they fail for every
 method alike.
+
+``eval.targets=pose`` (or ``axis``) runs the same protocol on full flange poses (B, 4, 4) (or
+position + tool-axis direction, (B, 6)) of joint vectors uniform within the limits; success then
+also needs the rotation error below ``eval.rot_tol_deg``, and the rows carry rotation columns.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot
 from ikml.solvers import LevenbergMarquardt, Solver
 from ikml.tables.table5 import TABLE5_COLUMNS, convergence_curve, pad_histories, table5_row
+from ikml.targets import TARGET_KINDS
 from ikml.types import IKProblem
 
 __all__ = ["evaluate", "main", "validate"]
@@ -64,6 +69,11 @@ def validate(cfg: DictConfig) -> None:
     get_int(cfg, "eval.solve_seed", 0)
     get_int(cfg, "eval.warmup", 0)
     get_float(cfg, "eval.tol_mm", positive=True)
+    get_float(cfg, "eval.rot_tol_deg", positive=True)
+    if cfg.eval.get("targets") not in TARGET_KINDS:
+        raise ValueError(
+            f"eval.targets must be one of {list(TARGET_KINDS)}, got {cfg.eval.get('targets')!r}"
+        )
     for flag in ("batch", "reference_check"):
         if not isinstance(cfg.eval.get(flag), bool):
             raise ValueError(f"eval.{flag} must be true or false, got {cfg.eval.get(flag)!r}")
@@ -88,18 +98,21 @@ def _method(cfg: DictConfig) -> tuple[str, DictConfig]:
     return chosen[0], cfg[chosen[0]]
 
 
-def reference_reachable(robot: Robot, targets: torch.Tensor, tol_mm: float) -> torch.Tensor:
+def reference_reachable(
+    robot: Robot, targets: torch.Tensor, tol_mm: float, rot_tol_deg: float = 1.0
+) -> torch.Tensor:
     """(B,) bool: targets a strong LM (50 iterations, 1 + 16 + 64 + 256 seeds) solves. The rest
     are treated as outside the reachable set."""
     strong = LevenbergMarquardt(name="reference", max_iters=50, retries=[16, 64, 256])
     gen = torch.Generator(targets.device).manual_seed(0)
-    return strong.solve(IKProblem(robot, targets, tol_mm=tol_mm), generator=gen).success
+    problem = IKProblem(robot, targets, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
+    return strong.solve(problem, generator=gen).success
 
 
 def _solve_per_target(solver: Solver, robot: Robot, targets, cfg) -> dict[str, Any]:
     device = targets.device
     problems = [
-        IKProblem(robot, targets[i : i + 1], tol_mm=cfg.tol_mm, history=True)
+        IKProblem(robot, targets[i : i + 1], cfg.tol_mm, cfg.rot_tol_deg, history=True)
         for i in range(targets.shape[0])
     ]
     for _ in range(int(cfg.warmup)):
@@ -126,7 +139,7 @@ def _solve_per_target(solver: Solver, robot: Robot, targets, cfg) -> dict[str, A
 
 def _solve_batch(solver: Solver, robot: Robot, targets, cfg) -> dict[str, Any]:
     device = targets.device
-    problem = IKProblem(robot, targets, tol_mm=cfg.tol_mm, history=True)
+    problem = IKProblem(robot, targets, cfg.tol_mm, cfg.rot_tol_deg, history=True)
     for _ in range(int(cfg.warmup)):
         solver.solve(problem, generator=torch.Generator(device).manual_seed(0))
     gen = torch.Generator(device).manual_seed(int(cfg.solve_seed))
@@ -160,21 +173,28 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     )
     targets = targets.to(device=device, dtype=torch.float64)
     reachable = (
-        reference_reachable(robot, targets, ecfg.tol_mm)
+        reference_reachable(robot, targets, ecfg.tol_mm, ecfg.rot_tol_deg)
         if ecfg.reference_check
         else torch.ones(targets.shape[0], dtype=torch.bool, device=device)
     )
 
     run = (_solve_batch if ecfg.batch else _solve_per_target)(solver, robot, targets, ecfg)
-    problem = IKProblem(robot, targets, tol_mm=ecfg.tol_mm)
+    problem = IKProblem(robot, targets, tol_mm=ecfg.tol_mm, rot_tol_deg=ecfg.rot_tol_deg)
     scored = problem.result(run["q"].to(device))
     limit_ok = robot.within_limits(run["q"])
     row = {
         "method": ecfg.get("label") or getattr(solver, "name", group),
         "mode": "batch" if ecfg.batch else "per_target",
         "robot": robot.name,
+        "targets": problem.kind,
         **table5_row(
-            scored.err_mm, scored.success, run["iterations"], run["time_s"], limit_ok, reachable
+            scored.err_mm,
+            scored.success,
+            run["iterations"],
+            run["time_s"],
+            limit_ok,
+            reachable,
+            scored.rot_err_deg,
         ),
         "n_unreachable": int((~reachable).sum()),
         "time_s": float(run["time_s"].sum()),
@@ -187,6 +207,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         with atomic_path(out_dir / "history_mm.npy") as tmp, tmp.open("wb") as f:
             np.save(f, run["history_mm"].numpy())
         write_json_atomic(out_dir / "convergence.json", curve)
+    rot_deg = scored.rot_err_deg
     write_json_atomic(
         out_dir / "metrics.json",
         {
@@ -199,6 +220,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
             "targets_m": targets.cpu().tolist(),
             "q": run["q"].cpu().tolist(),
             "err_mm": scored.err_mm.cpu().tolist(),
+            "rot_err_deg": None if rot_deg is None else rot_deg.cpu().tolist(),
             "success": scored.success.cpu().tolist(),
             "reachable": reachable.cpu().tolist(),
         },
@@ -206,8 +228,9 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     upsert_csv(
         Path(cfg.paths.log_dir) / "table5.csv",
         row,
-        key=("robot", "method", "mode"),
+        key=("robot", "method", "mode", "targets"),
         columns=TABLE5_COLUMNS,
+        key_defaults={"targets": "position"},  # rows from before pose targets
     )
     _tensorboard(out_dir / "tensorboard", row, curve)
     metrics = {f"eval/{k}": v for k, v in row.items() if isinstance(v, int | float)}

@@ -188,21 +188,27 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 
 def upsert_csv(
-    path: str | os.PathLike, row: dict[str, Any], key: Sequence[str], columns: Sequence[str]
+    path: str | os.PathLike,
+    row: dict[str, Any],
+    key: Sequence[str],
+    columns: Sequence[str],
+    key_defaults: dict[str, str] | None = None,
 ) -> None:
     """Insert ``row`` into the CSV table at ``path``, replacing the row with the same ``key``
     values; columns are ``columns`` in that order. Read-modify-write under `file_lock`, so
-    concurrent writers never lose each other's rows; written atomically."""
+    concurrent writers never lose each other's rows; written atomically. ``key_defaults``: the
+    value a key column has in rows written before it existed (empty there)."""
     path = Path(path)
+    defaults = key_defaults or {}
+
+    def key_of(r: dict[str, Any]) -> tuple:
+        return tuple(str(r.get(k) or defaults.get(k, "")) for k in key)
+
     with file_lock(path):
         rows: list[dict[str, Any]] = []
         if path.is_file():
             with path.open(newline="") as f:
-                rows = [
-                    r
-                    for r in csv.DictReader(f)
-                    if tuple(r.get(k) for k in key) != tuple(str(row[k]) for k in key)
-                ]
+                rows = [r for r in csv.DictReader(f) if key_of(r) != key_of(row)]
         rows.append({c: row.get(c, "") for c in columns})
         buf = io.StringIO()
         writer = csv.DictWriter(buf, fieldnames=list(columns), extrasaction="ignore")

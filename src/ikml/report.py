@@ -38,6 +38,7 @@ log = logging.getLogger(__name__)
 # (header, our column, the paper's key): a cell shows ours when the column is set, else the paper's
 T4_COLUMNS = [
     ("model", "model", None),
+    ("inputs", "inputs", None),
     ("r²", "r2", None),
     ("r² (paper)", None, "r2"),
     ("abs r² (paper's quirk)", "r2_abs", None),
@@ -47,6 +48,8 @@ T4_COLUMNS = [
     ("avg fitness mm", "fitness_mm", None),
     ("p50 mm", "fitness_mm_p50", None),
     ("avg fitness mm (paper)", None, "fitness_mm"),
+    ("avg rot deg", "rot_fitness_deg", None),
+    ("p50 rot deg", "rot_fitness_deg_p50", None),
     ("train s", "train_time_s", None),
     ("infer s / 10⁴", "infer_time_s_per_1e4", None),
     ("tree depth", "tree_depth", None),
@@ -54,6 +57,7 @@ T4_COLUMNS = [
 T5_COLUMNS = [
     ("method", "method", None),
     ("mode", "mode", None),
+    ("targets", "targets", None),
     ("n", "n_targets", None),
     ("iters", "iterations", None),
     ("iters (paper)", None, "iterations"),
@@ -63,6 +67,8 @@ T5_COLUMNS = [
     ("avg mm", "avg_fitness_mm", None),
     ("weighted mm", "weighted_fitness_mm", None),
     ("SD mm", "sd_mm", None),
+    ("p50 rot deg", "rot_err_deg_p50", None),
+    ("worst rot deg", "worst_rot_err_deg", None),
     ("best s", "best_time_s", None),
     ("worst s", "worst_time_s", None),
     ("avg s", "avg_time_s", None),
@@ -99,15 +105,19 @@ def _fmt(value: Any) -> str:
     return f"{v:.4g}"
 
 
-def _newest_runs(log_dir: Path, task: str) -> dict[str, Path]:
-    """method name -> newest run directory of ``task`` holding a metrics.json."""
+def _newest_runs(log_dir: Path, task: str, robot: str) -> dict[str, Path]:
+    """``"method (mode)"`` (``"method (mode, pose)"`` for pose and axis targets) -> the newest
+    run directory of ``task`` on ``robot`` holding a metrics.json."""
     found: dict[str, tuple[float, Path]] = {}
     for metrics in (log_dir / task).glob("**/metrics.json"):
         try:
             row = json.loads(metrics.read_text())["row"]
         except (KeyError, ValueError):
             continue
-        key = f"{row['method']} ({row['mode']})"
+        if row.get("robot", robot) != robot:
+            continue
+        kind = row.get("targets") or "position"
+        key = f"{row['method']} ({row['mode']}{'' if kind == 'position' else ', ' + kind})"
         stamp = metrics.stat().st_mtime
         if key not in found or stamp > found[key][0]:
             found[key] = (stamp, metrics.parent)
@@ -125,7 +135,7 @@ def _tree_figure(ckpt_dir: Path, robot: Robot):
     return plot_tree_layers(load_predictor(folder, robot))
 
 
-def tuning_table(log_dir: Path) -> dict[str, list[dict[str, Any]]]:
+def tuning_table(log_dir: Path, robot: str | None = None) -> dict[str, list[dict[str, Any]]]:
     """Aggregate the section III.A tuning sweeps (``conf/sweep/``) from their multirun jobs.
 
     Jobs of one multirun that differ only in ``eval.solve_seed`` are the repeated runs of one
@@ -133,6 +143,8 @@ def tuning_table(log_dir: Path) -> dict[str, list[dict[str, Any]]]:
     stated here and nowhere else (the sweep configs carry no aggregation keys): the best fitness
     of the runs (a run's fitness is its mean final error over the targets [mm]) and the mean
     time of the fastest two runs [s]. Jobs are recognised by the ``tuning`` node a sweep adds.
+
+    Only the jobs on ``robot`` (a name) count when it is given.
 
     Returns:
         sweep name -> rows ``{params: {key: value}, best_fitness_mm, time_s, runs}``.
@@ -143,7 +155,7 @@ def tuning_table(log_dir: Path) -> dict[str, list[dict[str, Any]]]:
         name = None
         for metrics in sorted(sweep_dir.glob("*/metrics.json")):
             m = json.loads(metrics.read_text())
-            if not m.get("tuning"):
+            if not m.get("tuning") or robot not in (None, m["row"].get("robot", robot)):
                 continue
             params = {}
             for o in m.get("overrides", []):
@@ -202,7 +214,7 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
     )
 
     t5 = [r for r in _read_csv(log_dir / "table5.csv") if r.get("robot", robot.name) == robot.name]
-    t5.sort(key=lambda r: (r["mode"] != "per_target", r["method"]))
+    t5.sort(key=lambda r: (r.get("targets") or "position", r["mode"] != "per_target", r["method"]))
     rows5 = [_row(T5_COLUMNS, r, paper_table5_row(r["method"])) for r in t5]
     sections.append(
         ("Table 5: methods on the paper's protocol", *_table([c[0] for c in T5_COLUMNS], rows5))
@@ -219,7 +231,7 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
     from ikml.viz.convergence import plot_convergence_grid
     from ikml.viz.tuning import plot_tuning
 
-    runs = _newest_runs(log_dir, "eval")
+    runs = _newest_runs(log_dir, "eval", robot.name)
     curves = {}
     for key, run in runs.items():
         path = run / "convergence.json"
@@ -250,7 +262,7 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
     tree = _tree_figure(ckpt_dir, robot)
     if tree is not None:
         figures["tree"] = png_bytes(tree)
-    for name, rows in tuning_table(log_dir).items():
+    for name, rows in tuning_table(log_dir, robot.name).items():
         fig = plot_tuning(name, rows)
         if fig is not None:
             figures[f"tuning: {name}"] = png_bytes(fig)

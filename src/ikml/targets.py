@@ -10,10 +10,13 @@ paper's literal law for the comparison of Figure 3.
 
 Both sphere samplers can return unreachable targets (the sphere is an upper bound on the reach;
 the joint limits cut holes in it). `sample_reachable` returns FK of joint vectors uniform within
-the limits, so every target has a solution.
+the limits, so every target has a solution; `sample_reachable_kind` gives those as full poses
+(B, 4, 4) or partial poses (B, 6: position + the direction of the flange's tool axis), the
+targets of full- and partial-pose IK (`ikml.types.IKProblem`).
 
 The ``*Sampler`` classes wrap these functions behind one ``sample(robot, n, generator)`` method
-so configs can pick a target distribution by ``_target_``.
+so configs can pick a target distribution by ``_target_``; each has a ``kind`` (`TARGET_KINDS`):
+the sphere samplers draw positions only, `ReachableSampler` any kind.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from torch import Tensor
 from ikml.robot import Robot
 
 __all__ = [
+    "TARGET_KINDS",
     "PaperEq5Sampler",
     "ReachableSampler",
     "Sampler",
@@ -34,10 +38,25 @@ __all__ = [
     "sample_ball",
     "sample_paper_eq5",
     "sample_reachable",
+    "sample_reachable_kind",
     "sample_sphere",
 ]
 
 _F64 = torch.float64
+#: the target kinds of `ikml.types.IKProblem`: positions (B, 3), poses (B, 4, 4), position + tool
+#: axis direction (B, 6)
+TARGET_KINDS = ("position", "pose", "axis")
+
+
+def _check_kind(kind: str, allowed: tuple[str, ...], who: str) -> str:
+    if kind not in allowed:
+        hint = (
+            "; pose and axis targets come from ikml.targets.ReachableSampler (reachable poses)"
+            if kind in TARGET_KINDS
+            else ""
+        )
+        raise ValueError(f"{who} draws {' or '.join(allowed)} targets, not {kind!r}{hint}")
+    return kind
 
 
 def _device(generator: torch.Generator | None, device: torch.device | str | None) -> torch.device:
@@ -140,9 +159,41 @@ def sample_reachable(
     return targets.to(dtype), q.to(dtype)
 
 
+def sample_reachable_kind(
+    robot: Robot,
+    n: int,
+    kind: str,
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype = _F64,
+    device: torch.device | str | None = None,
+    tool_axis: tuple[float, float, float] = (0.0, 0.0, 1.0),
+) -> tuple[Tensor, Tensor]:
+    """n reachable targets of a kind (`TARGET_KINDS`): FK of joint vectors uniform within the
+    limits (float64), as positions (n, 3) [m], flange poses (n, 4, 4), or positions + the unit
+    direction of the flange axis ``tool_axis`` (n, 6). The same generator state gives the same
+    joint vectors for every kind.
+
+    Returns:
+        targets, and the joint vectors q (n, dof) [rad] that reach them.
+    """
+    _check_kind(kind, TARGET_KINDS, "sample_reachable_kind")
+    if kind == "position":
+        return sample_reachable(robot, n, generator, dtype, device)
+    n = _check_n(n)
+    device = _device(generator, device)
+    q = robot.sample_q(n, generator=generator, dtype=_F64, device=device)
+    pose = robot.fk_pose_unchecked(q) if n else q.new_zeros(0, 4, 4)
+    if kind == "pose":
+        return pose.to(dtype), q.to(dtype)
+    axis = torch.as_tensor(tool_axis, dtype=_F64, device=device)
+    direction = pose[:, :3, :3] @ (axis / torch.linalg.norm(axis))
+    return torch.cat([pose[:, :3, 3], direction], dim=1).to(dtype), q.to(dtype)
+
+
 @runtime_checkable
 class Sampler(Protocol):
-    """A distribution of IK targets: ``sample(robot, n, generator) -> (n, 3) [m]``."""
+    """A distribution of IK targets: ``sample(robot, n, generator)`` -> (n, 3) [m] positions,
+    or the sampler's other ``kind`` of targets (`TARGET_KINDS`)."""
 
     name: str
 
@@ -158,9 +209,14 @@ class Sampler(Protocol):
 
 @dataclass(frozen=True)
 class SphereSampler:
-    """Targets uniform in the volume of the workspace sphere (`sample_sphere`)."""
+    """Targets uniform in the volume of the workspace sphere (`sample_sphere`); positions only
+    (``kind`` other than ``"position"`` is a ValueError naming the sampler that has it)."""
 
     name: str = "sphere"
+    kind: str = "position"
+
+    def __post_init__(self) -> None:
+        _check_kind(self.kind, ("position",), f"the {self.name} sampler")
 
     def sample(self, robot, n, generator=None, dtype=_F64, device=None) -> Tensor:
         """(n, 3) [m]."""
@@ -169,9 +225,14 @@ class SphereSampler:
 
 @dataclass(frozen=True)
 class PaperEq5Sampler:
-    """Targets by the paper's literal eq. 5 (`sample_paper_eq5`), for comparison only."""
+    """Targets by the paper's literal eq. 5 (`sample_paper_eq5`), for comparison only;
+    positions only."""
 
     name: str = "paper_eq5"
+    kind: str = "position"
+
+    def __post_init__(self) -> None:
+        _check_kind(self.kind, ("position",), f"the {self.name} sampler")
 
     def sample(self, robot, n, generator=None, dtype=_F64, device=None) -> Tensor:
         """(n, 3) [m]."""
@@ -180,10 +241,20 @@ class PaperEq5Sampler:
 
 @dataclass(frozen=True)
 class ReachableSampler:
-    """Reachable targets: FK of joint vectors uniform within the limits (`sample_reachable`)."""
+    """Reachable targets: FK of joint vectors uniform within the limits
+    (`sample_reachable_kind`), as positions (n, 3) [m], poses (n, 4, 4) or positions + the
+    direction of the flange axis ``tool_axis`` (n, 6), by ``kind``."""
 
     name: str = "reachable"
+    kind: str = "position"
+    tool_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+
+    def __post_init__(self) -> None:
+        _check_kind(self.kind, TARGET_KINDS, f"the {self.name} sampler")
+        object.__setattr__(self, "tool_axis", tuple(float(v) for v in self.tool_axis))
 
     def sample(self, robot, n, generator=None, dtype=_F64, device=None) -> Tensor:
-        """(n, 3) [m]; use `sample_reachable` to get the joint vectors too."""
-        return sample_reachable(robot, n, generator, dtype, device)[0]
+        """(n, 3), (n, 4, 4) or (n, 6) by ``kind``; use `sample_reachable_kind` to get the
+        joint vectors too."""
+        return sample_reachable_kind(robot, n, self.kind, generator, dtype, device,
+                                     self.tool_axis)[0]  # fmt: skip

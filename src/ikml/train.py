@@ -30,7 +30,7 @@ import ikml
 from ikml import cli
 from ikml.config import build, get_int
 from ikml.files import upsert_csv, write_json_atomic
-from ikml.models.base import Predictor, TrainData, save_checkpoint
+from ikml.models.base import Predictor, TrainData, input_kind, save_checkpoint
 from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot, load_robot
 from ikml.tables.table4 import TABLE4_COLUMNS, fitness_mm, fitness_targets, regression_metrics
@@ -38,6 +38,17 @@ from ikml.tables.table4 import TABLE4_COLUMNS, fitness_mm, fitness_targets, regr
 __all__ = ["main", "train", "upsert_table4", "validate"]
 
 log = logging.getLogger(__name__)
+
+# the metrics the command line prints after a run
+_SUMMARY_KEYS = (
+    "r2",
+    "r2_angle",
+    "mse_rad2",
+    "fitness_mm",
+    "fitness_mm_p50",
+    "rot_fitness_deg",
+    "train_time_s",
+)
 
 
 def upsert_table4(path: Path, row: dict[str, Any]) -> None:
@@ -87,9 +98,11 @@ def evaluate_predictor(
     predictor: Predictor, robot: Robot, data: TrainData, n_fitness_targets: int, fitness_seed: int
 ) -> dict[str, float]:
     """The Table 4 metrics: validation r² (plain, |r²|, angle-aware) and MSE [rad²]; fitness on
-    ``n_fitness_targets`` seeded reachable targets [mm]; inference time per 10^4 targets [s]."""
-    metrics = regression_metrics(predictor.predict(data.pos_val), data.q_val)
-    targets = fitness_targets(robot, n_fitness_targets, fitness_seed)
+    ``n_fitness_targets`` seeded reachable targets [mm] (pose predictors: their poses, and the
+    rotation error [deg]); inference time per 10^4 targets [s]."""
+    inputs = input_kind(predictor)
+    metrics = regression_metrics(predictor.predict(data.targets("val", inputs, robot)), data.q_val)
+    targets = fitness_targets(robot, n_fitness_targets, fitness_seed, inputs)
     metrics.update(fitness_mm(robot, predictor.predict(targets), targets))
     metrics["infer_time_s_per_1e4"] = _inference_time_s(predictor, targets[:10_000])
     return metrics
@@ -138,6 +151,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         "ikml_version": ikml.__version__,
         "name": str(cfg.label),
         "kind": predictor.kind,
+        "inputs": input_kind(predictor),
         "class": f"{type(predictor).__module__}.{type(predictor).__qualname__}",
         "robot": robot.name,
         "robot_hash": robot.hash,
@@ -166,6 +180,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         "robot": robot.name,
         "model": cfg.label,
         "kind": predictor.kind,
+        "inputs": input_kind(predictor),
         "dataset_id": ds.id,
         "checkpoint": str(save_dir),
         "n_fitness_targets": int(cfg.n_fitness_targets),
@@ -194,12 +209,7 @@ def main(cfg: DictConfig) -> float:
         log.info("seed set to %d", seed)
         metrics = train(cfg)
     print(
-        f"{cfg.label}: "
-        + ", ".join(
-            f"{k}={metrics[k]:.4g}"
-            for k in ("r2", "r2_angle", "mse_rad2", "fitness_mm", "fitness_mm_p50", "train_time_s")
-            if k in metrics
-        )
+        f"{cfg.label}: " + ", ".join(f"{k}={metrics[k]:.4g}" for k in _SUMMARY_KEYS if k in metrics)
     )
     return float(metrics.get("fitness_mm", float("nan")))
 

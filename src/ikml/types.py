@@ -503,6 +503,9 @@ class IKResult:
         stage_times_s: wall time per stage of a pipeline [s].
         history_mm: (T, B) best error so far after each iteration [mm], or None.
         rot_err_deg: (B,) orientation error [deg] for pose and axis targets, else None.
+        candidates: (B, S, n) [rad] the ranked candidates (best first, ``q`` among them) that a
+            one-shot stage hands on to the next stage of a `Pipeline` as its seeds, or None
+            (then the next stage starts from ``q``).
     """
 
     q: Tensor
@@ -513,6 +516,7 @@ class IKResult:
     stage_times_s: dict[str, float] = field(default_factory=dict)
     history_mm: Tensor | None = None
     rot_err_deg: Tensor | None = None
+    candidates: Tensor | None = None
 
     @property
     def success_rate(self) -> float:
@@ -529,6 +533,10 @@ class IKResult:
                 [torch.cat([h, h[-1:].expand(t_max - h.shape[0], -1)])
                  for h in (p.history_mm for p in parts)], dim=1)  # fmt: skip
         rot = None if parts[0].rot_err_deg is None else torch.cat([p.rot_err_deg for p in parts])
+        cands = None
+        if all(p.candidates is not None for p in parts):
+            s_min = min(p.candidates.shape[1] for p in parts)
+            cands = torch.cat([p.candidates[:, :s_min] for p in parts])
         times: dict[str, float] = {}
         for p in parts:
             for k, v in p.stage_times_s.items():
@@ -542,6 +550,7 @@ class IKResult:
             stage_times_s=times,
             history_mm=hist,
             rot_err_deg=rot,
+            candidates=cands,
         )
 
     def __repr__(self) -> str:

@@ -32,13 +32,19 @@ from ikml.robot import Robot
 
 __all__ = [
     "FORMAT_VERSION",
+    "INPUT_KINDS",
     "PREDICTOR_CLASSES",
     "Normalizer",
     "Predictor",
     "TrainData",
+    "check_input_kind",
     "content_sha256",
+    "input_features",
+    "input_kind",
     "load_predictor",
     "model_file",
+    "pose_features",
+    "pose_from_features",
     "read_meta",
     "save_checkpoint",
 ]
@@ -65,9 +71,78 @@ _LOAD_FIELDS = (
 _MODEL_FILE = re.compile(r"model(\.[0-9a-f]{12})?\.(skops|ckpt)")
 
 
+#: what a predictor maps to joints (its ``inputs``) -> the width of the feature vector it learns
+#: from: ``position`` (B, 3) flange positions; ``pose`` (B, 4, 4) flange poses, as position and the
+#: first two columns of the rotation (`pose_features`)
+INPUT_KINDS = {"position": 3, "pose": 9}
+#: the target shapes of each input kind, for messages
+_INPUT_SHAPES = {"position": "(B, 3) positions [m]", "pose": "(B, 4, 4) poses"}
+
+
+def check_input_kind(inputs: Any) -> str:
+    """``inputs`` if it is one of `INPUT_KINDS`, else ValueError naming it."""
+    if inputs not in INPUT_KINDS:
+        raise ValueError(f"inputs must be one of {sorted(INPUT_KINDS)}, got {inputs!r}")
+    return inputs
+
+
+def input_kind(predictor: Any) -> str:
+    """What a predictor's ``predict`` takes: its ``inputs`` attribute, ``"position"`` for
+    predictors (and checkpoints) from before pose inputs existed."""
+    return getattr(predictor, "inputs", "position")
+
+
+def pose_features(poses: Tensor, rot_scale_m: float = 1.0) -> Tensor:
+    """Poses (B, 4, 4) -> features (B, 9): position [m], then the first two columns of the
+    rotation, the continuous 6-D rotation representation (Zhou et al., CVPR 2019): unlike Euler
+    angles or quaternions it has no jump anywhere in SO(3), so a regressor sees nearby
+    orientations as nearby inputs.
+
+    ``rot_scale_m`` multiplies the rotation columns: the metres a unit of them is worth in a
+    Euclidean metric on the features (nearest neighbours; standardised inputs cancel it). A
+    rotation by θ moves the two columns by about θ·√(2..4) in all.
+    """
+    cols = torch.cat([poses[:, :3, 0], poses[:, :3, 1]], dim=1)
+    return torch.cat([poses[:, :3, 3], cols if rot_scale_m == 1.0 else cols * rot_scale_m], dim=1)
+
+
+def pose_from_features(x: Tensor) -> Tensor:
+    """The inverse of `pose_features`: (B, 9) -> (B, 4, 4), the two columns orthonormalised
+    (Gram-Schmidt) and the third their cross product. Differentiable."""
+    a, b = x[:, 3:6], x[:, 6:9]
+    c0 = a / a.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    b = b - (c0 * b).sum(dim=1, keepdim=True) * c0
+    c1 = b / b.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    c2 = torch.linalg.cross(c0, c1, dim=1)
+    top = torch.cat([torch.stack([c0, c1, c2], dim=2), x[:, :3, None]], dim=2)  # (B, 3, 4)
+    bottom = torch.zeros_like(top[:, :1])
+    bottom[..., 3] = 1.0
+    return torch.cat([top, bottom], dim=1)
+
+
+def input_features(inputs: str, targets: Tensor, rot_scale_m: float = 1.0) -> Tensor:
+    """The feature rows (B, `INPUT_KINDS`[inputs]) of targets of a predictor's input kind:
+    positions (B, 3) as they are, poses (B, 4, 4) by `pose_features` (with ``rot_scale_m``);
+    ValueError naming the expected shape otherwise."""
+    check_input_kind(inputs)
+    ok = (
+        targets.ndim == 2 and targets.shape[1] == 3
+        if inputs == "position"
+        else (targets.ndim == 3 and targets.shape[1:] == (4, 4))
+    )
+    if not ok:
+        raise ValueError(
+            f"a {inputs} predictor takes {_INPUT_SHAPES[inputs]}, got {tuple(targets.shape)}"
+        )
+    return targets if inputs == "position" else pose_features(targets, rot_scale_m)
+
+
 @dataclass(frozen=True)
 class TrainData:
     """The split a predictor learns from: positions [m] -> joint vectors [rad], float64.
+
+    Pose predictors learn from the flange poses of the same rows, FK of their joints
+    (`targets`): the dataset stores positions only, and a pose is exact from q.
 
     Attributes:
         pos_train: (M_train, 3) [m]. q_train: (M_train, n) [rad].
@@ -91,6 +166,16 @@ class TrainData:
                 )
             if a.shape[0] == 0:
                 raise ValueError(f"{what} split is empty")
+
+    def targets(self, split: str, inputs: str, robot: Robot) -> Tensor:
+        """The targets of a split (``"train"`` or ``"val"``) as a predictor of input kind
+        ``inputs`` takes them: positions (M, 3) [m], or poses (M, 4, 4) = float64 FK of q."""
+        if split not in ("train", "val"):
+            raise ValueError(f"split must be 'train' or 'val', got {split!r}")
+        if check_input_kind(inputs) == "position":
+            return self.pos_train if split == "train" else self.pos_val
+        q = self.q_train if split == "train" else self.q_val
+        return robot.fk_pose(q.to(torch.float64))
 
 
 @dataclass(frozen=True)
@@ -144,12 +229,18 @@ class Normalizer:
 
 @runtime_checkable
 class Predictor(Protocol):
-    """A learned map from flange positions to joint vectors.
+    """A learned map from flange targets to joint vectors.
 
     ``fit`` learns from a `TrainData` split and returns a dict of training facts (tree depth,
-    epochs, ...); ``predict`` maps pos (B, 3) [m] -> q (B, n) [rad] in float64 on pos's device;
+    epochs, ...); ``predict`` maps targets -> q (B, n) [rad] in float64 on the targets' device;
     ``save`` writes the model file(s) into a folder and returns the ``meta.json`` fields that
     describe them; the class method ``load(folder, meta)`` restores it.
+
+    What ``predict`` takes is the predictor's input kind, an optional ``inputs`` attribute
+    (`input_kind`; one of `INPUT_KINDS`): ``"position"`` (the default, and every checkpoint
+    from before it existed) maps positions (B, 3) [m]; ``"pose"`` maps poses (B, 4, 4).
+    A predictor that can propose several hypotheses per target also has
+    ``predict_many(targets, k) -> (B, k, n)`` (nearest neighbours: the k nearest rows).
     """
 
     kind: str
@@ -157,7 +248,7 @@ class Predictor(Protocol):
 
     def fit(self, data: TrainData, *, robot: Robot, **context: Any) -> dict[str, Any]: ...
 
-    def predict(self, pos: Tensor) -> Tensor: ...
+    def predict(self, targets: Tensor) -> Tensor: ...
 
     def save(self, folder: Path) -> dict[str, Any]: ...
 

@@ -21,7 +21,16 @@ import torch
 from torch import Tensor, nn
 
 from ikml.files import write_content_addressed
-from ikml.models.base import Normalizer, TrainData, bounded_int, finite_float, model_file
+from ikml.models.base import (
+    INPUT_KINDS,
+    Normalizer,
+    TrainData,
+    bounded_int,
+    check_input_kind,
+    finite_float,
+    input_features,
+    model_file,
+)
 from ikml.models.losses import LOSSES
 from ikml.models.net import ACTIVATIONS, activation_class, check_layout
 from ikml.models.training import FFNNModule, RowsDataModule
@@ -45,6 +54,8 @@ _HPARAM_KEYS = frozenset(
         "limit_weight",
     }
 )
+# keys added with pose inputs: checkpoints from before them have neither
+_HPARAM_OPTIONAL = frozenset({"inputs", "rot_weight"})
 
 
 class FFNNPredictor:
@@ -55,8 +66,12 @@ class FFNNPredictor:
         hidden: hidden widths (12 for the paper's 13 layers).
         activation: import path of the activation class.
         optimizer: ``_partial_`` optimizer; scheduler: ``_partial_`` scheduler or None.
-        loss: ``"mse"`` (paper) or ``"fk"`` (position error through FK).
+        loss: ``"mse"`` (paper) or ``"fk"`` (position error through FK; pose nets: + the
+            weighted geodesic rotation error).
         limit_weight: weight of the limit penalty of the ``fk`` loss.
+        inputs: ``"position"`` (B, 3) [m] or ``"pose"`` (B, 4, 4), fed to the net as position +
+            6-D rotation (`ikml.models.base.pose_features`).
+        rot_weight: metres of ``fk`` loss per radian of rotation error (pose nets).
         batch_size: rows per step.
         normalize_inputs / normalize_outputs: standardise positions / joint vectors.
         max_epochs: epochs (read by ``conf/trainer``; recorded in meta).
@@ -79,11 +94,19 @@ class FFNNPredictor:
         max_epochs: int | None = None,
         kind: str = "ffnn",
         predict_batch: int = 65536,
+        inputs: str = "position",
+        rot_weight: float = 0.5,
     ) -> None:
         if loss not in LOSSES:
             raise ValueError(f"unknown loss {loss!r}; choose one of {sorted(LOSSES)}")
         self.name, self.kind = str(name), str(kind)
-        self.hidden = check_layout(list(hidden) if not isinstance(hidden, str) else hidden)
+        self.inputs = check_input_kind(inputs)
+        self.rot_weight = finite_float(rot_weight, "rot_weight")
+        if self.rot_weight < 0:
+            raise ValueError(f"rot_weight must be >= 0, got {rot_weight}")
+        self.hidden = check_layout(
+            list(hidden) if not isinstance(hidden, str) else hidden, INPUT_KINDS[self.inputs]
+        )
         self.activation = str(activation)
         activation_class(self.activation)
         self.optimizer, self.scheduler = optimizer, scheduler
@@ -109,7 +132,8 @@ class FFNNPredictor:
 
     def build(self, data: TrainData, robot: Robot) -> FFNNModule:
         """The untrained LightningModule, its normalisation fitted on the train split."""
-        in_norm = Normalizer.fit(data.pos_train, self.normalize_inputs)
+        features = input_features(self.inputs, data.targets("train", self.inputs, robot))
+        in_norm = Normalizer.fit(features, self.normalize_inputs)
         out_norm = Normalizer.fit(data.q_train, self.normalize_outputs)
         return FFNNModule(
             hidden=self.hidden,
@@ -124,6 +148,8 @@ class FFNNPredictor:
             optimizer=self.optimizer,
             scheduler=self.scheduler,
             robot=robot,
+            inputs=self.inputs,
+            rot_weight=self.rot_weight,
         )
 
     def fit(
@@ -141,7 +167,7 @@ class FFNNPredictor:
             raise ValueError("FFNNPredictor.fit needs a lightning Trainer (conf/trainer)")
         self.module = self.build(data, robot)
         self._compiled = None
-        dm = RowsDataModule(data, self.batch_size, seed=seed)
+        dm = RowsDataModule(data, self.batch_size, seed=seed, inputs=self.inputs, robot=robot)
         log.info(
             "training %r (%d linear layers, loss=%s) on %d rows",
             self.name,
@@ -160,18 +186,18 @@ class FFNNPredictor:
         }
 
     @torch.no_grad()
-    def predict(self, pos: Tensor) -> Tensor:
-        """pos (B, 3) [m] -> q (B, n) [rad], float64 on pos's device (unclamped)."""
+    def predict(self, targets: Tensor) -> Tensor:
+        """targets -> q (B, n) [rad], float64 on the targets' device (unclamped): positions
+        (B, 3) [m], or poses (B, 4, 4) for ``inputs="pose"``."""
         if self.module is None:
             raise ValueError(f"predictor {self.name!r} is not fitted")
-        if pos.ndim != 2 or pos.shape[1] != 3:
-            raise ValueError(f"pos must be (B, 3) [m], got {tuple(pos.shape)}")
-        if pos.device.type == "cpu" and pos.shape[0] <= _COMPILED_MAX_ROWS:
+        features = input_features(self.inputs, targets).detach()
+        if features.device.type == "cpu" and features.shape[0] <= _COMPILED_MAX_ROWS:
             compiled = self._compiled_forward()
             if compiled is not None:
-                return torch.from_numpy(compiled(pos.detach().to(torch.float64).numpy()))
-        module = self.module.to(pos.device).eval()
-        x = pos.detach().to(torch.float32)
+                return torch.from_numpy(compiled(features.to(torch.float64).numpy()))
+        module = self.module.to(features.device).eval()
+        x = features.to(torch.float32)
         out = [module(chunk) for chunk in x.split(self.predict_batch)]
         return torch.cat(out).to(torch.float64)
 
@@ -200,8 +226,8 @@ class FFNNPredictor:
         in_mean, in_std = m.in_mean.double().numpy(), m.in_std.double().numpy()
         out_mean, out_std = m.out_mean.double().numpy(), m.out_std.double().numpy()
 
-        def forward(pos: np.ndarray) -> np.ndarray:
-            z = mlp_forward((pos - in_mean) / in_std, params, dims, act)
+        def forward(x: np.ndarray) -> np.ndarray:
+            z = mlp_forward((x - in_mean) / in_std, params, dims, act)
             return z.astype(np.float64) * out_std + out_mean
 
         self._compiled = forward
@@ -238,6 +264,8 @@ class FFNNPredictor:
                 "normalize_inputs": self.normalize_inputs,
                 "normalize_outputs": self.normalize_outputs,
                 "max_epochs": self.max_epochs,
+                "inputs": self.inputs,
+                "rot_weight": self.rot_weight,
             },
         }
 
@@ -266,12 +294,19 @@ class FFNNPredictor:
 
 def _checked_hparams(hp: Any, predictor: FFNNPredictor, dof: Any) -> dict[str, Any]:
     """The FFNNModule arguments of a checkpoint, bounded and consistent with meta's init."""
-    if not isinstance(hp, dict) or set(hp) != _HPARAM_KEYS:
+    if not isinstance(hp, dict) or not _HPARAM_KEYS <= set(hp) <= _HPARAM_KEYS | _HPARAM_OPTIONAL:
         keys = sorted(hp) if isinstance(hp, dict) else hp
         raise ValueError(
-            f"checkpoint hyper_parameters must have keys {sorted(_HPARAM_KEYS)}, got {keys}"
+            f"checkpoint hyper_parameters must have keys {sorted(_HPARAM_KEYS)} (and optionally "
+            f"{sorted(_HPARAM_OPTIONAL)}), got {keys}"
         )
-    hidden = check_layout(hp["hidden"])
+    inputs = check_input_kind(hp.get("inputs", "position"))
+    if inputs != predictor.inputs:
+        raise ValueError(
+            f"checkpoint net takes {inputs} inputs, meta.json's init says {predictor.inputs}"
+        )
+    n_in = INPUT_KINDS[inputs]
+    hidden = check_layout(hp["hidden"], n_in)
     if hidden != predictor.hidden or hp["activation"] != predictor.activation:
         raise ValueError(
             f"checkpoint layout {hidden}/{hp['activation']} differs from meta.json's "
@@ -283,7 +318,7 @@ def _checked_hparams(hp: Any, predictor: FFNNPredictor, dof: Any) -> dict[str, A
     n_out = len(hp["out_mean"]) if isinstance(hp["out_mean"], list) else -1
     if dof is not None and n_out != dof:
         raise ValueError(f"checkpoint predicts {n_out} joints, meta.json says dof={dof}")
-    vectors = {"in_mean": 3, "in_std": 3, "out_mean": n_out, "out_std": n_out}
+    vectors = {"in_mean": n_in, "in_std": n_in, "out_mean": n_out, "out_std": n_out}
     for key, length in vectors.items():
         values = hp[key]
         if not isinstance(values, list) or len(values) != length or length < 1:
@@ -299,20 +334,22 @@ def _checked_hparams(hp: Any, predictor: FFNNPredictor, dof: Any) -> dict[str, A
         for v in row:
             finite_float(v, "checkpoint limits")
     finite_float(hp["limit_weight"], "checkpoint limit_weight")
+    finite_float(hp.get("rot_weight", 0.5), "checkpoint rot_weight")
     return dict(hp)
 
 
 def _check_state_dict(state: dict[str, Any], hp: dict[str, Any]) -> None:
     """Every stored tensor has exactly the shape the validated layout gives it."""
-    dims = [3, *hp["hidden"], len(hp["out_mean"])]
+    n_in = INPUT_KINDS[hp.get("inputs", "position")]
+    dims = [n_in, *hp["hidden"], len(hp["out_mean"])]
     expected: dict[str, tuple[int, ...]] = {}
     for i, (a, b) in enumerate(itertools.pairwise(dims)):
         expected[f"net.layers.{2 * i}.weight"] = (b, a)
         expected[f"net.layers.{2 * i}.bias"] = (b,)
     n = dims[-1]
     expected |= {
-        "in_mean": (3,),
-        "in_std": (3,),
+        "in_mean": (n_in,),
+        "in_std": (n_in,),
         "out_mean": (n,),
         "out_std": (n,),
         "limits": (n, 2),

@@ -23,7 +23,16 @@ import torch
 from torch import Tensor
 
 from ikml.files import write_content_addressed
-from ikml.models.base import Normalizer, TrainData, bounded_int, model_file
+from ikml.models.base import (
+    INPUT_KINDS,
+    Normalizer,
+    TrainData,
+    bounded_int,
+    check_input_kind,
+    finite_float,
+    input_features,
+    model_file,
+)
 from ikml.robot import Robot
 
 __all__ = ["SKOPS_ALLOWLIST", "PolynomialPredictor", "SklearnPredictor", "audit_skops"]
@@ -144,8 +153,9 @@ def audit_skops(file: Path) -> list[str]:
     return sorted(untrusted)
 
 
-def _check_fitted_arrays(estimator: Any, n_out: int) -> None:
-    """The index arrays sklearn's C code follows unchecked must point inside their arrays."""
+def _check_fitted_arrays(estimator: Any, n_out: int, n_in: int = 3) -> None:
+    """The index arrays sklearn's C code follows unchecked must point inside their arrays;
+    ``n_in`` features (3 for positions, 9 for poses), ``n_out`` joints."""
     final = estimator.steps[-1][1] if hasattr(estimator, "steps") else estimator
     tree = getattr(final, "tree_", None)
     if tree is not None:
@@ -159,7 +169,7 @@ def _check_fitted_arrays(estimator: Any, n_out: int) -> None:
             and bool(((right == -1) == leaf).all())
             and bool(((feature >= 0) & (feature < int(tree.n_features)) | leaf).all())
             and tree.value.shape[:2] == (n, n_out)
-            and int(tree.n_features) == 3
+            and int(tree.n_features) == n_in
         )
         if not ok:
             raise ValueError("decision tree arrays are inconsistent (indices out of range)")
@@ -173,7 +183,7 @@ def _check_fitted_arrays(estimator: Any, n_out: int) -> None:
             and bool(((idx >= 0) & (idx < m)).all())
             and bool(((starts >= 0) & (starts <= ends) & (ends <= m)).all())
             and data.ndim == 2
-            and data.shape[1] == 3
+            and data.shape[1] == n_in
         )
         if not ok:
             raise ValueError("neighbour index arrays are inconsistent (indices out of range)")
@@ -209,10 +219,10 @@ class _Fast:
     def __init__(self, estimator: Any, in_norm: Normalizer, out_norm: Normalizer) -> None:
         self.in_mean, self.in_std = in_norm.mean.numpy(), in_norm.std.numpy()
         self.out_mean, self.out_std = out_norm.mean.numpy(), out_norm.std.numpy()
+        self.neighbours = None  # (cKDTree, fitted y) of a nearest-neighbour model
         self.predict = self._path(estimator)
 
-    @staticmethod
-    def _path(est: Any):
+    def _path(self, est: Any):
         from sklearn.linear_model import LinearRegression
         from sklearn.neighbors import KNeighborsRegressor
         from sklearn.tree import DecisionTreeRegressor
@@ -229,6 +239,7 @@ class _Fast:
 
             fit_x, fit_y = np.asarray(est._fit_X, dtype=np.float64), np.asarray(est._y)
             tree = cKDTree(fit_x)
+            self.neighbours = (tree, fit_y)
             k, distance = int(est.n_neighbors), est.weights == "distance"
 
             def knn(x: np.ndarray) -> np.ndarray:
@@ -248,10 +259,18 @@ class _Fast:
             return knn
         return est.predict
 
-    def __call__(self, pos: np.ndarray) -> np.ndarray:
-        """pos (B, 3) float64 [m] -> q (B, n) float64 [rad]."""
-        y = self.predict((pos - self.in_mean) / self.in_std)
-        y = np.asarray(y, dtype=np.float64).reshape(pos.shape[0], -1)
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """x (B, D) float64 features (positions [m], or pose features) -> q (B, n) [rad]."""
+        y = self.predict((x - self.in_mean) / self.in_std)
+        y = np.asarray(y, dtype=np.float64).reshape(x.shape[0], -1)
+        return y * self.out_std + self.out_mean
+
+    def many(self, x: np.ndarray, k: int) -> np.ndarray:
+        """x (B, D) -> the joints of the k nearest fitted rows (B, k, n) [rad], nearest first
+        (nearest-neighbour models only)."""
+        tree, fit_y = self.neighbours
+        _, idx = tree.query((x - self.in_mean) / self.in_std, k=k)
+        y = np.asarray(fit_y[idx.reshape(x.shape[0], k)], dtype=np.float64)
         return y * self.out_std + self.out_mean
 
 
@@ -262,9 +281,14 @@ class SklearnPredictor:
         estimator: an unfitted multi-output regressor (or pipeline) from the config.
         name: the model's config name (``"tree"``), used in checkpoint paths and tables.
         kind: the family (``"sklearn"`` unless a config says otherwise).
-        normalize_inputs: standardise positions before fitting (off for nearest neighbours,
-            whose Euclidean metric is only physical in metres).
+        normalize_inputs: standardise the input features before fitting (off for nearest
+            neighbours on positions, whose Euclidean metric is only physical in metres).
         normalize_outputs: standardise joint vectors before fitting.
+        inputs: what it maps to joints (`ikml.models.base.INPUT_KINDS`): ``"position"``
+            (B, 3) [m], or ``"pose"`` (B, 4, 4), learnt as position + 6-D rotation features.
+        rot_scale_m: pose inputs: the metres a unit of the rotation features is worth
+            (`ikml.models.base.pose_features`); it weighs orientation against position in a
+            nearest-neighbour metric (standardised inputs cancel it).
     """
 
     def __init__(
@@ -274,6 +298,8 @@ class SklearnPredictor:
         kind: str = "sklearn",
         normalize_inputs: bool = True,
         normalize_outputs: bool = True,
+        inputs: str = "position",
+        rot_scale_m: float = 1.0,
     ) -> None:
         if not (hasattr(estimator, "fit") and hasattr(estimator, "predict")):
             raise ValueError(f"estimator must be a scikit-learn regressor, got {estimator!r}")
@@ -283,6 +309,10 @@ class SklearnPredictor:
         self.kind = str(kind)
         self.normalize_inputs = bool(normalize_inputs)
         self.normalize_outputs = bool(normalize_outputs)
+        self.inputs = check_input_kind(inputs)
+        self.rot_scale_m = finite_float(rot_scale_m, "rot_scale_m")
+        if self.rot_scale_m <= 0:
+            raise ValueError(f"rot_scale_m must be > 0, got {rot_scale_m}")
         self.in_norm: Normalizer | None = None
         self.out_norm: Normalizer | None = None
         self.meta: dict[str, Any] = {}
@@ -293,10 +323,12 @@ class SklearnPredictor:
 
     def fit(self, data: TrainData, *, robot: Robot, **context: Any) -> dict[str, Any]:
         """Fit on the train split (float64); returns size facts (``tree_depth``, ...)."""
-        self.in_norm = Normalizer.fit(data.pos_train, self.normalize_inputs)
+        targets = data.targets("train", self.inputs, robot)
+        features = input_features(self.inputs, targets, self.rot_scale_m)
+        self.in_norm = Normalizer.fit(features, self.normalize_inputs)
         self.out_norm = Normalizer.fit(data.q_train, self.normalize_outputs)
         self._fast = None
-        x = self.in_norm.encode(data.pos_train.to(torch.float64)).cpu().numpy()
+        x = self.in_norm.encode(features.to(torch.float64)).cpu().numpy()
         y = self.out_norm.encode(data.q_train.to(torch.float64)).cpu().numpy()
         log.info("fitting %s on %d rows", self.name, x.shape[0])
         self.estimator.fit(x, y)
@@ -304,16 +336,33 @@ class SklearnPredictor:
         log.info("fitted %s: %s", self.name, facts)
         return facts
 
-    def predict(self, pos: Tensor) -> Tensor:
-        """pos (B, 3) [m] -> q (B, n) [rad], float64 on pos's device."""
+    def predict(self, targets: Tensor) -> Tensor:
+        """targets -> q (B, n) [rad], float64 on the targets' device: positions (B, 3) [m], or
+        poses (B, 4, 4) for ``inputs="pose"``."""
+        x = self._features(targets)
+        return torch.from_numpy(self._fast(x)).to(targets.device)
+
+    def predict_many(self, targets: Tensor, k: int) -> Tensor:
+        """targets -> the joints of the k nearest training rows (B, k, n) [rad], nearest first,
+        float64 on the targets' device (nearest-neighbour models; others give one prediction
+        per target and raise ValueError)."""
+        x = self._features(targets)
+        if self._fast.neighbours is None:
+            raise ValueError(
+                f"predictor {self.name!r} ({type(self.estimator).__name__}) makes one prediction "
+                "per target; more candidates come from jitter (n_samples with jitter_rad > 0)"
+            )
+        k = bounded_int(k, "k", 1, self._fast.neighbours[1].shape[0])
+        return torch.from_numpy(self._fast.many(x, k)).to(targets.device)
+
+    def _features(self, targets: Tensor) -> np.ndarray:
+        """Targets -> their float64 feature rows (B, D) on the host; the fast path built."""
         if self.in_norm is None or self.out_norm is None:
             raise ValueError(f"predictor {self.name!r} is not fitted")
-        if pos.ndim != 2 or pos.shape[1] != 3:
-            raise ValueError(f"pos must be (B, 3) [m], got {tuple(pos.shape)}")
+        x = input_features(self.inputs, targets, self.rot_scale_m)
         if self._fast is None:
             self._fast = _Fast(self.estimator, self.in_norm, self.out_norm)
-        y = self._fast(pos.detach().to("cpu", torch.float64).numpy())
-        return torch.from_numpy(y).to(pos.device)
+        return x.detach().to("cpu", torch.float64).numpy()
 
     def save(self, folder: Path) -> dict[str, Any]:
         import skops.io as sio
@@ -336,6 +385,8 @@ class SklearnPredictor:
                 "kind": self.kind,
                 "normalize_inputs": self.normalize_inputs,
                 "normalize_outputs": self.normalize_outputs,
+                "inputs": self.inputs,
+                "rot_scale_m": self.rot_scale_m,
             },
         }
 
@@ -359,9 +410,10 @@ class SklearnPredictor:
             raise ValueError(f"corrupt checkpoint {folder}: {file.name}: {exc}") from exc
         except ValueError as exc:
             raise ValueError(f"checkpoint {folder}: refusing to load: {exc}") from exc
+        inputs = check_input_kind(meta["init"].get("inputs", "position"))
         try:
             norm = meta["normalization"]
-            in_norm = Normalizer.from_dict(norm["input"], dim=3)
+            in_norm = Normalizer.from_dict(norm["input"], dim=INPUT_KINDS[inputs])
             out_norm = Normalizer.from_dict(norm["output"], dim=meta.get("dof"))
         except (KeyError, TypeError) as exc:
             raise ValueError(f"corrupt checkpoint {folder}: bad normalization: {exc}") from exc
@@ -372,7 +424,7 @@ class SklearnPredictor:
                 f"checkpoint {folder}: {file.name} holds a {top}, meta.json says "
                 f"{meta.get('estimator')}"
             )
-        _check_fitted_arrays(estimator, out_norm.mean.shape[0])
+        _check_fitted_arrays(estimator, out_norm.mean.shape[0], INPUT_KINDS[inputs])
         obj = cls._restore(estimator, dict(meta["init"]))
         obj.in_norm, obj.out_norm = in_norm, out_norm
         obj.meta = dict(meta)
@@ -385,7 +437,7 @@ class PolynomialPredictor(SklearnPredictor):
     Args:
         degree: the polynomial degree (the paper's 8; Appendix 1 sweeps 4-10). Degree d on 3
             inputs has C(d + 3, 3) features (165 at d = 8).
-        name, normalize_inputs, normalize_outputs: as `SklearnPredictor`.
+        name, normalize_inputs, normalize_outputs, inputs, rot_scale_m: as `SklearnPredictor`.
     """
 
     def __init__(
@@ -395,6 +447,8 @@ class PolynomialPredictor(SklearnPredictor):
         kind: str = "sklearn",
         normalize_inputs: bool = True,
         normalize_outputs: bool = True,
+        inputs: str = "position",
+        rot_scale_m: float = 1.0,
     ) -> None:
         from sklearn.linear_model import LinearRegression
         from sklearn.pipeline import make_pipeline
@@ -405,7 +459,9 @@ class PolynomialPredictor(SklearnPredictor):
         estimator = make_pipeline(
             PolynomialFeatures(self.degree, include_bias=False), LinearRegression()
         )
-        super().__init__(estimator, name, kind, normalize_inputs, normalize_outputs)
+        super().__init__(
+            estimator, name, kind, normalize_inputs, normalize_outputs, inputs, rot_scale_m
+        )
 
     def save(self, folder: Path) -> dict[str, Any]:
         out = super().save(folder)

@@ -1,8 +1,9 @@
 """Training the FFNN with Lightning: the LightningModule (network + normalisation + steps) and the
-in-memory DataModule of (position, joints) rows.
+in-memory DataModule of (input features, joints) rows.
 
 Units: positions [m] and joints [rad] in float32 (networks train in float32); the validation
-position error is logged in millimetres (``val/pos_err_mm``), computed by `ikml.types.pose_errors`.
+position error is logged in millimetres (``val/pos_err_mm``), computed by `ikml.types.pose_errors`,
+and a pose net's rotation error in degrees (``val/rot_err_deg``).
 """
 
 from __future__ import annotations
@@ -15,7 +16,14 @@ import torch
 from torch import Tensor
 from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
 
-from ikml.models.base import Normalizer, TrainData
+from ikml.models.base import (
+    INPUT_KINDS,
+    Normalizer,
+    TrainData,
+    check_input_kind,
+    input_features,
+    pose_from_features,
+)
 from ikml.models.losses import LOSSES
 from ikml.models.net import FFNN
 from ikml.robot import Robot
@@ -29,13 +37,16 @@ class FFNNModule(L.LightningModule):
 
     Args:
         hidden, activation: the `FFNN` layout.
-        in_mean, in_std: (3,) input standardisation [m]. out_mean, out_std: (n,) [rad].
+        in_mean, in_std: (D,) input standardisation (D = 3 positions [m], 9 pose features).
+        out_mean, out_std: (n,) [rad].
         limits: (n, 2) joint limits [rad] (limit penalty, clamped validation error).
         loss: a key of `LOSSES` (``"mse"`` or ``"fk"``).
         limit_weight: weight of the limit penalty of the ``fk`` loss [1/rad^2 in m].
         optimizer: ``torch.optim`` class partial (``_partial_: true``), called with the params.
         scheduler: optional ``lr_scheduler`` partial, called with the optimizer (stepped per epoch).
         robot: the arm, needed for the ``fk`` loss and the validation position error.
+        inputs: the input kind (`ikml.models.base.INPUT_KINDS`); D must be its width.
+        rot_weight: metres of ``fk`` loss per radian of rotation error (pose nets).
     """
 
     def __init__(
@@ -52,10 +63,19 @@ class FFNNModule(L.LightningModule):
         optimizer: Callable[..., torch.optim.Optimizer] | None = None,
         scheduler: Callable[..., Any] | None = None,
         robot: Robot | None = None,
+        inputs: str = "position",
+        rot_weight: float = 0.5,
     ) -> None:
         super().__init__()
         if loss not in LOSSES:
             raise ValueError(f"unknown loss {loss!r}; choose one of {sorted(LOSSES)}")
+        self.inputs = check_input_kind(inputs)
+        if len(in_mean) != INPUT_KINDS[self.inputs]:
+            raise ValueError(
+                f"a {self.inputs} net takes {INPUT_KINDS[self.inputs]} inputs, got "
+                f"{len(in_mean)} normalisation means"
+            )
+        self.rot_weight = float(rot_weight)
         hidden = [int(h) for h in hidden]
         self.save_hyperparameters(
             {
@@ -68,6 +88,8 @@ class FFNNModule(L.LightningModule):
                 "limits": [list(row) for row in limits],
                 "loss": loss,
                 "limit_weight": float(limit_weight),
+                "inputs": self.inputs,
+                "rot_weight": self.rot_weight,
             }
         )
         self.net = FFNN(hidden, activation, in_dim=len(in_mean), out_dim=len(out_mean))
@@ -98,14 +120,16 @@ class FFNNModule(L.LightningModule):
     def decode_q(self, z: Tensor) -> Tensor:
         return self.out_norm.decode(z)
 
-    def forward(self, pos: Tensor) -> Tensor:
-        """pos (B, 3) [m] -> q (B, n) [rad], unclamped."""
-        return self.decode_q(self.net(self.in_norm.encode(pos)))
+    def forward(self, x: Tensor) -> Tensor:
+        """x (B, D) input features (positions [m] or pose features) -> q (B, n) [rad],
+        unclamped."""
+        return self.decode_q(self.net(self.in_norm.encode(x)))
 
     def _step(self, batch: tuple[Tensor, Tensor], stage: str) -> Tensor:
-        pos, q = batch
-        z = self.net(self.in_norm.encode(pos))
-        loss = self.loss_fn(self, z, q, pos)
+        x, q = batch
+        pos = x[:, :3]
+        z = self.net(self.in_norm.encode(x))
+        loss = self.loss_fn(self, z, q, x)
         self.log(
             f"{stage}/loss",
             loss,
@@ -124,14 +148,23 @@ class FFNNModule(L.LightningModule):
                 sync_dist=True,
             )
             if self.robot is not None:
-                err_mm = pose_errors(self.robot, self.robot.clamp(q_pred), pos)[0] * 1e3
+                targets = pos if self.inputs == "position" else pose_from_features(x)
+                err_m, rot_rad = pose_errors(self.robot, self.robot.clamp(q_pred), targets)
                 self.log(
                     "val/pos_err_mm",
-                    err_mm.mean(),
+                    err_m.mean() * 1e3,
                     prog_bar=True,
                     batch_size=pos.shape[0],
                     sync_dist=True,
                 )
+                if rot_rad is not None:
+                    self.log(
+                        "val/rot_err_deg",
+                        torch.rad2deg(rot_rad).mean(),
+                        prog_bar=True,
+                        batch_size=pos.shape[0],
+                        sync_dist=True,
+                    )
         return loss
 
     def training_step(self, batch: tuple[Tensor, Tensor], batch_idx: int) -> Tensor:
@@ -155,33 +188,50 @@ class FFNNModule(L.LightningModule):
 
 
 class _Rows(Dataset):
-    """Rows of (pos, q) served a whole batch of indices at a time (no per-row collation)."""
+    """Rows of (x, q) served a whole batch of indices at a time (no per-row collation)."""
 
-    def __init__(self, pos: Tensor, q: Tensor) -> None:
-        self.pos, self.q = pos, q
+    def __init__(self, x: Tensor, q: Tensor) -> None:
+        self.x, self.q = x, q
 
     def __len__(self) -> int:
-        return self.pos.shape[0]
+        return self.x.shape[0]
 
     def __getitem__(self, idx: list[int]) -> tuple[Tensor, Tensor]:
         idx_t = torch.as_tensor(idx)
-        return self.pos[idx_t], self.q[idx_t]
+        return self.x[idx_t], self.q[idx_t]
 
 
 class RowsDataModule(L.LightningDataModule):
-    """In-memory float32 (pos [m], q [rad]) train/val rows, shuffled batches for training.
+    """In-memory float32 (input features, q [rad]) train/val rows, shuffled batches for training.
 
     Args:
         data: the split. batch_size: rows per step. seed: the shuffling generator's seed.
+        inputs: the input kind: positions [m] (D = 3), or pose features (D = 9) of the FK poses
+            of the rows (`TrainData.targets`, which needs ``robot``).
+        robot: the arm (pose inputs only).
     """
 
-    def __init__(self, data: TrainData, batch_size: int, seed: int = 0) -> None:
+    def __init__(
+        self,
+        data: TrainData,
+        batch_size: int,
+        seed: int = 0,
+        inputs: str = "position",
+        robot: Robot | None = None,
+    ) -> None:
         super().__init__()
         if int(batch_size) < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if inputs != "position" and robot is None:
+            raise ValueError(f"{inputs} inputs need the robot (FK of the rows' joints)")
         f32 = torch.float32
-        self.train_rows = _Rows(data.pos_train.to(f32), data.q_train.to(f32))
-        self.val_rows = _Rows(data.pos_val.to(f32), data.q_val.to(f32))
+
+        def rows(split: str, q: Tensor) -> _Rows:
+            x = input_features(inputs, data.targets(split, inputs, robot))
+            return _Rows(x.to(f32), q.to(f32))
+
+        self.train_rows = rows("train", data.q_train)
+        self.val_rows = rows("val", data.q_val)
         self.batch_size = int(batch_size)
         self.seed = int(seed)
 

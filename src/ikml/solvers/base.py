@@ -218,6 +218,10 @@ class Stopwatch:
 class Pipeline:
     """Solvers in sequence: stage i's best q per target seeds stage i+1. Itself a `Solver`.
 
+    A one-shot stage that proposes several ranked candidates per target
+    (`IKResult.candidates`: a predictor's k nearest rows) seeds the next stage with all of them
+    (a refiner runs them in lockstep and stops at the first that converges).
+
     Per target, the pipeline keeps the best candidate seen at any stage, so adding a stage never
     makes a target worse. Iterations add up; histories concatenate along T.
 
@@ -257,13 +261,14 @@ class Pipeline:
         pending = check_inputs(problem, seeds, generator, torch.float64)
         watch = Stopwatch(problem.targets.device)
         best: IKResult | None = None
+        handoff: Tensor | None = None  # (B, S, n) what the previous stage hands on
         histories: list[Tensor] = []
         iterations = None
         for i, stage in enumerate(self.stages):
             if best is None:
                 stage_seeds = pending
             else:
-                stage_seeds = best.q.detach().to(torch.float64)[:, None, :]
+                stage_seeds = handoff
                 if pending is not None:
                     stage_seeds = torch.cat([stage_seeds, pending], dim=1)
             with watch(f"{i}:{stage.name}"):
@@ -274,6 +279,11 @@ class Pipeline:
             if res.history_mm is not None:
                 histories.append(res.history_mm)
             best = res if best is None else _better(problem, best, res)
+            # its ranked candidates when this stage's result is the best so far (they hold it)
+            handoff = (
+                res.candidates if res.candidates is not None and best is res else best.q[:, None]
+            )
+            handoff = handoff.detach().to(torch.float64)
         assert best is not None
         history = torch.cat(histories) if histories else None
         # the merged candidates were already scored by their stages: no FK again

@@ -4,17 +4,21 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from ikml.models.base import Predictor, check_robot, load_predictor
-from ikml.solvers.base import check_inputs, option_float, option_int
-from ikml.types import IKProblem, IKResult, pose_errors
+from ikml.models.base import Predictor, check_robot, input_kind, load_predictor
+from ikml.solvers.base import check_inputs, check_kind, option_float, option_int
+from ikml.types import DEFAULT_ROT_WEIGHT, IKProblem, IKResult, pose_errors
 
 __all__ = ["PredictorSolver"]
+
+# target kinds a predictor of each input kind can predict (position ones use the position of any)
+_KINDS_OF_INPUT = {"position": ("position", "pose", "axis"), "pose": ("pose",)}
 
 
 def _stamp(meta_json: str) -> tuple:
@@ -38,12 +42,19 @@ class PredictorSolver:
     Args:
         predictor: a fitted `Predictor`, or the path of its checkpoint folder.
         name: shown in tables (``"tree"``).
-        n_samples: candidates per target: the prediction plus ``n_samples - 1`` Gaussian
-            perturbations of it; the one with the lowest position error is returned.
+        n_samples: candidates per target, ranked by `IKProblem.best_of`'s rule (converged
+            first, then the lower score); the best is returned. With ``jitter_rad > 0`` they are
+            the prediction plus ``n_samples - 1`` Gaussian perturbations of it; with
+            ``jitter_rad = 0`` the predictor's own hypotheses (``predict_many``: a k-NN model's
+            n_samples nearest rows).
         jitter_rad: standard deviation of those perturbations [rad].
+        hand_on: how many of the ranked candidates seed the next stage of a `Pipeline`
+            (`IKResult.candidates`), at most ``n_samples``; 1 = the best only.
 
     ``solve`` reports ``iterations = 0`` and returns q (B, n) float64, clamped to the joint
-    limits, on the targets' device. Full-pose targets are predicted from their position. Seeds
+    limits, on the targets' device. A position predictor predicts every target kind from its
+    position; a pose predictor (``inputs = "pose"``, `ikml.models.base.input_kind`) takes pose
+    targets (B, 4, 4) and refuses the others by a ValueError naming their kind. Seeds
     (validated like every solver's) do not change the prediction, but where the best given seed
     already solves its target, that seed is returned instead (``uses_seeds`` is False: it does
     not start from them, so a `Pipeline` also hands them on to its next stage).
@@ -57,9 +68,13 @@ class PredictorSolver:
         name: str = "predictor",
         n_samples: int = 1,
         jitter_rad: float = 0.0,
+        hand_on: int = 1,
     ) -> None:
         self.n_samples = option_int("n_samples", n_samples, 1)
         self.jitter_rad = option_float("jitter_rad", jitter_rad, 0.0)
+        self.hand_on = option_int("hand_on", hand_on, 1)
+        if self.hand_on > self.n_samples:
+            raise ValueError(f"hand_on must be <= n_samples = {n_samples}, got {hand_on}")
         self._path = None if hasattr(predictor, "predict") else Path(predictor)
         self._meta_json = None if self._path is None else str(self._path / "meta.json")
         self._predictor = predictor if self._path is None else None
@@ -93,43 +108,74 @@ class PredictorSolver:
         meta: dict[str, Any] = getattr(predictor, "meta", None) or {}
         if "robot_hash" in meta:
             check_robot(meta, robot, f"of solver {self.name!r}")
+        inputs = input_kind(predictor)
+        check_kind(problem, _KINDS_OF_INPUT[inputs], f"{self.name} (a {inputs} predictor)")
         start = time.perf_counter()
-        pos = problem.positions
-        q = predictor.predict(pos if pos.dtype == torch.float64 else pos.to(torch.float64))
+        x = problem.positions if inputs == "position" else problem.targets
+        x = x if x.dtype == torch.float64 else x.to(torch.float64)
+        own = self.n_samples > 1 and self.jitter_rad == 0.0  # the predictor's own hypotheses
+        shape = (problem.batch_size, *((self.n_samples,) if own else ()), robot.dof)
+        q = self._many(predictor, x) if own else predictor.predict(x)
         if q.device != problem.targets.device or q.dtype != torch.float64:
             q = q.to(device=problem.targets.device, dtype=torch.float64)
-        if q.shape != (problem.batch_size, robot.dof):
-            raise ValueError(
-                f"predictor {self.name!r} returned {tuple(q.shape)}, expected "
-                f"({problem.batch_size}, {robot.dof})"
-            )
+        if q.shape != shape:
+            raise ValueError(f"predictor {self.name!r} returned {tuple(q.shape)}, expected {shape}")
         q = robot.clamp(q)
         times = {"predict": time.perf_counter() - start}
+        candidates = None
         if self.n_samples > 1:
             start = time.perf_counter()
-            q = self._best_of_jittered(problem, q, generator)
-            times["jitter"] = time.perf_counter() - start
+            ranked = self._ranked(problem, q if own else self._jittered(q, generator))
+            q = ranked[:, 0]
+            if self.hand_on > 1:
+                candidates = ranked[:, : self.hand_on]
+            times["candidates"] = time.perf_counter() - start
         if seeds is not None:
             start = time.perf_counter()
             q = _keep_solving_seeds(problem, q, seeds)
             times["seeds"] = time.perf_counter() - start
-        return problem.result(q, 0, sum(times.values()), times)
+        res = problem.result(q, 0, sum(times.values()), times)
+        if candidates is not None:
+            # a given seed that already solves its target replaced q: it leads the hand-on
+            swapped = (candidates[:, 0] != q).any(dim=1)
+            candidates = torch.where(swapped[:, None, None], q[:, None], candidates)
+            res = replace(res, candidates=candidates)
+        return res
 
-    def _best_of_jittered(
-        self, problem: IKProblem, q: Tensor, generator: torch.Generator | None
-    ) -> Tensor:
-        """q (B, n) -> the lowest-error of q and its S - 1 perturbations, (B, n)."""
+    def _many(self, predictor: Predictor, x: Tensor) -> Tensor:
+        """The predictor's n_samples hypotheses per target (B, S, n)."""
+        many = getattr(predictor, "predict_many", None)
+        if many is None:
+            raise ValueError(
+                f"predictor solver {self.name!r}: n_samples={self.n_samples} with jitter_rad=0 "
+                f"asks the predictor for {self.n_samples} hypotheses, and "
+                f"{type(predictor).__name__} makes one; set jitter_rad > 0 for jittered copies"
+            )
+        return many(x, self.n_samples)
+
+    def _jittered(self, q: Tensor, generator: torch.Generator | None) -> Tensor:
+        """q (B, n) -> q and S - 1 Gaussian perturbations of it (B, S, n), unclamped."""
         b, n, s = q.shape[0], q.shape[1], self.n_samples
         noise = (
             torch.randn(b, s - 1, n, generator=generator, dtype=q.dtype, device=q.device)
             * self.jitter_rad
         )
-        cands = problem.robot.clamp(torch.cat([q[:, None], q[:, None] + noise], dim=1))
-        targets = problem.targets.to(q.dtype)
-        rep = targets.repeat_interleave(s, dim=0)
+        return torch.cat([q[:, None], q[:, None] + noise], dim=1)
+
+    @staticmethod
+    def _ranked(problem: IKProblem, cands: Tensor) -> Tensor:
+        """Candidates (B, S, n), clamped into the limits and sorted per target by
+        `IKProblem.best_of`'s rule: converged first, then the lower score."""
+        cands = problem.robot.clamp(cands)
+        b, s, n = cands.shape
+        rep = problem.targets.to(cands.dtype).repeat_interleave(s, dim=0)
         err_m, rot = pose_errors(problem.robot, cands.reshape(b * s, n), rep, problem.tool_axis)
-        best = problem.best_of(err_m.reshape(b, s), None if rot is None else rot.reshape(b, s))
-        return cands[torch.arange(b, device=q.device), best]
+        err_m, rot = err_m.reshape(b, s), None if rot is None else rot.reshape(b, s)
+        score = problem.score(err_m, rot, DEFAULT_ROT_WEIGHT)
+        # unconverged candidates rank after every converged one of their target
+        key = torch.where(problem.converged(err_m, rot), score, score + score.max() + 1.0)
+        order = key.argsort(dim=1, stable=True)
+        return cands.gather(1, order[..., None].expand(b, s, n))
 
 
 def _keep_solving_seeds(problem: IKProblem, q: Tensor, seeds: Tensor) -> Tensor:

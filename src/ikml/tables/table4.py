@@ -9,7 +9,9 @@
   about the circular mean; equal to ``r2`` when no joint crosses ±π.
 - ``mse_rad2``: mean squared joint error over all joints [rad²] (the paper's MSE).
 - fitness: the FK position error of the predicted (clamped) joints at reachable targets [mm],
-  by `ikml.types.pose_errors` (the one error function).
+  by `ikml.types.pose_errors` (the one error function). Pose predictors (``inputs = pose``) meet
+  the poses of the same reachable joint vectors and add the geodesic rotation error
+  (``rot_fitness_deg`` mean, ``_p50``, ``_p95`` [deg]); position predictors leave those empty.
 
 Units: errors are computed in metres and reported in millimetres (the ``*_mm`` keys), as the
 columns of ``table4.csv`` (`TABLE4_COLUMNS`, written by ``ikml.train``).
@@ -32,6 +34,7 @@ TABLE4_COLUMNS = [
     "robot",
     "model",
     "kind",
+    "inputs",
     "r2",
     "r2_abs",
     "r2_angle",
@@ -39,6 +42,9 @@ TABLE4_COLUMNS = [
     "fitness_mm",
     "fitness_mm_p50",
     "fitness_mm_p95",
+    "rot_fitness_deg",
+    "rot_fitness_deg_p50",
+    "rot_fitness_deg_p95",
     "outside_limits_rate",
     "train_time_s",
     "infer_time_s_per_1e4",
@@ -80,26 +86,39 @@ def regression_metrics(q_pred: Tensor, q_true: Tensor) -> dict[str, float]:
     }
 
 
-def fitness_targets(robot: Robot, n: int, seed: int) -> Tensor:
-    """n reachable targets (n, 3) [m], float64: FK of joint vectors uniform in the limits.
+def fitness_targets(robot: Robot, n: int, seed: int, inputs: str = "position") -> Tensor:
+    """n reachable targets, float64: FK of joint vectors uniform in the limits, as positions
+    (n, 3) [m] or (``inputs="pose"``) poses (n, 4, 4).
 
-    The same (robot, n, seed) always gives the same targets, so every model meets the same set.
+    The same (robot, n, seed) always gives the same joint vectors, so every model meets the same
+    set, and pose predictors the poses whose positions the position predictors meet.
     """
     gen = torch.Generator().manual_seed(int(seed))
-    return robot.fk(robot.sample_q(int(n), generator=gen, dtype=torch.float64))
+    q = robot.sample_q(int(n), generator=gen, dtype=torch.float64)
+    return robot.fk_pose(q) if inputs == "pose" else robot.fk(q)
 
 
 def fitness_mm(robot: Robot, q_pred: Tensor, targets: Tensor) -> dict[str, float]:
-    """Position error of clamped predictions q_pred (B, n) [rad] at targets (B, 3) [m].
+    """Errors of clamped predictions q_pred (B, n) [rad] at targets (B, 3) [m] or (B, 4, 4).
 
-    Returns mean (the paper's "average fitness"), median and 95th percentile [mm], and the share
-    of raw predictions outside the joint limits.
+    Returns the position error's mean (the paper's "average fitness"), median and 95th
+    percentile [mm], for pose targets the same of the rotation error [deg], and the share of raw
+    predictions outside the joint limits.
     """
     q = q_pred.to(torch.float64)
-    err_mm = pose_errors(robot, robot.clamp(q), targets.to(q))[0] * 1e3
-    return {
+    err_m, rot_rad = pose_errors(robot, robot.clamp(q), targets.to(q))
+    err_mm = err_m * 1e3
+    out = {
         "fitness_mm": float(err_mm.mean()),
         "fitness_mm_p50": float(err_mm.median()),
         "fitness_mm_p95": float(torch.quantile(err_mm, 0.95)),
-        "outside_limits_rate": float((~robot.within_limits(q)).double().mean()),
     }
+    if rot_rad is not None:
+        rot_deg = torch.rad2deg(rot_rad)
+        out |= {
+            "rot_fitness_deg": float(rot_deg.mean()),
+            "rot_fitness_deg_p50": float(rot_deg.median()),
+            "rot_fitness_deg_p95": float(torch.quantile(rot_deg, 0.95)),
+        }
+    out["outside_limits_rate"] = float((~robot.within_limits(q)).double().mean())
+    return out

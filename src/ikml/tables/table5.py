@@ -21,6 +21,9 @@ Definitions (the paper names the columns but not all formulas; ours are these):
   inside the limits.
 - ``success_rate_reachable`` / ``avg_time_reachable_s``: the same over the targets a strong
   reference solve reaches (sphere targets in the holes the joint limits cut fail for everyone).
+- ``targets``: the target kind (``position``, the paper's; ``pose``; ``axis``); for pose and axis
+  targets success also needs the rotation error below its tolerance, and ``rot_err_deg_p50`` /
+  ``_p95`` / ``worst_rot_err_deg`` give the final rotation error over all targets [deg].
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ TABLE5_COLUMNS = [
     "method",
     "mode",
     "robot",
+    "targets",
     "n_targets",
     "iterations",
     "best_fitness_mm",
@@ -51,6 +55,9 @@ TABLE5_COLUMNS = [
     "avg_time_reachable_s",
     "err_mm_p50",
     "err_mm_p95",
+    "rot_err_deg_p50",
+    "rot_err_deg_p95",
+    "worst_rot_err_deg",
     "solves_per_s",
     "limit_violations",
     "n_unreachable",
@@ -65,6 +72,7 @@ def table5_row(
     time_s: Tensor,
     limit_ok: Tensor,
     reachable: Tensor | None = None,
+    rot_err_deg: Tensor | None = None,
 ) -> dict[str, float]:
     """The Table 5 columns for one method.
 
@@ -76,6 +84,7 @@ def table5_row(
             then the per-target times are total / B).
         limit_ok: (B,) bool, the returned q is within the joint limits.
         reachable: (B,) bool, targets known to have a solution (all when None).
+        rot_err_deg: (B,) final rotation error [deg] of pose and axis targets, or None.
     """
     err = err_mm.detach().double().cpu()
     ok = success.detach().cpu().bool()
@@ -87,6 +96,14 @@ def table5_row(
     nan = math.nan
     reach = torch.ones_like(ok) if reachable is None else reachable.detach().cpu().bool()
     n_reach = int(reach.sum())
+    rot = {}
+    if rot_err_deg is not None:
+        r = rot_err_deg.detach().double().cpu()
+        rot = {
+            "rot_err_deg_p50": float(r.median()),
+            "rot_err_deg_p95": float(torch.quantile(r, 0.95)),
+            "worst_rot_err_deg": float(r.max()),
+        }
     return {
         "n_targets": int(err.numel()),
         "iterations": float(its.mean()),
@@ -103,6 +120,7 @@ def table5_row(
         "avg_time_reachable_s": float(t[reach].mean()) if n_reach else nan,
         "err_mm_p50": float(err.median()),
         "err_mm_p95": float(torch.quantile(err, 0.95)),
+        **rot,
         "solves_per_s": float(err.numel() / t.sum()) if float(t.sum()) > 0 else nan,
         "limit_violations": int((~limit_ok.cpu().bool()).sum()),
     }
