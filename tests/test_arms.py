@@ -6,6 +6,7 @@ clear error naming the extra when the package is missing."""
 from __future__ import annotations
 
 import importlib.metadata
+import json
 import math
 import xml.etree.ElementTree as ET
 
@@ -154,3 +155,91 @@ def test_missing_package_names_the_extra(monkeypatch):
         load_robot("panda")
     with pytest.raises(ValueError, match="unknown URDF package"):
         find_package_urdf("nope", "a.urdf")
+
+
+# ----------------------------------------------------------------------------- the stages
+def _stage_cfg(primary: str, root, *overrides: str):
+    from hydra import compose, initialize_config_dir
+    from omegaconf import open_dict
+
+    from ikml.registry import conf_dir
+
+    with initialize_config_dir(str(conf_dir()), version_base="1.3"):
+        cfg = compose(primary, overrides=list(overrides))
+    with open_dict(cfg):
+        cfg.paths.root_dir = str(root)
+        cfg.paths.output_dir = str(root / "run" / primary)
+    return cfg
+
+
+@needs_robots
+@pytest.mark.parametrize("name", ["ur5", "panda"])
+def test_every_stage_runs_on_the_arm_and_names_it(name, tmp_path):
+    import csv
+
+    from ikml.eval import evaluate
+    from ikml.generate import generate
+    from ikml.report import build_report
+    from ikml.train import train
+
+    dof = ARMS[name][3]
+    summary = generate(_stage_cfg("generate", tmp_path, f"robot={name}", "data=tiny",
+                                  "figures=false"))  # fmt: skip
+    assert summary["data/path"] == str(tmp_path / "datasets" / name / "tiny")
+    meta = json.loads((tmp_path / "datasets" / name / "tiny" / "meta.json").read_text())
+    assert meta["rows"] == 3**dof and meta["grid"]["full_rows"] == 3**dof
+    assert meta["robot"]["name"] == name and meta["robot"]["dof"] == dof
+    # the grid adapts to the limits: every row inside them, full-turn joints not repeated
+    q = np.load(tmp_path / "datasets" / name / "tiny" / "q.npy")
+    robot = load_robot(name)
+    assert bool(robot.within_limits(torch.from_numpy(q)).all())
+    for j in meta["grid"]["full_turn_joints"]:
+        assert np.ptp(np.round(np.cos(q[:, j]), 1)) > 1.0  # the angles span the circle
+
+    for model in ("knn", "knn_pose"):
+        train(_stage_cfg("train", tmp_path, f"robot={name}", "data=tiny", f"model={model}",
+                         "n_fitness_targets=200", "logger=none", "callbacks=none"))  # fmt: skip
+        assert (tmp_path / "checkpoints" / name / model / "meta.json").is_file()
+    common = ["eval.n_targets=6", "eval.batch=true"]
+    evaluate(_stage_cfg("eval", tmp_path, f"robot={name}", "hybrid=knnlm", *common))
+    evaluate(_stage_cfg("eval", tmp_path, f"robot={name}", "hybrid=knn_pose_lm",
+                        "eval.targets=pose", *common))  # fmt: skip
+    with (tmp_path / "outputs" / "table4.csv").open() as f:
+        assert {(r["robot"], r["model"]) for r in csv.DictReader(f)} == {
+            (name, "knn"),
+            (name, "knn_pose"),
+        }
+    with (tmp_path / "outputs" / "table5.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert {(r["robot"], r["method"], r["targets"]) for r in rows} == {
+        (name, "knnlm", "position"),
+        (name, "knn_pose_lm", "pose"),
+    }
+    assert all(float(r["success_rate_reachable"]) >= 0.8 for r in rows)
+    out = build_report(tmp_path / "outputs", tmp_path / "checkpoints", robot, tmp_path / "rep")
+    page = (tmp_path / "rep" / "report.html").read_text()
+    assert f"robot <b>{name}</b>" in page and "knn_pose_lm" in page and out["tables"]
+
+
+def test_hybrid_refuses_a_checkpoint_of_another_robot(tiny_checkpoints, tmp_path, monkeypatch):
+    """A checkpoint trained on one arm under another arm's folder, or a solver built for one arm
+    asked about another: a ValueError naming both robots and their hashes, before any solve."""
+    import shutil
+
+    import ikml
+
+    root = tmp_path / "root"
+    shutil.copytree(tiny_checkpoints / "checkpoints" / "iiwa7" / "knn",
+                    root / "checkpoints" / "iiwa7_std" / "knn")  # fmt: skip
+    monkeypatch.setenv("IKML_ROOT", str(root))
+    std = load_robot("iiwa7_std")
+    targets = std.fk(_q(std, 4, 0))
+    with pytest.raises(ValueError, match=r"trained on robot 'iiwa7' \(hash \w+\), not on "
+                       r"'iiwa7_std' \(hash \w+\).*robot=iiwa7_std model=knn"):  # fmt: skip
+        ikml.solve(targets, method="knnlm", robot="iiwa7_std")
+    monkeypatch.setenv("IKML_ROOT", str(tiny_checkpoints))
+    solver = ikml.get_solver("knnlm", robot="iiwa7")
+    from ikml.types import IKProblem
+
+    with pytest.raises(ValueError, match="not on 'iiwa7_std'"):
+        solver.solve(IKProblem(std, targets))

@@ -265,6 +265,11 @@ def test_solve_api_numpy_and_overrides(iiwa7):
     assert pose.rot_err_deg is not None and pose.success_rate >= 0.95
     solver = ikml.get_solver("nr", max_iters=7, retries=[])
     assert isinstance(solver, Solver) and solver.max_iters == 7 and solver.retries == []
+    # a hybrid's nested option whose default is null is an option all the same
+    hybrid = ikml.get_solver("dtlm", **{"stages.1.threads": 1, "stages.1.n_seeds": 2})
+    assert hybrid.stages[1].threads == 1 and hybrid.stages[1].n_seeds == 2
+    with pytest.raises(ValueError, match=r"no option 'stages\.1\.thread'"):
+        ikml.get_solver("dtlm", **{"stages.1.thread": 1})
 
 
 def test_pipeline_never_makes_a_target_worse(iiwa7):

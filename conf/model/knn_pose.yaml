@@ -9,3 +9,4 @@ defaults:
 name: knn_pose
 inputs: pose
 rot_scale_m: 0.2            # metres per unit of the rotation columns (~0.3-0.5 m per radian)
+search_eps: 1.0             # approximate search (rows within 2x the exact distance): ~5x faster, seeds as good

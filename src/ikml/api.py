@@ -26,6 +26,7 @@ from ikml.types import IKProblem, IKResult
 __all__ = ["available_methods", "clear_cache", "get_solver", "solve"]
 
 _SOLVERS: dict[tuple, Solver] = {}
+_ABSENT = object()  # OmegaConf.select's default: the key is not in the config
 _ROBOTS: dict[tuple, Robot] = {}
 
 
@@ -87,7 +88,8 @@ def _build_solver(method: str, robot: str, overrides: Mapping[str, Any]) -> Solv
     node = cfg[group]
     with open_dict(node):
         for key, value in overrides.items():
-            if OmegaConf.select(node, key) is None and key not in node:
+            # a nested key whose value is null (``stages.1.threads``) exists all the same
+            if OmegaConf.select(node, key, default=_ABSENT) is _ABSENT:
                 options = sorted(k for k in node if not str(k).startswith("_"))
                 raise ValueError(f"method {method!r} has no option {key!r}; options: {options}")
             OmegaConf.update(node, key, value, merge=False)

@@ -216,11 +216,21 @@ class _Fast:
     Normalisation runs on numpy arrays too.
     """
 
-    def __init__(self, estimator: Any, in_norm: Normalizer, out_norm: Normalizer) -> None:
+    def __init__(
+        self, estimator: Any, in_norm: Normalizer, out_norm: Normalizer, search_eps: float = 0.0
+    ) -> None:
         self.in_mean, self.in_std = in_norm.mean.numpy(), in_norm.std.numpy()
         self.out_mean, self.out_std = out_norm.mean.numpy(), out_norm.std.numpy()
         self.neighbours = None  # (cKDTree, fitted y) of a nearest-neighbour model
+        self.search_eps = float(search_eps)
         self.predict = self._path(estimator)
+
+    def _query(self, tree: Any, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The k nearest fitted rows of x (B, D): distances and indices (B, k) or (B,)."""
+        from ikml import kernels
+
+        workers = kernels.threads_for(x.shape[0])
+        return tree.query(x, k=k, eps=self.search_eps, workers=workers)
 
     def _path(self, est: Any):
         from sklearn.linear_model import LinearRegression
@@ -243,7 +253,7 @@ class _Fast:
             k, distance = int(est.n_neighbors), est.weights == "distance"
 
             def knn(x: np.ndarray) -> np.ndarray:
-                dist, idx = tree.query(x, k=k)
+                dist, idx = self._query(tree, x, k)
                 if k == 1:
                     return fit_y[idx].reshape(x.shape[0], -1)
                 ys = fit_y[idx]  # (B, k, n)
@@ -269,7 +279,7 @@ class _Fast:
         """x (B, D) -> the joints of the k nearest fitted rows (B, k, n) [rad], nearest first
         (nearest-neighbour models only)."""
         tree, fit_y = self.neighbours
-        _, idx = tree.query((x - self.in_mean) / self.in_std, k=k)
+        _, idx = self._query(tree, (x - self.in_mean) / self.in_std, k)
         y = np.asarray(fit_y[idx.reshape(x.shape[0], k)], dtype=np.float64)
         return y * self.out_std + self.out_mean
 
@@ -289,6 +299,9 @@ class SklearnPredictor:
         rot_scale_m: pose inputs: the metres a unit of the rotation features is worth
             (`ikml.models.base.pose_features`); it weighs orientation against position in a
             nearest-neighbour metric (standardised inputs cancel it).
+        search_eps: nearest neighbours: an approximate search that returns rows within
+            (1 + search_eps) times the exact k-th distance (scipy's ``cKDTree`` ``eps``), several
+            times faster in 9 pose dimensions; 0 = exact.
     """
 
     def __init__(
@@ -300,6 +313,7 @@ class SklearnPredictor:
         normalize_outputs: bool = True,
         inputs: str = "position",
         rot_scale_m: float = 1.0,
+        search_eps: float = 0.0,
     ) -> None:
         if not (hasattr(estimator, "fit") and hasattr(estimator, "predict")):
             raise ValueError(f"estimator must be a scikit-learn regressor, got {estimator!r}")
@@ -313,6 +327,9 @@ class SklearnPredictor:
         self.rot_scale_m = finite_float(rot_scale_m, "rot_scale_m")
         if self.rot_scale_m <= 0:
             raise ValueError(f"rot_scale_m must be > 0, got {rot_scale_m}")
+        self.search_eps = finite_float(search_eps, "search_eps")
+        if self.search_eps < 0:
+            raise ValueError(f"search_eps must be >= 0, got {search_eps}")
         self.in_norm: Normalizer | None = None
         self.out_norm: Normalizer | None = None
         self.meta: dict[str, Any] = {}
@@ -361,7 +378,7 @@ class SklearnPredictor:
             raise ValueError(f"predictor {self.name!r} is not fitted")
         x = input_features(self.inputs, targets, self.rot_scale_m)
         if self._fast is None:
-            self._fast = _Fast(self.estimator, self.in_norm, self.out_norm)
+            self._fast = _Fast(self.estimator, self.in_norm, self.out_norm, self.search_eps)
         return x.detach().to("cpu", torch.float64).numpy()
 
     def save(self, folder: Path) -> dict[str, Any]:
@@ -387,6 +404,7 @@ class SklearnPredictor:
                 "normalize_outputs": self.normalize_outputs,
                 "inputs": self.inputs,
                 "rot_scale_m": self.rot_scale_m,
+                "search_eps": self.search_eps,
             },
         }
 
@@ -437,7 +455,8 @@ class PolynomialPredictor(SklearnPredictor):
     Args:
         degree: the polynomial degree (the paper's 8; Appendix 1 sweeps 4-10). Degree d on 3
             inputs has C(d + 3, 3) features (165 at d = 8).
-        name, normalize_inputs, normalize_outputs, inputs, rot_scale_m: as `SklearnPredictor`.
+        name, normalize_inputs, normalize_outputs, inputs, rot_scale_m, search_eps: as
+            `SklearnPredictor`.
     """
 
     def __init__(
@@ -449,6 +468,7 @@ class PolynomialPredictor(SklearnPredictor):
         normalize_outputs: bool = True,
         inputs: str = "position",
         rot_scale_m: float = 1.0,
+        search_eps: float = 0.0,
     ) -> None:
         from sklearn.linear_model import LinearRegression
         from sklearn.pipeline import make_pipeline
@@ -460,8 +480,9 @@ class PolynomialPredictor(SklearnPredictor):
             PolynomialFeatures(self.degree, include_bias=False), LinearRegression()
         )
         super().__init__(
-            estimator, name, kind, normalize_inputs, normalize_outputs, inputs, rot_scale_m
-        )
+            estimator, name, kind, normalize_inputs, normalize_outputs, inputs, rot_scale_m,
+            search_eps,
+        )  # fmt: skip
 
     def save(self, folder: Path) -> dict[str, Any]:
         out = super().save(folder)
