@@ -138,3 +138,25 @@ def test_reachable_differs_from_sphere(iiwa7):
     r_reach = _radius(iiwa7, sample_reachable(iiwa7, 5000, _gen(10))[0])
     r_sphere = _radius(iiwa7, sample_sphere(iiwa7, 5000, _gen(10)))
     assert stats.ks_2samp(r_reach, r_sphere).pvalue < 1e-6
+
+
+def test_reachable_sampler_draws_every_target_kind_from_the_same_joints(iiwa7):
+    from ikml.targets import ReachableSampler, SphereSampler, sample_reachable_kind
+
+    out = {k: sample_reachable_kind(iiwa7, 50, k, _gen(9)) for k in ("position", "pose", "axis")}
+    q = out["position"][1]
+    for _, q_k in out.values():
+        torch.testing.assert_close(q_k, q, rtol=0, atol=0)
+    pose = out["pose"][0]
+    assert pose.shape == (50, 4, 4)
+    torch.testing.assert_close(pose, iiwa7.fk_pose(q), rtol=0, atol=1e-12)
+    torch.testing.assert_close(pose[:, :3, 3], out["position"][0], rtol=0, atol=1e-12)
+    axis = out["axis"][0]
+    assert axis.shape == (50, 6)
+    torch.testing.assert_close(axis[:, 3:], pose[:, :3, 2], rtol=0, atol=1e-12)  # the z column
+    x_axis = ReachableSampler(kind="axis", tool_axis=(2.0, 0.0, 0.0)).sample(iiwa7, 50, _gen(9))
+    torch.testing.assert_close(x_axis[:, 3:], pose[:, :3, 0], rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="ReachableSampler"):
+        SphereSampler(kind="pose")
+    with pytest.raises(ValueError, match="not 'quaternion'"):
+        ReachableSampler(kind="quaternion")

@@ -147,7 +147,8 @@ def solve(
     """Solve IK for a batch of targets.
 
     Args:
-        targets: (B, 3) flange positions [m], or (B, 4, 4) flange poses; numpy or torch.
+        targets: (B, 3) flange positions [m], (B, 4, 4) flange poses, or (B, 6) positions +
+            the direction the flange z axis must point along (`IKProblem`); numpy or torch.
         method: a name from `available_methods`.
         robot: a robot config name, a robot config mapping or a `Robot`.
         seeds: optional (B, n) or (B, S, n) initial joint vectors [rad].
