@@ -275,20 +275,28 @@ def measure(args, arm: str, load: str) -> list[dict]:
         )
 
     b = args.batch
+    env_threads = os.environ.get("IKML_NUM_THREADS")
     for threads in args.thread_counts:
-        for retries, tag in (([4, 16, 64], ""), ([], " single-shot")):
-            lm = LevenbergMarquardt(backend="kernel", threads=threads, retries=retries)
-            add(f"ikml lm{tag} thr={threads}", *ikml_batch(lm, robot, poses), b, True)
-        for hybrid in HYBRIDS:
+        # the kernel, the k-NN search and torch's own ops all on that many threads
+        os.environ["IKML_NUM_THREADS"] = str(threads)
+        with ikml.kernels.torch_threads(threads):
             for retries, tag in (([4, 16, 64], ""), ([], " single-shot")):
-                try:
-                    options = {"stages.1.retries": retries, "stages.1.threads": threads}
-                    solver = ikml.get_solver(hybrid, robot=arm, **options)
-                    out = ikml_batch(solver, robot, poses)
-                except ValueError as exc:  # no checkpoint for this arm
-                    print(f"  skip {hybrid} on {arm}: {str(exc)[:120]}")
-                    break
-                add(f"ikml {hybrid}{tag} thr={threads}", *out, b, True)
+                lm = LevenbergMarquardt(backend="kernel", threads=threads, retries=retries)
+                add(f"ikml lm{tag} thr={threads}", *ikml_batch(lm, robot, poses), b, True)
+            for hybrid in HYBRIDS:
+                for retries, tag in (([4, 16, 64], ""), ([], " single-shot")):
+                    try:
+                        options = {"stages.1.retries": retries, "stages.1.threads": threads}
+                        solver = ikml.get_solver(hybrid, robot=arm, **options)
+                        out = ikml_batch(solver, robot, poses)
+                    except ValueError as exc:  # no checkpoint for this arm
+                        print(f"  skip {hybrid} on {arm}: {str(exc)[:120]}")
+                        break
+                    add(f"ikml {hybrid}{tag} thr={threads}", *out, b, True)
+    if env_threads is None:
+        os.environ.pop("IKML_NUM_THREADS", None)
+    else:
+        os.environ["IKML_NUM_THREADS"] = env_threads
     n = min(args.n_anchor, b)
     if not args.skip_rtb:
         try:

@@ -164,12 +164,12 @@ def test_checkpoints_from_before_pose_inputs_load_as_position_predictors(tiny_ch
         folder = tiny_checkpoints / "old" / name
         shutil.copytree(tiny_checkpoints / "checkpoints" / "iiwa7" / name, folder)
         _, meta = read_meta(folder)
-        for key in ("inputs", "rot_scale_m", "rot_weight"):
+        for key in ("inputs", "rot_scale_m", "search_eps", "rot_weight", "rot_warmup_epochs"):
             meta["init"].pop(key, None)
         if name == "ffnn":  # the net's own hyperparameters, as Lightning saved them before
             file = folder / meta["file"]
             ckpt = torch.load(file, weights_only=True)
-            for key in ("inputs", "rot_weight"):
+            for key in ("inputs", "rot_weight", "rot_warmup_epochs"):
                 ckpt["hyper_parameters"].pop(key)
             torch.save(ckpt, file)
             from ikml.files import file_sha256
@@ -309,3 +309,32 @@ def test_eval_targets_must_be_a_known_kind(tmp_path):
 
     with pytest.raises(ValueError, match=r"eval\.targets must be one of"):
         validate(_compose("eval", tmp_path, "solver=lm", "eval.targets=orientation"))
+
+
+def test_pose_net_rotation_weight_warms_up_and_validates_at_full_weight(iiwa7):
+    import lightning as L
+
+    from ikml.models.ffnn import FFNNPredictor
+
+    seen: list[tuple[str, float]] = []
+
+    class Spy(L.Callback):
+        def on_train_batch_start(self, trainer, module, batch, batch_idx):
+            if batch_idx == 0:
+                seen.append(("train", module.rot_weight))
+
+        def on_validation_batch_start(self, trainer, module, batch, batch_idx, dataloader_idx=0):
+            if batch_idx == 0:
+                seen.append(("val", module.rot_weight))
+
+    net = FFNNPredictor("ffnn_pose", [8, 8], loss="fk", inputs="pose", rot_weight=0.8,
+                        rot_warmup_epochs=4, batch_size=64)  # fmt: skip
+    trainer = L.Trainer(max_epochs=3, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False,
+                        num_sanity_val_steps=0, callbacks=[Spy()])  # fmt: skip
+    net.fit(_uniform_data(iiwa7, 300, 15), robot=iiwa7, trainer=trainer)
+    train_w = [w for stage, w in seen if stage == "train"]
+    assert train_w == pytest.approx([0.0, 0.2, 0.4])
+    assert all(w == pytest.approx(0.8) for stage, w in seen if stage == "val")
+    poses = _poses(iiwa7, 16, 16)
+    assert net.predict(poses).shape == (16, 7)

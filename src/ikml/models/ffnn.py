@@ -55,7 +55,7 @@ _HPARAM_KEYS = frozenset(
     }
 )
 # keys added with pose inputs: checkpoints from before them have neither
-_HPARAM_OPTIONAL = frozenset({"inputs", "rot_weight"})
+_HPARAM_OPTIONAL = frozenset({"inputs", "rot_weight", "rot_warmup_epochs"})
 
 
 class FFNNPredictor:
@@ -72,6 +72,8 @@ class FFNNPredictor:
         inputs: ``"position"`` (B, 3) [m] or ``"pose"`` (B, 4, 4), fed to the net as position +
             6-D rotation (`ikml.models.base.pose_features`).
         rot_weight: metres of ``fk`` loss per radian of rotation error (pose nets).
+        rot_warmup_epochs: epochs over which that weight grows from 0 (pose nets; see
+            `ikml.models.training.FFNNModule`).
         batch_size: rows per step.
         normalize_inputs / normalize_outputs: standardise positions / joint vectors.
         max_epochs: epochs (read by ``conf/trainer``; recorded in meta).
@@ -96,6 +98,7 @@ class FFNNPredictor:
         predict_batch: int = 65536,
         inputs: str = "position",
         rot_weight: float = 0.5,
+        rot_warmup_epochs: int = 0,
     ) -> None:
         if loss not in LOSSES:
             raise ValueError(f"unknown loss {loss!r}; choose one of {sorted(LOSSES)}")
@@ -104,6 +107,7 @@ class FFNNPredictor:
         self.rot_weight = finite_float(rot_weight, "rot_weight")
         if self.rot_weight < 0:
             raise ValueError(f"rot_weight must be >= 0, got {rot_weight}")
+        self.rot_warmup_epochs = bounded_int(rot_warmup_epochs, "rot_warmup_epochs", 0, 1 << 20)
         self.hidden = check_layout(
             list(hidden) if not isinstance(hidden, str) else hidden, INPUT_KINDS[self.inputs]
         )
@@ -150,6 +154,7 @@ class FFNNPredictor:
             robot=robot,
             inputs=self.inputs,
             rot_weight=self.rot_weight,
+            rot_warmup_epochs=self.rot_warmup_epochs,
         )
 
     def fit(
@@ -266,6 +271,7 @@ class FFNNPredictor:
                 "max_epochs": self.max_epochs,
                 "inputs": self.inputs,
                 "rot_weight": self.rot_weight,
+                "rot_warmup_epochs": self.rot_warmup_epochs,
             },
         }
 
@@ -335,6 +341,7 @@ def _checked_hparams(hp: Any, predictor: FFNNPredictor, dof: Any) -> dict[str, A
             finite_float(v, "checkpoint limits")
     finite_float(hp["limit_weight"], "checkpoint limit_weight")
     finite_float(hp.get("rot_weight", 0.5), "checkpoint rot_weight")
+    bounded_int(hp.get("rot_warmup_epochs", 0), "checkpoint rot_warmup_epochs", 0, 1 << 20)
     return dict(hp)
 
 

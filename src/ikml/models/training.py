@@ -47,6 +47,10 @@ class FFNNModule(L.LightningModule):
         robot: the arm, needed for the ``fk`` loss and the validation position error.
         inputs: the input kind (`ikml.models.base.INPUT_KINDS`); D must be its width.
         rot_weight: metres of ``fk`` loss per radian of rotation error (pose nets).
+        rot_warmup_epochs: pose nets: the rotation weight grows linearly from 0 to
+            ``rot_weight`` over this many epochs (0: from the start). With the full weight from
+            the first step the net settles on matching orientations and gives up on positions,
+            with a small one the reverse; positions first, then orientations, gets both closer.
     """
 
     def __init__(
@@ -65,6 +69,7 @@ class FFNNModule(L.LightningModule):
         robot: Robot | None = None,
         inputs: str = "position",
         rot_weight: float = 0.5,
+        rot_warmup_epochs: int = 0,
     ) -> None:
         super().__init__()
         if loss not in LOSSES:
@@ -75,7 +80,8 @@ class FFNNModule(L.LightningModule):
                 f"a {self.inputs} net takes {INPUT_KINDS[self.inputs]} inputs, got "
                 f"{len(in_mean)} normalisation means"
             )
-        self.rot_weight = float(rot_weight)
+        self.rot_weight = float(rot_weight)  # the loss's current weight (see the warm-up)
+        self.rot_warmup_epochs = int(rot_warmup_epochs)
         hidden = [int(h) for h in hidden]
         self.save_hyperparameters(
             {
@@ -90,6 +96,7 @@ class FFNNModule(L.LightningModule):
                 "limit_weight": float(limit_weight),
                 "inputs": self.inputs,
                 "rot_weight": self.rot_weight,
+                "rot_warmup_epochs": self.rot_warmup_epochs,
             }
         )
         self.net = FFNN(hidden, activation, in_dim=len(in_mean), out_dim=len(out_mean))
@@ -166,6 +173,18 @@ class FFNNModule(L.LightningModule):
                         sync_dist=True,
                     )
         return loss
+
+    def on_train_epoch_start(self) -> None:
+        full = float(self.hparams.rot_weight)
+        ramp = self.hparams.rot_warmup_epochs
+        self.rot_weight = full if ramp <= 0 else full * min(1.0, self.current_epoch / ramp)
+
+    def on_validation_epoch_start(self) -> None:
+        # validation losses of every epoch are comparable: always at the full weight
+        self._train_rot_weight, self.rot_weight = self.rot_weight, float(self.hparams.rot_weight)
+
+    def on_validation_epoch_end(self) -> None:
+        self.rot_weight = getattr(self, "_train_rot_weight", self.rot_weight)
 
     def training_step(self, batch: tuple[Tensor, Tensor], batch_idx: int) -> Tensor:
         return self._step(batch, "train")
