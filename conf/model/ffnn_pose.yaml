@@ -8,3 +8,4 @@ defaults:
 name: ffnn_pose
 inputs: pose
 rot_weight: 0.5             # loss metres per radian (as the refiners' residual weight)
+rot_warmup_epochs: 5        # the weight grows from 0 over these epochs: positions first

@@ -33,7 +33,7 @@ def _stamp(meta_json: str) -> tuple:
 
 
 class PredictorSolver:
-    """Predict q for every target; optionally keep the best of jittered copies.
+    """Predict q for every target; optionally rank several candidates, keep the best, hand them on.
 
     The predictor is loaded from its checkpoint folder on first use, so building the solver
     from a config is cheap and a missing checkpoint surfaces as a ValueError from ``solve``; it
