@@ -234,6 +234,10 @@ class Stopwatch:
 class Pipeline:
     """Solvers in sequence: stage i's best q per target seeds stage i+1. Itself a `Solver`.
 
+    A one-shot stage that proposes several ranked candidates per target
+    (`IKResult.candidates`: a predictor's k nearest rows) seeds the next stage with all of them
+    (a refiner runs them in lockstep and stops at the first that converges).
+
     Per target, the pipeline keeps the best candidate seen at any stage, so adding a stage never
     makes a target worse. Iterations add up; histories concatenate along T.
 
@@ -276,14 +280,14 @@ class Pipeline:
         pending = check_inputs(problem, seeds, generator, torch.float64)
         watch = Stopwatch(problem.targets.device)
         best: IKResult | None = None
+        handoff: Tensor | None = None  # (B, S, n) what the previous stage hands on
         histories: list[Tensor] = []
         iterations = None
         for key, stage in zip(self._keys, self.stages):
             if best is None:
                 stage_seeds = pending
             else:
-                q = best.q.detach()
-                stage_seeds = (q if q.dtype == torch.float64 else q.to(torch.float64))[:, None]
+                stage_seeds = handoff
                 if pending is not None:
                     stage_seeds = torch.cat([stage_seeds, pending], dim=1)
             with watch(key):
@@ -297,6 +301,13 @@ class Pipeline:
             # a stage that scored the best so far among its seeds already holds the merge
             merged = best is None or (uses and getattr(stage, "keeps_seeds", False))
             best = res if merged else _better(problem, best, res)
+            # its ranked candidates when this stage's result is the best so far (they hold it)
+            handoff = (
+                res.candidates if res.candidates is not None and best is res else best.q[:, None]
+            )
+            handoff = handoff.detach()
+            if handoff.dtype != torch.float64:
+                handoff = handoff.to(torch.float64)
         assert best is not None
         history = torch.cat(histories) if histories else None
         # the merged candidates were already scored by their stages: no FK again
