@@ -99,7 +99,8 @@ def ikml_single(solver, robot, targets, rot_tol_deg=1.0, tol_mm=1.0):
 
 
 def ikml_batch(solver, robot, targets, rot_tol_deg=1.0, tol_mm=1.0):
-    warm = IKProblem(robot, targets[:64], tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
+    # warm-up on a batch big enough for the thread pool: its threads start on first use
+    warm = IKProblem(robot, targets[:1000], tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
     solver.solve(warm, generator=torch.Generator().manual_seed(0))
     start = time.perf_counter()
     res = solver.solve(

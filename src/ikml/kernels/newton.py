@@ -129,7 +129,10 @@ def _residual(kind, t, zs, ps, tgt, axis_local, w, refine, e, jac):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _step(m, k, e, jac, lam, eps_floor, max_step, a, y, dq):
-    """dq (k,) = Jᵀ (J Jᵀ + λ' I)⁻¹ e by Cholesky; False (and dq untouched) if it breaks down."""
+    """dq (k,) = Jᵀ (J Jᵀ + λ' I)⁻¹ e; False (and dq untouched) if the system breaks down.
+
+    m = 3 (position) by the adjugate of the 3x3 matrix, no square root; larger m by Cholesky.
+    """
     tr = 0.0
     for i in range(m):
         for j in range(i + 1):
@@ -141,6 +144,22 @@ def _step(m, k, e, jac, lam, eps_floor, max_step, a, y, dq):
     damp = lam + eps_floor * tr
     for i in range(m):
         a[i, i] += damp
+    if m == 3:
+        a00, a01, a02, a11, a12, a22 = a[0, 0], a[1, 0], a[2, 0], a[1, 1], a[2, 1], a[2, 2]
+        c00 = a11 * a22 - a12 * a12
+        c01 = a02 * a12 - a01 * a22
+        c02 = a01 * a12 - a02 * a11
+        c11 = a00 * a22 - a02 * a02
+        c12 = a01 * a02 - a00 * a12
+        c22 = a00 * a11 - a01 * a01
+        det = a00 * c00 + a01 * c01 + a02 * c02
+        if not det > 0.0:
+            return False
+        inv = 1.0 / det
+        y[0] = (c00 * e[0] + c01 * e[1] + c02 * e[2]) * inv
+        y[1] = (c01 * e[0] + c11 * e[1] + c12 * e[2]) * inv
+        y[2] = (c02 * e[0] + c12 * e[1] + c22 * e[2]) * inv
+        return _push_through(m, k, jac, y, max_step, dq)
     for j in range(m):  # Cholesky, lower triangle in place
         s = a[j, j]
         for c in range(j):
@@ -164,6 +183,12 @@ def _step(m, k, e, jac, lam, eps_floor, max_step, a, y, dq):
         for c in range(i + 1, m):
             s -= a[c, i] * y[c]
         y[i] = s / a[i, i]
+    return _push_through(m, k, jac, y, max_step, dq)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _push_through(m, k, jac, y, max_step, dq):
+    """dq = Jᵀ y, its norm capped at max_step (> 0)."""
     norm2 = 0.0
     for c in range(k):
         s = 0.0
