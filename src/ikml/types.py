@@ -224,10 +224,9 @@ def _check_host(
     t = problem.targets.detach()
     t_np = np.ascontiguousarray((t[:, :3, :].reshape(-1, 12) if kind == "pose" else t).numpy())
     axis = _AXIS_Z64 if problem.tool_axis is _Z_AXIS else np.asarray(problem.tool_axis)
-    tols = np.array([problem.tol_m, problem.rot_tol_rad])
     threads = kernels.threads_for(q.shape[0])
     err, rot, ok = check_rows(_KIND_CODES[kind], np.ascontiguousarray(q), t_np, axis, pre, post,
-                              limits, tols, threads)  # fmt: skip
+                              limits, problem.tol_m, problem.rot_tol_rad, threads)  # fmt: skip
     return err, None if kind == "position" else rot, ok
 
 
@@ -458,11 +457,12 @@ class IKProblem:
             # small CPU results: score and assemble on numpy arrays (a handful of calls
             # instead of ~15 torch ops)
             err_np, rot_np, ok = _check_host(self, q.detach().numpy())
-            it = (
-                np.full(self.batch_size, int(iterations), dtype=np.int64)
-                if not isinstance(iterations, Tensor)
-                else iterations.to(torch.long).numpy()
-            )
+            if isinstance(iterations, Tensor):
+                it = iterations.to(torch.long).numpy()
+            elif iterations == 0:
+                it = np.zeros(self.batch_size, dtype=np.int64)
+            else:
+                it = np.full(self.batch_size, int(iterations), dtype=np.int64)
             return self.result_from_host(q, err_np, rot_np, ok, it, time_s,
                                          dict(stage_times_s or {}))  # fmt: skip
         err_m, rot = self.errors(q) if errors is None else errors

@@ -25,6 +25,7 @@ __all__ = [
     "chain_frames",
     "chain_pose",
     "check_rows",
+    "clamp_checked",
     "position_error_m",
     "score_rows",
 ]
@@ -136,24 +137,26 @@ def _score_range(lo, hi, kind, q, targets, axis_local, pre, post, err_m, rot_rad
 
 
 @njit(cache=True, nogil=True)
-def _check_range(lo, hi, kind, q, targets, axis_local, pre, post, limits, tols, err_m, rot_rad, ok):
-    """`_score_range` plus each row's success: converged (tols = [tol_m, rot_tol_rad]) and
-    inside the limits (with 1e-9 rad of slack)."""
+def _check_range(
+    lo, hi, kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, err_m, rot_rad, ok
+):
+    """`_score_range` plus each row's success: converged (tol_m, rot_tol [rad]) and inside the
+    limits (with 1e-9 rad of slack)."""
     _score_range(lo, hi, kind, q, targets, axis_local, pre, post, err_m, rot_rad)
     for i in range(lo, hi):
-        good = err_m[i] < tols[0] and (kind == KIND_POS or rot_rad[i] < tols[1])
+        good = err_m[i] < tol_m and (kind == KIND_POS or rot_rad[i] < rot_tol)
         for j in range(q.shape[1]):
             good = good and limits[j, 0] - 1e-9 <= q[i, j] <= limits[j, 1] + 1e-9
         ok[i] = good
 
 
-def check_rows(kind, q, targets, axis_local, pre, post, limits, tols, n_threads: int = 1):
+def check_rows(kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, n_threads: int = 1):
     """`score_rows` and the success of every row: err_m (N,), rot_rad (N,), success (N,)."""
     n_rows = q.shape[0]
     err_m = np.empty(n_rows, dtype=q.dtype)
     rot_rad = np.zeros(n_rows, dtype=q.dtype)
     ok = np.empty(n_rows, dtype=np.bool_)
-    args = (kind, q, targets, axis_local, pre, post, limits, tols, err_m, rot_rad, ok)
+    args = (kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, err_m, rot_rad, ok)
     if n_threads <= 1:
         _check_range(0, n_rows, *args)
     else:
@@ -183,3 +186,24 @@ def score_rows(kind, q, targets, axis_local, pre, post, n_threads: int = 1):
         n_threads,
     )
     return err_m, rot_rad
+
+
+@njit(cache=True, nogil=True)
+def _clamp_checked(q, lo_tol, hi_tol, lo, hi, out):
+    """out = q clamped into [lo, hi]; returns -1 if every row is finite and inside
+    [lo_tol, hi_tol], else the first offending row (NaN is never inside)."""
+    bad = -1
+    for i in range(q.shape[0]):
+        for j in range(q.shape[1]):
+            x = q[i, j]
+            if bad < 0 and not (lo_tol[j] <= x <= hi_tol[j]):
+                bad = i
+            out[i, j] = min(max(x, lo[j]), hi[j])
+    return bad
+
+
+def clamp_checked(q, lo_tol, hi_tol, lo, hi):
+    """Joint vectors q (N, n) clamped into [lo, hi] (n,), and the first row outside
+    [lo_tol, hi_tol] or non-finite (-1: none): the seed check of every solver, in one call."""
+    out = np.empty_like(q)
+    return out, _clamp_checked(q, lo_tol, hi_tol, lo, hi, out)

@@ -101,6 +101,7 @@ class Robot:
         self._mc, self._ms, self._m0 = cz @ post_t, sz @ post_t, ez @ post_t
         self._cache: dict[tuple[torch.dtype, torch.device], _Consts] = {}
         self._kernel_cache: dict[np.dtype, tuple[np.ndarray, ...]] = {}
+        self._bounds_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         self._hash: str | None = None
 
     # ------------------------------------------------------------------ construction
@@ -193,6 +194,20 @@ class Robot:
             self._kernel_cache[key] = hit
         return hit
 
+    def limit_bounds(self, dtype: np.dtype | type = np.float64, tol_rad: float = 0.0):
+        """(lo - tol, hi + tol) as contiguous numpy (n,) arrays [rad], cached per (dtype, tol):
+        the small-batch checks run on them without building arrays per call."""
+        key = (np.dtype(dtype), float(tol_rad))
+        hit = self._bounds_cache.get(key)
+        if hit is None:
+            lim = self.kernel_chain(dtype)[2]
+            hit = (
+                np.ascontiguousarray(lim[:, 0] - tol_rad),
+                np.ascontiguousarray(lim[:, 1] + tol_rad),
+            )
+            self._bounds_cache[key] = hit
+        return hit
+
     def __repr__(self) -> str:
         return f"Robot(name={self.name!r}, dof={self.dof}, hash={self.hash})"
 
@@ -214,8 +229,8 @@ class Robot:
         """q (..., n) [rad] -> (...,) bool: every joint inside its limits (with slack tol_rad)."""
         host = _small_host_array(q)
         if host is not None:
-            lim = self.kernel_chain(host.dtype)[2]
-            inside = (host >= lim[:, 0] - tol_rad) & (host <= lim[:, 1] + tol_rad)
+            lo, hi = self.limit_bounds(host.dtype, tol_rad)
+            inside = (host >= lo) & (host <= hi)
             return torch.from_numpy(np.asarray(inside.all(axis=-1)))
         lim = self.limits.to(device=q.device, dtype=q.dtype)
         return ((q >= lim[:, 0] - tol_rad) & (q <= lim[:, 1] + tol_rad)).all(dim=-1)
@@ -224,8 +239,9 @@ class Robot:
         """q (..., n) [rad] -> q clamped into the joint limits."""
         host = _small_host_array(q)
         if host is not None:
-            lim = self.kernel_chain(host.dtype)[2]
-            return torch.from_numpy(np.clip(host, lim[:, 0], lim[:, 1]))
+            lo, hi = self.limit_bounds(host.dtype)
+            # minimum/maximum: np.clip's dispatch costs more than the work on small arrays
+            return torch.from_numpy(np.maximum(np.minimum(host, hi), lo))
         lim = self.limits.to(device=q.device, dtype=q.dtype)
         return torch.maximum(torch.minimum(q, lim[:, 1]), lim[:, 0])
 

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ikml import kernels
 from ikml.types import DEFAULT_ROT_WEIGHT, IKProblem, IKResult
 
 __all__ = [
@@ -72,17 +73,23 @@ def check_seeds(problem: IKProblem, seeds: Tensor | None, dtype: torch.dtype) ->
     if not seeds.is_floating_point():
         raise ValueError(f"seeds must be a float tensor, got dtype {seeds.dtype}")
     dev = problem.targets.device
-    if seeds.device.type == "cpu" == dev.type and seeds.dtype in _HOST and not seeds.requires_grad:
-        # one numpy pass: a one-target solve costs microseconds, a torch op one or two
-        arr = seeds.numpy()
-        lim = robot.kernel_chain(arr.dtype)[2]
-        if not np.isfinite(arr).all():
-            raise ValueError("seeds has non-finite values")
-        inside = ((arr >= lim[:, 0] - 1e-6) & (arr <= lim[:, 1] + 1e-6)).all(axis=-1)
-        if not inside.all():
-            _outside(robot, seeds, torch.from_numpy(inside))
-        clamped = torch.from_numpy(np.clip(arr, lim[:, 0], lim[:, 1]))
-        return clamped if clamped.dtype == dtype else clamped.to(dtype)
+    if (
+        seeds.device.type == "cpu" == dev.type
+        and seeds.dtype in _HOST
+        and not seeds.requires_grad
+        and kernels.available()
+    ):
+        # one compiled pass: a one-target solve costs microseconds, a numpy or torch op one
+        arr = np.ascontiguousarray(seeds.numpy().reshape(-1, robot.dof))
+        clamped, bad = _clamp_checked()(arr, *robot.limit_bounds(arr.dtype, 1e-6),
+                                        *robot.limit_bounds(arr.dtype))  # fmt: skip
+        if bad >= 0:
+            if not np.isfinite(arr).all():
+                raise ValueError("seeds has non-finite values")
+            inside = robot.within_limits(seeds, tol_rad=1e-6)
+            _outside(robot, seeds, inside)
+        out = torch.from_numpy(clamped.reshape(seeds.shape))
+        return out if out.dtype == dtype else out.to(dtype)
     if not bool(torch.isfinite(seeds).all()):
         raise ValueError("seeds has non-finite values")
     inside = robot.within_limits(seeds, tol_rad=1e-6)
@@ -92,6 +99,17 @@ def check_seeds(problem: IKProblem, seeds: Tensor | None, dtype: torch.dtype) ->
 
 
 _HOST = (torch.float32, torch.float64)
+_CLAMP = None
+
+
+def _clamp_checked():
+    """`ikml.kernels.chain.clamp_checked`, imported once (numba loads on first use)."""
+    global _CLAMP
+    if _CLAMP is None:
+        from ikml.kernels.chain import clamp_checked
+
+        _CLAMP = clamp_checked
+    return _CLAMP
 
 
 def _outside(robot, seeds: Tensor, inside: Tensor) -> None:
