@@ -6,7 +6,6 @@ import math
 import numbers
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import replace
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -329,12 +328,17 @@ class Pipeline:
         assert best is not None
         history = torch.cat(histories) if histories else None
         # the merged candidates were already scored by their stages: no FK again
-        return replace(
-            best,
+        # built directly: dataclasses.replace costs as much as a stage's bookkeeping
+        return IKResult(
+            q=best.q,
+            err_mm=best.err_mm,
+            success=best.success,
             iterations=iterations,
             time_s=watch.total_s,
             stage_times_s=watch.times_s,
             history_mm=history,
+            rot_err_deg=best.rot_err_deg,
+            candidates=best.candidates,
         )
 
 
