@@ -197,6 +197,61 @@ def tracik_single(robot, poses, seeds):
     return np.stack(qs), np.zeros(0), times
 
 
+def head_to_head(robot, targets, seeds, pose: bool, rot_tol_deg: float):
+    """Single targets, ikml's LM (kernel), rtb ik_LM and (poses) TRAC-IK timed in turn on
+    every target, so a load that comes and goes hits all of them alike.
+
+    Returns {name: (q (n, dof), iterations, times)}.
+    """
+    import pytracik
+    import roboticstoolbox as rtb
+    from scipy.spatial.transform import Rotation
+
+    links = [
+        rtb.RevoluteDH(d=d / 1000, a=a / 1000, alpha=math.radians(al), qlim=np.deg2rad(lim))
+        for d, a, al, lim in _dh_rows(robot)
+    ]
+    ets = rtb.DHRobot(links).ets()
+    n = targets.shape[0]
+    if pose:
+        mats, mask, tol = targets.numpy(), np.ones(6), 1e-6
+        trac = pytracik.TRAC_IK(
+            "base", "flange", _iiwa_urdf(robot), 0.005, 1e-5, pytracik.SolveType.Speed
+        )
+        quat = Rotation.from_matrix(mats[:, :3, :3]).as_quat()
+    else:
+        mats = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+        mats[:, :3, 3] = targets.numpy()
+        mask, tol, trac = np.array([1, 1, 1, 0, 0, 0], dtype=float), 0.5 * (0.999e-3) ** 2, None
+    s_np = seeds.numpy()
+    solver = LevenbergMarquardt(backend="kernel")
+    out = {k: ([], [], []) for k in ("ikml", "rtb", "trac")}
+    for i in range(min(20, n)):  # warm-up
+        solver.solve(IKProblem(robot, targets[i : i + 1], rot_tol_deg=rot_tol_deg))
+        ets.ik_LM(mats[i], q0=s_np[i], mask=mask, tol=tol)
+    for i in range(n):
+        gen = torch.Generator().manual_seed(i)
+        start = time.perf_counter()
+        res = solver.solve(
+            IKProblem(robot, targets[i : i + 1], rot_tol_deg=rot_tol_deg), generator=gen
+        )
+        out["ikml"][2].append(time.perf_counter() - start)
+        out["ikml"][0].append(res.q[0].double().numpy())
+        out["ikml"][1].append(int(res.iterations[0]))
+        start = time.perf_counter()
+        sol = ets.ik_LM(mats[i], q0=s_np[i], mask=mask, tol=tol)
+        out["rtb"][2].append(time.perf_counter() - start)
+        out["rtb"][0].append(sol.q)
+        out["rtb"][1].append(sol.iterations)
+        if trac is not None:
+            x, y, z = mats[i, :3, 3]
+            start = time.perf_counter()
+            q = pytracik.ik(trac, s_np[i], x, y, z, *quat[i])
+            out["trac"][2].append(time.perf_counter() - start)
+            out["trac"][0].append(np.asarray(q, dtype=np.float64)[1:])
+    return {k: (np.stack(v[0]), np.asarray(v[1]), v[2]) for k, v in out.items() if v[2]}
+
+
 def pk_batch(robot, targets, retries: int = 10):
     import pytorch_kinematics as pk
 
@@ -303,6 +358,17 @@ def measure(args, robot, load: str) -> list[dict]:
         rows.append({"solver": "ikml.solve lm (warm)", "mode": "single", "batch": 1,
                      "threads": 1, "load": load, "n": n1,
                      "median_us": float(np.median(times) * 1e6)})  # fmt: skip
+    if not (args.skip_rtb or args.skip_tracik):
+        try:
+            n_h = args.n_anchor
+            for pose, t in ((False, pos), (True, poses)):
+                runs = head_to_head(robot, t[:n_h], seeds[:n_h], pose, rot_deg)
+                names = {"ikml": "ikml lm kernel", "rtb": "rtb ik_LM (C++)", "trac": "TRAC-IK"}
+                for key, run in runs.items():
+                    add(f"{names[key]}{' pose' if pose else ''} (turns)", "single", 1, 1, run, t,
+                        n_h)  # fmt: skip
+        except ImportError:
+            print("  roboticstoolbox-python / pytracik not installed: pip install -e '.[bench]'")
     if not args.skip_rtb:
         try:
             n_rtb = args.n_anchor
@@ -358,7 +424,8 @@ def _ratios(rows: list[dict]) -> None:
              if r["load"] == "quiet"}  # fmt: skip
     for r in rows:
         pose = "pose" in r["solver"]
-        ref = anchor.get(("TRAC-IK pose" if pose else "rtb ik_LM (C++)", r["load"]))
+        turns = " (turns)" if r["solver"].endswith("(turns)") else ""
+        ref = anchor.get((("TRAC-IK pose" if pose else "rtb ik_LM (C++)") + turns, r["load"]))
         if ref and "solves_per_s" in r:
             r["x_anchor"] = r["solves_per_s"] / ref["solves_per_s"]
             r["latency_vs_anchor"] = r["median_us"] / ref["median_us"]
@@ -395,7 +462,8 @@ def main() -> None:
 
     head = (
         f"{'solver':28s} {'mode':6s} {'B':>7s} {'thr':>3s} {'load':5s} {'success':>8s} "
-        f"{'median us':>10s} {'p95 us':>9s} {'solves/s':>10s} {'x anchor':>9s} {'hog x':>6s}"
+        f"{'median us':>10s} {'p95 us':>9s} {'solves/s':>10s} {'x anchor':>9s} {'med/anch':>8s} "
+        f"{'hog x':>6s}"
     )
     print("\n" + head + "\n" + "-" * len(head))
     for r in rows:
@@ -407,14 +475,15 @@ def main() -> None:
             f"{r['solver']:28s} {r['mode']:6s} {r['batch']:>7d} {r['threads']:>3d} "
             f"{r['load']:5s} {r['success_rate']:>8.4f} {r['median_us']:>10.1f} "
             f"{r['p95_us']:>9.1f} {r['solves_per_s']:>10.0f} {r.get('x_anchor', math.nan):>9.2f} "
-            f"{r.get('hog_slowdown', math.nan):>6.2f}"
+            f"{r.get('latency_vs_anchor', math.nan):>8.2f} {r.get('hog_slowdown', math.nan):>6.2f}"
         )
     meta = {
         "machine": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(),
         "torch": torch.__version__,
         "seed": args.seed,
-        "note": "x anchor: throughput / rtb ik_LM (poses: / TRAC-IK) in the same load",
+        "note": "x anchor: throughput / rtb ik_LM (poses: / TRAC-IK) in the same load; "
+        "med/anch: median latency / the anchor's; (turns): solvers timed in turn per target",
     }
     out = Path(args.out)
     write_json_atomic(out, {"meta": meta, "rows": rows})
