@@ -43,6 +43,7 @@ def plot_convergence_grid(curves: Mapping[str, Mapping[str, list]], cols: int = 
     """One small panel per method (as the figures after the paper's Table 5): mean best-so-far
     error per iteration [mm] over the successful targets, ±1 SD band, log scale, 1 mm line."""
     names = sorted(curves)
+    cols = max(1, min(cols, len(names)))  # no empty columns: the shared labels centre on the panels
     rows = max(1, -(-len(names) // cols))
     fig = new_figure((3.2 * cols, 2.3 * rows))
     axes = fig.subplots(rows, cols, squeeze=False)
