@@ -197,12 +197,8 @@ def main() -> None:
         print(f"{args.n:,} reachable targets, method {args.method}, threads {args.threads}")
         rows = _run_table(args, tmp, "idle")
         if args.burn:
-            burner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-            try:
+            with core_hog():
                 rows += _run_table(args, tmp, "burn")
-            finally:
-                burner.kill()
-                burner.wait()
         identical = {}
         for load in {r["load"] for r in rows}:
             ray_rows = [r for r in rows if r["kind"] == "ray" and r["load"] == load]

@@ -23,14 +23,12 @@ import argparse
 import math
 import os
 import platform
-import subprocess
-import sys
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import torch
+from _common import core_hog
 
 import ikml
 from ikml.files import write_json_atomic
@@ -276,21 +274,6 @@ def pk_batch(robot, targets, retries: int = 10):
 
 
 # --------------------------------------------------------------------------- the run
-@contextmanager
-def core_hog(enabled: bool):
-    """A background process busy on one core for the duration of the block."""
-    if not enabled:
-        yield
-        return
-    proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-    time.sleep(0.5)
-    try:
-        yield
-    finally:
-        proc.kill()
-        proc.wait()
-
-
 def measure(args, robot, load: str) -> list[dict]:
     rows: list[dict] = []
     gen = torch.Generator().manual_seed(args.seed)
