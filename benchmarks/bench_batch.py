@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _common import core_hog
 
 
 def _peak_rss_mb() -> float:
