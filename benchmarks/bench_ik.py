@@ -5,7 +5,8 @@ solver, quiet and then again with a background process burning one core. Success
 here with ikml's float64 FK for every solver: position error < 1 mm (poses: and rotation error
 < 0.01 rad), inside the joint limits.
 
-- single: each target solved alone by a solver built once (median and p95 latency);
+- single: each target solved alone by a solver built once (median and p95 latency), through
+  ``solver.solve`` (tensors, `IKResult`) and through `ikml.IK` (numpy arrays in and out);
 - batch: one call on B targets (throughput), at 1 and 2 threads;
 - rtb ``ik_LM`` (C++) and TRAC-IK (``pytracik``, full pose) have no batch call: their batch
   throughput is their per-target loop.
@@ -94,6 +95,21 @@ def ikml_single(solver, robot, targets, rot_tol_deg=1.0, tol_mm=1.0):
         qs.append(res.q.double())
         its.append(res.iterations)
     return torch.cat(qs).numpy(), torch.cat(its).numpy(), times
+
+
+def ikml_ik_single(ik, targets):
+    """One target per call through `ikml.IK` (numpy in, numpy out: the control-loop API)."""
+    arrays = [targets[i : i + 1].numpy() for i in range(targets.shape[0])]
+    for a in arrays[:20]:  # warm-up
+        ik(a)
+    qs, its, times = [], [], []
+    for i, a in enumerate(arrays):
+        start = time.perf_counter()
+        out = ik(a, seed=i)
+        times.append(time.perf_counter() - start)
+        qs.append(out.q)
+        its.append(out.iterations)
+    return np.concatenate(qs), np.concatenate(its), times
 
 
 def ikml_batch(solver, robot, targets, rot_tol_deg=1.0, tol_mm=1.0):
@@ -223,11 +239,19 @@ def head_to_head(robot, targets, seeds, pose: bool, rot_tol_deg: float):
         mask, tol, trac = np.array([1, 1, 1, 0, 0, 0], dtype=float), 0.5 * (0.999e-3) ** 2, None
     s_np = seeds.numpy()
     solver = LevenbergMarquardt(backend="kernel")
-    out = {k: ([], [], []) for k in ("ikml", "rtb", "trac")}
+    ik = ikml.IK(solver, rot_tol_deg=rot_tol_deg)
+    arrays = [targets[i : i + 1].numpy() for i in range(n)]
+    out = {k: ([], [], []) for k in ("ikml", "ik", "rtb", "trac")}
     for i in range(min(20, n)):  # warm-up
         solver.solve(IKProblem(robot, targets[i : i + 1], rot_tol_deg=rot_tol_deg))
+        ik(arrays[i])
         ets.ik_LM(mats[i], q0=s_np[i], mask=mask, tol=tol)
     for i in range(n):
+        start = time.perf_counter()
+        res_ik = ik(arrays[i], seed=i)
+        out["ik"][2].append(time.perf_counter() - start)
+        out["ik"][0].append(res_ik.q[0])
+        out["ik"][1].append(int(res_ik.iterations[0]))
         gen = torch.Generator().manual_seed(i)
         start = time.perf_counter()
         res = solver.solve(
@@ -303,6 +327,11 @@ def measure(args, robot, load: str) -> list[dict]:
         "ikml lm kernel pose", "single", 1, 1,
         ikml_single(kernel["lm"], robot, poses[:n1], rot_deg), poses, n1,
     )  # fmt: skip
+    for name in ("lm", "nr"):
+        ik = ikml.IK(kernel[name])
+        add(f"ikml.IK {name}", "single", 1, 1, ikml_ik_single(ik, pos[:n1]), pos, n1)
+    ik_pose = ikml.IK(kernel["lm"], rot_tol_deg=rot_deg)
+    add("ikml.IK lm pose", "single", 1, 1, ikml_ik_single(ik_pose, poses[:n1]), poses, n1)
     torch_lm = LevenbergMarquardt(backend="torch")
     with ikml.kernels.torch_threads(1):
         add("ikml lm torch", "single", 1, 1, ikml_single(torch_lm, robot, pos[:n1]), pos, n1)
@@ -329,6 +358,8 @@ def measure(args, robot, load: str) -> list[dict]:
             try:
                 solver = ikml.get_solver(method)
                 add(f"ikml {method}", "single", 1, 1, ikml_single(solver, robot, pos[:n1]), pos, n1)
+                add(f"ikml.IK {method}", "single", 1, 1,
+                    ikml_ik_single(ikml.IK(solver), pos[:n1]), pos, n1)  # fmt: skip
             except ValueError as exc:
                 print(f"  skip {method}: {exc}")
         # the one-call API, warm: its overhead over solver.solve
@@ -346,7 +377,8 @@ def measure(args, robot, load: str) -> list[dict]:
             n_h = args.n_anchor
             for pose, t in ((False, pos), (True, poses)):
                 runs = head_to_head(robot, t[:n_h], seeds[:n_h], pose, rot_deg)
-                names = {"ikml": "ikml lm kernel", "rtb": "rtb ik_LM (C++)", "trac": "TRAC-IK"}
+                names = {"ikml": "ikml lm kernel", "ik": "ikml.IK lm", "rtb": "rtb ik_LM (C++)",
+                         "trac": "TRAC-IK"}  # fmt: skip
                 for key, run in runs.items():
                     add(f"{names[key]}{' pose' if pose else ''} (turns)", "single", 1, 1, run, t,
                         n_h)  # fmt: skip

@@ -15,8 +15,8 @@ import torch
 
 
 def warm(dtypes: tuple[str, ...] = ("float64",)) -> list[tuple[str, float]]:
-    """Compile (or load) the Newton kernel for every target kind, the scoring kernel and the
-    MLP forward pass; returns (what, seconds) per step."""
+    """Compile (or load) the Newton kernel for every target kind, the scoring kernel, the tree
+    walk and the MLP forward pass; returns (what, seconds) per step."""
     from ikml.kernels.mlp import mlp_forward, pack
     from ikml.robot import load_robot
     from ikml.solvers.newton import LevenbergMarquardt
@@ -40,6 +40,16 @@ def warm(dtypes: tuple[str, ...] = ("float64",)) -> list[tuple[str, float]]:
     start = time.perf_counter()
     IKProblem(robot, targets["position"]).errors(q)
     steps.append(("scoring float64", time.perf_counter() - start))
+    start = time.perf_counter()
+    from sklearn.tree import DecisionTreeRegressor
+
+    from ikml.kernels.tree import tree_arrays, tree_predict
+
+    x = np.random.default_rng(0).random((16, 3))
+    fitted = DecisionTreeRegressor(max_depth=3).fit(x, x[:, :2]).tree_
+    ones, zeros = np.ones(3), np.zeros(3)
+    tree_predict(x, tree_arrays(fitted, zeros, ones, zeros[:2], ones[:2]))
+    steps.append(("tree walk", time.perf_counter() - start))
     start = time.perf_counter()
     layers = [(np.zeros((4, 3), np.float32), np.zeros(4, np.float32))]
     mlp_forward(np.zeros((1, 3)), *pack(layers), 0)

@@ -321,6 +321,10 @@ def _moves(refine, j):
     return False
 
 
+# (0, 0): nothing is recorded into them, so one pair serves every call
+_NO_HISTORY = (np.empty((0, 0), dtype=np.float64), np.empty((0, 0), dtype=np.float32))
+
+
 def solve_batch(
     kind: int,
     targets: np.ndarray,
@@ -365,8 +369,10 @@ def solve_batch(
     f_out = np.empty((2, b), dtype=dt)
     i_out = np.empty((2, b), dtype=np.int64)
     success = np.empty(b, dtype=np.bool_)
-    t_max = (max_iters + 1) * (1 + retries.shape[0]) if history else 0
-    hist = np.empty((t_max, b if history else 0), dtype=dt)
+    if history:
+        hist = np.empty(((max_iters + 1) * (1 + retries.shape[0]), b), dtype=dt)
+    else:
+        hist = _NO_HISTORY[0] if dt == np.float64 else _NO_HISTORY[1]
     args = (
         kind, targets, axis_local, seeds, n_draw, pre, post, limits, refine, max_iters, retries,
         fparams, np.uint64(rng_seed), index_offset, q_out, f_out, i_out, success, hist,

@@ -206,6 +206,17 @@ class FFNNPredictor:
         out = [module(chunk) for chunk in x.split(self.predict_batch)]
         return torch.cat(out).to(torch.float64)
 
+    def host_predict(self, x: np.ndarray) -> np.ndarray:
+        """Positions x (B, 3) float64 [m] -> q (B, n) float64 [rad] on numpy arrays (the
+        `ikml.solvers.base.host_path_of` protocol): the compiled forward pass for small
+        batches, else `predict`."""
+        if self.module is not None and self.inputs == "position":
+            if x.shape[0] <= _COMPILED_MAX_ROWS:
+                compiled = self._compiled_forward()
+                if compiled is not None:
+                    return compiled(x)
+        return self.predict(torch.from_numpy(x)).numpy()
+
     def _compiled_forward(self):
         """The small-batch forward pass on the compiled MLP (`ikml.kernels.mlp`), or None where
         numba or the activation is not available. Built once per fitted module."""

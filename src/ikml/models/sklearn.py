@@ -210,8 +210,9 @@ class _Fast:
 
     ``estimator.predict`` validates its input, and nearest neighbours go through joblib: for one
     target that costs 20-500 µs, several times the prediction itself. Where the fitted model's
-    public attributes allow it, the same arithmetic runs directly: a tree's ``tree_.predict``
-    (the documented Cython tree), a linear model's ``coef_``/``intercept_``, and for nearest
+    public attributes allow it, the same arithmetic runs directly: a tree walked in compiled
+    code (`ikml.kernels.tree`; ``tree_.predict``, the documented Cython tree, without numba), a
+    linear model's ``coef_``/``intercept_``, and for nearest
     neighbours a scipy ``cKDTree`` over the fitted rows. Anything else calls ``predict``.
     Normalisation runs on numpy arrays too.
     """
@@ -223,6 +224,7 @@ class _Fast:
         self.out_mean, self.out_std = out_norm.mean.numpy(), out_norm.std.numpy()
         self.neighbours = None  # (cKDTree, fitted y) of a nearest-neighbour model
         self.search_eps = float(search_eps)
+        self.tree = None  # a tree's arrays, for the compiled walk (`ikml.kernels.tree`)
         self.predict = self._path(estimator)
 
     def _query(self, tree: Any, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -239,6 +241,14 @@ class _Fast:
 
         if type(est) is DecisionTreeRegressor:
             tree = est.tree_
+            from ikml import kernels
+
+            if kernels.available():
+                from ikml.kernels.tree import tree_arrays
+
+                self.tree = tree_arrays(
+                    tree, self.in_mean, self.in_std, self.out_mean, self.out_std
+                )
             # the tree was fitted on float32 features (sklearn's DTYPE)
             return lambda x: tree.predict(np.ascontiguousarray(x, dtype=np.float32))[:, :, 0]
         if type(est) is LinearRegression:
@@ -271,6 +281,11 @@ class _Fast:
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """x (B, D) float64 features (positions [m], or pose features) -> q (B, n) [rad]."""
+        if self.tree is not None:
+            from ikml.kernels.tree import tree_predict
+
+            x = np.ascontiguousarray(x, dtype=np.float64)
+            return tree_predict(x, self.tree)
         y = self.predict((x - self.in_mean) / self.in_std)
         y = np.asarray(y, dtype=np.float64).reshape(x.shape[0], -1)
         return y * self.out_std + self.out_mean
@@ -358,6 +373,15 @@ class SklearnPredictor:
         poses (B, 4, 4) for ``inputs="pose"``."""
         x = self._features(targets)
         return torch.from_numpy(self._fast(x)).to(targets.device)
+
+    def host_predict(self, x: np.ndarray) -> np.ndarray:
+        """Positions x (B, 3) float64 [m] -> q (B, n) float64 [rad] on numpy arrays (the
+        `ikml.solvers.base.host_path_of` protocol); position predictors only."""
+        if self.inputs != "position":
+            raise ValueError(f"predictor {self.name!r} takes poses, not positions")
+        if self._fast is None:
+            self._features(torch.from_numpy(x[:1]))  # the fitted check; builds the fast path
+        return self._fast(x)
 
     def predict_many(self, targets: Tensor, k: int) -> Tensor:
         """targets -> the joints of the k nearest training rows (B, k, n) [rad], nearest first,

@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 import numbers
 import time
-from collections.abc import Mapping, Sequence
-from typing import Any, Protocol, runtime_checkable
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -16,6 +16,8 @@ from ikml import kernels
 from ikml.types import DEFAULT_ROT_WEIGHT, IKProblem, IKResult
 
 __all__ = [
+    "HostOut",
+    "HostPath",
     "Pipeline",
     "Solver",
     "Stopwatch",
@@ -23,6 +25,8 @@ __all__ = [
     "check_inputs",
     "check_kind",
     "check_seeds",
+    "draw_seed",
+    "host_path_of",
     "option_float",
     "option_int",
     "parse_dtype",
@@ -50,6 +54,53 @@ class Solver(Protocol):
         *,
         generator: torch.Generator | None = None,
     ) -> IKResult: ...
+
+
+class HostOut(NamedTuple):
+    """What a solver's host path (`host_path_of`) returns for B targets, as numpy arrays.
+
+    ``err_m``, ``rot_rad`` and ``success`` are those of this very q (float64 FK; success =
+    converged and within the limits), or None where the path was asked not to score.
+    """
+
+    q: np.ndarray  # (B, n) [rad] float64
+    err_m: np.ndarray | None  # (B,) [m]
+    rot_rad: np.ndarray | None  # (B,) [rad]; None for position targets
+    success: np.ndarray | None  # (B,) bool
+    iterations: np.ndarray  # (B,) int64
+    times_s: dict[str, float]
+
+
+#: ``path(targets, seeds, draw) -> HostOut``: targets (B, 3) / (B, 12) (pose rows [R | p]
+#: flattened) / (B, 6) float64, validated; seeds (B, S, n) float64 validated and clamped, or
+#: None; ``draw()`` the next 63-bit integer of the call's generator (`draw_seed`).
+HostPath = Callable[[np.ndarray, "np.ndarray | None", Callable[[], int]], HostOut]
+
+
+def host_path_of(
+    solver: Any, problem: IKProblem, seeded: bool = False, scored: bool = True
+) -> HostPath | None:
+    """A solver's solve on host numpy arrays for problems like ``problem`` (its robot, target
+    kind, tolerances and tool axis), or None where it has none.
+
+    The tensor API costs ~1 µs per op and a dozen ops per call around a one-target solve of a
+    few microseconds; a host path runs the same algorithm, with the same random draws, on
+    arrays (`ikml.IK`, and the stages of a `Pipeline`). Solvers offer one by a method
+    ``host_path(problem, seeded, scored)``: ``seeded`` whether calls will give seeds,
+    ``scored`` whether the caller needs the errors of the result (a predictor followed by a
+    refiner does not). It returns None, never raises, for what it cannot take: the caller then
+    uses ``solve``, which raises what there is to raise.
+    """
+    make = getattr(solver, "host_path", None)
+    if make is None or problem.targets.device.type != "cpu" or not kernels.available():
+        return None
+    return make(problem, seeded, scored)
+
+
+def draw_seed(generator: torch.Generator | None) -> int:
+    """One 63-bit integer from the generator (torch's default one when None): a compiled
+    solver's random seed, so the same generator state gives the same random start points."""
+    return int(torch.randint(0, 2**63 - 1, (1,), generator=generator, dtype=torch.int64))
 
 
 def check_seeds(problem: IKProblem, seeds: Tensor | None, dtype: torch.dtype) -> Tensor | None:
@@ -286,6 +337,52 @@ class Pipeline:
         self.stages = list(stages)
         self.name = name
         self._keys = [f"{i}:{stage.name}" for i, stage in enumerate(self.stages)]
+        self._host_cache: dict[tuple, HostPath] = {}
+
+    def host_path(self, problem: IKProblem, seeded: bool = False, scored: bool = True):
+        """The stages' host paths chained (`host_path_of`), where every stage has one and each
+        later stage starts from the one before and keeps its best seed (then the last stage's
+        result is the merge, as in `solve`); None otherwise, and for given seeds."""
+        if seeded:
+            return None
+        robot = problem.robot
+        key = (id(robot), robot.hash, problem.tol_mm, problem.rot_tol_deg, problem.tool_axis,
+               problem.kind, scored)  # fmt: skip
+        path = self._host_cache.get(key)
+        if path is None:
+            path = self._chain(problem, scored)
+            if path is not None:  # None may pass (a checkpoint not trained yet): ask again
+                if len(self._host_cache) > 64:
+                    self._host_cache.clear()
+                self._host_cache[key] = path
+        return path
+
+    def _chain(self, problem: IKProblem, scored: bool) -> HostPath | None:
+        def merges(stage) -> bool:  # starts from the seeds and is never worse than them
+            return getattr(stage, "uses_seeds", True) and getattr(stage, "keeps_seeds", False)
+
+        if not all(merges(stage) for stage in self.stages[1:]):
+            return None
+        last = len(self.stages) - 1
+        paths = [
+            host_path_of(stage, problem, seeded=i > 0, scored=scored if i == last else False)
+            for i, stage in enumerate(self.stages)
+        ]
+        if any(p is None for p in paths):
+            return None
+        keys = self._keys
+
+        def run(targets: np.ndarray, seeds, draw) -> HostOut:
+            out = paths[0](targets, None, draw)
+            iterations = out.iterations
+            times = {keys[0]: sum(out.times_s.values())}
+            for key, path in zip(keys[1:], paths[1:]):
+                out = path(targets, out.q[:, None, :], draw)
+                iterations = iterations + out.iterations
+                times[key] = sum(out.times_s.values())
+            return out._replace(iterations=iterations, times_s=times)
+
+        return run
 
     def solve(
         self,
@@ -295,6 +392,18 @@ class Pipeline:
         generator: torch.Generator | None = None,
     ) -> IKResult:
         pending = check_inputs(problem, seeds, generator, torch.float64)
+        if pending is None and not problem.history:
+            path = self.host_path(problem) if kernels.available() else None
+            if path is not None and problem.targets.device.type == "cpu":
+                # the same stages on host arrays: no tensor bookkeeping between them
+                t = problem.targets.detach()
+                b = problem.batch_size
+                tgt = (t[:, :3, :].reshape(b, 12) if problem.kind == "pose" else t).numpy()
+                out = path(np.ascontiguousarray(tgt, dtype=np.float64), None,
+                           lambda: draw_seed(generator))  # fmt: skip
+                return problem.result_from_host(out.q, out.err_m, out.rot_rad, out.success,
+                                                out.iterations, sum(out.times_s.values()),
+                                                out.times_s)  # fmt: skip
         watch = Stopwatch(problem.targets.device)
         best: IKResult | None = None
         handoff: Tensor | None = None  # (B, S, n) what the previous stage hands on

@@ -40,7 +40,7 @@ from torch import Tensor
 
 from ikml import kernels
 from ikml.robot import Robot
-from ikml.solvers.base import option_float, option_int
+from ikml.solvers.base import HostOut, draw_seed, option_float, option_int
 from ikml.solvers.search import Candidates, IterativeSolver
 from ikml.types import _KIND_CODES, DEFAULT_ROT_WEIGHT, IKProblem, IKResult
 
@@ -252,6 +252,7 @@ class LeastSquaresRefiner(IterativeSolver):
         self.backend = backend
         self._compiled = None
         self._const_cache: dict[tuple, tuple] = {}
+        self._path_cache: dict[tuple, Callable] = {}
 
     # -------------------------------------------------------------- the step (subclasses)
     def damping(self) -> tuple[float, float, float | None]:
@@ -343,52 +344,82 @@ class LeastSquaresRefiner(IterativeSolver):
             return None
         return self._solve_kernel(problem, seeds, generator)
 
-    def _solve_kernel(self, problem: IKProblem, seeds, generator) -> IKResult:
+    def host_path(self, problem: IKProblem, seeded: bool = False, scored: bool = True):
+        """The compiled solve on host arrays (`ikml.solvers.base.host_path_of`); None where the
+        kernel does not take this problem or this solver (torch backend, float32, callback)."""
+        try:
+            backend = self.backend_for(problem)
+        except ValueError:
+            return None
+        if backend != "kernel" or self.dtype != torch.float64 or self.callback is not None:
+            return None
+        if problem.history:
+            return None
+        return self._kernel_path(problem, np.float64, record=False)
+
+    def _kernel_path(self, problem: IKProblem, np_dtype: type, record: bool):
+        """``run(targets, seeds, draw) -> HostOut`` on the compiled kernel (targets in its
+        layout and ``np_dtype``, seeds (B, S, n) or None), with the history when ``record``.
+        Cached per problem shape like `_kernel_consts`."""
+        robot = problem.robot
+        key = (id(robot), robot.hash, np_dtype, problem.tol_mm, problem.rot_tol_deg,
+               problem.tool_axis, problem.kind, record)  # fmt: skip
+        hit = self._path_cache.get(key)
+        if hit is None:
+            if len(self._path_cache) > 64:
+                self._path_cache.clear()
+            hit = self._path_cache[key] = self._make_kernel_path(problem, np_dtype, record)
+        return hit
+
+    def _make_kernel_path(self, problem: IKProblem, np_dtype: type, record: bool):
         solve_batch = _compiled_solve()
-        start = time.perf_counter()
-        robot, b = problem.robot, problem.batch_size
-        np_dtype = np.float64 if self.dtype == torch.float64 else np.float32
         pre, post, limits, axis, joints, retries, fparams = self._kernel_consts(problem, np_dtype)
-        seeds_np = (
-            np.empty((b, 0, robot.dof), dtype=np_dtype)
-            if seeds is None
-            else np.ascontiguousarray(seeds.detach().numpy(), dtype=np_dtype)
-        )
-        n_draw = self.n_seeds or 1
-        kind = problem.kind
-        t = problem.targets.detach()
-        tgt = (t[:, :3, :].reshape(b, 12) if kind == "pose" else t).numpy()
+        n = post.shape[0]
+        no_seeds = np.empty((0, 0, n), dtype=np_dtype)
+        code = _KIND_CODES[problem.kind]
+        position = problem.kind == "position"
+
+        def run(targets: np.ndarray, seeds: np.ndarray | None, draw) -> HostOut:
+            start = time.perf_counter()
+            n_draw = self.n_seeds or 1
+            rows = targets.shape[0] * (n_draw if seeds is None else max(seeds.shape[1], n_draw))
+            out = solve_batch(
+                code, targets, axis, no_seeds if seeds is None else seeds, n_draw, pre, post,
+                limits, joints, self.max_iters, retries, fparams, draw(), record,
+                kernels.threads_for(rows, self.threads),
+            )  # fmt: skip
+            res = HostOut(out["q"], out["err_m"], None if position else out["rot_rad"],
+                          out["success"], out["iterations"],
+                          {self.name: time.perf_counter() - start})  # fmt: skip
+            return res if not record else (res, out["history"])
+
+        return run
+
+    def _solve_kernel(self, problem: IKProblem, seeds, generator) -> IKResult:
+        start = time.perf_counter()
+        b = problem.batch_size
+        np_dtype = np.float64 if self.dtype == torch.float64 else np.float32
         record = problem.history or self.callback is not None
-        out = solve_batch(
-            _KIND_CODES[kind],
-            np.ascontiguousarray(tgt, dtype=np_dtype),
-            axis,
-            seeds_np,
-            n_draw,
-            pre,
-            post,
-            limits,
-            joints,
-            self.max_iters,
-            retries,
-            fparams,
-            _draw_seed(generator),
-            record,
-            kernels.threads_for(b * max(seeds_np.shape[1], n_draw), self.threads),
+        run = self._kernel_path(problem, np_dtype, record)
+        seeds_np = (
+            None if seeds is None else np.ascontiguousarray(seeds.detach().numpy(), dtype=np_dtype)
         )
+        t = problem.targets.detach()
+        tgt = (t[:, :3, :].reshape(b, 12) if problem.kind == "pose" else t).numpy()
+        out = run(np.ascontiguousarray(tgt, dtype=np_dtype), seeds_np,
+                  lambda: draw_seed(generator))  # fmt: skip
+        out, history = out if record else (out, None)
         elapsed = time.perf_counter() - start
         times = {self.name: elapsed}
         if self.dtype != torch.float64:
             # float32 iterations: score the result in float64 like every other solver
-            hist = None if out["history"] is None else torch.from_numpy(out["history"] * 1e3)
-            q = torch.from_numpy(out["q"])
-            return problem.result(q, torch.from_numpy(out["iterations"]), elapsed, times, hist)
+            hist = None if history is None else torch.from_numpy(history * 1e3)
+            q = torch.from_numpy(out.q)
+            return problem.result(q, torch.from_numpy(out.iterations), elapsed, times, hist)
         # the kernel's errors are the float64 FK of this very q, and its success flag is
         # converged AND within the limits: nothing to recompute
-        return problem.result_from_host(
-            out["q"], out["err_m"], None if kind == "position" else out["rot_rad"],
-            out["success"], out["iterations"], elapsed, times, out["history"],
-        )  # fmt: skip
+        return problem.result_from_host(out.q, out.err_m, out.rot_rad, out.success,
+                                        out.iterations, elapsed, times, history)  # fmt: skip
 
     # -------------------------------------------------------------- the torch backend
     def start(self, problem: IKProblem, seeds, gen) -> Tensor:
@@ -457,12 +488,6 @@ def _compiled_solve():
 
         _SOLVE_BATCH = solve_batch
     return _SOLVE_BATCH
-
-
-def _draw_seed(generator: torch.Generator | None) -> int:
-    """One 63-bit integer from the generator (torch's default one when None): the compiled
-    kernel's seed, so the same generator state gives the same random seeds."""
-    return int(torch.randint(0, 2**63 - 1, (1,), generator=generator, dtype=torch.int64))
 
 
 class NewtonRaphson(LeastSquaresRefiner):

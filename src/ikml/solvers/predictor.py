@@ -8,12 +8,14 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from ikml import kernels
 from ikml.models.base import Predictor, check_robot, input_kind, load_predictor
-from ikml.solvers.base import check_inputs, check_kind, option_float, option_int
-from ikml.types import DEFAULT_ROT_WEIGHT, IKProblem, IKResult, pose_errors
+from ikml.solvers.base import HostOut, check_inputs, check_kind, option_float, option_int
+from ikml.types import _KIND_CODES, DEFAULT_ROT_WEIGHT, IKProblem, IKResult, pose_errors
 
 __all__ = ["PredictorSolver"]
 
@@ -141,6 +143,77 @@ class PredictorSolver:
             candidates = torch.where(swapped[:, None, None], q[:, None], candidates)
             res = replace(res, candidates=candidates)
         return res
+
+    def host_path(self, problem: IKProblem, seeded: bool = False, scored: bool = True):
+        """The prediction on host arrays (`ikml.solvers.base.host_path_of`): position
+        predictors, one candidate per target, no seeds; None otherwise (and where the
+        checkpoint is missing or of another robot: ``solve`` raises that)."""
+        if seeded or self.n_samples > 1:
+            return None
+        try:
+            first = self._host_predictor(problem)
+        except ValueError:
+            return None
+        if first is None:
+            return None
+        robot = problem.robot
+        n = robot.dof
+        lo, hi = robot.limit_bounds(np.float64)
+        pre, post, limits = robot.kernel_chain(np.float64)
+        axis = np.asarray(problem.tool_axis, dtype=np.float64)
+        code = _KIND_CODES[problem.kind]
+        # the position columns of each kind's rows: (B, 3) p, (B, 12) [R | p] rows, (B, 6) [p, a]
+        pos_cols = {"position": None, "pose": [3, 7, 11], "axis": [0, 1, 2]}[problem.kind]
+        tol_m, rot_tol = problem.tol_m, problem.rot_tol_rad
+        state = [first]
+
+        def run(targets: np.ndarray, seeds, draw) -> HostOut:
+            start = time.perf_counter()
+            if self._path is not None and (
+                _stamp(self._meta_json) != self._stamp or self._predictor is not state[0][0]
+            ):
+                # retrained (or reloaded by solve): check it again, raising what solve raises
+                state[0] = self._host_predictor(problem) or self._not_position()
+            host = state[0][1]
+            x = targets if pos_cols is None else np.ascontiguousarray(targets[:, pos_cols])
+            q = host(x)
+            if q.shape != (targets.shape[0], n):
+                raise ValueError(
+                    f"predictor {self.name!r} returned {q.shape}, expected {(targets.shape[0], n)}"
+                )
+            q = np.maximum(np.minimum(q, hi), lo)
+            err = rot = ok = None
+            if scored:
+                from ikml.kernels.chain import check_rows
+
+                err, rot, ok = check_rows(code, q, targets, axis, pre, post, limits, tol_m,
+                                          rot_tol, kernels.threads_for(q.shape[0]))  # fmt: skip
+                rot = None if pos_cols is None else rot
+            its = np.zeros(q.shape[0], dtype=np.int64)
+            return HostOut(q, err, rot, ok, its, {"predict": time.perf_counter() - start})
+
+        return run
+
+    def _host_predictor(self, problem: IKProblem):
+        """(predictor, ``x (B, 3) float64 -> q (B, n) float64`` on numpy) of a position
+        predictor checked against the problem's robot, or None (a pose predictor)."""
+        predictor = self.predictor
+        meta: dict[str, Any] = getattr(predictor, "meta", None) or {}
+        if "robot_hash" in meta:
+            check_robot(meta, problem.robot, f"of solver {self.name!r}")
+        if input_kind(predictor) != "position":
+            return None
+        host = getattr(predictor, "host_predict", None)
+        if host is None:
+
+            def host(x: np.ndarray) -> np.ndarray:
+                q = predictor.predict(torch.from_numpy(x))
+                return q.detach().to("cpu", torch.float64).numpy()
+
+        return predictor, host
+
+    def _not_position(self):
+        raise ValueError(f"predictor {self.name!r} was replaced on disk by a pose predictor")
 
     def _many(self, predictor: Predictor, x: Tensor) -> Tensor:
         """The predictor's n_samples hypotheses per target (B, S, n)."""
