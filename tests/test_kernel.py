@@ -278,3 +278,21 @@ def test_solve_api_uses_the_kernel_and_numpy_targets(iiwa7):
     _, targets = _targets(iiwa7, 20, "position", seed=18)
     res = ikml.solve(np.asarray(targets), method="lm", seed=3)
     assert res.success_rate == 1.0 and res.q.shape == (20, 7)
+
+
+def test_one_pass_sincos_is_within_an_ulp_of_libm():
+    import math
+
+    from ikml.kernels.chain import sincos
+
+    rng = np.random.default_rng(0)
+    quarter = np.arange(-40, 41) * (math.pi / 2)  # the quadrant edges, and beside them
+    xs = np.concatenate([
+        rng.uniform(-4.0, 4.0, 20_000),  # joint angles
+        rng.uniform(-1e4, 1e4, 2_000),  # angles a Newton step may pass through before the wrap
+        quarter, np.nextafter(quarter, np.inf), np.nextafter(quarter, -np.inf),
+        [0.0, -0.0, 1e-300, math.pi, -math.pi],
+    ])  # fmt: skip
+    got = np.array([sincos(float(x)) for x in xs])
+    want = np.stack([np.sin(xs), np.cos(xs)], axis=1)
+    np.testing.assert_allclose(got, want, rtol=0, atol=4.5e-16)  # 2 ulp of 1

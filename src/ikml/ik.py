@@ -42,22 +42,22 @@ _DUMMY = {
     "pose": np.eye(4)[None],
     "axis": np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 1.0]]),
 }
-_MASK64 = (1 << 64) - 1
+_MASK63 = (1 << 63) - 1
 
 
 def _draws(seed: int | torch.Generator) -> Callable[[], int]:
     """The draws of one call: from a ``torch.Generator`` (advancing it, as `Solver.solve`
-    does), or for an integer seed the 63-bit values splitmix64(seed, 0), (seed, 1), ... (a
-    torch generator per call costs ~4 µs, as much as a one-target solve)."""
+    does), or for an integer seed a Weyl sequence from it (a torch generator per call costs
+    ~4 µs, as much as a one-target solve; the kernels mix every value through splitmix64 per
+    target, so consecutive seeds give unrelated start points)."""
     if isinstance(seed, torch.Generator):
         return lambda: draw_seed(seed)
-    count = [seed * 0x9E3779B97F4A7C15]
+    state = [(seed * 0xD1342543DE82EF95) & _MASK63]
 
     def draw() -> int:
-        z = count[0] = (count[0] + 0x9E3779B97F4A7C15) & _MASK64
-        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
-        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK64
-        return (z ^ (z >> 31)) >> 1
+        value = state[0]
+        state[0] = (value + 0x9E3779B97F4A7C15) & _MASK63
+        return value
 
     return draw
 
@@ -65,6 +65,9 @@ def _draws(seed: int | torch.Generator) -> Callable[[], int]:
 def _small_positions_ok(arr: np.ndarray) -> bool:
     """A few positions (B, 3) finite and within `MAX_ABS_POSITION_M`, on plain floats (a
     numpy or torch check costs microseconds, like the solve). NaN fails the comparison."""
+    if arr.shape[0] == 1:
+        ((x, y, z),) = arr.tolist()
+        return -_BOUND <= x <= _BOUND and -_BOUND <= y <= _BOUND and -_BOUND <= z <= _BOUND
     return all(map(_BOUND.__ge__, map(abs, arr.ravel().tolist())))
 
 
