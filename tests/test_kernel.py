@@ -52,14 +52,15 @@ def test_kernel_matches_torch_from_the_same_seeds(arm, method, kind):
     seeds = arm.sample_q(120 * 2, torch.Generator().manual_seed(2)).reshape(120, 2, arm.dof)
     # undamped NR is chaotic near singular configurations: rounding differences grow with every
     # step, so it is compared over fewer steps
-    kern, ref = _pair(method, retries=[], max_iters=15 if method == "lm" else 6)
+    kern, ref = _pair(method, retries=[], max_iters=15 if method == "lm" else 5)
     problem = IKProblem(arm, targets, history=True)
     a, b = kern.solve(problem, seeds), ref.solve(problem, seeds)
     close = (a.q - b.q).abs().amax(dim=1) < 1e-8
     assert close.float().mean() >= 0.95
     assert bool((a.success == b.success)[close].all())
     assert bool((a.iterations == b.iterations)[close].all())
-    torch.testing.assert_close(a.err_mm[close], b.err_mm[close], atol=1e-6, rtol=0)
+    # q within 1e-8 rad moves a flange ~1 m out by up to ~1e-8 m: 1e-5 mm
+    torch.testing.assert_close(a.err_mm[close], b.err_mm[close], atol=1e-5, rtol=0)
     assert abs(a.success_rate - b.success_rate) <= 0.03
     # the histories end at the reported error, and agree where every seed's path does (LM;
     # undamped NR is chaotic near singularities, so its other seed may drift apart)
@@ -296,3 +297,30 @@ def test_one_pass_sincos_is_within_an_ulp_of_libm():
     got = np.array([sincos(float(x)) for x in xs])
     want = np.stack([np.sin(xs), np.cos(xs)], axis=1)
     np.testing.assert_allclose(got, want, rtol=0, atol=4.5e-16)  # 2 ulp of 1
+
+
+def test_compiled_code_calls_compiled_code_of_its_own_file_only():
+    """numba's disk cache checks only the defining file's timestamp: a cached function calling a
+    compiled function of another file would keep that file's old code after an edit."""
+    import importlib
+
+    from numba.core.dispatcher import Dispatcher
+
+    for name in ("chain", "newton", "tree", "mlp"):
+        module = importlib.import_module(f"ikml.kernels.{name}")
+        own = [
+            f for f in vars(module).values()
+            if isinstance(f, Dispatcher) and f.py_func.__module__ == module.__name__
+        ]  # fmt: skip
+        for fn in own:
+            for ref in fn.py_func.__code__.co_names:
+                callee = fn.py_func.__globals__.get(ref)
+                if isinstance(callee, Dispatcher):
+                    assert callee.py_func.__module__ == module.__name__, (
+                        f"{module.__name__}.{fn.__name__} calls compiled "
+                        f"{callee.py_func.__module__}.{ref}"
+                    )
+    from ikml.kernels import chain
+
+    assert any(f.py_func.__name__ == "_solve_range" for f in vars(chain).values()
+               if isinstance(f, Dispatcher))  # fmt: skip

@@ -87,8 +87,7 @@ def test_converged_target_is_never_made_worse(iiwa7):
     before = problem.result(near).err_mm
     assert bool((before < 1.0).all())
     res = NewtonRaphson(max_iters=5).solve(problem, near)
-    # the solver's FK and the scoring FK are separately compiled: they agree to an ulp (1e-13 mm)
-    assert bool((res.err_mm <= before + 1e-12).all())
+    assert bool((res.err_mm <= before).all())
     torch.testing.assert_close(res.q, near)
 
 
