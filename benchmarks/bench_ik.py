@@ -70,7 +70,8 @@ def _row(solver, mode, batch, threads, load, check, times_s, iters, n) -> dict:
         "mean_iterations": float(np.mean(iters)) if len(iters) else float("nan"),
         "median_us": float(np.median(per_target) * 1e6),
         "p95_us": float(np.percentile(per_target, 95) * 1e6),
-        "solves_per_s": float(n / t.sum()),
+        # a batch is timed several times: its median run
+        "solves_per_s": float(n / (np.median(t) if mode == "batch" else t.sum())),
     }
 
 
@@ -112,17 +113,29 @@ def ikml_ik_single(ik, targets):
     return np.concatenate(qs), np.concatenate(its), times
 
 
-def ikml_batch(solver, robot, targets, rot_tol_deg=1.0, tol_mm=1.0):
+def ikml_batch(solver, robot, targets, rot_tol_deg=1.0, tol_mm=1.0, repeats=3):
     # warm-up on a batch big enough for the thread pool: its threads start on first use
     warm = IKProblem(robot, targets[:1000], tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
     solver.solve(warm, generator=torch.Generator().manual_seed(0))
-    start = time.perf_counter()
-    res = solver.solve(
-        IKProblem(robot, targets, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg),
-        generator=torch.Generator().manual_seed(1),
-    )
-    elapsed = time.perf_counter() - start
-    return res.q.double().numpy(), res.iterations.numpy(), [elapsed]
+    times = []
+    for _ in range(repeats):  # this machine's speed drifts: the median of a few runs
+        start = time.perf_counter()
+        res = solver.solve(
+            IKProblem(robot, targets, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg),
+            generator=torch.Generator().manual_seed(1),
+        )
+        times.append(time.perf_counter() - start)
+    return res.q.double().numpy(), res.iterations.numpy(), times
+
+
+def rtb_rate(robot, targets, seeds, n: int = 300) -> float | None:
+    """rtb ik_LM's position solves per second on n targets, or None without rtb: timed next to
+    each batch row, so a drift of the machine's speed hits the row and its anchor alike."""
+    try:
+        _, _, times = rtb_single(robot, targets[:n], seeds[:n], pose=False)
+    except ImportError:
+        return None
+    return n / float(np.sum(times))
 
 
 # --------------------------------------------------------------------------- anchors
@@ -309,9 +322,12 @@ def measure(args, robot, load: str) -> list[dict]:
     n1 = args.n_single
     rot_deg = math.degrees(ROT_TOL_RAD)
 
-    def add(name, mode, batch, threads, out, t, n):
+    def add(name, mode, batch, threads, out, t, n, local=None):
         q, iters, times = out
         row = _row(name, mode, batch, threads, load, _check(robot, q, t[:n]), times, iters, n)
+        if local:  # rtb's rate just before and after this row
+            row["rtb_local_per_s"] = float(np.mean(local))
+            row["x_rtb_local"] = row["solves_per_s"] / row["rtb_local_per_s"]
         rows.append(row)
         print(
             f"  [{load}] {name:26s} {mode:6s} B={batch:<7d} thr={threads} "
@@ -339,8 +355,11 @@ def measure(args, robot, load: str) -> list[dict]:
         for name in ("lm", "nr"):
             solver = kernel[name].__class__(backend="kernel", threads=threads)
             for b in args.batch_sizes:
-                add(f"ikml {name} kernel", "batch", b, threads,
-                    ikml_batch(solver, robot, pos[:b]), pos, b)  # fmt: skip
+                before = None if args.skip_rtb else rtb_rate(robot, pos, seeds)
+                out = ikml_batch(solver, robot, pos[:b])
+                after = None if args.skip_rtb else rtb_rate(robot, pos, seeds)
+                local = [r for r in (before, after) if r]
+                add(f"ikml {name} kernel", "batch", b, threads, out, pos, b, local)
         pose_lm = LevenbergMarquardt(backend="kernel", threads=threads)
         b = min(10_000, n_max)
         add("ikml lm kernel pose", "batch", b, threads,
@@ -478,7 +497,7 @@ def main() -> None:
     head = (
         f"{'solver':28s} {'mode':6s} {'B':>7s} {'thr':>3s} {'load':5s} {'success':>8s} "
         f"{'median us':>10s} {'p95 us':>9s} {'solves/s':>10s} {'x anchor':>9s} {'med/anch':>8s} "
-        f"{'hog x':>6s}"
+        f"{'hog x':>6s} {'x rtb nearby':>12s}"
     )
     print("\n" + head + "\n" + "-" * len(head))
     for r in rows:
@@ -490,7 +509,8 @@ def main() -> None:
             f"{r['solver']:28s} {r['mode']:6s} {r['batch']:>7d} {r['threads']:>3d} "
             f"{r['load']:5s} {r['success_rate']:>8.4f} {r['median_us']:>10.1f} "
             f"{r['p95_us']:>9.1f} {r['solves_per_s']:>10.0f} {r.get('x_anchor', math.nan):>9.2f} "
-            f"{r.get('latency_vs_anchor', math.nan):>8.2f} {r.get('hog_slowdown', math.nan):>6.2f}"
+            f"{r.get('latency_vs_anchor', math.nan):>8.2f} {r.get('hog_slowdown', math.nan):>6.2f} "
+            f"{r.get('x_rtb_local', math.nan):>12.2f}"
         )
     meta = {
         "machine": platform.processor() or platform.machine(),
@@ -498,6 +518,7 @@ def main() -> None:
         "torch": torch.__version__,
         "seed": args.seed,
         "note": "x anchor: throughput / rtb ik_LM (poses: / TRAC-IK) in the same load; "
+        "x rtb nearby: batch throughput / rtb's rate timed just before and after the row; "
         "med/anch: median latency / the anchor's; (turns): solvers timed in turn per target",
     }
     out = Path(args.out)

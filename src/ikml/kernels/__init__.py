@@ -155,6 +155,10 @@ def run_chunks(fn: Callable[[int, int], None], n_rows: int, n_threads: int) -> N
                 return
             fn(bounds[c], bounds[c + 1])
 
-    futures = [_pool(n_threads).submit(worker) for _ in range(n_threads)]
-    for f in futures:
-        f.result()
+    # the calling thread works too: one thread fewer to wake, and no idle wait in the caller
+    futures = [_pool(n_threads - 1).submit(worker) for _ in range(n_threads - 1)]
+    try:
+        worker()
+    finally:
+        for f in futures:
+            f.result()
