@@ -380,7 +380,7 @@ class Pipeline:
                 out = path(targets, out.q[:, None, :], draw)
                 iterations = iterations + out.iterations
                 times[key] = sum(out.times_s.values())
-            return out._replace(iterations=iterations, times_s=times)
+            return HostOut(out.q, out.err_m, out.rot_rad, out.success, iterations, times)
 
         return run
 

@@ -181,7 +181,7 @@ class PredictorSolver:
                 raise ValueError(
                     f"predictor {self.name!r} returned {q.shape}, expected {(targets.shape[0], n)}"
                 )
-            q = np.maximum(np.minimum(q, hi), lo)
+            q = np.maximum(np.minimum(q, hi), lo)  # a new array: never the predictor's own
             err = rot = ok = None
             if scored:
                 from ikml.kernels.chain import check_rows
