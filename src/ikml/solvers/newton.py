@@ -358,9 +358,9 @@ class LeastSquaresRefiner(IterativeSolver):
         return self._kernel_path(problem, np.float64, record=False)
 
     def _kernel_path(self, problem: IKProblem, np_dtype: type, record: bool):
-        """``run(targets, seeds, draw) -> HostOut`` on the compiled kernel (targets in its
-        layout and ``np_dtype``, seeds (B, S, n) or None), with the history when ``record``.
-        Cached per problem shape like `_kernel_consts`."""
+        """``run(targets, seeds, draw)`` on the compiled kernel (targets in its layout and
+        ``np_dtype``, seeds (B, S, n) or None): a `HostOut`, or with ``record`` the pair
+        (HostOut, history (T, B) [m]). Cached per problem shape like `_kernel_consts`."""
         robot = problem.robot
         key = (id(robot), robot.hash, np_dtype, problem.tol_mm, problem.rot_tol_deg,
                problem.tool_axis, problem.kind, record)  # fmt: skip
