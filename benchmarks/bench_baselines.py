@@ -33,9 +33,9 @@ import torch
 import ikml
 from ikml.files import write_json_atomic
 from ikml.kernels.chain import position_error_m
+from ikml.problem import IKProblem
 from ikml.tables.paper import paper_table5_row
 from ikml.tables.table5 import table5_row
-from ikml.types import IKProblem
 
 METHODS = ["nm", "cobyla", "ccd", "sa", "ga", "de", "pso", "qpso", "afsa"]
 

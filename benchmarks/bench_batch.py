@@ -46,7 +46,7 @@ def _worker(args) -> dict:
     import torch
 
     import ikml
-    from ikml.types import IKProblem
+    from ikml.problem import IKProblem
 
     if args.threads:
         torch.set_num_threads(args.threads)

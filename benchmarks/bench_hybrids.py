@@ -17,9 +17,9 @@ import torch
 
 import ikml
 from ikml.files import write_json_atomic
+from ikml.problem import IKProblem
 from ikml.solvers import NewtonRaphson, Pipeline
 from ikml.solvers.predictor import PredictorSolver
-from ikml.types import IKProblem
 
 
 class _Fixed:

@@ -33,8 +33,8 @@ from _common import core_hog
 
 import ikml
 from ikml.files import write_json_atomic
+from ikml.problem import IKProblem
 from ikml.solvers import LevenbergMarquardt, NewtonRaphson
-from ikml.types import IKProblem
 
 POS_TOL_MM = 1.0
 ROT_TOL_RAD = 0.01

@@ -239,7 +239,7 @@ def test_hybrid_refuses_a_checkpoint_of_another_robot(tiny_checkpoints, tmp_path
         ikml.solve(targets, method="knnlm", robot="iiwa7_std")
     monkeypatch.setenv("IKML_ROOT", str(tiny_checkpoints))
     solver = ikml.get_solver("knnlm", robot="iiwa7")
-    from ikml.types import IKProblem
+    from ikml.problem import IKProblem
 
     with pytest.raises(ValueError, match="not on 'iiwa7_std'"):
         solver.solve(IKProblem(std, targets))

@@ -11,11 +11,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import ikml
+from ikml.problem import IKProblem
 from ikml.registry import conf_dir
 from ikml.solvers.base import Pipeline, Solver
 from ikml.solvers.ccd import CCD, ccd_joint_angle
 from ikml.solvers.population import GA, PSO, SA, Bounds, reflect
-from ikml.types import IKProblem
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

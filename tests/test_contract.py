@@ -24,9 +24,9 @@ import torch
 
 import ikml
 from ikml.models.base import input_kind
+from ikml.problem import IKProblem
 from ikml.registry import conf_dir, method_group
 from ikml.solvers import Pipeline
-from ikml.types import IKProblem
 
 METHODS = ikml.available_methods()
 # option -> tiny value, applied to every method (and every stage of a hybrid) that has it;

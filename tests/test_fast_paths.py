@@ -15,8 +15,8 @@ import ikml
 from ikml import api
 from ikml.models.base import TrainData, load_predictor, save_checkpoint
 from ikml.models.sklearn import PolynomialPredictor, SklearnPredictor
+from ikml.problem import IKProblem
 from ikml.solvers.predictor import PredictorSolver
-from ikml.types import IKProblem
 
 
 @pytest.fixture(scope="module")

@@ -13,10 +13,10 @@ from sklearn.tree import DecisionTreeRegressor
 import ikml
 from ikml.models.base import TrainData, save_checkpoint
 from ikml.models.sklearn import SklearnPredictor
+from ikml.problem import IKProblem
 from ikml.solvers.base import Pipeline, host_path_of
 from ikml.solvers.newton import LevenbergMarquardt, NewtonRaphson
 from ikml.solvers.predictor import PredictorSolver
-from ikml.types import IKProblem
 
 
 @pytest.fixture(scope="module")

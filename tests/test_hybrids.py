@@ -8,9 +8,9 @@ from hydra import compose, initialize_config_dir
 
 import ikml
 from ikml.models.base import input_kind
+from ikml.problem import IKProblem
 from ikml.registry import conf_dir, options
 from ikml.solvers import Pipeline
-from ikml.types import IKProblem
 
 HYBRIDS = options("hybrid")
 

@@ -15,11 +15,12 @@ import torch
 from hydra import compose, initialize_config_dir
 
 import ikml
+from ikml.inputs import POSE_TOL
+from ikml.problem import IKProblem
 from ikml.registry import check_name, conf_dir, options, valid_name
 from ikml.robot import load_robot
 from ikml.solvers import LevenbergMarquardt, Pipeline, PredictorSolver
 from ikml.train import train
-from ikml.types import POSE_TOL, IKProblem
 
 SOLVERS = options("solver")
 HYBRIDS = options("hybrid")

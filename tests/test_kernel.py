@@ -13,9 +13,9 @@ import torch
 
 import ikml
 from ikml import kernels
+from ikml.problem import IKProblem
 from ikml.robot import Robot, from_urdf, load_robot
 from ikml.solvers import LevenbergMarquardt, NewtonRaphson
-from ikml.types import IKProblem
 
 URDF = Path(__file__).parent / "data" / "arm7.urdf"
 SOLVERS = {"lm": LevenbergMarquardt, "nr": NewtonRaphson}

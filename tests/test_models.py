@@ -18,11 +18,11 @@ from ikml.models.base import save_checkpoint
 from ikml.models.ffnn import FFNNPredictor
 from ikml.models.net import FFNN
 from ikml.models.sklearn import PolynomialPredictor
+from ikml.problem import IKProblem
 from ikml.registry import conf_dir
 from ikml.solvers.base import Solver
 from ikml.solvers.predictor import PredictorSolver
 from ikml.tables.table4 import fitness_mm, regression_metrics, wrap_to_pi
-from ikml.types import IKProblem
 
 MODEL_NAMES = sorted(p.stem for p in (conf_dir() / "model").glob("*.yaml"))
 # small nets and short schedules so every model trains in seconds on 2 CPU cores

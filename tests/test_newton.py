@@ -11,9 +11,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import ikml
+from ikml.lsq import damped_step, spd_solve
+from ikml.problem import IKProblem
 from ikml.solvers import LevenbergMarquardt, NewtonRaphson, Pipeline, Solver
-from ikml.solvers.newton import damped_step, spd_solve
-from ikml.types import IKProblem
 
 SOLVERS = {
     "nr": lambda **kw: NewtonRaphson(**{"max_iters": 30, "retries": [4, 16], **kw}),

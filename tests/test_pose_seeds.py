@@ -26,9 +26,10 @@ from ikml.models.base import (
 )
 from ikml.models.losses import geodesic_rad
 from ikml.models.sklearn import SklearnPredictor
+from ikml.problem import IKProblem
 from ikml.registry import conf_dir
+from ikml.scoring import pose_errors
 from ikml.solvers import LevenbergMarquardt, Pipeline, PredictorSolver
-from ikml.types import IKProblem, pose_errors
 
 
 def _uniform_data(robot, n: int, seed: int) -> TrainData:

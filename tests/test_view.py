@@ -15,8 +15,8 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+from ikml.problem import IKProblem
 from ikml.registry import conf_dir
-from ikml.types import IKProblem
 
 viser = pytest.importorskip("viser", reason="the viewer needs pip install -e '.[view]'")
 

@@ -4,9 +4,10 @@ from ikml.api import available_methods, get_solver, solve
 from ikml.data import IKDataset, ensure_dataset, load_dataset
 from ikml.ik import IK, IKArrays
 from ikml.models.base import load_predictor
+from ikml.problem import IKProblem
+from ikml.result import IKResult
 from ikml.robot import Robot, load_robot
 from ikml.targets import sample_reachable, sample_sphere
-from ikml.types import IKProblem, IKResult
 
 __all__ = [
     "IK",

@@ -18,10 +18,11 @@ import torch
 from torch import Tensor
 
 from ikml.config import build
+from ikml.problem import IKProblem
 from ikml.registry import available_methods, available_robots, check_name, conf_dir, method_group
+from ikml.result import IKResult
 from ikml.robot import Robot, load_robot
 from ikml.solvers.base import Solver
-from ikml.types import IKProblem, IKResult
 
 __all__ = ["available_methods", "clear_cache", "get_solver", "solve"]
 

@@ -410,7 +410,7 @@ class ChunkSolver:
     def solve(self, index: int, targets: np.ndarray) -> tuple[int, dict[str, np.ndarray]]:
         """targets (m, 3) [m] or (m, 4, 4) -> (index, {q (m, n), err_mm (m,), success (m,),
         iterations (m,), [rot_err_deg (m,)], time_s ()})."""
-        from ikml.types import IKProblem
+        from ikml.problem import IKProblem
 
         # a copy: Ray hands over read-only views of its object store
         t = torch.from_numpy(np.array(targets, dtype=np.float64)).to(self.device)

@@ -27,12 +27,12 @@ from tqdm.auto import tqdm
 from ikml import cli
 from ikml.config import build, get_float, get_int
 from ikml.files import atomic_path, upsert_csv, write_json_atomic
+from ikml.problem import IKProblem
 from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot
 from ikml.solvers import LevenbergMarquardt, Solver
 from ikml.tables.table5 import TABLE5_COLUMNS, convergence_curve, pad_histories, table5_row
 from ikml.targets import TARGET_KINDS
-from ikml.types import IKProblem
 
 __all__ = ["evaluate", "main", "validate"]
 

@@ -20,9 +20,10 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+from ikml.inputs import MAX_ABS_POSITION_M, check_targets
+from ikml.problem import IKProblem
 from ikml.robot import Robot
 from ikml.solvers.base import HostPath, Solver, draw_seed, host_path_of
-from ikml.types import MAX_ABS_POSITION_M, IKProblem, _check_targets
 
 __all__ = ["IK", "IKArrays"]
 
@@ -156,7 +157,7 @@ class IK:
         if type(seed) is not int and not isinstance(seed, torch.Generator):
             seed = _seed_int(seed)
         if kind != "position" or arr.shape[0] > 8 or not _small_positions_ok(arr):
-            _check_targets(torch.from_numpy(arr))  # raises IKProblem's error for bad rows
+            check_targets(torch.from_numpy(arr))  # raises IKProblem's error for bad rows
         s = None
         if seeds is not None:
             s = self._seeds(seeds, arr.shape[0])

@@ -12,7 +12,7 @@ Both sphere samplers can return unreachable targets (the sphere is an upper boun
 the joint limits cut holes in it). `sample_reachable` returns FK of joint vectors uniform within
 the limits, so every target has a solution; `sample_reachable_kind` gives those as full poses
 (B, 4, 4) or partial poses (B, 6: position + the direction of the flange's tool axis), the
-targets of full- and partial-pose IK (`ikml.types.IKProblem`).
+targets of full- and partial-pose IK (`ikml.problem.IKProblem`).
 
 The ``*Sampler`` classes wrap these functions behind one ``sample(robot, n, generator)`` method
 so configs can pick a target distribution by ``_target_``; each has a ``kind`` (`TARGET_KINDS`):
@@ -43,7 +43,7 @@ __all__ = [
 ]
 
 _F64 = torch.float64
-#: the target kinds of `ikml.types.IKProblem`: positions (B, 3), poses (B, 4, 4), position + tool
+#: the target kinds of `ikml.problem.IKProblem`: positions (B, 3), poses (B, 4, 4), position + tool
 #: axis direction (B, 6)
 TARGET_KINDS = ("position", "pose", "axis")
 

@@ -35,10 +35,10 @@ from ikml import cli
 from ikml.config import build, get_float, get_int
 from ikml.extras import MissingExtra, require
 from ikml.method import pick_method
+from ikml.problem import IKProblem
 from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot
 from ikml.solvers.base import Solver
-from ikml.types import IKProblem
 
 __all__ = ["IKViewer", "ViewSolution", "build_viewer", "main", "validate"]
 

@@ -18,9 +18,9 @@ def warm(dtypes: tuple[str, ...] = ("float64",)) -> list[tuple[str, float]]:
     """Compile (or load) the Newton kernel for every target kind, the scoring kernel, the tree
     walk and the MLP forward pass; returns (what, seconds) per step."""
     from ikml.kernels.mlp import mlp_forward, pack
+    from ikml.problem import IKProblem
     from ikml.robot import load_robot
     from ikml.solvers.newton import LevenbergMarquardt
-    from ikml.types import IKProblem
 
     robot = load_robot("iiwa7")
     q = robot.sample_q(2, torch.Generator().manual_seed(0))

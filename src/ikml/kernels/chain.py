@@ -4,7 +4,7 @@ The chain arrives as two arrays (`ikml.robot.Robot.kernel_chain`): ``pre (3, 4)`
 ``post (n, 3, 4)`` = P_1..P_n, the top three rows of each affine transform. Every function works on
 one joint vector at a time with caller-owned scratch, so the solver loops allocate nothing.
 
-Target kinds (the ``kind`` argument; `ikml.types.IKProblem` documents them):
+Target kinds (the ``kind`` argument; `ikml.problem.IKProblem` documents them):
 ``0`` position (3,) [m]; ``1`` pose, (3, 4) [R | p] flattened to (12,); ``2`` position + tool
 axis direction (6,): [p, a] with ``a`` the unit direction the flange axis ``axis_local`` must take.
 

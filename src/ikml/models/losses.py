@@ -3,7 +3,7 @@
 - ``mse``: joint-space mean squared error of the standardised joint vector, the paper's choice.
   For a redundant arm one position has a continuum of joint solutions, so the MSE optimum is their
   mean, which is generally not a solution at all.
-- ``fk``: the flange position error of FK(predicted q) [m], by `ikml.types.pose_errors` (its torch
+- ``fk``: the flange position error of FK(predicted q) [m], by `ikml.scoring.pose_errors` (its torch
   path: differentiable, in the network's float32), plus a penalty for leaving the joint limits.
   Any one solution is optimal, so the net is free to pick a consistent branch instead of
   averaging branches. A pose net (``inputs="pose"``) adds ``rot_weight`` times the geodesic
@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from ikml.models.base import pose_from_features
-from ikml.types import pose_errors
+from ikml.scoring import pose_errors
 
 if TYPE_CHECKING:
     from ikml.models.training import FFNNModule
@@ -41,7 +41,7 @@ def geodesic_rad(r: Tensor, r_target: Tensor, eps: float = 1e-12) -> Tensor:
     """The geodesic angle between rotations r, r_target (B, 3, 3) [rad], in a form whose
     gradient stays finite at 0 and π.
 
-    The angle `ikml.types.pose_errors` reports, acos((tr(R_tᵀR) - 1) / 2), has an infinite
+    The angle `ikml.scoring.pose_errors` reports, acos((tr(R_tᵀR) - 1) / 2), has an infinite
     derivative where the error vanishes, and in float32 the cosine rounds to exactly 1 below
     ~3e-4 rad, so one well-predicted row would make a NaN gradient. Here the angle is
     atan2(sin, cos), with sin from the skew part of R_tᵀR (smoothed by ``eps``).

@@ -2,8 +2,8 @@
 in-memory DataModule of (input features, joints) rows.
 
 Units: positions [m] and joints [rad] in float32 (networks train in float32); the validation
-position error is logged in millimetres (``val/pos_err_mm``), computed by `ikml.types.pose_errors`,
-and a pose net's rotation error in degrees (``val/rot_err_deg``).
+position error is logged in millimetres (``val/pos_err_mm``), computed by
+`ikml.scoring.pose_errors`, and a pose net's rotation error in degrees (``val/rot_err_deg``).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from ikml.models.base import (
 from ikml.models.losses import LOSSES
 from ikml.models.net import FFNN
 from ikml.robot import Robot
-from ikml.types import pose_errors
+from ikml.scoring import pose_errors
 
 __all__ = ["FFNNModule", "RowsDataModule"]
 

@@ -13,7 +13,8 @@ import torch
 from torch import Tensor
 
 from ikml import kernels
-from ikml.types import DEFAULT_ROT_WEIGHT, IKProblem, IKResult
+from ikml.problem import DEFAULT_ROT_WEIGHT, IKProblem
+from ikml.result import IKResult
 
 __all__ = [
     "HostOut",

@@ -22,9 +22,9 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from ikml.problem import IKProblem
 from ikml.solvers.base import option_int
 from ikml.solvers.search import IterativeSolver
-from ikml.types import IKProblem
 
 __all__ = ["CCD", "ccd_joint_angle"]
 

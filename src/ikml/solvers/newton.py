@@ -29,7 +29,6 @@ subclass's own `step` needs torch. Results never leave the joint limits.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
@@ -39,154 +38,17 @@ import torch
 from torch import Tensor
 
 from ikml import kernels
+from ikml.lsq import columns, damped_step, norm0, residual
+from ikml.problem import DEFAULT_ROT_WEIGHT, IKProblem
+from ikml.result import IKResult
 from ikml.robot import Robot
+from ikml.scoring import KIND_CODES
 from ikml.solvers.base import HostOut, draw_seed, option_float, option_int
 from ikml.solvers.search import Candidates, IterativeSolver
-from ikml.types import _KIND_CODES, DEFAULT_ROT_WEIGHT, IKProblem, IKResult
 
-__all__ = [
-    "LeastSquaresRefiner",
-    "LevenbergMarquardt",
-    "NewtonRaphson",
-    "damped_step",
-    "residual",
-    "spd_solve",
-]
+__all__ = ["LeastSquaresRefiner", "LevenbergMarquardt", "NewtonRaphson"]
 
-_SMALL_N = 512  # rows below which per-op overhead, not memory traffic, bounds an iteration
 _BACKENDS = ("auto", "kernel", "torch")
-
-
-def spd_solve(a: Tensor, b: Tensor) -> Tensor:
-    """Solve a x = b for symmetric positive definite a, batch last.
-
-    Args:
-        a: (m, m, N); b: (m, N).
-
-    Returns:
-        x (m, N). For m = 3 (the position problem) the adjugate formula is a dozen elementwise ops,
-        far cheaper than N tiny LAPACK calls on a CPU; other sizes go to a batched Cholesky.
-    """
-    if a.shape[0] != 3:
-        chol = torch.linalg.cholesky(a.permute(2, 0, 1))
-        return torch.cholesky_solve(b.T[..., None], chol)[..., 0].T
-    a00, a01, a02, a11, a12, a22 = a[0, 0], a[0, 1], a[0, 2], a[1, 1], a[1, 2], a[2, 2]
-    c00 = a11 * a22 - a12 * a12
-    c01 = a02 * a12 - a01 * a22
-    c02 = a01 * a12 - a02 * a11
-    c11 = a00 * a22 - a02 * a02
-    c12 = a01 * a02 - a00 * a12
-    c22 = a00 * a11 - a01 * a01
-    inv_det = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
-    b0, b1, b2 = b[0], b[1], b[2]
-    return (
-        torch.stack(
-            [
-                c00 * b0 + c01 * b1 + c02 * b2,
-                c01 * b0 + c11 * b1 + c12 * b2,
-                c02 * b0 + c12 * b1 + c22 * b2,
-            ]
-        )
-        * inv_det
-    )
-
-
-def damped_step(jac: Tensor, e: Tensor, lam: Tensor) -> Tensor:
-    """dq = Jᵀ (J Jᵀ + λ I)⁻¹ e, batch last. jac (m, k, N), e (m, N), lam (N,) -> dq (k, N).
-
-    A floor of 16 ε · trace(J Jᵀ) is added to λ: it keeps J Jᵀ + λI positive definite in the
-    working precision (float32 included) at singular configurations.
-    """
-    floor = 16 * torch.finfo(jac.dtype).eps
-    if jac.shape[-1] <= _SMALL_N or jac.shape[0] != 3:
-        # few rows: bound by per-op overhead, where batched LAPACK on (N, m, m) takes fewer ops
-        jb = jac.permute(2, 0, 1)  # (N, m, k)
-        a = jb @ jb.transpose(1, 2)  # (N, m, m)
-        diag = a.diagonal(dim1=1, dim2=2)
-        diag.add_((lam + floor * diag.sum(dim=-1))[:, None])
-        y = torch.cholesky_solve(e.T[..., None], torch.linalg.cholesky_ex(a)[0])
-        return (jb.transpose(1, 2) @ y)[..., 0].T
-    jjt = (jac[:, None] * jac[None]).sum(dim=2)  # (m, m, N)
-    diag = jjt.diagonal(dim1=0, dim2=1)  # (N, m) view
-    diag.add_((lam + floor * diag.sum(dim=-1))[:, None])
-    return (jac * spd_solve(jjt, e)[:, None]).sum(dim=0)
-
-
-def residual(
-    flange: Tensor, jac: Tensor, targets: Tensor, rot_weight: float, tool_axis: Tensor
-) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
-    """Residual and its Jacobian rows at the current flange poses, batch last.
-
-    Args:
-        flange: (4, 3, N) pose columns x, y, z, p of the current flange poses.
-        jac: (6, n, N) geometric Jacobian [v; ω].
-        targets: (3, N) positions [m], (4, 3, N) pose columns, or (6, N) position + direction.
-        rot_weight: metres of residual per radian of orientation error; it weighs the
-            orientation rows of the residual and of the Jacobian alike (Gauss-Newton on the
-            weighted residual).
-        tool_axis: (3,) the flange axis that axis targets direct.
-
-    Returns:
-        e (m, N) residual [m], J (m, n, N) its Jacobian, err_m (N,) position error,
-        rot_err_rad (N,) or None (position targets).
-    """
-    p = flange[3]
-    if targets.ndim == 3:  # pose
-        e_pos = targets[3] - p
-        r, rt = flange[:3], targets[:3]  # (3 columns, 3, N)
-        # Siciliano's orientation error ½ Σ n × n_d: the rotation vector to first order,
-        # smooth everywhere, so the same Newton step serves rotation and position
-        e_rot = 0.5 * _cross(r, rt).sum(dim=0)
-        tr = (r * rt).sum(dim=(0, 1))
-        rot_err = torch.acos(((tr - 1.0) / 2.0).clamp(-1.0, 1.0))
-        e = torch.cat([e_pos, rot_weight * e_rot])
-        j = torch.cat([jac[:3], rot_weight * jac[3:]])
-        return e, j, _norm0(e_pos), rot_err
-    e_pos = targets[:3] - p
-    if targets.shape[0] == 3:
-        return e_pos, jac[:3], _norm0(e_pos), None
-    # position + axis: the rotation that takes the flange axis a onto the target direction b is
-    # angle(a, b) about a x b; only its two components across a can be controlled
-    axis = tool_axis.to(flange.dtype)
-    a = (flange[:3] * axis[:, None, None]).sum(dim=0)  # (3, N)
-    b = targets[3:]
-    c = _cross(a[None], b[None])[0]
-    sin_ab = _norm0(c)
-    rot_err = torch.atan2(sin_ab, (a * b).sum(dim=0))
-    helper = torch.zeros_like(a)
-    use_x = a[0].abs() < 0.9
-    helper[0] = use_x.to(a.dtype)
-    helper[1] = (~use_x).to(a.dtype)
-    u = _cross(helper[None], a[None])[0]
-    u = u / _norm0(u)
-    v = _cross(a[None], u[None])[0]
-    f = torch.where(sin_ab > 1e-12, rot_err / sin_ab.clamp_min(1e-12), torch.zeros_like(sin_ab))
-    e_u = torch.where(
-        (sin_ab <= 1e-12) & (rot_err > 1.0), torch.full_like(f, math.pi), f * (u * c).sum(0)
-    )
-    e_v = f * (v * c).sum(0)
-    z = jac[3:]  # (3, n, N)
-    j_axis = torch.stack([(u[:, None] * z).sum(0), (v[:, None] * z).sum(0)])
-    e = torch.cat([e_pos, rot_weight * torch.stack([e_u, e_v])])
-    return e, torch.cat([jac[:3], rot_weight * j_axis]), _norm0(e_pos), rot_err
-
-
-def _norm0(x: Tensor) -> Tensor:
-    """Euclidean norm over dim 0; linalg.norm's strided reduction is ~30x slower here."""
-    return (x * x).sum(dim=0).sqrt()
-
-
-def _cross(a: Tensor, b: Tensor) -> Tensor:
-    """Cross product along dim 1 of (c, 3, N) tensors."""
-    a0, a1, a2 = a.unbind(1)
-    b0, b1, b2 = b.unbind(1)
-    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=1)
-
-
-def _columns(targets: Tensor) -> Tensor:
-    """Targets (N, ...) in the torch loop's batch-last layout: (3, N), (4, 3, N) pose columns
-    or (6, N)."""
-    return (targets.T if targets.ndim == 2 else targets[:, :3, :].permute(2, 1, 0)).contiguous()
 
 
 class _State(NamedTuple):
@@ -268,7 +130,7 @@ class LeastSquaresRefiner(IterativeSolver):
         lam = lam0 + k * 0.5 * (e * e).sum(dim=0)
         dq = damped_step(jac, e, lam)
         if cap is not None:
-            dq = dq * (cap / _norm0(dq).clamp_min(cap))
+            dq = dq * (cap / norm0(dq).clamp_min(cap))
         return dq
 
     # -------------------------------------------------------------- dispatch
@@ -376,7 +238,7 @@ class LeastSquaresRefiner(IterativeSolver):
         pre, post, limits, axis, joints, retries, fparams = self._kernel_consts(problem, np_dtype)
         n = post.shape[0]
         no_seeds = np.empty((0, 0, n), dtype=np_dtype)
-        code = _KIND_CODES[problem.kind]
+        code = KIND_CODES[problem.kind]
         position = problem.kind == "position"
 
         def run(targets: np.ndarray, seeds: np.ndarray | None, draw) -> HostOut:
@@ -467,7 +329,7 @@ class LeastSquaresRefiner(IterativeSolver):
         """FK, residual and Jacobian at q (B, S, n), batch last inside (few large ops)."""
         b, s, n = q.shape
         flange, jac6 = problem.robot.fk_jacobian_cols(q.reshape(b * s, n).T.contiguous())
-        tgt = _columns(targets.repeat_interleave(s, dim=0) if s > 1 else targets)
+        tgt = columns(targets.repeat_interleave(s, dim=0) if s > 1 else targets)
         e, jac, err, rot = residual(
             flange, jac6, tgt, self.rot_weight, problem.axis_tensor(q.dtype)
         )

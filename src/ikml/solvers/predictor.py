@@ -14,8 +14,10 @@ from torch import Tensor
 
 from ikml import kernels
 from ikml.models.base import Predictor, check_robot, input_kind, load_predictor
+from ikml.problem import DEFAULT_ROT_WEIGHT, IKProblem
+from ikml.result import IKResult
+from ikml.scoring import KIND_CODES, pose_errors
 from ikml.solvers.base import HostOut, check_inputs, check_kind, option_float, option_int
-from ikml.types import _KIND_CODES, DEFAULT_ROT_WEIGHT, IKProblem, IKResult, pose_errors
 
 __all__ = ["PredictorSolver"]
 
@@ -161,7 +163,7 @@ class PredictorSolver:
         lo, hi = robot.limit_bounds(np.float64)
         pre, post, limits = robot.kernel_chain(np.float64)
         axis = np.asarray(problem.tool_axis, dtype=np.float64)
-        code = _KIND_CODES[problem.kind]
+        code = KIND_CODES[problem.kind]
         # the position columns of each kind's rows: (B, 3) p, (B, 12) [R | p] rows, (B, 6) [p, a]
         pos_cols = {"position": None, "pose": [3, 7, 11], "axis": [0, 1, 2]}[problem.kind]
         tol_m, rot_tol = problem.tol_m, problem.rot_tol_rad

@@ -21,6 +21,8 @@ from scipy.optimize import minimize
 from torch import Tensor
 
 from ikml import kernels
+from ikml.problem import IKProblem
+from ikml.result import IKResult
 from ikml.solvers.base import (
     Stopwatch,
     check_inputs,
@@ -29,7 +31,6 @@ from ikml.solvers.base import (
     option_int,
     uniform_seeds,
 )
-from ikml.types import IKProblem, IKResult
 
 __all__ = ["COBYLA", "NelderMead", "ScipyMinimizer"]
 

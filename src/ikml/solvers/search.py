@@ -16,7 +16,7 @@ each returning the candidates it evaluated; this class owns everything else, onc
 
 A method's state is a NamedTuple whose tensor fields all lead with the working batch B (that is
 how the core selects rows); everything else lives on the solver. Candidates are evaluated with
-`IterativeSolver.evaluate`, the one error function (`ikml.types.pose_errors`), unless a method
+`IterativeSolver.evaluate`, the one error function (`ikml.scoring.pose_errors`), unless a method
 gets the errors from its own residual (Newton).
 """
 
@@ -30,6 +30,9 @@ import torch
 from torch import Tensor
 
 from ikml import kernels
+from ikml.problem import DEFAULT_ROT_WEIGHT, IKProblem
+from ikml.result import IKResult
+from ikml.scoring import pose_errors
 from ikml.solvers.base import (
     Stopwatch,
     check_inputs,
@@ -39,7 +42,6 @@ from ikml.solvers.base import (
     parse_dtype,
     uniform_seeds,
 )
-from ikml.types import DEFAULT_ROT_WEIGHT, IKProblem, IKResult, pose_errors
 
 __all__ = ["Candidates", "IterativeSolver"]
 

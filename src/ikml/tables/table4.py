@@ -9,7 +9,7 @@
   about the circular mean; equal to ``r2`` when no joint crosses ±π.
 - ``mse_rad2``: mean squared joint error over all joints [rad²] (the paper's MSE).
 - fitness: the FK position error of the predicted (clamped) joints at reachable targets [mm],
-  by `ikml.types.pose_errors` (the one error function). Pose predictors (``inputs = pose``) meet
+  by `ikml.scoring.pose_errors` (the one error function). Pose predictors (``inputs = pose``) meet
   the poses of the same reachable joint vectors and add the geodesic rotation error
   (``rot_fitness_deg`` mean, ``_p50``, ``_p95`` [deg]); position predictors leave those empty.
 
@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from ikml.robot import Robot
-from ikml.types import pose_errors
+from ikml.scoring import pose_errors
 
 __all__ = ["TABLE4_COLUMNS", "fitness_mm", "fitness_targets", "regression_metrics", "wrap_to_pi"]
 

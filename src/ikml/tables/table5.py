@@ -3,7 +3,7 @@ figures. The one definition of these columns: ``ikml.eval`` writes them to ``tab
 benchmarks print them.
 
 Units: inputs and outputs are millimetres and seconds (``err_mm``, ``time_s``), the units of the
-table; the solvers' metres become millimetres in `ikml.types.IKResult.err_mm`.
+table; the solvers' metres become millimetres in `ikml.result.IKResult.err_mm`.
 
 Definitions (the paper names the columns but not all formulas; ours are these):
 

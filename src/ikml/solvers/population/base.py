@@ -21,9 +21,9 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from ikml.problem import IKProblem
 from ikml.solvers.base import option_float, option_int
 from ikml.solvers.search import Candidates, IterativeSolver
-from ikml.types import IKProblem
 
 __all__ = ["Bounds", "PopulationSolver", "reflect", "take"]
 
