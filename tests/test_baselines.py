@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 import ikml
 from ikml.problem import IKProblem
 from ikml.registry import conf_dir
-from ikml.solvers.base import Pipeline, Solver
+from ikml.solvers import Pipeline, Solver
 from ikml.solvers.ccd import CCD, ccd_joint_angle
 from ikml.solvers.population import GA, PSO, SA, Bounds, reflect
 

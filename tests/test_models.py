@@ -20,7 +20,7 @@ from ikml.models.net import FFNN
 from ikml.models.sklearn import PolynomialPredictor
 from ikml.problem import IKProblem
 from ikml.registry import conf_dir
-from ikml.solvers.base import Solver
+from ikml.solvers.protocol import Solver
 from ikml.solvers.predictor import PredictorSolver
 from ikml.tables.table4 import fitness_mm, regression_metrics, wrap_to_pi
 

@@ -17,18 +17,20 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ikml.cache import KeyedCache
 from ikml.config import build
+from ikml.inputs import as_real_array, check_device, check_seed
 from ikml.problem import IKProblem
 from ikml.registry import available_methods, available_robots, check_name, conf_dir, method_group
 from ikml.result import IKResult
 from ikml.robot import Robot, load_robot
-from ikml.solvers.base import Solver
+from ikml.solvers.protocol import Solver
 
 __all__ = ["available_methods", "clear_cache", "get_solver", "solve"]
 
-_SOLVERS: dict[tuple, Solver] = {}
+_SOLVERS: KeyedCache[Solver] = KeyedCache(256)
 _ABSENT = object()  # OmegaConf.select's default: the key is not in the config
-_ROBOTS: dict[tuple, Robot] = {}
+_ROBOTS: KeyedCache[Robot] = KeyedCache(64)
 
 
 def clear_cache() -> None:
@@ -65,10 +67,7 @@ def get_solver(method: str = "lm", robot: str = "iiwa7", **overrides: Any) -> So
         key = (method, robot, _frozen(overrides), where)
     except TypeError:  # an unhashable override value: build without caching
         return _build_solver(method, robot, overrides)
-    solver = _SOLVERS.get(key)
-    if solver is None:
-        solver = _SOLVERS[key] = _build_solver(method, robot, overrides)
-    return solver
+    return _SOLVERS.get(key, _build_solver, method, robot, overrides)
 
 
 def _build_solver(method: str, robot: str, overrides: Mapping[str, Any]) -> Solver:
@@ -102,21 +101,10 @@ def _build_solver(method: str, robot: str, overrides: Mapping[str, Any]) -> Solv
     return solver
 
 
-def _as_tensor(x: Any, name: str, device: torch.device | str | None) -> Tensor:
-    if isinstance(x, Tensor):
-        t = x
-    elif isinstance(x, np.ndarray | list | tuple):
-        try:
-            arr = np.asarray(x)
-        except (TypeError, ValueError) as exc:  # ragged nested lists
-            raise ValueError(f"{name} must be a numeric array: {exc}") from exc
-        if arr.dtype.kind not in "biuf":  # complex, strings, objects: nothing to cast silently
-            raise ValueError(f"{name} must be real numbers, got dtype {arr.dtype}")
-        t = torch.as_tensor(arr)
-    else:
-        raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(x).__name__}")
-    if t.is_complex() or t.dtype == torch.bool:
-        raise ValueError(f"{name} must be real numbers, got dtype {t.dtype}")
+def _as_tensor(x: Any, name: str, device: torch.device | None) -> Tensor:
+    """A caller's array (`ikml.inputs.as_real_array`) as a float tensor on ``device``."""
+    arr = as_real_array(x, name)
+    t = arr if isinstance(arr, Tensor) else torch.from_numpy(arr)
     if not t.is_floating_point():
         t = t.to(torch.float64)
     return t if device is None else t.to(device)
@@ -126,10 +114,7 @@ def _robot(robot: str | Robot | Mapping) -> tuple[Robot, str]:
     """The robot and the config name its method configs see (checkpoint paths)."""
     if isinstance(robot, str):
         key = (robot, os.environ.get("IKML_CONF"))
-        hit = _ROBOTS.get(key)
-        if hit is None:
-            hit = _ROBOTS[key] = load_robot(robot)
-        return hit, robot
+        return _ROBOTS.get(key, load_robot, robot), robot
     robot_obj = load_robot(robot)
     return robot_obj, robot_obj.name
 
@@ -155,16 +140,19 @@ def solve(
         seeds: optional (B, n) or (B, S, n) initial joint vectors [rad].
         seed: seeds the random generator (random restarts, populations).
         tol_mm: success threshold on position error [mm]; rot_tol_deg on orientation [deg].
-        device: where to solve (default: where `targets` are).
+        device: where to solve: ``"cpu"``, ``"cuda[:i]"``, ``"auto"`` or a ``torch.device``
+            (default: where `targets` are).
         **overrides: options of the method's config, e.g. ``max_iters=50``.
 
     Returns:
         An `IKResult` with the best q (B, n) per target.
     """
     robot_obj, name = _robot(robot)
-    targets_t = _as_tensor(targets, "targets", device)
+    seed = check_seed(seed)
+    dev = None if device is None else check_device(device)
+    targets_t = _as_tensor(targets, "targets", dev)
     problem = IKProblem(robot_obj, targets_t, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
     seeds_t = None if seeds is None else _as_tensor(seeds, "seeds", targets_t.device)
     solver = get_solver(method, robot=name, **overrides)
-    generator = torch.Generator(device=targets_t.device).manual_seed(int(seed))
+    generator = torch.Generator(device=targets_t.device).manual_seed(seed)
     return solver.solve(problem, seeds_t, generator=generator)

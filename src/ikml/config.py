@@ -3,8 +3,9 @@ errors that surface as ``ValueError`` naming the option instead of Hydra's wrapp
 
 from __future__ import annotations
 
-import math
 from typing import Any
+
+from ikml.options import option_float, option_int
 
 __all__ = ["build", "get_float", "get_int"]
 
@@ -38,20 +39,10 @@ def _select(cfg: Any, key: str) -> Any:
 
 def get_int(cfg: Any, key: str, minimum: int | None = None) -> int:
     """The integer at dotted ``key`` of ``cfg``; ValueError naming the key otherwise."""
-    value = _select(cfg, key)
-    ok = isinstance(value, int) and not isinstance(value, bool)
-    if not ok or (minimum is not None and value < minimum):
-        bound = "" if minimum is None else f" >= {minimum}"
-        raise ValueError(f"{key} must be an integer{bound}, got {value!r}")
-    return int(value)
+    return option_int(key, _select(cfg, key), minimum)
 
 
 def get_float(cfg: Any, key: str, positive: bool = False) -> float:
-    """The finite number at dotted ``key`` of ``cfg``; ValueError naming the key otherwise."""
-    value = _select(cfg, key)
-    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or (positive and value <= 0):
-        raise ValueError(
-            f"{key} must be a {'positive' if positive else 'finite'} number, got {value!r}"
-        )
-    return float(value)
+    """The finite number at dotted ``key`` of ``cfg`` (``positive``: > 0); ValueError naming
+    the key otherwise."""
+    return option_float(key, _select(cfg, key), 0.0 if positive else None, low_open=positive)

@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 from ikml import cli
 from ikml.config import build, get_float, get_int
 from ikml.files import atomic_path, upsert_csv, write_json_atomic
+from ikml.inputs import check_device
 from ikml.problem import IKProblem
 from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot
@@ -40,24 +41,8 @@ log = logging.getLogger(__name__)
 
 
 def _device(name: object) -> torch.device:
-    """``eval.device``: ``auto``, ``cpu``, ``cuda`` or ``cuda:<i>``; ValueError when torch cannot
-    use it here."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(str(name))
-    except (RuntimeError, ValueError) as exc:
-        raise ValueError(f"eval.device must be auto, cpu or cuda[:i], got {name!r}") from exc
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(
-            f"eval.device={name} but torch sees no CUDA device here; use eval.device=auto or cpu"
-        )
-    if device.type == "cuda" and device.index is not None:
-        if device.index >= torch.cuda.device_count():
-            raise ValueError(
-                f"eval.device={name} but there are {torch.cuda.device_count()} CUDA devices"
-            )
-    return device
+    """``eval.device``: ``auto``, ``cpu``, ``cuda`` or ``cuda:<i>``."""
+    return check_device(name, "eval.device")
 
 
 def validate(cfg: DictConfig) -> None:

@@ -5,11 +5,11 @@ The low-latency entry point, for a control loop that asks for one target at a ti
     ik = ikml.IK("lm", robot="iiwa7")          # built once (config, checkpoint, kernels)
     out = ik(np.array([[0.4, 0.1, 0.5]]))      # (B, 3) positions [m] -> out.q (B, 7) [rad]
 
-It returns what `ikml.solve` returns, as numpy arrays (`IKArrays`). Where the method has a
-host path (`ikml.solvers.base.host_path_of`: the compiled Newton refiners, position predictors
-and hybrids of them, on CPU) a call runs on arrays end to end, a few microseconds above the
-compiled solve itself; every other method, and axis targets, go through ``solve`` and cost what
-it costs. Bad input raises the ValueError that `ikml.solve` raises.
+It returns what `ikml.solve` returns, as numpy arrays (`IKArrays`), through the same code: the
+inputs go through the same checks (`ikml.inputs`) into a host `ikml.solvers.protocol.Call`,
+and the method's one ``run`` answers it. Methods that compute in numpy (the compiled Newton
+refiners, predictors with a host prediction, hybrids of them) run on arrays end to end, a few
+microseconds above the compiled solve itself; the others convert at their edge.
 """
 
 from __future__ import annotations
@@ -20,10 +20,16 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from ikml.inputs import MAX_ABS_POSITION_M, check_targets
+from ikml.inputs import (
+    as_real_array,
+    check_generator,
+    check_seed,
+    check_seeds,
+    prepare_targets,
+)
 from ikml.problem import IKProblem
 from ikml.robot import Robot
-from ikml.solvers.base import HostPath, Solver, draw_seed, host_path_of
+from ikml.solvers.protocol import Call, Solver, as_method, draw_seed
 
 __all__ = ["IK", "IKArrays"]
 
@@ -38,7 +44,7 @@ class IKArrays(NamedTuple):
     iterations: np.ndarray  # (B,) int64 iterations spent
 
 
-_DUMMY = {
+_STAND_IN = {  # a target of each kind: the call's problem carries robot, kind and tolerances
     "position": np.zeros((1, 3)),
     "pose": np.eye(4)[None],
     "axis": np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 1.0]]),
@@ -61,28 +67,6 @@ def _draws(seed: int | torch.Generator) -> Callable[[], int]:
         return value
 
     return draw
-
-
-def _small_positions_ok(arr: np.ndarray) -> bool:
-    """A few positions (B, 3) finite and within `MAX_ABS_POSITION_M`, on plain floats (a
-    numpy or torch check costs microseconds, like the solve). NaN fails the comparison."""
-    if arr.shape[0] == 1:
-        ((x, y, z),) = arr.tolist()
-        return -_BOUND <= x <= _BOUND and -_BOUND <= y <= _BOUND and -_BOUND <= z <= _BOUND
-    return all(map(_BOUND.__ge__, map(abs, arr.ravel().tolist())))
-
-
-_BOUND = float(MAX_ABS_POSITION_M)
-
-
-def _kind(arr: np.ndarray) -> str | None:
-    if arr.ndim == 2 and arr.shape[1] == 3:
-        return "position"
-    if arr.ndim == 3 and arr.shape[1:] == (4, 4):
-        return "pose"
-    if arr.ndim == 2 and arr.shape[1] == 6:
-        return "axis"
-    return None
 
 
 class IK:
@@ -135,9 +119,8 @@ class IK:
                 rot_tol_deg=rot_tol_deg,
                 tool_axis=axis,
             )
-            for kind, t in _DUMMY.items()
+            for kind, t in _STAND_IN.items()
         }
-        self._paths: dict[tuple[str, bool], HostPath] = {}
 
     def __repr__(self) -> str:
         return f"IK(solver={self.solver.name!r}, robot={self.robot.name!r})"
@@ -150,105 +133,31 @@ class IK:
     ) -> IKArrays:
         arr = targets
         if type(arr) is not np.ndarray or arr.dtype != np.float64:
-            arr = _array(targets, "targets")
-        kind = _kind(arr)
-        if kind is None or arr.shape[0] == 0:
-            return self._solve(arr, seeds, seed)  # IKProblem raises what is wrong
-        if type(seed) is not int and not isinstance(seed, torch.Generator):
-            seed = _seed_int(seed)
-        if kind != "position" or arr.shape[0] > 8 or not _small_positions_ok(arr):
-            check_targets(torch.from_numpy(arr))  # raises IKProblem's error for bad rows
-        s = None
+            arr = as_real_array(targets, "targets")
+            if isinstance(arr, torch.Tensor):
+                arr = arr.detach().cpu().to(torch.float64).numpy()
+            elif arr.dtype != np.float64:
+                arr = arr.astype(np.float64)
+        arr = prepare_targets(arr)  # the checks and errors of IKProblem
+        kind = "pose" if arr.ndim == 3 else "position" if arr.shape[1] == 3 else "axis"
+        spec = self._problems[kind]
+        b = arr.shape[0]
         if seeds is not None:
-            s = self._seeds(seeds, arr.shape[0])
-            if s is None:
-                return self._solve(arr, seeds, seed)  # check_seeds raises what is wrong
-        path = self._path(kind, s is not None)
-        if path is None:
-            return self._solve(arr, seeds, seed)
-        tgt = arr if kind != "pose" else arr[:, :3, :].reshape(arr.shape[0], 12)
-        out = path(np.ascontiguousarray(tgt), s, _draws(seed))
+            s = as_real_array(seeds, "seeds")
+            seeds = check_seeds(spec, torch.as_tensor(s), batch_size=b)
+        if isinstance(seed, torch.Generator):
+            check_generator(spec, seed)
+            gen = seed
+        else:
+            seed, gen = check_seed(seed), None
+        rows = np.ascontiguousarray(arr if kind != "pose" else arr[:, :3, :].reshape(b, 12))
+        call = Call(spec, True, b, rows, seeds, _draws(seed), gen, seed=None if gen else seed)
+        out = as_method(self.solver).run(call).host()
+        rot = out.rot_rad
         return IKArrays(
             out.q,
             out.success,
             out.err_m * 1000.0,
-            None if out.rot_rad is None else np.degrees(out.rot_rad),
+            None if rot is None else np.degrees(rot),
             out.iterations,
         )
-
-    def _path(self, kind: str, seeded: bool) -> HostPath | None:
-        path = self._paths.get((kind, seeded))
-        if path is None and kind != "axis":  # axis directions are normalised by IKProblem
-            path = host_path_of(self.solver, self._problems[kind], seeded)
-            if path is not None:  # None may pass (a checkpoint not trained yet): ask again
-                self._paths[(kind, seeded)] = path
-        return path
-
-    def _seeds(self, seeds: Any, b: int) -> np.ndarray | None:
-        """Seeds (B, S, n) float64, clamped into the limits; None where they are not valid
-        (`ikml.solvers.base.check_seeds` then says why)."""
-        from ikml.kernels.chain import clamp_checked
-
-        try:
-            s = _array(seeds, "seeds")
-        except (TypeError, ValueError):
-            return None
-        n = self.robot.dof
-        if s.ndim == 2:
-            s = s[:, None, :]
-        if s.dtype != np.float64 or s.ndim != 3 or s.shape[0] != b or s.shape[2] != n:
-            return None
-        if s.shape[1] < 1:
-            return None
-        flat = np.ascontiguousarray(s.reshape(-1, n))
-        clamped, bad = clamp_checked(flat, *self.robot.limit_bounds(np.float64, 1e-6),
-                                     *self.robot.limit_bounds(np.float64))  # fmt: skip
-        return None if bad >= 0 else clamped.reshape(s.shape)
-
-    def _solve(self, arr: np.ndarray, seeds: Any, seed: int | torch.Generator) -> IKArrays:
-        """The call through `Solver.solve` (methods without a host path, and bad input)."""
-        from ikml.api import _as_tensor
-
-        problem = self._problems["position"]
-        problem = IKProblem(
-            self.robot, _as_tensor(arr, "targets", "cpu"), tol_mm=problem.tol_mm,
-            rot_tol_deg=problem.rot_tol_deg, tool_axis=problem.tool_axis,
-        )  # fmt: skip
-        seeds_t = None if seeds is None else _as_tensor(seeds, "seeds", "cpu")
-        gen = (
-            seed
-            if isinstance(seed, torch.Generator)
-            else torch.Generator().manual_seed(_seed_int(seed))
-        )
-        res = self.solver.solve(problem, seeds_t, generator=gen)
-        rot = res.rot_err_deg
-        return IKArrays(
-            res.q.detach().to(torch.float64).numpy(),
-            res.success.numpy(),
-            res.err_mm.detach().to(torch.float64).numpy(),
-            None if rot is None else rot.detach().to(torch.float64).numpy(),
-            res.iterations.to(torch.int64).numpy(),
-        )
-
-
-def _array(x: Any, name: str) -> np.ndarray:
-    """x as a float64 numpy array of real numbers (the kernels' precision: float32 targets give
-    the result `ikml.solve` gives them)."""
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu().numpy()
-    elif not isinstance(x, np.ndarray):
-        if not isinstance(x, list | tuple):
-            raise TypeError(f"{name} must be a numpy array, list or tensor, got {type(x).__name__}")
-        try:
-            x = np.asarray(x)
-        except (TypeError, ValueError) as exc:  # ragged nested lists
-            raise ValueError(f"{name} must be a numeric array: {exc}") from exc
-    if x.dtype.kind not in "biuf":
-        raise ValueError(f"{name} must be real numbers, got dtype {x.dtype}")
-    return x if x.dtype == np.float64 else x.astype(np.float64)
-
-
-def _seed_int(seed: Any) -> int:
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
-        raise ValueError(f"seed must be an integer or a torch.Generator, got {seed!r}")
-    return int(seed)

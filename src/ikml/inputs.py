@@ -4,12 +4,31 @@ positions in range, rigid poses. Errors are ValueErrors naming the first offendi
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["MAX_ABS_POSITION_M", "POSE_TOL", "check_targets", "target_kind"]
+from ikml import kernels
+
+if TYPE_CHECKING:
+    from ikml.problem import IKProblem
+
+__all__ = [
+    "MAX_ABS_POSITION_M",
+    "POSE_TOL",
+    "as_real_array",
+    "check_device",
+    "check_generator",
+    "check_kind",
+    "check_seed",
+    "check_seeds",
+    "check_targets",
+    "prepare_targets",
+    "target_kind",
+]
 
 
 # a rigid pose: rotation block R with max |RᵀR - I| <= POSE_TOL and |det R - 1| <= POSE_TOL, bottom
@@ -21,11 +40,45 @@ POSE_TOL = 1e-5
 MAX_ABS_POSITION_M = 1e6
 
 
-def check_targets(t: Tensor) -> None:
+def prepare_targets(t: Tensor | np.ndarray) -> Tensor | np.ndarray:
+    """The one check of targets, shared by `ikml.problem.IKProblem` (tensors) and `ikml.IK`
+    (float64 numpy arrays): shape, rows (`check_targets`), and axis directions brought to unit
+    length. Returns the targets to solve, of the type given (the same object where nothing
+    changed)."""
+    host = isinstance(t, np.ndarray)
+    if not host:
+        if not isinstance(t, Tensor):
+            raise TypeError(f"targets must be a torch.Tensor, got {type(t).__name__}")
+        if not t.is_floating_point():
+            raise ValueError(f"targets must be a float tensor, got dtype {t.dtype}")
+    if not (t.ndim == 2 and t.shape[1] in (3, 6)) and not (t.ndim == 3 and t.shape[1:] == (4, 4)):
+        raise ValueError(
+            "targets must be (B, 3) positions [m], (B, 4, 4) poses or (B, 6) positions + "
+            f"tool-axis directions, got {tuple(t.shape)}"
+        )
+    if t.shape[0] == 0:
+        raise ValueError("targets is empty (B = 0)")
+    check_targets(t)
+    if t.ndim == 2 and t.shape[1] == 6:
+        d = t[:, 3:]
+        length = (d * d).sum(1) ** 0.5
+        if not bool((length > 1e-9).all()):
+            bad = np.flatnonzero(np.asarray(length <= 1e-9)).tolist()
+            raise ValueError(f"targets rows {bad[:10]} have a zero tool-axis direction")
+        if not bool((abs(length - 1.0) < 1e-12).all()):
+            unit = d / length[:, None]
+            t = np.concatenate([t[:, :3], unit], 1) if host else torch.cat([t[:, :3], unit], 1)
+    return t
+
+
+def check_targets(t: Tensor | np.ndarray) -> None:
     """ValueError naming the first offending rows of (B, 3), (B, 6) or (B, 4, 4) targets."""
     b = t.shape[0]
-    host = t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
-    arr = t.detach().numpy() if host else None
+    if isinstance(t, np.ndarray):
+        host, arr, t = True, t, torch.from_numpy(t)
+    else:
+        host = t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
+        arr = t.detach().numpy() if host else None
     few = host and b <= 8  # a one-target solve costs microseconds: plain floats for a few rows
     rows = arr.tolist() if few else None
     pos_of = (lambda x: x[:, :3, 3]) if t.ndim == 3 else (lambda x: x[:, :3])
@@ -139,3 +192,160 @@ def target_kind(targets: Tensor) -> str:
     if targets.ndim == 3:
         return "pose"
     return "axis" if targets.shape[-1] == 6 else "position"
+
+
+_SHAPES = {"position": "(B, 3)", "pose": "(B, 4, 4)", "axis": "(B, 6)"}
+
+
+def check_kind(problem: IKProblem, kinds: Sequence[str], who: str) -> None:
+    """ValueError unless the problem's target kind (`IKProblem.kind`) is one of ``kinds``."""
+    if problem.kind not in kinds:
+        allowed = " or ".join(f"{k} targets {_SHAPES[k]}" for k in kinds)
+        raise ValueError(f"{who} solves {allowed} only, got {problem.kind} targets")
+
+
+def check_generator(problem: IKProblem, generator: torch.Generator | None) -> None:
+    """Refuse anything but a ``torch.Generator`` (or None) on the targets' device (torch would
+    fail deep inside)."""
+    if generator is None:
+        return
+    if not isinstance(generator, torch.Generator):
+        raise TypeError(
+            f"generator must be a torch.Generator or None, got {type(generator).__name__}; "
+            "e.g. torch.Generator().manual_seed(0)"
+        )
+    dev = problem.targets.device
+    if generator.device != dev:
+        raise ValueError(f"generator is on {generator.device}, targets on {dev}")
+
+
+def check_seeds(
+    problem: IKProblem,
+    seeds: Tensor | None,
+    dtype: torch.dtype = torch.float64,
+    batch_size: int | None = None,
+) -> Tensor | None:
+    """Validate seeds and bring them to (B, S, n) in ``dtype`` on the targets' device, clamped
+    into the limits (seeds within 1e-6 rad outside them pass).
+
+    Raises ValueError naming the problem: wrong shape, non-finite values, outside the limits.
+    """
+    if seeds is None:
+        return None
+    robot = problem.robot
+    b = problem.batch_size if batch_size is None else batch_size
+    if not isinstance(seeds, Tensor):
+        raise TypeError(f"seeds must be a torch.Tensor, got {type(seeds).__name__}")
+    if seeds.ndim == 2:
+        seeds = seeds[:, None, :]
+    if seeds.ndim != 3 or seeds.shape[0] != b or seeds.shape[2] != robot.dof or seeds.shape[1] < 1:
+        raise ValueError(
+            f"seeds must be (B, {robot.dof}) or (B, S, {robot.dof}) with B = {b}, "
+            f"got {tuple(seeds.shape)}"
+        )
+    if not seeds.is_floating_point():
+        raise ValueError(f"seeds must be a float tensor, got dtype {seeds.dtype}")
+    dev = problem.targets.device
+    if (
+        seeds.device.type == "cpu" == dev.type
+        and seeds.dtype in (torch.float32, torch.float64)
+        and not seeds.requires_grad
+        and kernels.available()
+    ):
+        # one compiled pass: a one-target solve costs microseconds, a numpy or torch op one
+        from ikml.kernels.chain import clamp_checked  # numba loads on first use
+
+        arr = np.ascontiguousarray(seeds.numpy().reshape(-1, robot.dof))
+        clamped, bad = clamp_checked(arr, *robot.limit_bounds(arr.dtype, 1e-6),
+                                     *robot.limit_bounds(arr.dtype))  # fmt: skip
+        if bad >= 0:
+            if not np.isfinite(arr).all():
+                raise ValueError("seeds has non-finite values")
+            _outside(robot, seeds, robot.within_limits(seeds, tol_rad=1e-6))
+        out = torch.from_numpy(clamped.reshape(seeds.shape))
+        return out if out.dtype == dtype else out.to(dtype)
+    if not bool(torch.isfinite(seeds).all()):
+        raise ValueError("seeds has non-finite values")
+    inside = robot.within_limits(seeds, tol_rad=1e-6)
+    if not bool(inside.all()):
+        _outside(robot, seeds, inside)
+    return robot.clamp(seeds.to(device=dev, dtype=dtype))
+
+
+def _outside(robot, seeds: Tensor, inside: Tensor) -> None:
+    bt, st = (~inside).nonzero()[0].tolist()
+    raise ValueError(
+        f"seeds[{bt}, {st}] = {seeds[bt, st].tolist()} is outside the joint limits "
+        f"{robot.limits.tolist()}"
+    )
+
+
+_REAL = (np.float16, np.float32, np.float64)
+
+
+def as_real_array(x: Any, name: str) -> np.ndarray | Tensor:
+    """A caller's array as real numbers: a tensor stays a tensor; numpy arrays (matrices and
+    non-native byte orders included), lists and tuples become a native numpy array. Integers
+    become float64; bools, complex numbers, strings, objects and floats wider than float64 are
+    refused by a ValueError naming ``name`` (the one coercion of `ikml.solve` and `ikml.IK`)."""
+    if isinstance(x, Tensor):
+        if x.is_complex() or x.dtype == torch.bool or not (
+            x.is_floating_point() or x.dtype in _TORCH_INTS
+        ):
+            raise ValueError(f"{name} must be real numbers, got dtype {x.dtype}")
+        return x
+    if not isinstance(x, np.ndarray | list | tuple):
+        raise TypeError(
+            f"{name} must be a numpy array, list or torch.Tensor, got {type(x).__name__}"
+        )
+    try:
+        arr = np.asarray(x)  # a plain ndarray: np.matrix and other subclasses drop their class
+    except (TypeError, ValueError) as exc:  # ragged nested lists
+        raise ValueError(f"{name} must be a numeric array: {exc}") from exc
+    kind = arr.dtype.kind
+    if kind in "iu":
+        return arr.astype(np.float64)
+    if kind != "f" or arr.dtype.type not in _REAL:
+        raise ValueError(
+            f"{name} must be real numbers (float16/32/64 or integers), got dtype {arr.dtype}"
+        )
+    if not arr.dtype.isnative:
+        arr = arr.astype(arr.dtype.newbyteorder("="))
+    return arr
+
+
+_TORCH_INTS = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+
+
+def check_seed(seed: Any) -> int:
+    """A random seed: an integer in [0, 2**63); ValueError naming it (bools, floats with a
+    fraction, strings and larger integers are refused)."""
+    ok = isinstance(seed, int | np.integer) and not isinstance(seed, bool | np.bool_)
+    if not ok or not 0 <= int(seed) < 2**63:
+        raise ValueError(
+            f"seed must be an integer in [0, 2**63) or a torch.Generator, got {seed!r}"
+        )
+    return int(seed)
+
+
+def check_device(device: Any, what: str = "device") -> torch.device:
+    """``"auto"`` (CUDA when present, else the CPU), ``"cpu"``, ``"cuda"``, ``"cuda:<i>"`` or a
+    ``torch.device``, as a device torch can use here; ValueError naming ``what`` otherwise."""
+    if isinstance(device, str) and device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = device if isinstance(device, torch.device) else torch.device(str(device))
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise ValueError(f"{what} must be auto, cpu or cuda[:i], got {device!r}") from exc
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"{what} must be auto, cpu or cuda[:i], got {device!r}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(
+                f"{what}={device} but torch sees no CUDA device here; use auto or cpu"
+            )
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(
+                f"{what}={device} but there are {torch.cuda.device_count()} CUDA devices"
+            )
+    return dev

@@ -14,12 +14,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.inputs import check_targets, target_kind
+from ikml.inputs import prepare_targets, target_kind
+from ikml.options import option_float
 from ikml.result import IKResult
 from ikml.robot import Robot
-from ikml.scoring import Z_AXIS, check_rows_of, host_scorable, pose_errors
+from ikml.scoring import Z_AXIS, pose_errors
 
 __all__ = ["DEFAULT_ROT_WEIGHT", "IKProblem"]
+
+Array = np.ndarray | Tensor  # the ranking rule takes either
 
 #: metres of score per radian of orientation error: how every solver ranks pose candidates that
 #: meet the tolerances equally (1 rad ~ 0.5 m, so 1 deg ~ 9 mm)
@@ -56,40 +59,19 @@ class IKProblem:
     history: bool = False
 
     def __post_init__(self) -> None:
-        t = self.targets
-        if not isinstance(t, Tensor):
-            raise TypeError(f"targets must be a torch.Tensor, got {type(t).__name__}")
-        if not t.is_floating_point():
-            raise ValueError(f"targets must be a float tensor, got dtype {t.dtype}")
-        if not (t.ndim == 2 and t.shape[1] in (3, 6)) and not (
-            t.ndim == 3 and t.shape[1:] == (4, 4)
-        ):
-            raise ValueError(
-                "targets must be (B, 3) positions [m], (B, 4, 4) poses or (B, 6) positions + "
-                f"tool-axis directions, got {tuple(t.shape)}"
-            )
-        if t.shape[0] == 0:
-            raise ValueError("targets is empty (B = 0)")
-        check_targets(t)
-        if not (self.tol_mm > 0 and math.isfinite(self.tol_mm)):
-            raise ValueError(f"tol_mm must be a positive number, got {self.tol_mm}")
-        if not (self.rot_tol_deg > 0 and math.isfinite(self.rot_tol_deg)):
-            raise ValueError(f"rot_tol_deg must be a positive number, got {self.rot_tol_deg}")
+        t = prepare_targets(self.targets)
+        if t is not self.targets:
+            object.__setattr__(self, "targets", t)
+        for name in ("tol_mm", "rot_tol_deg"):
+            value = getattr(self, name)
+            if type(value) is not float or not 0.0 < value < math.inf:  # the usual case, fast
+                object.__setattr__(self, name, option_float(name, value, 0.0, low_open=True))
         if self.tool_axis is not Z_AXIS:
             axis = tuple(float(v) for v in self.tool_axis)
             norm = math.sqrt(sum(v * v for v in axis)) if len(axis) == 3 else 0.0
             if not (norm > 0 and math.isfinite(norm)):
                 raise ValueError(f"tool_axis must be a non-zero 3-vector, got {self.tool_axis}")
             object.__setattr__(self, "tool_axis", tuple(v / norm for v in axis))
-        if t.ndim == 2 and t.shape[1] == 6:
-            length = t[:, 3:].norm(dim=1)
-            if not bool((length > 1e-9).all()):
-                bad = (length <= 1e-9).nonzero()[:, 0].tolist()
-                raise ValueError(f"targets rows {bad[:10]} have a zero tool-axis direction")
-            if not bool(((length - 1.0).abs() < 1e-12).all()):
-                object.__setattr__(
-                    self, "targets", torch.cat([t[:, :3], t[:, 3:] / length[:, None]], dim=1)
-                )
 
     @property
     def batch_size(self) -> int:
@@ -129,134 +111,97 @@ class IKProblem:
         """(3,) `tool_axis` as a tensor on the targets' device."""
         return torch.tensor(self.tool_axis, dtype=dtype, device=self.targets.device)
 
-    def converged(self, err_m: Tensor, rot_err_rad: Tensor | None) -> Tensor:
+    # ------------------------------------------------------------------ the ranking rule
+    # One rule for every ranking and merge, on numpy arrays and tensors alike: converged first,
+    # then the lower score. Each solver passes its own rot_weight.
+    def converged(self, err_m: Array, rot_err_rad: Array | None) -> Array:
         """Whether errors (...,) meet the tolerances (limits not checked)."""
         ok = err_m < self.tol_m
         if rot_err_rad is not None:
             ok = ok & (rot_err_rad < self.rot_tol_rad)
         return ok
 
-    def score(self, err_m: Tensor, rot_err_rad: Tensor | None, rot_weight: float) -> Tensor:
+    def score(self, err_m: Array, rot_err_rad: Array | None, rot_weight: float) -> Array:
         """The one ranking score of candidates that meet the tolerances equally:
         ``err_m + rot_weight * rot_err_rad`` [m] (rot_weight in metres per radian)."""
         return err_m if rot_err_rad is None else err_m + rot_weight * rot_err_rad
 
     def better(
         self,
-        err_new: Tensor,
-        rot_new: Tensor | None,
-        err_old: Tensor,
-        rot_old: Tensor | None,
+        err_new: Array,
+        rot_new: Array | None,
+        err_old: Array,
+        rot_old: Array | None,
         rot_weight: float,
-    ) -> Tensor:
-        """Where the new candidate beats the old: converged first, then the lower `score`."""
+        ties: bool = False,
+    ) -> Array:
+        """Where the new candidate beats the old: converged first, then the lower `score`
+        (``ties``: an equal score goes to the new one too)."""
         c_new, c_old = self.converged(err_new, rot_new), self.converged(err_old, rot_old)
-        lower = self.score(err_new, rot_new, rot_weight) < self.score(err_old, rot_old, rot_weight)
+        s_new = self.score(err_new, rot_new, rot_weight)
+        s_old = self.score(err_old, rot_old, rot_weight)
+        lower = (s_new <= s_old) if ties else (s_new < s_old)
         return (c_new & ~c_old) | ((c_new == c_old) & lower)
 
     def best_of(
-        self, err_m: Tensor, rot_err_rad: Tensor | None, rot_weight: float = DEFAULT_ROT_WEIGHT
-    ) -> Tensor:
+        self, err_m: Array, rot_err_rad: Array | None, rot_weight: float = DEFAULT_ROT_WEIGHT
+    ) -> Array:
         """(B,) index of each target's best of K candidates with errors (B, K): converged
-        first, then the lower `score` (the same rule as `better`)."""
+        first, then the lower `score` (the same rule as `better`; ties to the first)."""
         conv = self.converged(err_m, rot_err_rad)
         score = self.score(err_m, rot_err_rad, rot_weight)
-        return torch.where(conv.any(dim=1, keepdim=True) & ~conv, math.inf, score).argmin(dim=1)
+        passed = conv.any(1)[:, None] & ~conv  # unconverged where a converged one exists
+        if isinstance(score, Tensor):
+            return torch.where(passed, math.inf, score).argmin(dim=1)
+        return np.where(passed, math.inf, score).argmin(axis=1)
 
+    def order(
+        self, err_m: Array, rot_err_rad: Array | None, rot_weight: float = DEFAULT_ROT_WEIGHT
+    ) -> Array:
+        """(B, K) each target's candidates sorted by the rule of `best_of` (stable: ties keep
+        their order, so ``order[:, 0]`` is `best_of`)."""
+        conv = self.converged(err_m, rot_err_rad)
+        score = self.score(err_m, rot_err_rad, rot_weight)
+        if isinstance(score, Tensor):
+            by_score = score.argsort(dim=1, stable=True)
+            first = (~conv).gather(1, by_score).to(torch.uint8).argsort(dim=1, stable=True)
+            return by_score.gather(1, first)
+        by_score = np.argsort(score, axis=1, kind="stable")
+        unconv = np.take_along_axis(~conv, by_score, axis=1)
+        return np.take_along_axis(by_score, np.argsort(unconv, axis=1, kind="stable"), axis=1)
+
+    # ------------------------------------------------------------------ errors
     def errors(self, q: Tensor) -> tuple[Tensor, Tensor | None]:
         """err_m (B,), rot_err_rad (B,) or None of joint vectors q (B, n), in float64."""
-        t, q = self.targets.detach(), q.detach()
+        t = self.targets.detach()
+        return self.errors_of(q, t if t.dtype == torch.float64 else t.to(torch.float64))
+
+    def errors_of(self, q: Tensor, targets: Tensor) -> tuple[Tensor, Tensor | None]:
+        """err_m (N,), rot_err_rad (N,) or None of q (N, n) against targets (N, ...) of this
+        problem's kind (rows repeated per candidate), in float64."""
+        q = q.detach()
         return pose_errors(
             self.robot,
             q if q.dtype == torch.float64 else q.to(torch.float64),
-            t if t.dtype == torch.float64 else t.to(torch.float64),
+            targets if targets.dtype == torch.float64 else targets.to(torch.float64),
             self.tool_axis,
         )
 
-    def result_from_host(
-        self,
-        q: np.ndarray | Tensor,
-        err_m: np.ndarray,
-        rot_rad: np.ndarray | None,
-        success: np.ndarray,
-        iterations: np.ndarray,
-        time_s: float,
-        stage_times_s: dict[str, float],
-        history_m: np.ndarray | None = None,
-    ) -> IKResult:
-        """An `IKResult` from a compiled solver's numpy outputs: q (B, n) [rad], err_m (B,),
-        rot_rad (B,) or None, success (B,) (converged AND within the limits, as the solver
-        checked it), iterations (B,), history_m (T, B) [m]. The errors must be the float64 FK
-        of this very q; nothing is recomputed."""
-        dt = self.targets.dtype
-
-        def as_dt(a: np.ndarray) -> Tensor:
-            x = torch.from_numpy(a)
-            return x if x.dtype == dt else x.to(dt)
-
-        return IKResult(
-            q=q if isinstance(q, Tensor) else torch.from_numpy(q),
-            err_mm=as_dt(err_m * 1000.0),
-            success=torch.from_numpy(success),
-            iterations=torch.from_numpy(iterations),
-            time_s=float(time_s),
-            stage_times_s=stage_times_s,
-            history_mm=None if history_m is None else torch.from_numpy(history_m * 1000.0),
-            rot_err_deg=None if rot_rad is None else as_dt(np.degrees(rot_rad)),
-        )
-
-    def result(
-        self,
-        q: Tensor,
-        iterations: Tensor | int = 0,
-        time_s: float = 0.0,
-        stage_times_s: dict[str, float] | None = None,
-        history_mm: Tensor | None = None,
-        errors: tuple[Tensor, Tensor | None] | None = None,
-        success: Tensor | None = None,
-    ) -> IKResult:
-        """Score the best joint vector per target into an `IKResult`.
-
-        Args:
-            q: (B, n) [rad], any float dtype; errors are computed in float64.
-            iterations: (B,) or a scalar count.
-            history_mm: (T, B) best error so far per iteration [mm], optional.
-            errors: (err_m (B,), rot_err_rad (B,) or None) of q if the caller has them exactly
-                (float64 FK of this very q); otherwise they are computed.
-            success: (B,) with ``errors``: converged and within the limits, if the caller
-                checked exactly that; otherwise it is computed.
-        """
-        if errors is None and history_mm is None and host_scorable(q, self.targets):
-            # small CPU results: score and assemble on numpy arrays (a handful of calls
-            # instead of ~15 torch ops)
-            err_np, rot_np, ok = check_rows_of(self, q.detach().numpy())
-            if isinstance(iterations, Tensor):
-                it = iterations.to(torch.long).numpy()
-            elif iterations == 0:
-                it = np.zeros(self.batch_size, dtype=np.int64)
-            else:
-                it = np.full(self.batch_size, int(iterations), dtype=np.int64)
-            return self.result_from_host(q, err_np, rot_np, ok, it, time_s,
-                                         dict(stage_times_s or {}))  # fmt: skip
-        err_m, rot = self.errors(q) if errors is None else errors
-        if success is None or errors is None:
-            success = self.converged(err_m, rot) & self.robot.within_limits(q.detach())
+    def result(self, q: Tensor, iterations: Tensor | int = 0, time_s: float = 0.0) -> IKResult:
+        """q (B, n) [rad] scored into an `IKResult` (float64 errors; success = converged and
+        within the limits, judged in float64): what a solver's answer is judged by."""
+        q64 = q.detach()
+        q64 = q64 if q64.dtype == torch.float64 else q64.to(torch.float64)
+        err_m, rot = self.errors(q64)
+        success = self.converged(err_m, rot) & self.robot.within_limits(q64)
         if not isinstance(iterations, Tensor):
-            iterations = torch.full(
-                (self.batch_size,), int(iterations), dtype=torch.long, device=q.device
-            )
-        elif iterations.dtype != torch.long or iterations.device != q.device:
-            iterations = iterations.to(device=q.device, dtype=torch.long)
+            iterations = torch.full((self.batch_size,), int(iterations), dtype=torch.long)
         dt = self.targets.dtype
-        err_mm = err_m * 1000.0
-        rot_deg = None if rot is None else torch.rad2deg(rot)
         return IKResult(
             q=q,
-            err_mm=err_mm if err_mm.dtype == dt else err_mm.to(dt),
+            err_mm=(err_m * 1000.0).to(dt),
             success=success,
-            iterations=iterations,
+            iterations=iterations.to(device=q.device, dtype=torch.long),
             time_s=float(time_s),
-            stage_times_s=dict(stage_times_s or {}),
-            history_mm=history_mm,
-            rot_err_deg=rot_deg if rot_deg is None or rot_deg.dtype == dt else rot_deg.to(dt),
+            rot_err_deg=None if rot is None else torch.rad2deg(rot).to(dt),
         )

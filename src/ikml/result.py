@@ -1,13 +1,58 @@
-"""`IKResult`: the best candidate per target and how it was found."""
+"""What a solve returns: `Outcome`, the solvers' own form (metres, radians; numpy arrays on the
+host, tensors elsewhere), and `IKResult`, its tensor form at the API's edge (mm, degrees)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["IKResult"]
+__all__ = ["IKResult", "Outcome"]
+
+
+class Outcome(NamedTuple):
+    """A solver's answer for B targets, all arrays numpy or all tensors (`ikml.solvers.protocol`).
+
+    ``err_m``, ``rot_rad`` and ``success`` are those of this very q (float64 FK; success =
+    converged AND within the limits), or None where the call asked not to score.
+    """
+
+    q: Any  # (B, n) [rad]
+    err_m: Any | None  # (B,) [m]
+    rot_rad: Any | None  # (B,) [rad]; None for position targets
+    success: Any | None  # (B,) bool
+    iterations: Any  # (B,) int64
+    times_s: dict[str, float]
+    candidates: Any | None = None  # (B, S, n) [rad] ranked, best first, for a next stage
+    history_m: Any | None = None  # (T, B) [m] best position error after each iteration
+
+    def host(self) -> Outcome:
+        """The same outcome as numpy arrays (zero-copy from CPU tensors)."""
+        if isinstance(self.q, np.ndarray):
+            return self
+        return Outcome(*(_np(v) for v in self[:5]), self.times_s, _np(self.candidates),
+                       _np(self.history_m))  # fmt: skip
+
+    def torch(self, device: torch.device | str = "cpu") -> Outcome:
+        """The same outcome as tensors on ``device`` (zero-copy from numpy on the CPU)."""
+        if isinstance(self.q, Tensor) and self.q.device == torch.device(device):
+            return self
+        return Outcome(*(_t(v, device) for v in self[:5]), self.times_s,
+                       _t(self.candidates, device), _t(self.history_m, device))  # fmt: skip
+
+
+def _np(x: Any) -> Any:
+    return x.detach().cpu().numpy() if isinstance(x, Tensor) else x
+
+
+def _t(x: Any, device: torch.device | str) -> Any:
+    if x is None:
+        return None
+    t = torch.from_numpy(x) if isinstance(x, np.ndarray) else x
+    return t if t.device == torch.device(device) else t.to(device)
 
 
 @dataclass(frozen=True)
@@ -41,37 +86,6 @@ class IKResult:
     @property
     def success_rate(self) -> float:
         return float(self.success.double().mean())
-
-    @staticmethod
-    def concat(parts: list[IKResult]) -> IKResult:
-        """Results of consecutive chunks of one batch as one result (histories padded by each
-        target's last value; times added)."""
-        hist = None
-        if all(p.history_mm is not None for p in parts):
-            t_max = max(p.history_mm.shape[0] for p in parts)
-            hist = torch.cat(
-                [torch.cat([h, h[-1:].expand(t_max - h.shape[0], -1)])
-                 for h in (p.history_mm for p in parts)], dim=1)  # fmt: skip
-        rot = None if parts[0].rot_err_deg is None else torch.cat([p.rot_err_deg for p in parts])
-        cands = None
-        if all(p.candidates is not None for p in parts):
-            s_min = min(p.candidates.shape[1] for p in parts)
-            cands = torch.cat([p.candidates[:, :s_min] for p in parts])
-        times: dict[str, float] = {}
-        for p in parts:
-            for k, v in p.stage_times_s.items():
-                times[k] = times.get(k, 0.0) + v
-        return IKResult(
-            q=torch.cat([p.q for p in parts]),
-            err_mm=torch.cat([p.err_mm for p in parts]),
-            success=torch.cat([p.success for p in parts]),
-            iterations=torch.cat([p.iterations for p in parts]),
-            time_s=sum(p.time_s for p in parts),
-            stage_times_s=times,
-            history_mm=hist,
-            rot_err_deg=rot,
-            candidates=cands,
-        )
 
     def __repr__(self) -> str:
         return (

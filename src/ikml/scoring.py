@@ -17,7 +17,15 @@ from ikml.robot import Robot
 if TYPE_CHECKING:
     from ikml.problem import IKProblem
 
-__all__ = ["KIND_CODES", "Z_AXIS", "check_rows_of", "host_scorable", "pose_errors"]
+__all__ = [
+    "KIND_CODES",
+    "Z_AXIS",
+    "host_scorable",
+    "host_targets",
+    "pose_errors",
+    "score_host",
+    "tensor_targets",
+]
 
 Z_AXIS = (0.0, 0.0, 1.0)
 KIND_CODES = {"position": 0, "pose": 1, "axis": 2}  # ikml.kernels.chain.KIND_*
@@ -79,22 +87,49 @@ def host_scorable(q: Tensor, targets: Tensor) -> bool:
     )
 
 
-def check_rows_of(
-    problem: IKProblem, q: np.ndarray
+def score_host(
+    problem: IKProblem, q: np.ndarray, targets: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-    """Errors and success (converged, inside the limits) of q (B, n) float64 numpy against the
-    problem's targets, in one compiled call."""
+    """err_m (N,), rot_rad (N,) or None, success (N,) (converged and within the limits) of
+    q (N, n) [rad] against targets (N, 3) / (N, 12) / (N, 6) in `host_targets`' layout, float64,
+    in one compiled call (torch where numba is missing)."""
+    kind = problem.kind
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    if not kernels.available():
+        robot = problem.robot
+        qt = torch.from_numpy(q)
+        err, rot = pose_errors(robot, qt, tensor_targets(targets, kind), problem.tool_axis)
+        ok = problem.converged(err, rot) & robot.within_limits(qt)
+        return err.numpy(), None if rot is None else rot.numpy(), ok.numpy()
     from ikml.kernels.chain import check_rows  # numba loads on first use
 
     pre, post, limits = problem.robot.kernel_chain(np.float64)
-    kind = problem.kind
-    t = problem.targets.detach()
-    t_np = np.ascontiguousarray((t[:, :3, :].reshape(-1, 12) if kind == "pose" else t).numpy())
     axis = _AXIS_Z64 if problem.tool_axis is Z_AXIS else np.asarray(problem.tool_axis)
     threads = kernels.threads_for(q.shape[0])
-    err, rot, ok = check_rows(KIND_CODES[kind], np.ascontiguousarray(q), t_np, axis, pre, post,
-                              limits, problem.tol_m, problem.rot_tol_rad, threads)  # fmt: skip
+    err, rot, ok = check_rows(KIND_CODES[kind], q, targets, axis, pre, post, limits,
+                              problem.tol_m, problem.rot_tol_rad, threads)  # fmt: skip
     return err, None if kind == "position" else rot, ok
+
+
+def host_targets(targets: Tensor) -> np.ndarray:
+    """Targets (B, 3) / (B, 4, 4) / (B, 6) as the compiled kernels take them: float64 numpy
+    (B, 3), (B, 12) (a pose's top rows [R | p] flattened) or (B, 6), C-contiguous."""
+    t = targets.detach()
+    if t.ndim == 3:
+        t = t[:, :3, :].reshape(t.shape[0], 12)
+    if t.device.type != "cpu" or t.dtype != torch.float64:
+        t = t.to("cpu", torch.float64)
+    return np.ascontiguousarray(t.numpy())
+
+
+def tensor_targets(rows: np.ndarray, kind: str) -> Tensor:
+    """The inverse of `host_targets`: rows (B, 3) / (B, 12) / (B, 6) -> a float64 CPU tensor of
+    the kind's shape ((B, 4, 4) for poses)."""
+    t = torch.from_numpy(rows)
+    if kind != "pose":
+        return t
+    bottom = t.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(t.shape[0], 1, 4)
+    return torch.cat([t.reshape(-1, 3, 4), bottom], dim=1)
 
 
 def _pose_errors_compiled(

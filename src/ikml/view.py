@@ -38,7 +38,7 @@ from ikml.method import pick_method
 from ikml.problem import IKProblem
 from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot
-from ikml.solvers.base import Solver
+from ikml.solvers.protocol import Solver
 
 __all__ = ["IKViewer", "ViewSolution", "build_viewer", "main", "validate"]
 

@@ -35,6 +35,7 @@ from ikml.robot.transforms import axis_to_z_frame, homogeneous
 __all__ = ["Robot"]
 
 _F64 = torch.float64
+_TORCH_OF = {np.dtype(np.float32): torch.float32, np.dtype(np.float64): torch.float64}
 
 
 class _Consts(NamedTuple):
@@ -187,12 +188,28 @@ class Robot:
             post = (self._mc + self._m0)[:, :3, :]  # Cz + Ez = I: P_i itself
             hit = tuple(
                 np.ascontiguousarray(t.numpy(), dtype=key)
-                for t in (self._pre[:3], post, self.limits)
+                for t in (self._pre[:3], post, self.limits_in(_TORCH_OF.get(key, _F64)))
             )
             for arr in hit:
                 arr.setflags(write=False)
             self._kernel_cache[key] = hit
         return hit
+
+    def limits_in(self, dtype: torch.dtype, device: torch.device | str | None = None) -> Tensor:
+        """The limits (n, 2) [rad] in ``dtype``, rounded inward where the cast rounds: a joint
+        clamped into them in a lower precision is still inside the float64 limits."""
+        lim = self.limits if device is None else self.limits.to(device)
+        if dtype == _F64:
+            return lim
+        cast = lim.to(dtype)
+        back = cast.to(_F64)
+        lo = torch.where(
+            back[:, 0] < lim[:, 0], torch.nextafter(cast[:, 0], cast[:, 1]), cast[:, 0]
+        )
+        hi = torch.where(
+            back[:, 1] > lim[:, 1], torch.nextafter(cast[:, 1], cast[:, 0]), cast[:, 1]
+        )
+        return torch.stack([lo, hi], dim=1)
 
     def limit_bounds(self, dtype: np.dtype | type = np.float64, tol_rad: float = 0.0):
         """(lo - tol, hi + tol) as contiguous numpy (n,) arrays [rad], cached per (dtype, tol):
@@ -232,7 +249,7 @@ class Robot:
             lo, hi = self.limit_bounds(host.dtype, tol_rad)
             inside = (host >= lo) & (host <= hi)
             return torch.from_numpy(np.asarray(inside.all(axis=-1)))
-        lim = self.limits.to(device=q.device, dtype=q.dtype)
+        lim = self.limits_in(q.dtype, q.device)
         return ((q >= lim[:, 0] - tol_rad) & (q <= lim[:, 1] + tol_rad)).all(dim=-1)
 
     def clamp(self, q: Tensor) -> Tensor:
@@ -242,7 +259,7 @@ class Robot:
             lo, hi = self.limit_bounds(host.dtype)
             # minimum/maximum: np.clip's dispatch costs more than the work on small arrays
             return torch.from_numpy(np.maximum(np.minimum(host, hi), lo))
-        lim = self.limits.to(device=q.device, dtype=q.dtype)
+        lim = self.limits_in(q.dtype, q.device)
         return torch.maximum(torch.minimum(q, lim[:, 1]), lim[:, 0])
 
     def wrap(self, q: Tensor, dim: int = -1) -> Tensor:
@@ -300,7 +317,7 @@ class Robot:
             post_t = (mc + m0).transpose(1, 2).contiguous()  # (n, 4, 4) P_i^T
             pre_cols = pre[:3].T.reshape(4, 3, 1).contiguous()  # (4, 3, 1) columns of P_0
             sign = torch.tensor([1.0, -1.0], dtype=dtype, device=device)[:, None, None]
-            limits = self.limits.to(device=device, dtype=dtype)
+            limits = self.limits_in(dtype, device)
             hit = _Consts(pre, mc, ms, m0, post_t, pre_cols, sign, limits)
             self._cache[key] = hit
         return hit

@@ -1,6 +1,7 @@
 """Solvers: everything that maps targets (+ optional seeds) to joint configurations.
 
-- `base`: the `Solver` protocol, input checks, `Pipeline` (hybrids), `Stopwatch`.
+- `protocol`: the `Solver` protocol: a method is ``run(call) -> Outcome``, once; ``solve``
+  (tensors) and `ikml.IK` (arrays) adapt it. `pipeline`: `Pipeline` (hybrids). `timing`.
 - `search`: `IterativeSolver`, the one batched-search core (working set, ranking, restarts,
   history) that `newton`, `ccd` and `population` supply init/step to.
 - `predictor`: `PredictorSolver`, a learned predictor as a one-shot solver.
@@ -13,12 +14,15 @@ individuals, P) and ``n_samples`` (predictors: the prediction and its jittered c
 apply only when no seeds are given; given seeds (B, S, n) set S themselves.
 """
 
-from ikml.solvers.base import Pipeline, Solver, Stopwatch, check_seeds
+from ikml.inputs import check_seeds
 from ikml.solvers.ccd import CCD
 from ikml.solvers.newton import LeastSquaresRefiner, LevenbergMarquardt, NewtonRaphson
+from ikml.solvers.pipeline import Pipeline
 from ikml.solvers.population import AFSA, DE, GA, PSO, QPSO, SA, PopulationSolver
 from ikml.solvers.predictor import PredictorSolver
+from ikml.solvers.protocol import Call, Solver, SolverBase
 from ikml.solvers.scipy_opt import COBYLA, NelderMead
+from ikml.solvers.timing import Stopwatch
 
 __all__ = [
     "AFSA",
@@ -29,6 +33,7 @@ __all__ = [
     "PSO",
     "QPSO",
     "SA",
+    "Call",
     "LeastSquaresRefiner",
     "LevenbergMarquardt",
     "NelderMead",
@@ -37,6 +42,7 @@ __all__ = [
     "PopulationSolver",
     "PredictorSolver",
     "Solver",
+    "SolverBase",
     "Stopwatch",
     "check_seeds",
 ]

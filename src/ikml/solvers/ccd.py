@@ -22,8 +22,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from ikml.options import option_int
 from ikml.problem import IKProblem
-from ikml.solvers.base import option_int
 from ikml.solvers.search import IterativeSolver
 
 __all__ = ["CCD", "ccd_joint_angle"]

@@ -38,12 +38,14 @@ import torch
 from torch import Tensor
 
 from ikml import kernels
+from ikml.cache import KeyedCache
 from ikml.lsq import columns, damped_step, norm0, residual
+from ikml.options import option_float, option_int
 from ikml.problem import DEFAULT_ROT_WEIGHT, IKProblem
-from ikml.result import IKResult
+from ikml.result import Outcome
 from ikml.robot import Robot
 from ikml.scoring import KIND_CODES
-from ikml.solvers.base import HostOut, draw_seed, option_float, option_int
+from ikml.solvers.protocol import Call
 from ikml.solvers.search import Candidates, IterativeSolver
 
 __all__ = ["LeastSquaresRefiner", "LevenbergMarquardt", "NewtonRaphson"]
@@ -113,8 +115,7 @@ class LeastSquaresRefiner(IterativeSolver):
         self.compile = bool(compile)
         self.backend = backend
         self._compiled = None
-        self._const_cache: dict[tuple, tuple] = {}
-        self._path_cache: dict[tuple, Callable] = {}
+        self._consts: KeyedCache[tuple] = KeyedCache()
 
     # -------------------------------------------------------------- the step (subclasses)
     def damping(self) -> tuple[float, float, float | None]:
@@ -161,17 +162,15 @@ class LeastSquaresRefiner(IterativeSolver):
             )
         return list(self.refine_joints)
 
-    def solve(
-        self,
-        problem: IKProblem,
-        seeds: Tensor | None = None,
-        *,
-        generator: torch.Generator | None = None,
-    ) -> IKResult:
-        """Refine seeds (B, S, n) or (B, n), or n_seeds uniform random seeds per target, then run
-        the restart rounds on the targets still unsolved. Returns the best q per target."""
+    def run(self, call: Call) -> Outcome:
+        """Refine the call's seeds (B, S, n), or n_seeds uniform random seeds per target, then
+        run the restart rounds on the targets still unsolved: on the compiled kernel where
+        `backend_for` picks it and the call is on the host, else the torch loop."""
+        problem = call.problem
         self._joints(problem.robot)
-        return super().solve(problem, seeds, generator=generator)
+        if call.host and self.backend_for(problem) == "kernel":
+            return self._run_kernel(call)
+        return super().run(call)
 
     # -------------------------------------------------------------- the compiled backend
     def _kernel_consts(self, problem: IKProblem, np_dtype: type) -> tuple:
@@ -180,108 +179,57 @@ class LeastSquaresRefiner(IterativeSolver):
         robot = problem.robot
         key = (id(robot), robot.hash, np_dtype, problem.tol_mm, problem.rot_tol_deg,
                problem.tool_axis)  # fmt: skip
-        hit = self._const_cache.get(key)
-        if hit is None:
-            lam0, k, cap = self.damping()
-            fparams = np.array(
-                [problem.tol_m, problem.rot_tol_rad, self.rot_weight, lam0, k, cap or 0.0,
-                 16 * np.finfo(np_dtype).eps],
-                dtype=np.float64,
-            )  # fmt: skip
-            hit = (
-                *robot.kernel_chain(np_dtype),
-                np.asarray(problem.tool_axis, dtype=np_dtype),
-                np.asarray(self._joints(robot), dtype=np.int64),
-                np.asarray(self.retries, dtype=np.int64),
-                fparams,
-            )
-            if len(self._const_cache) > 64:
-                self._const_cache.clear()
-            self._const_cache[key] = hit
-        return hit
+        return self._consts.get(key, self._make_consts, problem, np_dtype)
 
-    def solve_compiled(self, problem: IKProblem, seeds, generator) -> IKResult | None:
-        """The compiled kernel's solve where `backend_for` picks it; None: the torch loop."""
-        if self.backend_for(problem) != "kernel":
-            return None
-        return self._solve_kernel(problem, seeds, generator)
-
-    def host_path(self, problem: IKProblem, seeded: bool = False, scored: bool = True):
-        """The compiled solve on host arrays (`ikml.solvers.base.host_path_of`); None where the
-        kernel does not take this problem or this solver (torch backend, float32, callback)."""
-        try:
-            backend = self.backend_for(problem)
-        except ValueError:
-            return None
-        if backend != "kernel" or self.dtype != torch.float64 or self.callback is not None:
-            return None
-        if problem.history:
-            return None
-        return self._kernel_path(problem, np.float64, record=False)
-
-    def _kernel_path(self, problem: IKProblem, np_dtype: type, record: bool):
-        """``run(targets, seeds, draw)`` on the compiled kernel (targets in its layout and
-        ``np_dtype``, seeds (B, S, n) or None): a `HostOut`, or with ``record`` the pair
-        (HostOut, history (T, B) [m]). Cached per problem shape like `_kernel_consts`."""
+    def _make_consts(self, problem: IKProblem, np_dtype: type) -> tuple:
         robot = problem.robot
-        key = (id(robot), robot.hash, np_dtype, problem.tol_mm, problem.rot_tol_deg,
-               problem.tool_axis, problem.kind, record)  # fmt: skip
-        hit = self._path_cache.get(key)
-        if hit is None:
-            if len(self._path_cache) > 64:
-                self._path_cache.clear()
-            hit = self._path_cache[key] = self._make_kernel_path(problem, np_dtype, record)
-        return hit
-
-    def _make_kernel_path(self, problem: IKProblem, np_dtype: type, record: bool):
-        solve_batch = _compiled_solve()
-        pre, post, limits, axis, joints, retries, fparams = self._kernel_consts(problem, np_dtype)
-        n = post.shape[0]
-        no_seeds = np.empty((0, 0, n), dtype=np_dtype)
-        code = KIND_CODES[problem.kind]
-        position = problem.kind == "position"
-
-        def run(targets: np.ndarray, seeds: np.ndarray | None, draw) -> HostOut:
-            start = time.perf_counter()
-            n_draw = self.n_seeds or 1
-            rows = targets.shape[0] * (n_draw if seeds is None else max(seeds.shape[1], n_draw))
-            out = solve_batch(
-                code, targets, axis, no_seeds if seeds is None else seeds, n_draw, pre, post,
-                limits, joints, self.max_iters, retries, fparams, draw(), record,
-                kernels.threads_for(rows, self.threads),
-            )  # fmt: skip
-            res = HostOut(out["q"], out["err_m"], None if position else out["rot_rad"],
-                          out["success"], out["iterations"],
-                          {self.name: time.perf_counter() - start})  # fmt: skip
-            return res if not record else (res, out["history"])
-
-        return run
-
-    def _solve_kernel(self, problem: IKProblem, seeds, generator) -> IKResult:
-        start = time.perf_counter()
-        b = problem.batch_size
-        np_dtype = np.float64 if self.dtype == torch.float64 else np.float32
-        record = problem.history or self.callback is not None
-        run = self._kernel_path(problem, np_dtype, record)
-        seeds_np = (
-            None if seeds is None else np.ascontiguousarray(seeds.detach().numpy(), dtype=np_dtype)
+        lam0, k, cap = self.damping()
+        fparams = np.array(
+            [problem.tol_m, problem.rot_tol_rad, self.rot_weight, lam0, k, cap or 0.0,
+             16 * np.finfo(np_dtype).eps],
+            dtype=np.float64,
+        )  # fmt: skip
+        return (
+            *robot.kernel_chain(np_dtype),
+            np.asarray(problem.tool_axis, dtype=np_dtype),
+            np.asarray(self._joints(robot), dtype=np.int64),
+            np.asarray(self.retries, dtype=np.int64),
+            fparams,
+            np.empty((0, 0, robot.dof), dtype=np_dtype),  # "no seeds"
         )
-        t = problem.targets.detach()
-        tgt = (t[:, :3, :].reshape(b, 12) if problem.kind == "pose" else t).numpy()
-        out = run(np.ascontiguousarray(tgt, dtype=np_dtype), seeds_np,
-                  lambda: draw_seed(generator))  # fmt: skip
-        out, history = out if record else (out, None)
-        elapsed = time.perf_counter() - start
-        times = {self.name: elapsed}
-        if self.dtype != torch.float64:
-            # float32 iterations: score the result in float64 like every other solver
-            hist = None if history is None else torch.from_numpy(history * 1e3)
-            q = torch.from_numpy(out.q)
-            return problem.result(q, torch.from_numpy(out.iterations), elapsed, times, hist)
-        # the kernel's errors are the float64 FK of this very q, and its success flag is
-        # converged AND within the limits: nothing to recompute
-        return problem.result_from_host(out.q, out.err_m, out.rot_rad, out.success,
-                                        out.iterations, elapsed, times, history)  # fmt: skip
+
+    def _run_kernel(self, call: Call) -> Outcome:
+        start = time.perf_counter()
+        problem = call.problem
+        exact = self.dtype == torch.float64
+        np_dtype = np.float64 if exact else np.float32
+        record = problem.history or self.callback is not None
+        pre, post, limits, axis, joints, retries, fparams, no_seeds = self._kernel_consts(
+            problem, np_dtype
+        )
+        targets = call.np_targets()
+        if not exact:
+            targets = targets.astype(np.float32)
+        seeds = call.np_seeds(np_dtype)
+        n_draw = self.n_seeds or 1
+        rows = call.batch_size * (n_draw if seeds is None else max(seeds.shape[1], n_draw))
+        out = _compiled_solve()(
+            KIND_CODES[problem.kind], targets, axis, no_seeds if seeds is None else seeds, n_draw,
+            pre, post, limits, joints, self.max_iters, retries, fparams, call.draw(), record,
+            kernels.threads_for(rows, self.threads),
+        )  # fmt: skip
+        times = {self.name: time.perf_counter() - start}
+        history = out["history"] if record else None
+        if exact:
+            # the kernel's errors are the float64 FK of this very q, and its success flag is
+            # converged AND within the limits: nothing to recompute
+            rot = None if problem.kind == "position" else out["rot_rad"]
+            res = Outcome(out["q"], out["err_m"], rot, out["success"], out["iterations"], times,
+                          None, history)  # fmt: skip
+        else:  # float32 iterations: scored in float64 like every other result
+            res = call.outcome(out["q"], out["iterations"], times, history_m=history)
+        self.replay(res)
+        return res
 
     # -------------------------------------------------------------- the torch backend
     def start(self, problem: IKProblem, seeds, gen) -> Tensor:

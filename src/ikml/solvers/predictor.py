@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -12,12 +11,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml import kernels
+from ikml.inputs import check_kind
 from ikml.models.base import Predictor, check_robot, input_kind, load_predictor
+from ikml.options import option_float, option_int
 from ikml.problem import DEFAULT_ROT_WEIGHT, IKProblem
-from ikml.result import IKResult
-from ikml.scoring import KIND_CODES, pose_errors
-from ikml.solvers.base import HostOut, check_inputs, check_kind, option_float, option_int
+from ikml.result import Outcome
+from ikml.solvers.protocol import Call, SolverBase
 
 __all__ = ["PredictorSolver"]
 
@@ -36,7 +35,7 @@ def _stamp(meta_json: str) -> tuple:
     return st.st_size, st.st_mtime_ns, st.st_ino
 
 
-class PredictorSolver:
+class PredictorSolver(SolverBase):
     """Predict q for every target; optionally rank several candidates, keep the best, hand them on.
 
     The predictor is loaded from its checkpoint folder on first use, so building the solver
@@ -54,6 +53,7 @@ class PredictorSolver:
         jitter_rad: standard deviation of those perturbations [rad].
         hand_on: how many of the ranked candidates seed the next stage of a `Pipeline`
             (`IKResult.candidates`), at most ``n_samples``; 1 = the best only.
+        rot_weight: metres per radian of the candidates' ranking score (pose and axis targets).
 
     ``solve`` reports ``iterations = 0`` and returns q (B, n) float64, clamped to the joint
     limits, on the targets' device. A position predictor predicts every target kind from its
@@ -73,7 +73,9 @@ class PredictorSolver:
         n_samples: int = 1,
         jitter_rad: float = 0.0,
         hand_on: int = 1,
+        rot_weight: float = DEFAULT_ROT_WEIGHT,
     ) -> None:
+        self.rot_weight = option_float("rot_weight", rot_weight, 0.0, low_open=True)
         self.n_samples = option_int("n_samples", n_samples, 1)
         self.jitter_rad = option_float("jitter_rad", jitter_rad, 0.0)
         self.hand_on = option_int("hand_on", hand_on, 1)
@@ -99,123 +101,93 @@ class PredictorSolver:
         shown = self._path if self._predictor is None else self._predictor
         return f"PredictorSolver(name={self.name!r}, predictor={shown!r})"
 
-    def solve(
-        self,
-        problem: IKProblem,
-        seeds: Tensor | None = None,
-        *,
-        generator: torch.Generator | None = None,
-    ) -> IKResult:
-        seeds = check_inputs(problem, seeds, generator, torch.float64)
-        predictor = self.predictor
+    def run(self, call: Call) -> Outcome:
+        problem = call.problem
+        predictor = self._checked(problem)
         robot = problem.robot
-        meta: dict[str, Any] = getattr(predictor, "meta", None) or {}
-        if "robot_hash" in meta:
-            check_robot(meta, robot, f"of solver {self.name!r}")
-        inputs = input_kind(predictor)
-        check_kind(problem, _KINDS_OF_INPUT[inputs], f"{self.name} (a {inputs} predictor)")
         start = time.perf_counter()
-        x = problem.positions if inputs == "position" else problem.targets
-        x = x if x.dtype == torch.float64 else x.to(torch.float64)
         own = self.n_samples > 1 and self.jitter_rad == 0.0  # the predictor's own hypotheses
-        shape = (problem.batch_size, *((self.n_samples,) if own else ()), robot.dof)
-        q = self._many(predictor, x) if own else predictor.predict(x)
-        if q.device != problem.targets.device or q.dtype != torch.float64:
-            q = q.to(device=problem.targets.device, dtype=torch.float64)
-        if q.shape != shape:
+        many = self.n_samples if own else None
+        host = self._host_predict(predictor, many) if call.host else None
+        if host is not None:
+            q = host(self._host_input(call, predictor))
+            lo, hi = robot.limit_bounds(np.float64)
+            q = np.maximum(np.minimum(q, hi), lo)  # a new array: never the predictor's own
+        else:
+            tp = call.torch_problem()
+            x = tp.positions if input_kind(predictor) == "position" else tp.targets
+            x = x if x.dtype == torch.float64 else x.to(torch.float64)
+            q = self._many(predictor, x) if own else predictor.predict(x)
+            if q.device != tp.targets.device or q.dtype != torch.float64:
+                q = q.to(device=tp.targets.device, dtype=torch.float64)
+            q = robot.clamp(q)
+            if call.host:
+                q = q.detach().numpy()
+        shape = (call.batch_size, *((self.n_samples,) if own else ()), robot.dof)
+        if tuple(q.shape) != shape:
             raise ValueError(f"predictor {self.name!r} returned {tuple(q.shape)}, expected {shape}")
-        q = robot.clamp(q)
         times = {"predict": time.perf_counter() - start}
         candidates = None
         if self.n_samples > 1:
             start = time.perf_counter()
-            ranked = self._ranked(problem, q if own else self._jittered(q, generator))
+            cands = q if own else self._jittered(call, q)
+            ranked = self._ranked(call, cands)
             q = ranked[:, 0]
             if self.hand_on > 1:
                 candidates = ranked[:, : self.hand_on]
             times["candidates"] = time.perf_counter() - start
-        if seeds is not None:
+        if call.seeds is not None:
             start = time.perf_counter()
-            q = _keep_solving_seeds(problem, q, seeds)
+            seeds = call.np_seeds() if isinstance(q, np.ndarray) else call.torch_seeds()
+            q = _keep_solving_seeds(call, q, seeds)
             times["seeds"] = time.perf_counter() - start
-        res = problem.result(q, 0, sum(times.values()), times)
-        if candidates is not None:
-            # a given seed that already solves its target replaced q: it leads the hand-on
-            swapped = (candidates[:, 0] != q).any(dim=1)
-            candidates = torch.where(swapped[:, None, None], q[:, None], candidates)
-            res = replace(res, candidates=candidates)
-        return res
+            if candidates is not None:
+                # a given seed that already solves its target replaced q: it leads the hand-on
+                swapped = (candidates[:, 0] != q).any(1)[:, None, None]
+                where = np.where if isinstance(q, np.ndarray) else torch.where
+                candidates = where(swapped, q[:, None], candidates)
+        if isinstance(q, np.ndarray):
+            iterations = np.zeros(call.batch_size, dtype=np.int64)
+        else:
+            iterations = torch.zeros(call.batch_size, dtype=torch.long, device=q.device)
+        return call.outcome(q, iterations, times, candidates=candidates)
 
-    def host_path(self, problem: IKProblem, seeded: bool = False, scored: bool = True):
-        """The prediction on host arrays (`ikml.solvers.base.host_path_of`): position
-        predictors, one candidate per target, no seeds; None otherwise (and where the
-        checkpoint is missing or of another robot: ``solve`` raises that)."""
-        if seeded or self.n_samples > 1:
-            return None
-        try:
-            first = self._host_predictor(problem)
-        except ValueError:
-            return None
-        if first is None:
-            return None
-        robot = problem.robot
-        n = robot.dof
-        lo, hi = robot.limit_bounds(np.float64)
-        pre, post, limits = robot.kernel_chain(np.float64)
-        axis = np.asarray(problem.tool_axis, dtype=np.float64)
-        code = KIND_CODES[problem.kind]
-        # the position columns of each kind's rows: (B, 3) p, (B, 12) [R | p] rows, (B, 6) [p, a]
-        pos_cols = {"position": None, "pose": [3, 7, 11], "axis": [0, 1, 2]}[problem.kind]
-        tol_m, rot_tol = problem.tol_m, problem.rot_tol_rad
-        state = [first]
-
-        def run(targets: np.ndarray, seeds, draw) -> HostOut:
-            start = time.perf_counter()
-            if self._path is not None and (
-                _stamp(self._meta_json) != self._stamp or self._predictor is not state[0][0]
-            ):
-                # retrained (or reloaded by solve): check it again, raising what solve raises
-                state[0] = self._host_predictor(problem) or self._not_position()
-            host = state[0][1]
-            x = targets if pos_cols is None else np.ascontiguousarray(targets[:, pos_cols])
-            q = host(x)
-            if q.shape != (targets.shape[0], n):
-                raise ValueError(
-                    f"predictor {self.name!r} returned {q.shape}, expected {(targets.shape[0], n)}"
-                )
-            q = np.maximum(np.minimum(q, hi), lo)  # a new array: never the predictor's own
-            err = rot = ok = None
-            if scored:
-                from ikml.kernels.chain import check_rows
-
-                err, rot, ok = check_rows(code, q, targets, axis, pre, post, limits, tol_m,
-                                          rot_tol, kernels.threads_for(q.shape[0]))  # fmt: skip
-                rot = None if pos_cols is None else rot
-            its = np.zeros(q.shape[0], dtype=np.int64)
-            return HostOut(q, err, rot, ok, its, {"predict": time.perf_counter() - start})
-
-        return run
-
-    def _host_predictor(self, problem: IKProblem):
-        """(predictor, ``x (B, 3) float64 -> q (B, n) float64`` on numpy) of a position
-        predictor checked against the problem's robot, or None (a pose predictor)."""
+    def _checked(self, problem: IKProblem) -> Predictor:
+        """The predictor, checked against the problem's robot and target kind."""
         predictor = self.predictor
         meta: dict[str, Any] = getattr(predictor, "meta", None) or {}
         if "robot_hash" in meta:
             check_robot(meta, problem.robot, f"of solver {self.name!r}")
-        if input_kind(predictor) != "position":
+        inputs = input_kind(predictor)
+        check_kind(problem, _KINDS_OF_INPUT[inputs], f"{self.name} (a {inputs} predictor)")
+        return predictor
+
+    @staticmethod
+    def _host_predict(predictor: Predictor, many: int | None):
+        """The predictor's numpy prediction ``x -> q`` ((B, n), or (B, many, n)), or None where
+        it has none (then the torch prediction runs). Predictors offer ``host_predict(x)``
+        (positions (B, 3) -> (B, n)) and ``host_predict_many(x, k)`` ((B, 3) positions or
+        (B, 3, 4) pose rows for a pose predictor -> (B, k, n))."""
+        if many is None and input_kind(predictor) == "position":
+            return getattr(predictor, "host_predict", None)
+        fast = getattr(predictor, "host_predict_many", None)
+        if fast is None:
             return None
-        host = getattr(predictor, "host_predict", None)
-        if host is None:
+        if many is None:
+            return lambda x: fast(x, 1)[:, 0]
+        return lambda x: fast(x, many)
 
-            def host(x: np.ndarray) -> np.ndarray:
-                q = predictor.predict(torch.from_numpy(x))
-                return q.detach().to("cpu", torch.float64).numpy()
-
-        return predictor, host
-
-    def _not_position(self):
-        raise ValueError(f"predictor {self.name!r} was replaced on disk by a pose predictor")
+    @staticmethod
+    def _host_input(call: Call, predictor: Predictor) -> np.ndarray:
+        """What a host prediction takes: positions (B, 3), or for a pose predictor the pose rows
+        (B, 3, 4) [R | p]."""
+        rows = call.np_targets()
+        kind = call.problem.kind
+        if input_kind(predictor) == "pose":
+            return rows.reshape(-1, 3, 4)
+        if kind == "position":
+            return rows
+        return np.ascontiguousarray(rows[:, _POSITION_COLUMNS[kind]])
 
     def _many(self, predictor: Predictor, x: Tensor) -> Tensor:
         """The predictor's n_samples hypotheses per target (B, S, n)."""
@@ -228,39 +200,44 @@ class PredictorSolver:
             )
         return many(x, self.n_samples)
 
-    def _jittered(self, q: Tensor, generator: torch.Generator | None) -> Tensor:
-        """q (B, n) -> q and S - 1 Gaussian perturbations of it (B, S, n), unclamped."""
-        b, n, s = q.shape[0], q.shape[1], self.n_samples
-        noise = (
-            torch.randn(b, s - 1, n, generator=generator, dtype=q.dtype, device=q.device)
-            * self.jitter_rad
-        )
-        return torch.cat([q[:, None], q[:, None] + noise], dim=1)
+    def _jittered(self, call: Call, q):
+        """q (B, n) -> q and S - 1 Gaussian perturbations of it (B, S, n), unclamped, in q's
+        form (drawn from the call's torch generator)."""
+        qt = torch.from_numpy(q) if isinstance(q, np.ndarray) else q
+        b, n, s = qt.shape[0], qt.shape[1], self.n_samples
+        gen = call.torch_generator()
+        noise = torch.randn(b, s - 1, n, generator=gen, dtype=qt.dtype, device=qt.device)
+        out = torch.cat([qt[:, None], qt[:, None] + noise * self.jitter_rad], dim=1)
+        return out.numpy() if isinstance(q, np.ndarray) else out
 
-    @staticmethod
-    def _ranked(problem: IKProblem, cands: Tensor) -> Tensor:
-        """Candidates (B, S, n), clamped into the limits and sorted per target by
-        `IKProblem.best_of`'s rule: converged first, then the lower score."""
-        cands = problem.robot.clamp(cands)
-        b, s, n = cands.shape
-        rep = problem.targets.to(cands.dtype).repeat_interleave(s, dim=0)
-        err_m, rot = pose_errors(problem.robot, cands.reshape(b * s, n), rep, problem.tool_axis)
-        err_m, rot = err_m.reshape(b, s), None if rot is None else rot.reshape(b, s)
-        score = problem.score(err_m, rot, DEFAULT_ROT_WEIGHT)
-        # unconverged candidates rank after every converged one of their target
-        key = torch.where(problem.converged(err_m, rot), score, score + score.max() + 1.0)
-        order = key.argsort(dim=1, stable=True)
-        return cands.gather(1, order[..., None].expand(b, s, n))
+    def _ranked(self, call: Call, cands):
+        """Candidates (B, S, n), clamped into the limits and sorted per target by the ranking
+        rule (`IKProblem.order`: converged first, then the lower score)."""
+        robot = call.problem.robot
+        if isinstance(cands, np.ndarray):
+            lo, hi = robot.limit_bounds(np.float64)
+            cands = np.maximum(np.minimum(cands, hi), lo)
+        else:
+            cands = robot.clamp(cands)
+        err_m, rot = call.errors(cands)
+        order = call.problem.order(err_m, rot, self.rot_weight)
+        if isinstance(cands, np.ndarray):
+            return np.take_along_axis(cands, order[..., None], axis=1)
+        return cands.gather(1, order[..., None].expand(-1, -1, cands.shape[2]))
 
 
-def _keep_solving_seeds(problem: IKProblem, q: Tensor, seeds: Tensor) -> Tensor:
-    """q (B, n) with each target's best seed (B, S, n) put in where that seed already solves it."""
-    b, s, n = seeds.shape
-    targets = problem.targets.to(torch.float64)
-    rep = targets.repeat_interleave(s, dim=0) if s > 1 else targets
-    err_m, rot = pose_errors(problem.robot, seeds.reshape(b * s, n), rep, problem.tool_axis)
-    err_m, rot = err_m.reshape(b, s), None if rot is None else rot.reshape(b, s)
+_POSITION_COLUMNS = {"pose": [3, 7, 11], "axis": [0, 1, 2]}  # of the host rows of each kind
+
+
+def _keep_solving_seeds(call: Call, q, seeds):
+    """q (B, n) with each target's best seed (B, S, n) put in where that seed already solves
+    it, in q's form."""
+    err_m, rot = call.errors(seeds)
+    problem = call.problem
     pick = problem.best_of(err_m, rot)
-    best_seed = seeds[torch.arange(b, device=seeds.device), pick]
-    solved = problem.converged(err_m, rot).any(dim=1)
-    return torch.where(solved[:, None], best_seed, q)
+    solved = problem.converged(err_m, rot).any(1)[:, None]
+    if isinstance(q, np.ndarray):
+        best_seed = np.take_along_axis(seeds, pick[:, None, None], axis=1)[:, 0]
+        return np.where(solved, best_seed, q)
+    best_seed = seeds[torch.arange(seeds.shape[0], device=seeds.device), pick]
+    return torch.where(solved, best_seed, q)

@@ -18,19 +18,13 @@ from typing import Any
 import numpy as np
 import torch
 from scipy.optimize import minimize
-from torch import Tensor
 
 from ikml import kernels
-from ikml.problem import IKProblem
-from ikml.result import IKResult
-from ikml.solvers.base import (
-    Stopwatch,
-    check_inputs,
-    check_kind,
-    option_float,
-    option_int,
-    uniform_seeds,
-)
+from ikml.inputs import check_kind
+from ikml.options import option_float, option_int
+from ikml.result import Outcome
+from ikml.solvers.protocol import Call, SolverBase
+from ikml.solvers.timing import Stopwatch
 
 __all__ = ["COBYLA", "NelderMead", "ScipyMinimizer"]
 
@@ -82,7 +76,7 @@ def _solve_target(job: tuple) -> tuple[np.ndarray, float, int, list[float]]:
     return best["x"], best["f"], iters, history
 
 
-class ScipyMinimizer:
+class ScipyMinimizer(SolverBase):
     """``scipy.optimize.minimize`` per target (and per start) on the position error [mm].
 
     Args:
@@ -111,25 +105,22 @@ class ScipyMinimizer:
         self.stop_at_tol = bool(stop_at_tol)
         self.n_workers = option_int("n_workers", n_workers, -1)
 
-    def solve(
-        self,
-        problem: IKProblem,
-        seeds: Tensor | None = None,
-        *,
-        generator: torch.Generator | None = None,
-    ) -> IKResult:
-        """Minimise from seeds (B, S, n) or ``n_starts`` uniform random starts per target."""
+    def run(self, call: Call) -> Outcome:
+        """Minimise from the call's seeds (B, S, n) or ``n_starts`` uniform random starts per
+        target, on numpy arrays (the objective is one compiled FK per evaluation)."""
+        problem = call.problem
         check_kind(problem, ("position",), self.name)
         kernels.require(self.name)
-        robot, b, dev = problem.robot, problem.batch_size, problem.targets.device
-        seeds = check_inputs(problem, seeds, generator, torch.float64)
-        watch = Stopwatch(dev)
+        robot, b = problem.robot, call.batch_size
+        watch = Stopwatch(problem.targets.device)
         with watch(self.name):
-            if seeds is None:
-                seeds = uniform_seeds(problem, b, self.n_starts, torch.float64, generator)
+            starts = call.np_seeds()
+            if starts is None:
+                gen = call.torch_generator()
+                starts = robot.sample_q(b * self.n_starts, gen, dtype=torch.float64)
+                starts = starts.reshape(b, self.n_starts, robot.dof).numpy()
             lim = robot.limits.numpy()
-            targets = problem.targets.detach().cpu().numpy().astype(np.float64)
-            starts = seeds.cpu().numpy()
+            targets = call.np_targets()
             jobs = [
                 (
                     robot.kernel_chain(np.float64)[:2],
@@ -150,14 +141,13 @@ class ScipyMinimizer:
                     out = list(pool.map(_solve_target, jobs, chunksize=max(1, b // (4 * workers))))
             else:
                 out = [_solve_target(job) for job in jobs]
-        q = torch.as_tensor(np.stack([o[0] for o in out]), dtype=torch.float64, device=dev)
-        iters = torch.tensor([o[2] for o in out], dtype=torch.long, device=dev)
+        q = np.stack([o[0] for o in out]).astype(np.float64)
+        iters = np.array([o[2] for o in out], dtype=np.int64)
         history = None
         if problem.history:
-            history = torch.as_tensor(
-                _pad_histories([o[3] for o in out], [o[1] for o in out]), device=dev
-            )
-        return problem.result(q, iters, watch.total_s, watch.times_s, history)
+            history = _pad_histories([o[3] for o in out], [o[1] for o in out]) / 1000.0
+        res = call.outcome(q, iters, watch.times_s, history_m=history)
+        return res if call.host else res.torch(problem.targets.device)
 
 
 def _pad_histories(histories: list[list[float]], final: list[float]) -> np.ndarray:

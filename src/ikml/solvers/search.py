@@ -30,20 +30,15 @@ import torch
 from torch import Tensor
 
 from ikml import kernels
+from ikml.inputs import check_kind
+from ikml.options import option_float, option_int, parse_dtype
 from ikml.problem import DEFAULT_ROT_WEIGHT, IKProblem
-from ikml.result import IKResult
+from ikml.result import Outcome
 from ikml.scoring import pose_errors
-from ikml.solvers.base import (
-    Stopwatch,
-    check_inputs,
-    check_kind,
-    option_float,
-    option_int,
-    parse_dtype,
-    uniform_seeds,
-)
+from ikml.solvers.protocol import Call, SolverBase
+from ikml.solvers.timing import Stopwatch
 
-__all__ = ["Candidates", "IterativeSolver"]
+__all__ = ["Candidates", "IterativeSolver", "uniform_seeds"]
 
 CHUNK_TARGETS = 1 << 16  # targets per pass of the torch loop: bounds its memory, not its speed
 
@@ -63,9 +58,18 @@ class _Best(NamedTuple):
     converged: Tensor  # (B,)
 
 
-class IterativeSolver:
+def uniform_seeds(
+    problem: IKProblem, b: int, s: int, dtype: torch.dtype, generator: torch.Generator | None
+) -> Tensor:
+    """(b, s, n) joint vectors uniform within the limits, on the targets' device."""
+    robot = problem.robot
+    q = robot.sample_q(b * s, generator, dtype=dtype, device=problem.targets.device)
+    return q.reshape(b, s, robot.dof)
+
+
+class IterativeSolver(SolverBase):
     """The shared loop. Subclasses implement `init` and `step` (and may override `start`,
-    `restart`, `stopped`, `solve_compiled`).
+    `restart`, `stopped`, or `run` for a compiled solve of the same method).
 
     Args:
         name: shown in tables.
@@ -151,12 +155,6 @@ class IterativeSolver:
         """Start points (b, k, n) of a restart round for targets whose first start was first."""
         return self.uniform(problem, first.shape[0], k, gen)
 
-    def solve_compiled(
-        self, problem: IKProblem, seeds: Tensor | None, gen: torch.Generator | None
-    ) -> IKResult | None:
-        """The whole solve in compiled code, where the method has it; None: the torch loop."""
-        return None
-
     # ------------------------------------------------------------------ helpers for methods
     def uniform(self, problem: IKProblem, b: int, s: int, gen: torch.Generator | None) -> Tensor:
         """(b, s, n) joint vectors uniform within the limits, in the solve's dtype."""
@@ -170,42 +168,38 @@ class IterativeSolver:
         return Candidates(q, err.reshape(b, k), None if rot is None else rot.reshape(b, k))
 
     # ------------------------------------------------------------------ the loop
-    def solve(
-        self,
-        problem: IKProblem,
-        seeds: Tensor | None = None,
-        *,
-        generator: torch.Generator | None = None,
-    ) -> IKResult:
-        """Search from seeds (B, S, n) or (B, n), or from `start` points; restart the unsolved."""
+    def run(self, call: Call) -> Outcome:
+        """Search from the call's seeds (B, S, n), or from `start` points; restart the unsolved.
+        The torch loop, in tensors (a host call's arrays become CPU tensors, zero-copy)."""
+        problem = call.torch_problem()
         check_kind(problem, self.kinds, self.name)
-        seeds = check_inputs(problem, seeds, generator, self.dtype)
-        res = self.solve_compiled(problem, seeds, generator)
-        if res is None:
-            rows = problem.batch_size * (seeds.shape[1] if seeds is not None else self.n_seeds or 1)
-            grad = torch.enable_grad() if self.differentiable else torch.no_grad()
-            with grad, kernels.torch_threads(kernels.threads_for(rows, self.threads)):
-                res = self._solve_chunks(problem, seeds, generator)
-        if self.callback is not None and res.history_mm is not None:
-            for it, row in enumerate(res.history_mm):
+        seeds = call.torch_seeds(self.dtype)
+        gen = call.torch_generator()
+        rows = problem.batch_size * (seeds.shape[1] if seeds is not None else self.n_seeds or 1)
+        grad = torch.enable_grad() if self.differentiable else torch.no_grad()
+        with grad, kernels.torch_threads(kernels.threads_for(rows, self.threads)):
+            b = problem.batch_size
+            if b <= CHUNK_TARGETS:
+                out = self._solve_torch(problem, seeds, gen)
+            else:
+                out = _concat([
+                    self._solve_torch(problem.rows(slice(lo, lo + CHUNK_TARGETS)),
+                                      None if seeds is None else seeds[lo : lo + CHUNK_TARGETS],
+                                      gen)
+                    for lo in range(0, b, CHUNK_TARGETS)
+                ])  # fmt: skip
+        self.replay(out)
+        return out
+
+    def replay(self, out: Outcome) -> None:
+        """The callback, once per iteration, from the outcome's history."""
+        if self.callback is not None and out.history_m is not None:
+            hist = out.history_m
+            hist = torch.from_numpy(hist) if not isinstance(hist, Tensor) else hist
+            for it, row in enumerate(hist * 1000.0):
                 self.callback(it, row)
-        return res
 
-    def _solve_chunks(self, problem: IKProblem, seeds, gen) -> IKResult:
-        b = problem.batch_size
-        if b <= CHUNK_TARGETS:
-            return self._solve_torch(problem, seeds, gen)
-        parts = [
-            self._solve_torch(
-                problem.rows(slice(lo, lo + CHUNK_TARGETS)),
-                None if seeds is None else seeds[lo : lo + CHUNK_TARGETS],
-                gen,
-            )
-            for lo in range(0, b, CHUNK_TARGETS)
-        ]
-        return IKResult.concat(parts)
-
-    def _solve_torch(self, problem: IKProblem, seeds, gen) -> IKResult:
+    def _solve_torch(self, problem: IKProblem, seeds, gen) -> Outcome:
         watch = Stopwatch(problem.targets.device)
         record = problem.history or self.callback is not None
         with watch(self.name):
@@ -232,12 +226,16 @@ class IterativeSolver:
                     block = last.expand(len(trace_r), -1, -1).clone()
                     block[:, :, todo] = _ranked_min(last[:, todo], torch.stack(trace_r))
                     history.append(block)
-        hist_mm = torch.cat(history)[:, 2] * 1000.0 if record else None
-        errors = (best.err_m.detach().double(),
-                  None if best.rot_rad is None else best.rot_rad.detach().double())  # fmt: skip
-        if self.dtype != torch.float64:
-            errors = None  # score float32 searches in float64, like every other result
-        return problem.result(best.q, iters, watch.total_s, watch.times_s, hist_mm, errors)
+        hist_m = torch.cat(history)[:, 2].double() if record else None
+        q = best.q
+        q64 = q.detach().double()
+        if self.dtype == torch.float64:
+            err = best.err_m.detach()
+            rot = None if best.rot_rad is None else best.rot_rad.detach()
+        else:  # score float32 searches in float64, like every other result
+            err, rot = problem.errors(q64)
+        success = problem.converged(err, rot) & problem.robot.within_limits(q64)
+        return Outcome(q, err, rot, success, iters, watch.times_s, None, hist_m)
 
     def _round(
         self, problem: IKProblem, targets: Tensor, x0: Tensor, gen, record: bool
@@ -319,3 +317,23 @@ def _ranked_min(prev: Tensor, rows: Tensor) -> Tensor:
     p, r = prev[None], rows
     take = ((r[:, 0] > p[:, 0]) | ((r[:, 0] == p[:, 0]) & (r[:, 1] < p[:, 1])))[:, None]
     return torch.where(take, r, p)
+
+
+def _concat(parts: list[Outcome]) -> Outcome:
+    """Outcomes of consecutive chunks of one batch as one (histories padded by each target's
+    last value; times added)."""
+    hist = None
+    if all(p.history_m is not None for p in parts):
+        t_max = max(p.history_m.shape[0] for p in parts)
+        hist = torch.cat(
+            [torch.cat([h, h[-1:].expand(t_max - h.shape[0], -1)])
+             for h in (p.history_m for p in parts)], dim=1)  # fmt: skip
+    times: dict[str, float] = {}
+    for p in parts:
+        for k, v in p.times_s.items():
+            times[k] = times.get(k, 0.0) + v
+
+    def cat(i: int):
+        return None if parts[0][i] is None else torch.cat([p[i] for p in parts])
+
+    return Outcome(cat(0), cat(1), cat(2), cat(3), cat(4), times, None, hist)

@@ -8,7 +8,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ikml.solvers.base import option_float, option_int
+from ikml.options import option_float, option_int
 from ikml.solvers.population.base import PopulationSolver, check_positive
 
 __all__ = ["SA"]

@@ -21,8 +21,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from ikml.options import option_float, option_int
 from ikml.problem import IKProblem
-from ikml.solvers.base import option_float, option_int
 from ikml.solvers.search import Candidates, IterativeSolver
 
 __all__ = ["Bounds", "PopulationSolver", "reflect", "take"]

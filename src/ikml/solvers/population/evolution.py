@@ -7,7 +7,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ikml.solvers.base import option_float, option_int
+from ikml.options import option_float, option_int
 from ikml.solvers.population.base import PopulationSolver, check_prob, reflect, take
 
 __all__ = ["DE", "GA"]

@@ -1,5 +1,6 @@
-"""Host paths (`ikml.solvers.base.host_path_of`) and `ikml.IK`: the same algorithm on numpy
-arrays as `Solver.solve` on tensors, held to it result for result."""
+"""The one solver protocol (`ikml.solvers.protocol`): every method is one ``run``, and
+`Solver.solve` (tensors) and `ikml.IK` (numpy arrays) are adapters around it that give the same
+result for the same draws, bit for bit."""
 
 from __future__ import annotations
 
@@ -14,8 +15,10 @@ import ikml
 from ikml.models.base import TrainData, save_checkpoint
 from ikml.models.sklearn import SklearnPredictor
 from ikml.problem import IKProblem
-from ikml.solvers.base import Pipeline, host_path_of
+from ikml.result import Outcome
+from ikml.solvers import Pipeline, SolverBase
 from ikml.solvers.newton import LevenbergMarquardt, NewtonRaphson
+from ikml.solvers.population import PSO
 from ikml.solvers.predictor import PredictorSolver
 
 
@@ -62,39 +65,83 @@ def test_compiled_tree_walk_is_exactly_sklearns(tree, data):
     np.testing.assert_array_equal(tree.host_predict(x[:1]), ref[:1])
 
 
+def _ik_equals_solve(solver, robot, t: torch.Tensor, seed: int = 9, seeds=None) -> None:
+    """`ikml.IK` and `Solver.solve` on the same targets, seeds and generator state: identical."""
+    out = ikml.IK(solver, robot=robot)(t.numpy(), seeds=seeds,
+                                       seed=torch.Generator().manual_seed(seed))  # fmt: skip
+    ref = solver.solve(IKProblem(robot, t), None if seeds is None else torch.from_numpy(seeds),
+                       generator=torch.Generator().manual_seed(seed))  # fmt: skip
+    np.testing.assert_array_equal(out.q, ref.q.numpy())
+    np.testing.assert_array_equal(out.success, ref.success.numpy())
+    np.testing.assert_array_equal(out.iterations, ref.iterations.numpy())
+    np.testing.assert_array_equal(out.err_mm, ref.err_mm.numpy())
+    assert (out.rot_err_deg is None) == (ref.rot_err_deg is None)
+    if out.rot_err_deg is not None:
+        np.testing.assert_array_equal(out.rot_err_deg, ref.rot_err_deg.numpy())
+
+
 @pytest.mark.parametrize("kind", ["position", "pose"])
-def test_pipeline_on_host_arrays_equals_the_tensor_stages(tree, iiwa7, kind):
-    hybrid = Pipeline([PredictorSolver(tree, name="tree"), NewtonRaphson()], name="dtnr_t")
-    t = _targets(iiwa7, kind, 64)
-    problem = IKProblem(iiwa7, t)
-    assert hybrid.host_path(problem) is not None
-    host = hybrid.solve(problem, generator=torch.Generator().manual_seed(5))
-    # a problem that records the history takes the stage-by-stage tensor path
-    staged = hybrid.solve(IKProblem(iiwa7, t, history=True),
-                          generator=torch.Generator().manual_seed(5))  # fmt: skip
-    _same(host, staged)
-    assert list(host.stage_times_s) == list(staged.stage_times_s) == ["0:tree", "1:nr"]
-    assert (host.rot_err_deg is None) == (kind == "position")
-    assert host.success_rate > 0.9
+def test_ik_and_solve_are_bit_identical_for_every_kind_of_solver(tree, iiwa7, kind):
+    t = _targets(iiwa7, kind, 24, seed=11)
+    solvers = [
+        LevenbergMarquardt(),
+        NewtonRaphson(dtype="float32"),  # float32 iterations, scored in float64
+        LevenbergMarquardt(backend="torch", retries=[4]),  # the torch loop behind a host call
+        PredictorSolver(tree, name="tree", n_samples=4, jitter_rad=0.05, hand_on=2),
+        Pipeline([PredictorSolver(tree, name="tree"), NewtonRaphson()], name="dtnr_t"),
+    ]
+    if kind == "position":  # the population methods solve positions only
+        solvers.append(Pipeline([PredictorSolver(tree, name="tree"), PSO(max_iters=5, pop_size=8)],
+                                name="p"))  # fmt: skip
+    for solver in solvers:
+        _ik_equals_solve(solver, iiwa7, t)
+    seeds = iiwa7.sample_q(24, torch.Generator().manual_seed(2)).numpy()
+    _ik_equals_solve(solvers[4], iiwa7, t, seeds=seeds)
 
 
-def test_host_paths_decline_what_they_cannot_take(tree, iiwa7):
-    problem = IKProblem(iiwa7, _targets(iiwa7, "position", 2))
-    assert host_path_of(LevenbergMarquardt(backend="torch"), problem) is None
-    assert host_path_of(LevenbergMarquardt(dtype="float32"), problem) is None
-    assert host_path_of(LevenbergMarquardt(callback=lambda i, e: None), problem) is None
-    assert host_path_of(LevenbergMarquardt(), IKProblem(iiwa7, problem.targets, history=True)) \
-        is None  # fmt: skip
-    assert host_path_of(PredictorSolver(tree, n_samples=3, jitter_rad=0.1), problem) is None
-    assert host_path_of(PredictorSolver(tree), problem, seeded=True) is None
-    missing = PredictorSolver("/nonexistent/ckpt", name="gone")
-    assert host_path_of(missing, problem) is None
-    with pytest.raises(ValueError, match="no checkpoint"):  # solve says why
-        missing.solve(problem)
-    # a population method as a later stage does not keep its seeds: no chain
-    from ikml.solvers.population import PSO
+class _Midpoint(SolverBase):
+    """A method written once, as ``run`` only: every target gets the middle of the limits, or
+    its first seed."""
 
-    assert host_path_of(Pipeline([PredictorSolver(tree), PSO()]), problem) is None
+    name = "mid"
+
+    def run(self, call):
+        robot = call.problem.robot
+        seeds = call.np_seeds()
+        if seeds is None:
+            q = np.tile(robot.limits.mean(dim=1).numpy(), (call.batch_size, 1))
+        else:
+            q = seeds[:, 0].copy()
+        its = np.full(call.batch_size, 3, dtype=np.int64)
+        out = call.outcome(q, its, {self.name: 0.0})
+        return out if call.host else out.torch(call.problem.targets.device)
+
+
+def test_a_solver_is_written_once_and_works_everywhere(iiwa7):
+    t = _targets(iiwa7, "position", 6, seed=3)
+    mid = _Midpoint()
+    res = mid.solve(IKProblem(iiwa7, t))
+    assert res.q.shape == (6, 7) and (res.iterations == 3).all()
+    _ik_equals_solve(mid, iiwa7, t)
+    # as a hybrid's first stage: LM refines its guess, and the result is scored as every other
+    hybrid = Pipeline([mid, LevenbergMarquardt()], name="mid_lm")
+    res = hybrid.solve(IKProblem(iiwa7, t), generator=torch.Generator().manual_seed(0))
+    assert res.success.all() and list(res.stage_times_s) == ["0:mid", "1:lm"]
+    _ik_equals_solve(hybrid, iiwa7, t)
+    # given seeds reach it through either adapter
+    q = iiwa7.sample_q(6, torch.Generator().manual_seed(4))
+    res = mid.solve(IKProblem(iiwa7, t), q)
+    torch.testing.assert_close(res.q, q, rtol=0, atol=0)
+
+
+def test_outcome_forms_convert_both_ways():
+    q = np.arange(6.0).reshape(2, 3)
+    out = Outcome(q, np.ones(2), None, np.array([True, False]), np.zeros(2, dtype=np.int64), {})
+    t = out.torch("cpu")
+    assert isinstance(t.q, torch.Tensor) and t.rot_rad is None and t.success.dtype == torch.bool
+    back = t.host()
+    np.testing.assert_array_equal(back.q, q)
+    assert back.host() is back and t.torch("cpu") is t
 
 
 @pytest.mark.parametrize("kind", ["position", "pose"])
@@ -157,7 +204,7 @@ def test_ik_bad_targets_raise_what_solve_raises(iiwa7):
         ik("0.1 0.2 0.3")
 
 
-def test_ik_without_a_host_path_goes_through_solve(iiwa7):
+def test_ik_runs_torch_only_methods_and_axis_targets_as_solve_does(iiwa7):
     ik = ikml.IK("ccd", max_iters=50)
     t = _targets(iiwa7, "position", 3, seed=8)
     out = ik(t.numpy(), seed=3)

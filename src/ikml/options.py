@@ -1,0 +1,70 @@
+"""The one validation of options from configs and keyword arguments: integers, finite numbers,
+precisions. Each raises a ValueError naming the option, never a deep traceback later."""
+
+from __future__ import annotations
+
+import math
+import numbers
+from typing import Any
+
+import torch
+
+__all__ = ["option_float", "option_int", "parse_dtype"]
+
+
+def option_int(name: str, value: Any, low: int | None = None, high: int | None = None) -> int:
+    """An option that must be an integer in [low, high]; ValueError naming it.
+
+    Integral floats (``30.0``, as sweeps produce) pass; ``0.5``, bools, strings and NaN do not."""
+    ok = isinstance(value, numbers.Integral) or (
+        isinstance(value, float) and math.isfinite(value) and value.is_integer()
+    )
+    ok = ok and not isinstance(value, bool)
+    if ok and ((low is not None and value < low) or (high is not None and value > high)):
+        ok = False
+    if not ok:
+        if low is not None and high is not None:
+            bound = f" in [{low}, {high}]"
+        elif low is not None:
+            bound = f" >= {low}"
+        else:
+            bound = "" if high is None else f" <= {high}"
+        raise ValueError(f"{name} must be an integer{bound}, got {value!r}")
+    return int(value)
+
+
+def option_float(
+    name: str,
+    value: Any,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+) -> float:
+    """An option that must be a finite number in [low, high] (``low_open``: > low);
+    ValueError naming it. NaN, infinities, bools and strings never pass."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if ok:
+        value = float(value)
+        ok = math.isfinite(value)
+        if ok and low is not None:
+            ok = value > low if low_open else value >= low
+        if ok and high is not None:
+            ok = value <= high
+    if not ok:
+        lo = "" if low is None else f"{'>' if low_open else '>='} {low:g}"
+        hi = "" if high is None else f"<= {high:g}"
+        bounds = " and ".join(b for b in (lo, hi) if b)
+        raise ValueError(
+            f"{name} must be a finite number{' ' + bounds if bounds else ''}, got {value!r}"
+        )
+    return value
+
+
+_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+def parse_dtype(name: str) -> torch.dtype:
+    """A solver's working precision from its config name (``"float64"`` or ``"float32"``)."""
+    if name not in _DTYPES:
+        raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {name!r}")
+    return _DTYPES[name]

@@ -1,0 +1,323 @@
+"""The one solver protocol: a method is defined once, as ``run(call) -> Outcome``.
+
+`Call` holds one solve's validated inputs; `ikml.result.Outcome` is its answer, in metres and
+radians. Two thin adapters sit at the edge and build a `Call` for the same ``run``:
+
+- `SolverBase.solve` (the `Solver` protocol): tensors in, `IKResult` out;
+- `ikml.IK`: numpy arrays in, numpy arrays out (a control loop's one-target calls).
+
+So the two give the same result for the same draws, through the same code.
+
+Forms. A call is *host* when its targets are on the CPU and off the autograd graph. There its
+arrays are numpy (zero-copy views of CPU tensors): what the compiled kernels take, at a few
+microseconds per call where a torch op costs one. Otherwise (CUDA, gradients) they stay tensors on
+the targets' device. A method reads its inputs in the form it computes in (`Call.np_targets`,
+`Call.np_seeds`, or `Call.torch_problem`, `Call.torch_seeds`, `Call.torch_generator`) and returns
+its outcome in that form; `Outcome.host` and `Outcome.torch` convert where forms meet (between a
+`Pipeline`'s stages, at the adapters).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ikml.inputs import check_generator, check_seeds
+from ikml.problem import IKProblem
+from ikml.result import IKResult, Outcome
+from ikml.scoring import host_targets, score_host, tensor_targets
+
+__all__ = ["Call", "Solver", "SolverBase", "as_method", "draw_seed", "to_result"]
+
+
+@runtime_checkable
+class Solver(Protocol):
+    """Predictors, refiners, metaheuristics and hybrids all look like this.
+
+    ``solve`` must not mutate its inputs and returns tensors on ``problem.targets``' device.
+    ``seeds`` (B, S, n) or (B, n) [rad] are initial configurations (an initial population for
+    population methods), validated by `ikml.inputs.check_seeds`. A solver that cannot start
+    from seeds sets ``uses_seeds = False`` (a `Pipeline` then hands them on to its next stage).
+    """
+
+    name: str
+
+    def solve(
+        self,
+        problem: IKProblem,
+        seeds: Tensor | None = None,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> IKResult: ...
+
+
+def draw_seed(generator: torch.Generator | None) -> int:
+    """One 63-bit integer from the generator (torch's default one when None): a compiled
+    solver's random seed, so the same generator state gives the same random start points."""
+    return int(torch.randint(0, 2**63 - 1, (1,), generator=generator, dtype=torch.int64))
+
+
+class Call:
+    """The validated inputs of one solve, in the form the caller gave them.
+
+    Attributes:
+        problem: the robot, target kind, tolerances, tool axis and ``history`` flag. For a call
+            from `ikml.IK` its targets are a stand-in of the right kind; the call's own targets
+            are `np_targets` (and `torch_problem` builds the problem of those).
+        host: whether the targets are on the CPU and off the autograd graph (see the module doc).
+        seeds: (B, S, n) [rad] float64, validated and clamped into the limits, or None.
+        scored: whether the caller needs the errors and success of the outcome (a predictor
+            followed by a refiner that keeps its best seed does not).
+    """
+
+    __slots__ = ("_draw", "_gen", "_np", "_seed", "_torch", "batch_size", "host", "problem",
+                 "scored", "seeds")  # fmt: skip
+
+    def __init__(
+        self,
+        problem: IKProblem,
+        host: bool,
+        batch_size: int,
+        targets_np: np.ndarray | None,
+        seeds: np.ndarray | Tensor | None,
+        draw: Callable[[], int] | None,
+        generator: torch.Generator | None,
+        scored: bool = True,
+        torch_problem: IKProblem | None = None,
+        seed: int | None = None,
+    ) -> None:
+        self.problem = problem
+        self.host = host
+        self.batch_size = batch_size
+        self._np = targets_np
+        self.seeds = seeds
+        self._draw = draw
+        # one cell shared by the calls of a pipeline's stages: a generator made on first use
+        # (`torch_generator`) is the same for every stage
+        self._gen = generator if isinstance(generator, list) else [generator]
+        self.scored = scored
+        self._torch = torch_problem
+        self._seed = seed
+
+    @classmethod
+    def of_tensors(
+        cls, problem: IKProblem, seeds: Tensor | None, generator: torch.Generator | None
+    ) -> Call:
+        """The call of ``solve(problem, seeds, generator=generator)``, seeds validated."""
+        t = problem.targets
+        host = (
+            t.device.type == "cpu"
+            and not t.requires_grad
+            and (seeds is None or not seeds.requires_grad)
+        )
+        return cls(problem, host, t.shape[0], None, seeds, None, generator, True, problem)
+
+    def with_seeds(self, seeds: np.ndarray | Tensor | None, scored: bool) -> Call:
+        """The same targets and random stream, other seeds (a `Pipeline`'s next stage)."""
+        return Call(self.problem, self.host, self.batch_size, self._np, seeds, self._draw,
+                    self._gen, scored, self._torch, self._seed)  # fmt: skip
+
+    # ------------------------------------------------------------------ host form
+    def np_targets(self) -> np.ndarray:
+        """(B, 3), (B, 12) (pose rows [R | p] flattened) or (B, 6) float64, C-contiguous."""
+        if self._np is None:
+            self._np = host_targets(self.problem.targets)
+        return self._np
+
+    def np_seeds(self, dtype: type = np.float64) -> np.ndarray | None:
+        """The seeds (B, S, n) as a C-contiguous numpy array, or None."""
+        s = self.seeds
+        if s is None:
+            return None
+        if isinstance(s, Tensor):
+            s = s.detach().cpu().numpy()
+        return np.ascontiguousarray(s, dtype=dtype)
+
+    def draw(self) -> int:
+        """The next 63-bit integer of this call's random stream (a compiled solver's seed)."""
+        return self._draw() if self._draw is not None else draw_seed(self._gen[0])
+
+    # ------------------------------------------------------------------ tensor form
+    def torch_problem(self) -> IKProblem:
+        """The problem with this call's targets as tensors."""
+        if self._torch is None:
+            p = self.problem
+            self._torch = IKProblem(p.robot, tensor_targets(self._np, p.kind), p.tol_mm,
+                                    p.rot_tol_deg, p.tool_axis, p.history)  # fmt: skip
+        return self._torch
+
+    def torch_seeds(self, dtype: torch.dtype = torch.float64) -> Tensor | None:
+        """The seeds (B, S, n) as a tensor on the targets' device in ``dtype``, or None."""
+        s = self.seeds
+        if s is None:
+            return None
+        if isinstance(s, np.ndarray):
+            s = torch.from_numpy(s)
+        dev = self.torch_problem().targets.device
+        return s if s.dtype == dtype and s.device == dev else s.to(device=dev, dtype=dtype)
+
+    def torch_generator(self) -> torch.Generator | None:
+        """The call's torch generator; for a call with an integer seed (`ikml.IK`), one made
+        from that seed as `ikml.solve` makes it (so a torch-only method gives what solve gives
+        for the same seed). Stages of a `Pipeline` share it."""
+        if self._gen[0] is None and self._seed is not None:
+            self._gen[0] = torch.Generator().manual_seed(self._seed)
+        return self._gen[0]
+
+    @property
+    def generator(self) -> torch.Generator | None:
+        """The generator the caller gave (None: torch's default one, or an integer seed)."""
+        return self._gen[0]
+
+    # ------------------------------------------------------------------ scoring
+    def errors(self, q: np.ndarray | Tensor) -> tuple[Any, Any]:
+        """err_m (B, K) and rot_rad (B, K) or None of candidates q (B, K, n), in q's form."""
+        b, k, n = q.shape
+        if isinstance(q, np.ndarray):
+            t = self.np_targets()
+            rep = np.repeat(t, k, axis=0) if k > 1 else t
+            err, rot, _ = score_host(self.problem, q.reshape(b * k, n), rep)
+        else:
+            problem = self.torch_problem()
+            t = problem.targets.to(q.dtype)
+            rep = t.repeat_interleave(k, dim=0) if k > 1 else t
+            err, rot = problem.errors_of(q.reshape(b * k, n), rep)
+        return err.reshape(b, k), None if rot is None else rot.reshape(b, k)
+
+    def outcome(
+        self,
+        q: np.ndarray | Tensor,
+        iterations: np.ndarray | Tensor,
+        times_s: dict[str, float],
+        *,
+        errors: tuple[Any, Any] | None = None,
+        success: np.ndarray | Tensor | None = None,
+        history_m: np.ndarray | Tensor | None = None,
+        candidates: np.ndarray | Tensor | None = None,
+    ) -> Outcome:
+        """The `Outcome` of q (B, n), scored where the caller needs it.
+
+        ``errors`` (err_m, rot_rad) must be the float64 FK errors of this very q if given, and
+        ``success`` with them exactly converged AND within the limits; what is missing is
+        computed when `scored`.
+        """
+        if errors is None:
+            if not self.scored:
+                return Outcome(q, None, None, None, iterations, times_s, candidates, history_m)
+            err, rot, success = self.score(q)
+        else:
+            err, rot = errors
+            if success is None:
+                success = self.torch_problem().converged(err, rot) & self._within(q)
+        return Outcome(q, err, rot, success, iterations, times_s, candidates, history_m)
+
+    def score(self, q: np.ndarray | Tensor) -> tuple[Any, Any, Any]:
+        """err_m (B,), rot_rad (B,) or None, success (B,) of q (B, n), in float64, in q's form:
+        success = converged and within the limits (judged in float64)."""
+        if isinstance(q, np.ndarray):
+            return score_host(self.problem, q, self.np_targets())
+        problem = self.torch_problem()
+        q64 = q.detach()
+        q64 = q64 if q64.dtype == torch.float64 else q64.to(torch.float64)
+        err, rot = problem.errors(q64)
+        return err, rot, problem.converged(err, rot) & problem.robot.within_limits(q64)
+
+    def _within(self, q: np.ndarray | Tensor):
+        robot = self.problem.robot
+        if isinstance(q, np.ndarray):
+            lo, hi = robot.limit_bounds(np.float64)
+            return ((q >= lo) & (q <= hi)).all(axis=1)
+        return robot.within_limits(q.detach().to(torch.float64))
+
+
+class SolverBase:
+    """What every ikml solver inherits: ``solve`` as the tensor adapter around ``run``.
+
+    A subclass defines ``name`` and ``run(call) -> Outcome`` and may set ``uses_seeds`` (it
+    starts from given seeds), ``keeps_seeds`` (its result is never worse than its best seed: a
+    `Pipeline` then needs no merge before it) and ``rot_weight`` (the metres per radian its
+    rankings use, `IKProblem.score`).
+    """
+
+    name: str = "solver"
+    uses_seeds = True
+    keeps_seeds = False
+
+    def run(self, call: Call) -> Outcome:
+        """The method: one solve of the call's targets (see the module doc for the forms)."""
+        raise NotImplementedError
+
+    def solve(
+        self,
+        problem: IKProblem,
+        seeds: Tensor | None = None,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> IKResult:
+        """Solve every target of ``problem`` from seeds (B, S, n) or (B, n) [rad] or the
+        method's own start points; returns the best q (B, n) per target."""
+        check_generator(problem, generator)
+        seeds = check_seeds(problem, seeds)
+        return to_result(problem, self.run(Call.of_tensors(problem, seeds, generator)))
+
+
+class _Foreign(SolverBase):
+    """A solver from outside ikml that offers only the `Solver` protocol's ``solve``: its
+    ``run`` calls that ``solve`` on the call's tensors."""
+
+    uses_seeds = True
+    keeps_seeds = False
+
+    def __init__(self, solver: Solver) -> None:
+        self.solver = solver
+        self.name = solver.name
+        self.uses_seeds = getattr(solver, "uses_seeds", True)
+        self.keeps_seeds = getattr(solver, "keeps_seeds", False)
+
+    def run(self, call: Call) -> Outcome:
+        problem = call.torch_problem()
+        res = self.solver.solve(problem, call.torch_seeds(), generator=call.torch_generator())
+        rot = None if res.rot_err_deg is None else torch.deg2rad(res.rot_err_deg.double())
+        out = Outcome(res.q, res.err_mm.double() / 1000.0, rot, res.success, res.iterations,
+                      {self.name: res.time_s}, res.candidates)  # fmt: skip
+        return out.host() if call.host else out
+
+
+def as_method(solver: Solver) -> SolverBase:
+    """An ikml solver as it is, or any other `Solver` (``solve`` only) wrapped to run as one
+    (a `Pipeline` stage, an `ikml.IK` method)."""
+    if isinstance(solver, SolverBase):
+        return solver
+    if not isinstance(solver, Solver):
+        raise TypeError(f"{type(solver).__name__} is not a Solver (it needs name and solve)")
+    return _Foreign(solver)
+
+
+def to_result(problem: IKProblem, out: Outcome) -> IKResult:
+    """The `IKResult` of an outcome of ``problem`` (mm and degrees, on the targets' device)."""
+    t = problem.targets
+    out = out.torch(t.device)
+    if out.err_m is None:
+        call = Call.of_tensors(problem, None, None)
+        err, rot, ok = call.score(out.q)
+        out = out._replace(err_m=err, rot_rad=rot, success=ok)
+    # errors in the targets' precision, but never coarser than float32 (bf16 would round 1 mm)
+    dt = t.dtype if t.dtype in (torch.float32, torch.float64) else torch.float64
+    err_mm = out.err_m * 1000.0
+    rot_deg = None if out.rot_rad is None else torch.rad2deg(out.rot_rad)
+    return IKResult(
+        q=out.q,
+        err_mm=err_mm if err_mm.dtype == dt else err_mm.to(dt),
+        success=out.success,
+        iterations=out.iterations,
+        time_s=float(sum(out.times_s.values())),
+        stage_times_s=dict(out.times_s),
+        history_mm=None if out.history_m is None else out.history_m * 1000.0,
+        rot_err_deg=rot_deg if rot_deg is None or rot_deg.dtype == dt else rot_deg.to(dt),
+        candidates=out.candidates,
+    )
+
