@@ -20,8 +20,8 @@ from ikml.models.net import FFNN
 from ikml.models.sklearn import PolynomialPredictor
 from ikml.problem import IKProblem
 from ikml.registry import conf_dir
-from ikml.solvers.protocol import Solver
 from ikml.solvers.predictor import PredictorSolver
+from ikml.solvers.protocol import Solver
 from ikml.tables.table4 import fitness_mm, regression_metrics, wrap_to_pi
 
 MODEL_NAMES = sorted(p.stem for p in (conf_dir() / "model").glob("*.yaml"))

@@ -326,7 +326,7 @@ def test_urdf_via_config():
     # the classmethod spelling of older configs still builds
     robot = load_robot(
         {
-            "_target_": "ikml.robot.Robot.from_urdf",
+            "_target_": "ikml.robot.from_urdf",
             "path": str(URDF),
             "end_link": "l7",
             "name": "arm7_l7",

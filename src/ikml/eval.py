@@ -28,6 +28,7 @@ from ikml import cli
 from ikml.config import build, get_float, get_int
 from ikml.files import atomic_path, upsert_csv, write_json_atomic
 from ikml.inputs import check_device
+from ikml.method import pick_method
 from ikml.problem import IKProblem
 from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot
@@ -47,7 +48,7 @@ def _device(name: object) -> torch.device:
 
 def validate(cfg: DictConfig) -> None:
     """Every eval option this stage reads, checked before anything runs (ValueError names it)."""
-    _method(cfg)
+    pick_method(cfg, "eval")
     check_name(OmegaConf.select(cfg, "robot.name"), "robot")
     get_int(cfg, "eval.n_targets", 1)
     get_int(cfg, "eval.seed", 0)
@@ -71,16 +72,6 @@ def validate(cfg: DictConfig) -> None:
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def _method(cfg: DictConfig) -> tuple[str, DictConfig]:
-    chosen = [g for g in ("hybrid", "solver") if cfg.get(g) is not None]
-    if len(chosen) != 1:
-        raise ValueError(
-            "pick exactly one method: `python -m ikml.eval hybrid=<name>` or `solver=<name>` "
-            f"(got {chosen or 'none'})"
-        )
-    return chosen[0], cfg[chosen[0]]
 
 
 def reference_reachable(
@@ -145,7 +136,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     """Run one method under the paper's protocol; write metrics.json, table5.csv, the
     convergence curve and TensorBoard scalars. Returns the flat ``eval/...`` metrics."""
     validate(cfg)
-    group, node = _method(cfg)
+    group, node = pick_method(cfg, "eval")
     ecfg = cfg.eval
     device = _device(ecfg.device)
     robot: Robot = build(cfg.robot, "robot")

@@ -51,6 +51,8 @@ def option_float(
         if ok and high is not None:
             ok = value <= high
     if not ok:
+        if low == 0.0 and low_open and high is None:
+            raise ValueError(f"{name} must be a positive number, got {value!r}")
         lo = "" if low is None else f"{'>' if low_open else '>='} {low:g}"
         hi = "" if high is None else f"<= {high:g}"
         bounds = " and ".join(b for b in (lo, hi) if b)

@@ -214,29 +214,23 @@ class SphereSampler:
 
     name: str = "sphere"
     kind: str = "position"
+    _law = staticmethod(sample_sphere)  # (robot, n, generator, dtype, device) -> (n, 3) [m]
 
     def __post_init__(self) -> None:
         _check_kind(self.kind, ("position",), f"the {self.name} sampler")
 
     def sample(self, robot, n, generator=None, dtype=_F64, device=None) -> Tensor:
         """(n, 3) [m]."""
-        return sample_sphere(robot, n, generator, dtype, device)
+        return self._law(robot, n, generator, dtype, device)
 
 
 @dataclass(frozen=True)
-class PaperEq5Sampler:
+class PaperEq5Sampler(SphereSampler):
     """Targets by the paper's literal eq. 5 (`sample_paper_eq5`), for comparison only;
     positions only."""
 
     name: str = "paper_eq5"
-    kind: str = "position"
-
-    def __post_init__(self) -> None:
-        _check_kind(self.kind, ("position",), f"the {self.name} sampler")
-
-    def sample(self, robot, n, generator=None, dtype=_F64, device=None) -> Tensor:
-        """(n, 3) [m]."""
-        return sample_paper_eq5(robot, n, generator, dtype, device)
+    _law = staticmethod(sample_paper_eq5)
 
 
 @dataclass(frozen=True)

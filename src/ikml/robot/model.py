@@ -135,20 +135,6 @@ class Robot:
         post.append(acc)
         return pre, post
 
-    @classmethod
-    def from_dh(cls, *args, **kwargs) -> Robot:
-        """`ikml.robot.from_dh` (kept for configs that name ``ikml.robot.Robot.from_dh``)."""
-        from ikml.robot.build import from_dh
-
-        return from_dh(*args, **kwargs)
-
-    @classmethod
-    def from_urdf(cls, *args, **kwargs) -> Robot:
-        """`ikml.robot.from_urdf` (kept for configs that name ``ikml.robot.Robot.from_urdf``)."""
-        from ikml.robot.build import from_urdf
-
-        return from_urdf(*args, **kwargs)
-
     # ------------------------------------------------------------------ properties
     @property
     def hash(self) -> str:

@@ -74,28 +74,14 @@ def plot_task_space(
     ax3.set_box_aspect((1, 1, 1))
     fig.colorbar(sc, ax=ax3, shrink=0.6, label="distance from shoulder / R")
 
+    clouds = [(p, "tab:blue", f"dataset ({len(p)} shown)")]
+    if reachable_m is not None:
+        rq = _np(reachable_m)
+        clouds.append((rq, "tab:orange", f"reachable sampler ({len(rq)})"))
     for k, (i, j, name) in enumerate(((0, 2, "side view (x-z)"), (0, 1, "top view (x-y)"))):
         ax = fig.add_subplot(1, 3, k + 2)
-        ax.scatter(
-            p[:, i],
-            p[:, j],
-            s=1,
-            c="tab:blue",
-            alpha=0.35,
-            linewidths=0,
-            label=f"dataset ({len(p)} shown)",
-        )
-        if reachable_m is not None:
-            rq = _np(reachable_m)
-            ax.scatter(
-                rq[:, i],
-                rq[:, j],
-                s=1,
-                c="tab:orange",
-                alpha=0.35,
-                linewidths=0,
-                label=f"reachable sampler ({len(rq)})",
-            )
+        for pts, color, label in clouds:
+            ax.scatter(pts[:, i], pts[:, j], s=1, c=color, alpha=0.35, linewidths=0, label=label)
         _circle(ax, (c[i], c[j]), r_m, color="k", linewidth=1.0, label=f"sphere R = {r_m:.3f} m")
         ax.plot([c[i]], [c[j]], "r+", markersize=10, label="shoulder")
         ax.set(xlabel="xyz"[i] + " [m]", ylabel="xyz"[j] + " [m]", title=name, aspect="equal")

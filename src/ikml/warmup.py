@@ -1,4 +1,4 @@
-"""`python -m ikml.kernels`: compile every kernel once, so later processes load them from disk.
+"""`python -m ikml.warmup`: compile every kernel once, so later processes load them from disk.
 
 The first solve after an install compiles the kernels it needs (seconds); run this once (in a
 Docker build, after ``pip install``) to move that cost out of the first real solve. Prints the
