@@ -14,7 +14,7 @@ microseconds above the compiled solve itself; the others convert at their edge.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -29,7 +29,7 @@ from ikml.inputs import (
 )
 from ikml.problem import IKProblem
 from ikml.robot import Robot
-from ikml.solvers.protocol import Call, Solver, as_method, draw_seed
+from ikml.solvers.protocol import Call, Solver, as_method
 
 __all__ = ["IK", "IKArrays"]
 
@@ -49,25 +49,6 @@ _STAND_IN = {  # a target of each kind: the call's problem carries robot, kind a
     "pose": np.eye(4)[None],
     "axis": np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 1.0]]),
 }
-_MASK63 = (1 << 63) - 1
-
-
-def _draws(seed: int | torch.Generator) -> Callable[[], int]:
-    """The draws of one call: from a ``torch.Generator`` (advancing it, as `Solver.solve`
-    does), or for an integer seed a Weyl sequence from it (a torch generator per call costs
-    ~4 µs, as much as a one-target solve; the kernels mix every value through splitmix64 per
-    target, so consecutive seeds give unrelated start points)."""
-    if isinstance(seed, torch.Generator):
-        return lambda: draw_seed(seed)
-    state = [(seed * 0xD1342543DE82EF95) & _MASK63]
-
-    def draw() -> int:
-        value = state[0]
-        state[0] = (value + 0x9E3779B97F4A7C15) & _MASK63
-        return value
-
-    return draw
-
 
 class IK:
     """A method bound to one robot and tolerances; ``ik(targets, seeds=None, seed=0)``.
@@ -151,7 +132,7 @@ class IK:
         else:
             seed, gen = check_seed(seed), None
         rows = np.ascontiguousarray(arr if kind != "pose" else arr[:, :3, :].reshape(b, 12))
-        call = Call(spec, True, b, rows, seeds, _draws(seed), gen, seed=None if gen else seed)
+        call = Call(spec, True, b, rows, seeds, gen, None if gen else seed)
         out = as_method(self.solver).run(call).host()
         rot = out.rot_rad
         return IKArrays(

@@ -75,22 +75,29 @@ def check_targets(t: Tensor | np.ndarray) -> None:
     """ValueError naming the first offending rows of (B, 3), (B, 6) or (B, 4, 4) targets."""
     b = t.shape[0]
     if isinstance(t, np.ndarray):
-        host, arr, t = True, t, torch.from_numpy(t)
+        host, arr = True, t
     else:
         host = t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
         arr = t.detach().numpy() if host else None
     few = host and b <= 8  # a one-target solve costs microseconds: plain floats for a few rows
     rows = arr.tolist() if few else None
     pos_of = (lambda x: x[:, :3, 3]) if t.ndim == 3 else (lambda x: x[:, :3])
-    if few:
-        flat = [v for row in rows for v in (row if t.ndim == 2 else row[0] + row[1] + row[2])]
-        pos = [row[:3] for row in rows] if t.ndim == 2 else [[r[0][3], r[1][3], r[2][3]]
-                                                              for r in rows]  # fmt: skip
+    if few and b == 1 and t.shape[1] == 3:  # one position: the latency-bound case
+        ((x, y, z),) = rows
+        ok = (-MAX_ABS_POSITION_M <= x <= MAX_ABS_POSITION_M
+              and -MAX_ABS_POSITION_M <= y <= MAX_ABS_POSITION_M
+              and -MAX_ABS_POSITION_M <= z <= MAX_ABS_POSITION_M)  # fmt: skip
+    elif few and t.ndim == 2:
+        # NaN fails both comparisons, and infinities the bound
+        ok = all(-MAX_ABS_POSITION_M <= v <= MAX_ABS_POSITION_M for r in rows for v in r[:3])
+        ok = ok and all(math.isfinite(v) for r in rows for v in r[3:])
+    elif few:
+        flat = [v for row in rows for v in row[0] + row[1] + row[2]]
+        pos = [[r[0][3], r[1][3], r[2][3]] for r in rows]
         ok = all(math.isfinite(v) for v in flat) and all(
             abs(v) <= MAX_ABS_POSITION_M for p in pos for v in p
         )
-        if t.ndim == 3:
-            ok = ok and all(math.isfinite(v) for r in rows for v in r[3])
+        ok = ok and all(math.isfinite(v) for r in rows for v in r[3])
     else:
         # one numpy pass on the CPU: NaN fails the bound too
         ok = (
@@ -98,6 +105,8 @@ def check_targets(t: Tensor | np.ndarray) -> None:
             and bool((np.abs(pos_of(arr)) <= MAX_ABS_POSITION_M).all())
             and bool(np.isfinite(arr).all())
         )
+    if not ok and isinstance(t, np.ndarray):
+        t = torch.from_numpy(t)
     if not ok:
         finite = torch.isfinite(t).reshape(b, -1).all(dim=1)
         if not bool(finite.all()):
@@ -320,6 +329,8 @@ _TORCH_INTS = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
 def check_seed(seed: Any) -> int:
     """A random seed: an integer in [0, 2**63); ValueError naming it (bools, floats with a
     fraction, strings and larger integers are refused)."""
+    if type(seed) is int and 0 <= seed < 2**63:  # the usual case, fast
+        return seed
     ok = isinstance(seed, int | np.integer) and not isinstance(seed, bool | np.bool_)
     if not ok or not 0 <= int(seed) < 2**63:
         raise ValueError(

@@ -80,7 +80,11 @@ class IKProblem:
     @property
     def kind(self) -> str:
         """``"position"``, ``"pose"`` or ``"axis"`` (position + tool-axis direction)."""
-        return target_kind(self.targets)
+        kind = self.__dict__.get("_kind")
+        if kind is None:  # set once: the hot paths ask for it several times per solve
+            kind = target_kind(self.targets)
+            object.__setattr__(self, "_kind", kind)
+        return kind
 
     @property
     def full_pose(self) -> bool:

@@ -115,7 +115,7 @@ class LeastSquaresRefiner(IterativeSolver):
         self.compile = bool(compile)
         self.backend = backend
         self._compiled = None
-        self._consts: KeyedCache[tuple] = KeyedCache()
+        self._plans: KeyedCache[tuple] = KeyedCache()
 
     # -------------------------------------------------------------- the step (subclasses)
     def damping(self) -> tuple[float, float, float | None]:
@@ -167,22 +167,27 @@ class LeastSquaresRefiner(IterativeSolver):
         run the restart rounds on the targets still unsolved: on the compiled kernel where
         `backend_for` picks it and the call is on the host, else the torch loop."""
         problem = call.problem
-        self._joints(problem.robot)
-        if call.host and self.backend_for(problem) == "kernel":
-            return self._run_kernel(call)
-        return super().run(call)
+        plan = self._kernel_plan(problem) if call.host else None
+        if not plan:
+            self._joints(problem.robot)
+            return super().run(call)
+        return self._run_kernel(call, plan)
 
     # -------------------------------------------------------------- the compiled backend
-    def _kernel_consts(self, problem: IKProblem, np_dtype: type) -> tuple:
-        """The per-(robot, tolerances) arrays of a kernel call, cached: a one-target solve costs
-        microseconds, and rebuilding them would be a good share of that."""
+    def _kernel_plan(self, problem: IKProblem) -> tuple:
+        """What a kernel call for problems like ``problem`` needs (its robot, target kind,
+        tolerances, tool axis), cached: a one-target solve costs microseconds, and building
+        these would be a good share of that. ``()`` where the torch loop solves them."""
         robot = problem.robot
-        key = (id(robot), robot.hash, np_dtype, problem.tol_mm, problem.rot_tol_deg,
-               problem.tool_axis)  # fmt: skip
-        return self._consts.get(key, self._make_consts, problem, np_dtype)
+        key = (id(robot), robot.hash, problem.tol_mm, problem.rot_tol_deg, problem.tool_axis,
+               problem.kind)  # fmt: skip
+        return self._plans.get(key, self._make_plan, problem)
 
-    def _make_consts(self, problem: IKProblem, np_dtype: type) -> tuple:
+    def _make_plan(self, problem: IKProblem) -> tuple:
+        if self.backend_for(problem) != "kernel":
+            return ()
         robot = problem.robot
+        np_dtype = np.float64 if self.dtype == torch.float64 else np.float32
         lam0, k, cap = self.damping()
         fparams = np.array(
             [problem.tol_m, problem.rot_tol_rad, self.rot_weight, lam0, k, cap or 0.0,
@@ -190,6 +195,7 @@ class LeastSquaresRefiner(IterativeSolver):
             dtype=np.float64,
         )  # fmt: skip
         return (
+            KIND_CODES[problem.kind],
             *robot.kernel_chain(np_dtype),
             np.asarray(problem.tool_axis, dtype=np_dtype),
             np.asarray(self._joints(robot), dtype=np.int64),
@@ -198,15 +204,13 @@ class LeastSquaresRefiner(IterativeSolver):
             np.empty((0, 0, robot.dof), dtype=np_dtype),  # "no seeds"
         )
 
-    def _run_kernel(self, call: Call) -> Outcome:
+    def _run_kernel(self, call: Call, plan: tuple) -> Outcome:
         start = time.perf_counter()
         problem = call.problem
         exact = self.dtype == torch.float64
         np_dtype = np.float64 if exact else np.float32
         record = problem.history or self.callback is not None
-        pre, post, limits, axis, joints, retries, fparams, no_seeds = self._kernel_consts(
-            problem, np_dtype
-        )
+        code, pre, post, limits, axis, joints, retries, fparams, no_seeds = plan
         targets = call.np_targets()
         if not exact:
             targets = targets.astype(np.float32)
@@ -214,7 +218,7 @@ class LeastSquaresRefiner(IterativeSolver):
         n_draw = self.n_seeds or 1
         rows = call.batch_size * (n_draw if seeds is None else max(seeds.shape[1], n_draw))
         out = _compiled_solve()(
-            KIND_CODES[problem.kind], targets, axis, no_seeds if seeds is None else seeds, n_draw,
+            code, targets, axis, no_seeds if seeds is None else seeds, n_draw,
             pre, post, limits, joints, self.max_iters, retries, fparams, call.draw(), record,
             kernels.threads_for(rows, self.threads),
         )  # fmt: skip
@@ -223,7 +227,7 @@ class LeastSquaresRefiner(IterativeSolver):
         if exact:
             # the kernel's errors are the float64 FK of this very q, and its success flag is
             # converged AND within the limits: nothing to recompute
-            rot = None if problem.kind == "position" else out["rot_rad"]
+            rot = None if code == 0 else out["rot_rad"]  # KIND_CODES["position"]
             res = Outcome(out["q"], out["err_m"], rot, out["success"], out["iterations"], times,
                           None, history)  # fmt: skip
         else:  # float32 iterations: scored in float64 like every other result

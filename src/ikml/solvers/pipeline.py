@@ -56,6 +56,16 @@ class Pipeline(SolverBase):
         # a stage's result needs scoring only where the merge after it compares it: not when
         # the next stage starts from it and is never worse than its seeds
         self._merges = [True] + [s.uses_seeds and s.keeps_seeds for s in self.stages[1:]]
+        # whether each stage's outcome is scored, by whether the caller asks for scores: where a
+        # merge compares it, and the last stage where the caller asks
+        last = len(self.stages) - 1
+        self._scored = {
+            asked: [
+                (asked if i == last else not self._merges[i + 1]) or not self._merges[i]
+                for i in range(last + 1)
+            ]
+            for asked in (False, True)
+        }
 
     def run(self, call: Call) -> Outcome:
         pending = call.seeds  # given seeds, until a stage that uses seeds has taken them
@@ -64,19 +74,14 @@ class Pipeline(SolverBase):
         iterations = None
         histories = []
         times: dict[str, float] = {}
-        last = len(self.stages) - 1
+        scored = self._scored[call.scored]
         for i, (key, stage) in enumerate(zip(self._keys, self.stages)):
             if best is None:
                 stage_seeds = pending
             else:
                 stage_seeds = handoff if pending is None else _cat(handoff, pending)
-            # scored where a merge compares it, and the last stage where the caller asks
-            scored = (
-                (call.scored if i == last else not self._merges[i + 1])
-                or not self._merges[i]
-            )
             start = time.perf_counter()
-            out = stage.run(call.with_seeds(stage_seeds, scored))
+            out = stage.run(call.with_seeds(stage_seeds, scored[i]))
             times[key] = time.perf_counter() - start
             out = out.host() if call.host else out.torch(_device(call))
             if stage.uses_seeds:

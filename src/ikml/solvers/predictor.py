@@ -85,6 +85,8 @@ class PredictorSolver(SolverBase):
         self._meta_json = None if self._path is None else str(self._path / "meta.json")
         self._predictor = predictor if self._path is None else None
         self._stamp: tuple | None = None
+        self._check_key: tuple | None = None
+        self._check_value: tuple = ()
         self.name = str(name)
 
     @property
@@ -103,19 +105,17 @@ class PredictorSolver(SolverBase):
 
     def run(self, call: Call) -> Outcome:
         problem = call.problem
-        predictor = self._checked(problem)
+        predictor, inputs, host = self._checked(problem)
         robot = problem.robot
         start = time.perf_counter()
         own = self.n_samples > 1 and self.jitter_rad == 0.0  # the predictor's own hypotheses
-        many = self.n_samples if own else None
-        host = self._host_predict(predictor, many) if call.host else None
-        if host is not None:
-            q = host(self._host_input(call, predictor))
+        if host is not None and call.host:
+            q = host(self._host_input(call, inputs))
             lo, hi = robot.limit_bounds(np.float64)
             q = np.maximum(np.minimum(q, hi), lo)  # a new array: never the predictor's own
         else:
             tp = call.torch_problem()
-            x = tp.positions if input_kind(predictor) == "position" else tp.targets
+            x = tp.positions if inputs == "position" else tp.targets
             x = x if x.dtype == torch.float64 else x.to(torch.float64)
             q = self._many(predictor, x) if own else predictor.predict(x)
             if q.device != tp.targets.device or q.dtype != torch.float64:
@@ -152,15 +152,22 @@ class PredictorSolver(SolverBase):
             iterations = torch.zeros(call.batch_size, dtype=torch.long, device=q.device)
         return call.outcome(q, iterations, times, candidates=candidates)
 
-    def _checked(self, problem: IKProblem) -> Predictor:
-        """The predictor, checked against the problem's robot and target kind."""
+    def _checked(self, problem: IKProblem):
+        """(predictor, its input kind, its host prediction or None), the predictor checked
+        against the problem's robot and target kind; the check is kept until either changes."""
         predictor = self.predictor
+        key = (id(predictor), id(problem.robot), problem.robot.hash, problem.kind)
+        if self._check_key == key:
+            return self._check_value
         meta: dict[str, Any] = getattr(predictor, "meta", None) or {}
         if "robot_hash" in meta:
             check_robot(meta, problem.robot, f"of solver {self.name!r}")
         inputs = input_kind(predictor)
         check_kind(problem, _KINDS_OF_INPUT[inputs], f"{self.name} (a {inputs} predictor)")
-        return predictor
+        own = self.n_samples > 1 and self.jitter_rad == 0.0
+        value = predictor, inputs, self._host_predict(predictor, self.n_samples if own else None)
+        self._check_key, self._check_value = key, value
+        return value
 
     @staticmethod
     def _host_predict(predictor: Predictor, many: int | None):
@@ -178,12 +185,12 @@ class PredictorSolver(SolverBase):
         return lambda x: fast(x, many)
 
     @staticmethod
-    def _host_input(call: Call, predictor: Predictor) -> np.ndarray:
+    def _host_input(call: Call, inputs: str) -> np.ndarray:
         """What a host prediction takes: positions (B, 3), or for a pose predictor the pose rows
         (B, 3, 4) [R | p]."""
         rows = call.np_targets()
         kind = call.problem.kind
-        if input_kind(predictor) == "pose":
+        if inputs == "pose":
             return rows.reshape(-1, 3, 4)
         if kind == "position":
             return rows

@@ -19,7 +19,6 @@ its outcome in that form; `Outcome.host` and `Outcome.torch` convert where forms
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -61,6 +60,10 @@ def draw_seed(generator: torch.Generator | None) -> int:
     return int(torch.randint(0, 2**63 - 1, (1,), generator=generator, dtype=torch.int64))
 
 
+_MASK63 = (1 << 63) - 1
+_WEYL_MUL, _WEYL_INC = 0xD1342543DE82EF95, 0x9E3779B97F4A7C15
+
+
 class Call:
     """The validated inputs of one solve, in the form the caller gave them.
 
@@ -74,7 +77,7 @@ class Call:
             followed by a refiner that keeps its best seed does not).
     """
 
-    __slots__ = ("_draw", "_gen", "_np", "_seed", "_torch", "batch_size", "host", "problem",
+    __slots__ = ("_np", "_seed", "_stream", "_torch", "batch_size", "host", "problem",
                  "scored", "seeds")  # fmt: skip
 
     def __init__(
@@ -84,24 +87,25 @@ class Call:
         batch_size: int,
         targets_np: np.ndarray | None,
         seeds: np.ndarray | Tensor | None,
-        draw: Callable[[], int] | None,
         generator: torch.Generator | None,
+        seed: int | None = None,
         scored: bool = True,
         torch_problem: IKProblem | None = None,
-        seed: int | None = None,
+        stream: list | None = None,
     ) -> None:
         self.problem = problem
         self.host = host
         self.batch_size = batch_size
         self._np = targets_np
         self.seeds = seeds
-        self._draw = draw
-        # one cell shared by the calls of a pipeline's stages: a generator made on first use
-        # (`torch_generator`) is the same for every stage
-        self._gen = generator if isinstance(generator, list) else [generator]
+        # the random stream, one cell shared by the calls of a pipeline's stages: [generator,
+        # Weyl state of an integer seed]; a generator made on first use is every stage's
+        if stream is None:
+            stream = [generator, None if seed is None else (seed * _WEYL_MUL) & _MASK63]
+        self._stream = stream
+        self._seed = seed
         self.scored = scored
         self._torch = torch_problem
-        self._seed = seed
 
     @classmethod
     def of_tensors(
@@ -114,12 +118,12 @@ class Call:
             and not t.requires_grad
             and (seeds is None or not seeds.requires_grad)
         )
-        return cls(problem, host, t.shape[0], None, seeds, None, generator, True, problem)
+        return cls(problem, host, t.shape[0], None, seeds, generator, None, True, problem)
 
     def with_seeds(self, seeds: np.ndarray | Tensor | None, scored: bool) -> Call:
         """The same targets and random stream, other seeds (a `Pipeline`'s next stage)."""
-        return Call(self.problem, self.host, self.batch_size, self._np, seeds, self._draw,
-                    self._gen, scored, self._torch, self._seed)  # fmt: skip
+        return Call(self.problem, self.host, self.batch_size, self._np, seeds, None, self._seed,
+                    scored, self._torch, self._stream)  # fmt: skip
 
     # ------------------------------------------------------------------ host form
     def np_targets(self) -> np.ndarray:
@@ -138,8 +142,17 @@ class Call:
         return np.ascontiguousarray(s, dtype=dtype)
 
     def draw(self) -> int:
-        """The next 63-bit integer of this call's random stream (a compiled solver's seed)."""
-        return self._draw() if self._draw is not None else draw_seed(self._gen[0])
+        """The next 63-bit integer of this call's random stream (a compiled solver's seed): from
+        its generator (advancing it, as every solve does), or for an integer seed a Weyl
+        sequence from it (a torch generator per call costs ~4 µs, as much as a one-target
+        solve; the kernels mix every value through splitmix64 per target, so consecutive
+        seeds give unrelated start points)."""
+        stream = self._stream
+        state = stream[1]
+        if stream[0] is not None or state is None:
+            return draw_seed(stream[0])
+        stream[1] = (state + _WEYL_INC) & _MASK63
+        return state
 
     # ------------------------------------------------------------------ tensor form
     def torch_problem(self) -> IKProblem:
@@ -164,14 +177,16 @@ class Call:
         """The call's torch generator; for a call with an integer seed (`ikml.IK`), one made
         from that seed as `ikml.solve` makes it (so a torch-only method gives what solve gives
         for the same seed). Stages of a `Pipeline` share it."""
-        if self._gen[0] is None and self._seed is not None:
-            self._gen[0] = torch.Generator().manual_seed(self._seed)
-        return self._gen[0]
+        stream = self._stream
+        if stream[0] is None and self._seed is not None:
+            stream[0] = torch.Generator().manual_seed(self._seed)
+            stream[1] = None  # the compiled draws continue from the generator too
+        return stream[0]
 
     @property
     def generator(self) -> torch.Generator | None:
         """The generator the caller gave (None: torch's default one, or an integer seed)."""
-        return self._gen[0]
+        return self._stream[0]
 
     # ------------------------------------------------------------------ scoring
     def errors(self, q: np.ndarray | Tensor) -> tuple[Any, Any]:
