@@ -97,9 +97,14 @@ def residual(
         r, rt = flange[:3], targets[:3]  # (3 columns, 3, N)
         # Siciliano's orientation error ½ Σ n × n_d: the rotation vector to first order,
         # smooth everywhere, so the same Newton step serves rotation and position
-        e_rot = 0.5 * cross_cols(r, rt).sum(dim=0)
-        tr = (r * rt).sum(dim=(0, 1))
-        rot_err = torch.acos(((tr - 1.0) / 2.0).clamp(-1.0, 1.0))
+        gap = cross_cols(r, rt).sum(dim=0)  # (3, N), norm 2 sin θ
+        e_rot = 0.5 * gap
+        tr = (r * rt).sum(dim=(0, 1))  # 1 + 2 cos θ
+        # atan2, not acos((tr - 1) / 2): accurate near 0, where acos reports 0 below ~1e-8 rad
+        # and has a floor near 1e-4 rad on targets rigid only to float32 precision; tiny keeps
+        # the gradient finite at a zero gap
+        sin2 = (gap * gap).sum(dim=0) + torch.finfo(gap.dtype).tiny
+        rot_err = torch.atan2(sin2.sqrt(), tr - 1.0)
         e = torch.cat([e_pos, rot_weight * e_rot])
         j = torch.cat([jac[:3], rot_weight * jac[3:]])
         return e, j, norm0(e_pos), rot_err
@@ -114,6 +119,9 @@ def residual(
     c = cross_cols(a[None], b[None])[0]
     sin_ab = norm0(c)
     rot_err = torch.atan2(sin_ab, (a * b).sum(dim=0))
+    b2 = (b * b).sum(dim=0)
+    # a zero direction (one that bypassed IKProblem) has every angle 0: none meets it
+    rot_err = torch.where((b2 > 0) & (b2 < math.inf), rot_err, math.inf)
     helper = torch.zeros_like(a)
     use_x = a[0].abs() < 0.9
     helper[0] = use_x.to(a.dtype)

@@ -17,7 +17,13 @@ from torch import Tensor
 from ikml.inputs import check_targets, target_kind
 from ikml.result import IKResult
 from ikml.robot import Robot
-from ikml.scoring import Z_AXIS, check_rows_of, host_scorable, pose_errors
+from ikml.scoring import (
+    Z_AXIS,
+    check_rows_of,
+    host_scorable,
+    nearest_rotations,
+    pose_errors,
+)
 
 __all__ = ["DEFAULT_ROT_WEIGHT", "IKProblem"]
 
@@ -82,14 +88,29 @@ class IKProblem:
                 raise ValueError(f"tool_axis must be a non-zero 3-vector, got {self.tool_axis}")
             object.__setattr__(self, "tool_axis", tuple(v / norm for v in axis))
         if t.ndim == 2 and t.shape[1] == 6:
-            length = t[:, 3:].norm(dim=1)
-            if not bool((length > 1e-9).all()):
-                bad = (length <= 1e-9).nonzero()[:, 0].tolist()
-                raise ValueError(f"targets rows {bad[:10]} have a zero tool-axis direction")
+            d = t[:, 3:]
+            length = d.norm(dim=1)
             if not bool(((length - 1.0).abs() < 1e-12).all()):
-                object.__setattr__(
-                    self, "targets", torch.cat([t[:, :3], t[:, 3:] / length[:, None]], dim=1)
-                )
+                # scale by the largest component first: the norm of (1e200, 0, 0) overflows to
+                # inf and of (1e-200, 0, 0) underflows to 0, and either made the direction 0,
+                # which every orientation then met
+                scale = d.abs().amax(dim=1, keepdim=True)
+                if not bool((scale > 0).all()):
+                    bad = (scale[:, 0] <= 0).nonzero()[:, 0].tolist()
+                    raise ValueError(f"targets rows {bad[:10]} have a zero tool-axis direction")
+                d = d / scale
+                d = d / d.norm(dim=1, keepdim=True)
+                object.__setattr__(self, "targets", torch.cat([t[:, :3], d], dim=1))
+        elif t.ndim == 3 and t.dtype == torch.float64:
+            # a pose rigid only to float32 precision (RᵀR - I ~ 1e-7, as another library's FK
+            # gives it) is asked for as its nearest rotation: the solvers converge to that
+            # one, and the errors are measured against it. A float32 tensor cannot hold a
+            # rotation better than its rounding, so only float64 targets are projected.
+            rot = nearest_rotations(t[:, :3, :3])
+            if rot is not None:
+                pose = t.clone()
+                pose[:, :3, :3] = rot
+                object.__setattr__(self, "targets", pose)
 
     @property
     def batch_size(self) -> int:

@@ -3,6 +3,7 @@ against targets, in metres and radians; compiled on the CPU, torch elsewhere."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -17,7 +18,14 @@ from ikml.robot import Robot
 if TYPE_CHECKING:
     from ikml.problem import IKProblem
 
-__all__ = ["KIND_CODES", "Z_AXIS", "check_rows_of", "host_scorable", "pose_errors"]
+__all__ = [
+    "KIND_CODES",
+    "Z_AXIS",
+    "check_rows_of",
+    "host_scorable",
+    "nearest_rotations",
+    "pose_errors",
+]
 
 Z_AXIS = (0.0, 0.0, 1.0)
 KIND_CODES = {"position": 0, "pose": 1, "axis": 2}  # ikml.kernels.chain.KIND_*
@@ -60,11 +68,19 @@ def pose_errors(
         a = pose[:, :3, :3] @ axis  # (N, 3)
         b = targets[:, 3:]
         cross = torch.linalg.cross(a, b, dim=-1).norm(dim=-1)
-        return err_m, torch.atan2(cross, (a * b).sum(dim=-1))
-    # trace(R_target^T R) = 1 + 2 cos(angle)
-    tr = (targets[:, :3, :3] * pose[:, :3, :3]).sum(dim=(-2, -1))
-    rot_err = torch.acos(((tr - 1.0) / 2.0).clamp(-1.0, 1.0))
-    return err_m, rot_err
+        angle = torch.atan2(cross, (a * b).sum(dim=-1))
+        # a zero direction (one that bypassed IKProblem) would make every angle 0: none meets it
+        n2 = (b * b).sum(dim=-1)
+        return err_m, torch.where((n2 > 0) & (n2 < math.inf), angle, math.inf)
+    r, rt = pose[:, :3, :3], targets[:, :3, :3]
+    # Σ_c R[:, c] x R_t[:, c] has norm 2 sin θ, tr(R_tᵀ R) - 1 is 2 cos θ: atan2 of the two is
+    # accurate at every angle, where acos((tr - 1) / 2) reports 0 below ~1e-8 rad and has a floor
+    # near 1e-4 rad on rotations rigid only to float32 precision
+    gap = torch.linalg.cross(r, rt, dim=1).sum(dim=2)  # (N, 3)
+    tr = (r * rt).sum(dim=(-2, -1))
+    # tiny keeps the gradient finite at a zero gap (sqrt's slope is infinite at 0)
+    sin2 = (gap * gap).sum(dim=-1) + torch.finfo(gap.dtype).tiny
+    return err_m, torch.atan2(sin2.sqrt(), tr - 1.0)
 
 
 def host_scorable(q: Tensor, targets: Tensor) -> bool:
@@ -112,3 +128,27 @@ def _pose_errors_compiled(
     threads = kernels.threads_for(q_np.shape[0])
     err_m, rot = score_rows(KIND_CODES[kind], q_np, t_np, axis, pre, post, threads)
     return torch.from_numpy(err_m), None if kind == "position" else torch.from_numpy(rot)
+
+
+def nearest_rotations(r: Tensor) -> Tensor | None:
+    """The nearest rotations (B, 3, 3) to near-rotations r (B, 3, 3) float64, or None where r
+    is rotations to rounding already (|RᵀR - I| <= 1e-13).
+
+    Newton-Schulz iterations toward the polar factor, ``R <- R (I - ½ (RᵀR - I))``: quadratic
+    from the `ikml.inputs.POSE_TOL` deviations the input check lets through (1e-5 -> 1e-10 ->
+    1e-20), plain matrix products on any device; the polar factor is the orthogonal matrix
+    nearest r in the Frobenius norm, and det stays +1 this close to a rotation.
+    """
+    host = r.device.type == "cpu" and not r.requires_grad  # numpy: a few µs on small batches
+    x = r.detach().numpy() if host else r
+    eye = np.eye(3) if host else torch.eye(3, dtype=r.dtype, device=r.device)
+    moved = False
+    for _ in range(6):
+        gram = (x.transpose(0, 2, 1) if host else x.transpose(1, 2)) @ x - eye
+        if float(abs(gram).max()) <= 1e-13:
+            break
+        x = x - 0.5 * (x @ gram)
+        moved = True
+    if not moved:
+        return None
+    return torch.from_numpy(x) if host else x

@@ -124,7 +124,8 @@ def target_errors(kind, t, tgt, axis_local):
     """Position error [m] and rotation error [rad] of flange pose t (3, 4) against one target.
 
     The rotation error is the geodesic angle (pose) or the angle between the flange axis and the
-    target direction (axis); 0 for position targets.
+    target direction (axis; inf for a zero or non-finite direction, which nothing meets); 0 for
+    position targets.
     """
     e0 = tgt[0] - t[0, 3] if kind != KIND_POSE else tgt[3] - t[0, 3]
     e1 = tgt[1] - t[1, 3] if kind != KIND_POSE else tgt[7] - t[1, 3]
@@ -132,11 +133,8 @@ def target_errors(kind, t, tgt, axis_local):
     err = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
     rot = 0.0
     if kind == KIND_POSE:
-        tr = 0.0
-        for r in range(3):
-            for c in range(3):
-                tr += tgt[4 * r + c] * t[r, c]
-        rot = math.acos(min(1.0, max(-1.0, 0.5 * (tr - 1.0))))
+        r0, r1, r2, tr = _rotation_gap(t, tgt)
+        rot = _angle_of(r0, r1, r2, tr)
     elif kind == KIND_AXIS:
         a0, a1, a2 = _axis(t, axis_local)
         c0 = a1 * tgt[5] - a2 * tgt[4]
@@ -145,7 +143,42 @@ def target_errors(kind, t, tgt, axis_local):
         rot = math.atan2(
             math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), a0 * tgt[3] + a1 * tgt[4] + a2 * tgt[5]
         )
+        if not _direction_ok(tgt):
+            rot = np.inf
     return err, rot
+
+
+@njit(cache=True, nogil=True)
+def _rotation_gap(t, tgt):
+    """(r0, r1, r2, tr) of flange rotation R = t[:, :3] against target rotation R_t (the 3x3
+    block of a (12,) pose target): r = Σ_c R[:, c] x R_t[:, c] = vee(R_t Rᵀ - R R_tᵀ), whose norm
+    is 2 sin θ, and tr = tr(R_tᵀ R) = 1 + 2 cos θ, θ the angle between the two."""
+    r0 = r1 = r2 = 0.0
+    tr = 0.0
+    for c in range(3):
+        ax, ay, az = t[0, c], t[1, c], t[2, c]
+        bx, by, bz = tgt[c], tgt[4 + c], tgt[8 + c]
+        r0 += ay * bz - az * by
+        r1 += az * bx - ax * bz
+        r2 += ax * by - ay * bx
+        tr += ax * bx + ay * by + az * bz
+    return r0, r1, r2, tr
+
+
+@njit(cache=True, nogil=True)
+def _angle_of(r0, r1, r2, tr):
+    """θ from `_rotation_gap`'s terms, atan2(2 sin θ, 2 cos θ): accurate at every angle, where
+    acos((tr - 1) / 2) loses everything below ~1e-8 rad (cos θ rounds to 1) and has a floor
+    near 1e-4 rad on rotations rigid only to float32 precision."""
+    return math.atan2(math.sqrt(r0 * r0 + r1 * r1 + r2 * r2), tr - 1.0)
+
+
+@njit(cache=True, nogil=True)
+def _direction_ok(tgt):
+    """Whether an axis target's direction tgt[3:6] is usable: not zero, finite (`IKProblem`
+    normalises it; a zero one would make every angle 0 and pass)."""
+    n2 = tgt[3] * tgt[3] + tgt[4] * tgt[4] + tgt[5] * tgt[5]
+    return 0.0 < n2 < np.inf
 
 
 @njit(cache=True, nogil=True)
@@ -234,15 +267,7 @@ def _residual(kind, t, zs, ps, tgt, axis_local, w, refine, e, jac):
         # Siciliano's orientation error ½ Σ_c r_c x r*_c: the rotation vector to first order,
         # smooth everywhere; its rows and the angular Jacobian rows share the weight w, so the
         # step is Gauss-Newton on the weighted residual
-        r0 = r1 = r2 = 0.0
-        tr = 0.0
-        for c in range(3):
-            ax, ay, az = t[0, c], t[1, c], t[2, c]
-            bx, by, bz = tgt[c], tgt[4 + c], tgt[8 + c]
-            r0 += ay * bz - az * by
-            r1 += az * bx - ax * bz
-            r2 += ax * by - ay * bx
-            tr += ax * bx + ay * by + az * bz
+        r0, r1, r2, tr = _rotation_gap(t, tgt)
         e[3] = 0.5 * w * r0
         e[4] = 0.5 * w * r1
         e[5] = 0.5 * w * r2
@@ -251,7 +276,7 @@ def _residual(kind, t, zs, ps, tgt, axis_local, w, refine, e, jac):
             jac[3, jj] = w * zs[j, 0]
             jac[4, jj] = w * zs[j, 1]
             jac[5, jj] = w * zs[j, 2]
-        return 6, err, math.acos(min(1.0, max(-1.0, 0.5 * (tr - 1.0))))
+        return 6, err, _angle_of(r0, r1, r2, tr)
     # position + axis: the rotation taking the flange axis a onto the target direction b is
     # angle(a, b) about a x b; only its two components across a can be controlled
     a0, a1, a2 = _axis(t, axis_local)
@@ -285,6 +310,11 @@ def _residual(kind, t, zs, ps, tgt, axis_local, w, refine, e, jac):
         j = refine[jj]
         jac[3, jj] = w * (u0 * zs[j, 0] + u1 * zs[j, 1] + u2 * zs[j, 2])
         jac[4, jj] = w * (v0 * zs[j, 0] + v1 * zs[j, 1] + v2 * zs[j, 2])
+    if not _direction_ok(tgt):
+        # no direction to meet: never converged, and no step towards it
+        e[3] = 0.0
+        e[4] = 0.0
+        rot = np.inf
     return 5, err, rot
 
 
@@ -438,7 +468,13 @@ def _solve_range(
                     m, err, rot = _residual(kind, t, zs, ps, tgt, axis_local, w, refine, e, jac)
                     conv = err < tol_m and (kind == KIND_POS or rot < rot_tol)
                     score = err + w * rot
-                    if (conv and not best_conv) or (conv == best_conv and score < best_score):
+                    # (the first candidate is taken whatever its score: an infinite rotation
+                    # error, a degenerate axis target, is never lower than the initial inf)
+                    if (
+                        (conv and not best_conv)
+                        or (conv == best_conv and score < best_score)
+                        or best_err == np.inf
+                    ):
                         best_conv, best_score, best_err, best_rot = conv, score, err, rot
                         for j in range(n):
                             best_q[j] = q[j]
