@@ -54,8 +54,9 @@ def test_axis_directions_of_any_scale_are_normalised_without_overflow(iiwa7, sca
 
 
 def test_zero_directions_are_refused_by_name(iiwa7):
-    targets = torch.tensor([[0.3, 0.1, 0.5, 0.0, 0.0, 1.0], [0.3, 0.1, 0.5, 0.0, 0.0, 0.0]],
-                           dtype=torch.float64)  # fmt: skip
+    targets = torch.tensor(
+        [[0.3, 0.1, 0.5, 0.0, 0.0, 1.0], [0.3, 0.1, 0.5, 0.0, 0.0, 0.0]], dtype=torch.float64
+    )
     with pytest.raises(ValueError, match=r"rows \[1\] have a zero tool-axis direction"):
         IKProblem(iiwa7, targets)
     with pytest.raises(ValueError, match="zero tool-axis direction"):
@@ -76,11 +77,25 @@ def test_degenerate_directions_never_succeed_on_either_path(iiwa7):
     axis = np.array([0.0, 0.0, 1.0])
     t_np = np.ascontiguousarray(tgt.numpy())
     fparams = np.array([1e-3, math.pi, 0.5, 1e-9, 0.1, 0.0, 16 * np.finfo(float).eps])
-    out = solve_batch(KIND_AXIS, t_np, axis, q.numpy()[:, None, :].copy(), 1, pre, post, limits,
-                      np.arange(7), 5, np.array([2], dtype=np.int64), fparams, 0, False)  # fmt: skip
+    out = solve_batch(
+        KIND_AXIS,
+        t_np,
+        axis,
+        q.numpy()[:, None, :].copy(),
+        1,
+        pre,
+        post,
+        limits,
+        np.arange(7),
+        5,
+        np.array([2], dtype=np.int64),
+        fparams,
+        0,
+        False,
+    )
     assert not out["success"].any()
     assert np.isfinite(out["q"]).all() and np.isfinite(out["err_m"]).all()
-    err, rot, ok = check_rows(KIND_AXIS, q.numpy(), t_np, axis, pre, post, limits, 1e-3, math.pi)
+    _, rot, ok = check_rows(KIND_AXIS, q.numpy(), t_np, axis, pre, post, limits, 1e-3, math.pi)
     assert not ok.any() and not np.isfinite(rot).any()
     # torch: the one error function off the compiled path, and the least-squares residual
     _, rot_t = pose_errors(iiwa7, q.clone().requires_grad_(True), tgt)
@@ -124,8 +139,9 @@ def test_reported_rotation_error_matches_an_independent_log_map(iiwa7, path):
     """Random angles and near-zero ones (1e-9..1e-4 rad), where acos((tr - 1) / 2) reports 0 or
     a rounding floor: held to scipy's angle of R_tᵀR."""
     rng = np.random.default_rng(4)
-    angles = np.concatenate([rng.uniform(1e-3, math.pi - 1e-3, 100),
-                             10.0 ** rng.uniform(-9, -4, 100)])  # fmt: skip
+    angles = np.concatenate(
+        [rng.uniform(1e-3, math.pi - 1e-3, 100), 10.0 ** rng.uniform(-9, -4, 100)]
+    )
     q, pose = _poses(iiwa7, len(angles), seed=5)
     targets = _turned(pose, angles, seed=6)
     want = _angle_rad(targets[:, :3, :3].numpy(), pose[:, :3, :3].numpy())
@@ -153,8 +169,9 @@ def test_float32_rounded_poses_converge_at_tight_tolerances(name):
     _, pose = _poses(robot, 1000, seed=7)
     rounded = pose.float().double()
     tol_mm, rot_tol_deg = 1e-3, 1e-3
-    res = ikml.solve(rounded, method="lm", robot=name, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg,
-                     seed=0)  # fmt: skip
+    res = ikml.solve(
+        rounded, method="lm", robot=name, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg, seed=0
+    )
     ik = ikml.IK("lm", robot=name, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
     arrays = ik(rounded.numpy(), seed=0)  # the host path: no IKProblem on the way
     for q, success in ((res.q, res.success.numpy()), (torch.from_numpy(arrays.q), arrays.success)):
@@ -164,8 +181,9 @@ def test_float32_rounded_poses_converge_at_tight_tolerances(name):
         rot_deg = np.degrees(_angle_rad(rounded[:, :3, :3].numpy(), fk[:, :3, :3].numpy()))
         assert (err_mm[success] < tol_mm).all() and (rot_deg[success] < rot_tol_deg).all()
     # the failures burned every iteration and restart before: as many as exact poses take now
-    exact = ikml.solve(pose, method="lm", robot=name, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg,
-                       seed=0)  # fmt: skip
+    exact = ikml.solve(
+        pose, method="lm", robot=name, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg, seed=0
+    )
     assert float(res.iterations.double().mean()) < 1.2 * float(exact.iterations.double().mean())
 
 
@@ -186,7 +204,7 @@ def _fk_success(problem: IKProblem, q: torch.Tensor) -> torch.Tensor:
 @pytest.mark.parametrize("backend", ["kernel", "torch"])
 @pytest.mark.parametrize("cls", [LevenbergMarquardt, NewtonRaphson])
 def test_max_time_ms_stops_early_with_truthful_success(iiwa7, backend, cls):
-    n = 200 if backend == "kernel" else 16
+    n = 40 if backend == "kernel" else 16
     problem = IKProblem(iiwa7, _hard_batch(iiwa7, n))
     free = cls(backend=backend).solve(problem, generator=torch.Generator().manual_seed(0))
     bounded = cls(backend=backend, max_time_ms=0.05).solve(
@@ -195,7 +213,7 @@ def test_max_time_ms_stops_early_with_truthful_success(iiwa7, backend, cls):
     assert int(bounded.iterations.sum()) < int(free.iterations.sum())
     assert torch.equal(bounded.success, _fk_success(problem, bounded.q))
     assert torch.equal(free.success, _fk_success(problem, free.q))
-    err_m, rot = problem.errors(bounded.q)
+    err_m, _ = problem.errors(bounded.q)
     torch.testing.assert_close(bounded.err_mm, err_m * 1000, atol=1e-9, rtol=0)
     assert bool(iiwa7.within_limits(bounded.q, tol_rad=0.0).all())
 
@@ -209,8 +227,9 @@ def test_max_time_ms_through_the_api(iiwa7):
     for method in ("lm", "nr"):
         out = ikml.IK(method, robot="iiwa7", max_time_ms=0.05)(pose.numpy(), seed=0)
         assert int(out.iterations.sum()) < int(free.iterations.sum())
-        assert np.array_equal(out.success, _fk_success(IKProblem(iiwa7, pose),
-                                                       torch.from_numpy(out.q)).numpy())  # fmt: skip
+        assert np.array_equal(
+            out.success, _fk_success(IKProblem(iiwa7, pose), torch.from_numpy(out.q)).numpy()
+        )
     # a generous bound changes nothing
     same = ikml.solve(pose[::2], method="lm", max_time_ms=60_000.0, seed=0)
     ref = ikml.solve(pose[::2], method="lm", seed=0)

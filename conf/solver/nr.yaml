@@ -13,3 +13,4 @@ differentiable: false
 compile: false         # torch path: fuse each iteration with torch.compile
 backend: auto          # auto: the compiled kernel on CPU (torch on CUDA / differentiable) | kernel | torch
 threads: null          # null: $IKML_NUM_THREADS, else 1 below 256 rows, else the physical cores
+max_time_ms: null      # a time bound per call [ms] (a batch: the whole call); past it, the best so far

@@ -18,13 +18,18 @@ compiled code therefore lives in one file (`tests/test_kernel.py` checks the rul
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from ikml.kernels import run_chunks
 
 __all__ = [
+    "HAS_CLOCK",
     "KIND_AXIS",
     "KIND_POS",
     "KIND_POSE",
@@ -32,6 +37,7 @@ __all__ = [
     "chain_pose",
     "check_rows",
     "clamp_checked",
+    "monotonic_s",
     "position_error_m",
     "score_rows",
 ]
@@ -222,6 +228,48 @@ def _check_range(
         ok[i] = good
 
 
+# ------------------------------------------------------------------ the clock of max_time_ms
+# POSIX clock_gettime's CLOCK_MONOTONIC, the clock `monotonic_s` reads on the host side too;
+# None where there is none (Windows): the compiled clock then reads 0, and `HAS_CLOCK` tells
+# the callers to set no deadline
+_CLOCK_ID = getattr(time, "CLOCK_MONOTONIC", None)
+HAS_CLOCK = _CLOCK_ID is not None
+
+
+def monotonic_s() -> float:
+    """The host side of the compiled loop's clock [s] (deadlines are on this clock)."""
+    return time.clock_gettime(_CLOCK_ID) if _CLOCK_ID is not None else 0.0
+
+
+@intrinsic
+def _clock_s(typingctx):
+    """CLOCK_MONOTONIC [s] from compiled code: one vDSO call, ~25 ns. The symbol is resolved by
+    name when the code is linked, so the function caches on disk like any other (a ctypes
+    function pointer would bake an address into the cache)."""
+
+    def codegen(context, builder, signature, args):
+        dbl = ir.DoubleType()
+        if _CLOCK_ID is None:
+            return ir.Constant(dbl, 0.0)
+        i32, i64 = ir.IntType(32), ir.IntType(64)
+        ts = cgutils.alloca_once(builder, ir.ArrayType(i64, 2))  # struct timespec (64-bit)
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(i32, [i32, ts.type]), "clock_gettime"
+        )
+        builder.call(fn, [ir.Constant(i32, _CLOCK_ID), ts])
+        zero, one = ir.Constant(i32, 0), ir.Constant(i32, 1)
+        sec = builder.sitofp(builder.load(builder.gep(ts, [zero, zero])), dbl)
+        nsec = builder.sitofp(builder.load(builder.gep(ts, [zero, one])), dbl)
+        return builder.fadd(sec, builder.fmul(nsec, ir.Constant(dbl, 1e-9)))
+
+    return types.float64(), codegen
+
+
+# seed evaluations between two clock reads under a deadline: ~0.3-3 µs each, so the loop looks
+# at the clock every few µs and pays ~1 % for it
+_CLOCK_EVERY = 8
+
+
 # ------------------------------------------------------------------ the Newton loop
 _TWO_PI = 2.0 * math.pi
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -408,11 +456,14 @@ def _wrap(x, lo, hi):
 @njit(cache=True, nogil=True, error_model="numpy")
 def _solve_range(
     lo_b, hi_b, kind, targets, axis_local, seeds, n_draw, pre, post, limits, refine,
-    max_iters, retries, fparams, rng_seed, index_offset,
+    max_iters, retries, fparams, rng_seed, index_offset, deadline_s,
     q_out, f_out, i_out, success_out, hist,
 ):  # fmt: skip
     """Solve targets lo_b..hi_b-1 into the output arrays (see `solve_batch`): q_out (B, n),
-    f_out (2, B) [err_m, rot_rad], i_out (2, B) [steps, evaluations], success_out (B,)."""
+    f_out (2, B) [err_m, rot_rad], i_out (2, B) [steps, evaluations], success_out (B,).
+
+    Past ``deadline_s`` (`monotonic_s`; inf: none) a target stops at its best so far, and the
+    targets after it only evaluate their first seeds: every target has a true answer."""
     n = post.shape[0]
     k = refine.shape[0]
     s_max = max(seeds.shape[1], n_draw)
@@ -432,6 +483,9 @@ def _solve_range(
     lam0, lam_k, max_step, eps_floor = fparams[3], fparams[4], fparams[5], fparams[6]
     first, best_q, dq, e, y = vecs[0], vecs[1], vecs[2], vecs[3], vecs[4]
     record = hist.shape[0] > 0
+    timed = deadline_s < np.inf
+    late = False  # past the deadline, which stays past
+    tick = 0
     for b in range(lo_b, hi_b):
         tgt = targets[b]
         state[0] = (rng_seed + np.uint64(index_offset + b) * _STREAM) ^ _GOLDEN
@@ -442,8 +496,11 @@ def _solve_range(
         best_rot = 0.0
         steps = 0
         evals = 0
+        if timed and not late:
+            late = _clock_s() > deadline_s
+        cap = 0 if late else max_iters
         for rnd in range(retries.shape[0] + 1):
-            if rnd > 0 and best_conv:
+            if rnd > 0 and (best_conv or late):
                 break
             n_seeds = seeds.shape[1] if rnd == 0 else retries[rnd - 1]
             if rnd == 0 and n_seeds == 0:
@@ -460,7 +517,7 @@ def _solve_range(
             if rnd == 0:
                 for j in range(n):
                     first[j] = work[0, j]
-            for it in range(max_iters + 1):
+            for it in range(cap + 1):
                 any_conv = False
                 for s in range(n_seeds):
                     q = work[s]
@@ -480,7 +537,7 @@ def _solve_range(
                             best_q[j] = q[j]
                     if conv:
                         any_conv = True
-                    elif it < max_iters:
+                    elif it < cap:
                         # a step from seed s is never evaluated if another seed converged now
                         e2 = 0.0
                         for i in range(m):
@@ -490,10 +547,17 @@ def _solve_range(
                             for jj in range(k):
                                 j = refine[jj]
                                 q[j] = _wrap(q[j] + dq[jj], limits[j, 0], limits[j, 1])
+                    if timed:
+                        tick += 1
+                        if tick >= _CLOCK_EVERY:
+                            tick = 0
+                            if _clock_s() > deadline_s:
+                                late = True
+                                break
                 if record:
                     hist[evals, b] = best_err
                 evals += 1
-                if any_conv or it == max_iters:
+                if any_conv or it == cap or late:
                     break
                 steps += 1
         inside = True

@@ -20,12 +20,14 @@ is in `ikml.kernels.chain`, beside the FK it calls (see there why).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ikml.kernels import run_chunks
-from ikml.kernels.chain import _solve_range
+from ikml.kernels.chain import HAS_CLOCK, _solve_range, monotonic_s
 
-__all__ = ["solve_batch"]
+__all__ = ["deadline_after", "solve_batch"]
 
 # (0, 0): nothing is recorded into them, so one pair serves every call
 _NO_HISTORY = (np.empty((0, 0), dtype=np.float64), np.empty((0, 0), dtype=np.float32))
@@ -48,6 +50,7 @@ def solve_batch(
     history: bool,
     n_threads: int = 1,
     index_offset: int = 0,
+    deadline_s: float = math.inf,
 ) -> dict[str, np.ndarray]:
     """Refine a batch of B targets in compiled code.
 
@@ -63,6 +66,9 @@ def solve_batch(
         rng_seed: the call's seed (uint64 range); target b draws from stream (seed, offset + b).
         history: record the best position error after every evaluation.
         n_threads: 1 = serial in the calling thread; more = chunks on a thread pool.
+        deadline_s: `deadline_after`'s time bound of the whole call (inf: none). Past it each
+            target returns its best so far (success still means converged and within the
+            limits), and the targets not reached yet evaluate their first seeds only.
 
     Returns:
         q (B, n), err_m (B,), rot_rad (B,), success (B,) (converged and within the limits),
@@ -81,7 +87,8 @@ def solve_batch(
         hist = _NO_HISTORY[0] if dt == np.float64 else _NO_HISTORY[1]
     args = (
         kind, targets, axis_local, seeds, n_draw, pre, post, limits, refine, max_iters, retries,
-        fparams, np.uint64(rng_seed), index_offset, q_out, f_out, i_out, success, hist,
+        fparams, np.uint64(rng_seed), index_offset, float(deadline_s), q_out, f_out, i_out,
+        success, hist,
     )  # fmt: skip
     if n_threads <= 1:
         _solve_range(0, b, *args)
@@ -96,3 +103,11 @@ def solve_batch(
         "evaluations": i_out[1],
         "history": hist[: int(i_out[1].max())] if history and b else None,
     }
+
+
+def deadline_after(max_time_ms: float | None) -> float:
+    """The deadline [s] on the compiled loop's clock ``max_time_ms`` from now (None, or a
+    platform without CLOCK_MONOTONIC: inf, no bound)."""
+    if max_time_ms is None or not HAS_CLOCK:
+        return math.inf
+    return monotonic_s() + max_time_ms * 1e-3

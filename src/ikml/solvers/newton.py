@@ -82,6 +82,10 @@ class LeastSquaresRefiner(IterativeSolver):
         backend: ``"auto"``, ``"kernel"`` (compiled, CPU) or ``"torch"``; see the module doc.
         threads: threads for this solver's batches; None = the policy of `ikml.kernels`
             (``$IKML_NUM_THREADS``, else one thread below 256 rows, else the physical cores).
+        max_time_ms: a time bound per call [ms] (a batch: the whole call), TRAC-IK's timeout:
+            past it every target returns its best so far, ``success`` still true only where
+            that meets the tolerances; the kernel reads its clock every few evaluations, the
+            torch loop between iterations. None = no bound.
     """
 
     def __init__(
@@ -98,6 +102,7 @@ class LeastSquaresRefiner(IterativeSolver):
         compile: bool = False,
         backend: str = "auto",
         threads: int | None = None,
+        max_time_ms: float | None = None,
     ) -> None:
         super().__init__(
             name, max_iters, n_seeds, list(retries), rot_weight, dtype, compact=True,
@@ -112,6 +117,11 @@ class LeastSquaresRefiner(IterativeSolver):
         )
         self.compile = bool(compile)
         self.backend = backend
+        self.max_time_ms = (
+            None
+            if max_time_ms is None
+            else option_float("max_time_ms", max_time_ms, 0.0, low_open=True)
+        )
         self._compiled = None
         self._const_cache: dict[tuple, tuple] = {}
         self._path_cache: dict[tuple, Callable] = {}
@@ -234,7 +244,7 @@ class LeastSquaresRefiner(IterativeSolver):
         return hit
 
     def _make_kernel_path(self, problem: IKProblem, np_dtype: type, record: bool):
-        solve_batch = _compiled_solve()
+        solve_batch, deadline_after = _compiled_solve()
         pre, post, limits, axis, joints, retries, fparams = self._kernel_consts(problem, np_dtype)
         n = post.shape[0]
         no_seeds = np.empty((0, 0, n), dtype=np_dtype)
@@ -243,12 +253,13 @@ class LeastSquaresRefiner(IterativeSolver):
 
         def run(targets: np.ndarray, seeds: np.ndarray | None, draw) -> HostOut:
             start = time.perf_counter()
+            deadline_s = deadline_after(self.max_time_ms)
             n_draw = self.n_seeds or 1
             rows = targets.shape[0] * (n_draw if seeds is None else max(seeds.shape[1], n_draw))
             out = solve_batch(
                 code, targets, axis, no_seeds if seeds is None else seeds, n_draw, pre, post,
                 limits, joints, self.max_iters, retries, fparams, draw(), record,
-                kernels.threads_for(rows, self.threads),
+                kernels.threads_for(rows, self.threads), deadline_s=deadline_s,
             )  # fmt: skip
             res = HostOut(out["q"], out["err_m"], None if position else out["rot_rad"],
                           out["success"], out["iterations"],
@@ -342,13 +353,14 @@ _SOLVE_BATCH = None
 
 
 def _compiled_solve():
-    """`ikml.kernels.newton.solve_batch`, imported on first use (numba loads then, not with
-    ikml), and kept: an import statement per one-target solve is a measurable share of it."""
+    """`ikml.kernels.newton.solve_batch` and ``deadline_after``, imported on first use (numba
+    loads then, not with ikml), and kept: an import statement per one-target solve is a
+    measurable share of it."""
     global _SOLVE_BATCH
     if _SOLVE_BATCH is None:
-        from ikml.kernels.newton import solve_batch
+        from ikml.kernels.newton import deadline_after, solve_batch
 
-        _SOLVE_BATCH = solve_batch
+        _SOLVE_BATCH = solve_batch, deadline_after
     return _SOLVE_BATCH
 
 

@@ -23,6 +23,7 @@ gets the errors from its own residual (Newton).
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -89,6 +90,9 @@ class IterativeSolver:
     #: whether its result is never worse than its best seed (every start point is scored as a
     #: candidate): a `Pipeline` then needs no merge with the stage before
     keeps_seeds = True
+    #: the torch loop's time bound per call [ms] (None: none), checked between iterations and
+    #: restart rounds; a method that takes the option sets it (`LeastSquaresRefiner`)
+    max_time_ms: float | None = None
 
     def __init__(
         self,
@@ -193,32 +197,36 @@ class IterativeSolver:
 
     def _solve_chunks(self, problem: IKProblem, seeds, gen) -> IKResult:
         b = problem.batch_size
+        ms = self.max_time_ms
+        deadline_s = None if ms is None else time.monotonic() + ms * 1e-3  # the whole call's
         if b <= CHUNK_TARGETS:
-            return self._solve_torch(problem, seeds, gen)
+            return self._solve_torch(problem, seeds, gen, deadline_s)
         parts = [
             self._solve_torch(
                 problem.rows(slice(lo, lo + CHUNK_TARGETS)),
                 None if seeds is None else seeds[lo : lo + CHUNK_TARGETS],
                 gen,
+                deadline_s,
             )
             for lo in range(0, b, CHUNK_TARGETS)
         ]
         return IKResult.concat(parts)
 
-    def _solve_torch(self, problem: IKProblem, seeds, gen) -> IKResult:
+    def _solve_torch(self, problem: IKProblem, seeds, gen, deadline_s=None) -> IKResult:
         watch = Stopwatch(problem.targets.device)
         record = problem.history or self.callback is not None
         with watch(self.name):
             targets = problem.targets.to(self.dtype)
             x0 = self.start(problem, seeds, gen)
-            best, iters, trace = self._round(problem, targets, x0, gen, record)
+            best, iters, trace = self._round(problem, targets, x0, gen, record, deadline_s)
             history = [torch.stack(trace)] if record else []
             for k in self.retries:
                 todo = (~best.converged).nonzero()[:, 0]
-                if todo.numel() == 0:
+                if todo.numel() == 0 or _past(deadline_s):
                     break
                 fresh = self.restart(problem, x0[todo, 0], k, gen)
-                sub, it_r, trace_r = self._round(problem, targets[todo], fresh, gen, record)
+                sub, it_r, trace_r = self._round(problem, targets[todo], fresh, gen, record,
+                                                 deadline_s)  # fmt: skip
                 old = _Best(*(None if t is None else t[todo] for t in best))
                 take = problem.better(sub.err_m, sub.rot_rad, old.err_m, old.rot_rad,
                                       self.rot_weight)  # fmt: skip
@@ -240,11 +248,12 @@ class IterativeSolver:
         return problem.result(best.q, iters, watch.total_s, watch.times_s, hist_mm, errors)
 
     def _round(
-        self, problem: IKProblem, targets: Tensor, x0: Tensor, gen, record: bool
-    ) -> tuple[_Best, Tensor, list[Tensor]]:
+        self, problem: IKProblem, targets: Tensor, x0: Tensor, gen, record: bool,
+        deadline_s: float | None = None,
+    ) -> tuple[_Best, Tensor, list[Tensor]]:  # fmt: skip
         """One search of targets (B, ...) from x0 (B, S, n): the best per target, the steps each
         took, and after the start and after every iteration the best's (3, B) [converged, score,
-        err_m]."""
+        err_m]. Past ``deadline_s`` (`time.monotonic`) no further iteration starts."""
         b, dev = x0.shape[0], x0.device
         state, cand = self.init(problem, targets, x0, gen)
         first = _Best(x0[:, 0], *(torch.full((b,), math.inf, dtype=x0.dtype, device=dev),) * 2,
@@ -260,7 +269,7 @@ class IterativeSolver:
         trace = [_trace_row(best, problem, self.rot_weight)] if record else []
         for it in range(self.max_iters):
             n_active = int(active.sum())
-            if n_active == 0:
+            if n_active == 0 or _past(deadline_s):
                 break
             if self.compact and 2 * n_active <= active.shape[0]:
                 out, out_iters = _write_back(out, best, rows), out_iters.index_copy(0, rows, iters)
@@ -292,6 +301,10 @@ class IterativeSolver:
             None if rot is None else torch.where(take, rot, best.rot_rad),
             best.converged | (take & problem.converged(err, rot)),
         )
+
+
+def _past(deadline_s: float | None) -> bool:
+    return deadline_s is not None and time.monotonic() > deadline_s
 
 
 def _select(state: NamedTuple, keep: Tensor, b: int) -> NamedTuple:
