@@ -71,7 +71,7 @@ def test_kernel_matches_torch_from_the_same_seeds(arm, method, kind):
             a.history_mm[:t, close], b.history_mm[:t, close], atol=1e-7, rtol=0
         )
     if kind != "position":
-        # acos near 0 amplifies rounding: 1e-6 deg is 2e-8 rad
+        # q within 1e-8 rad turns the flange by up to ~1e-8 rad: 1e-6 deg is 2e-8 rad
         torch.testing.assert_close(a.rot_err_deg[close], b.rot_err_deg[close], atol=1e-6, rtol=0)
 
 

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 import ikml
 from ikml.problem import IKProblem
 from ikml.robot import Robot, load_robot
-from ikml.scoring import pose_errors
+from ikml.scoring import nearest_rotations, pose_errors
 from ikml.solvers import LevenbergMarquardt, NewtonRaphson
 
 
@@ -121,6 +121,10 @@ def test_target_rotations_are_projected_onto_so3(iiwa7):
     torch.testing.assert_close(got[:, :, 3], rounded[:, :, 3], rtol=0, atol=0)
     # an exact pose stays as it is
     torch.testing.assert_close(IKProblem(iiwa7, pose).targets, pose, rtol=0, atol=0)
+    # the torch steps (other devices, autograd) give the compiled ones' rotations
+    via_torch = nearest_rotations(rounded.clone().requires_grad_(True))
+    torch.testing.assert_close(via_torch.detach(), got, atol=1e-15, rtol=0)
+    assert nearest_rotations(pose.clone().requires_grad_(True)) is None
 
 
 def _turned(pose: torch.Tensor, angles_rad: np.ndarray, seed: int) -> torch.Tensor:

@@ -43,9 +43,10 @@ class IKProblem:
             (B, 4, 4) flange poses (position + orientation);
             (B, 6) positions [m] + directions: ``targets[:, 3:]`` is where the flange axis
             ``tool_axis`` must point (position + approach direction, the common grasp; rotation
-            about that axis is free). Directions are normalised; a zero one is refused.
-            Poses must be rigid transforms (see `POSE_TOL`); positions within
-            `MAX_ABS_POSITION_M` per axis.
+            about that axis is free). Directions are normalised (without overflow, at any
+            scale); a zero one is refused. Poses must be rigid transforms (see `POSE_TOL`);
+            float64 ones not rigid to rounding are replaced by their nearest rotation
+            (`ikml.scoring.nearest_rotations`). Positions within `MAX_ABS_POSITION_M` per axis.
         tol_mm: success threshold on position error [mm] (the paper's 1 mm).
         rot_tol_deg: success threshold on orientation error [deg] (poses: the geodesic angle;
             axis targets: the angle between the tool axis and its target direction).
@@ -106,10 +107,8 @@ class IKProblem:
             # gives it) is asked for as its nearest rotation: the solvers converge to that
             # one, and the errors are measured against it. A float32 tensor cannot hold a
             # rotation better than its rounding, so only float64 targets are projected.
-            rot = nearest_rotations(t[:, :3, :3])
-            if rot is not None:
-                pose = t.clone()
-                pose[:, :3, :3] = rot
+            pose = nearest_rotations(t)
+            if pose is not None:
                 object.__setattr__(self, "targets", pose)
 
     @property

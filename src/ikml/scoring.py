@@ -52,8 +52,9 @@ def pose_errors(
 
     Returns:
         err_m (N,) Euclidean position error [m]; rot_err_rad (N,) the geodesic rotation error
-        (poses) or the angle between the tool axis and its target direction (axis targets)
-        [rad], None for position targets.
+        (poses) or the angle between the tool axis and its target direction (axis targets; inf
+        for a zero direction) [rad], None for position targets. The angle is atan2 of the
+        rotation's sine and cosine terms, accurate near 0 (acos of the trace is not).
     """
     kind = target_kind(targets)
     if host_scorable(q, targets):
@@ -130,25 +131,30 @@ def _pose_errors_compiled(
     return torch.from_numpy(err_m), None if kind == "position" else torch.from_numpy(rot)
 
 
-def nearest_rotations(r: Tensor) -> Tensor | None:
-    """The nearest rotations (B, 3, 3) to near-rotations r (B, 3, 3) float64, or None where r
-    is rotations to rounding already (|RᵀR - I| <= 1e-13).
+def nearest_rotations(poses: Tensor) -> Tensor | None:
+    """Poses (B, 4, 4) float64 with each rotation block replaced by the nearest rotation (its
+    polar factor), or None where every block is a rotation to rounding already.
 
-    Newton-Schulz iterations toward the polar factor, ``R <- R (I - ½ (RᵀR - I))``: quadratic
-    from the `ikml.inputs.POSE_TOL` deviations the input check lets through (1e-5 -> 1e-10 ->
-    1e-20), plain matrix products on any device; the polar factor is the orthogonal matrix
-    nearest r in the Frobenius norm, and det stays +1 this close to a rotation.
+    Compiled on the CPU (`ikml.kernels.chain.nearest_rotations`, the same steps); elsewhere
+    Newton-Schulz steps ``R <- R (I - ½ (RᵀR - I))`` in torch, quadratic from the
+    `ikml.inputs.POSE_TOL` deviations the input check lets through (1e-5 -> 1e-10 -> 1e-20).
     """
-    host = r.device.type == "cpu" and not r.requires_grad  # numpy: a few µs on small batches
-    x = r.detach().numpy() if host else r
-    eye = np.eye(3) if host else torch.eye(3, dtype=r.dtype, device=r.device)
+    if poses.device.type == "cpu" and not poses.requires_grad and kernels.available():
+        from ikml.kernels.chain import nearest_rotations as compiled
+
+        out = compiled(poses.detach().numpy())
+        return None if out is None else torch.from_numpy(out)
+    r = poses[:, :3, :3]
+    eye = torch.eye(3, dtype=r.dtype, device=r.device)
     moved = False
     for _ in range(6):
-        gram = (x.transpose(0, 2, 1) if host else x.transpose(1, 2)) @ x - eye
-        if float(abs(gram).max()) <= 1e-13:
+        gram = r.transpose(1, 2) @ r - eye
+        if float(gram.detach().abs().max()) <= 1e-13:
             break
-        x = x - 0.5 * (x @ gram)
+        r = r - 0.5 * (r @ gram)
         moved = True
     if not moved:
         return None
-    return torch.from_numpy(x) if host else x
+    out = poses.clone()
+    out[:, :3, :3] = r
+    return out

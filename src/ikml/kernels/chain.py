@@ -38,6 +38,7 @@ __all__ = [
     "check_rows",
     "clamp_checked",
     "monotonic_s",
+    "nearest_rotations",
     "position_error_m",
     "score_rows",
 ]
@@ -580,6 +581,66 @@ def _moves(refine, j):
         if refine[jj] == j:
             return True
     return False
+
+
+# |RᵀR - I| at or below which a rotation is one to rounding (float64 FK of a 7-joint chain
+# leaves ~1e-16)
+_RIGID_TO_ROUNDING = 1e-13
+
+
+@njit(cache=True, nogil=True)
+def _gram_deviation(p, b, g):
+    """max |RᵀR - I| of the rotation block R of pose p[b] (4, 4); g (3, 3) out: RᵀR - I."""
+    dev = 0.0
+    for i in range(3):
+        for j in range(i, 3):
+            s = p[b, 0, i] * p[b, 0, j] + p[b, 1, i] * p[b, 1, j] + p[b, 2, i] * p[b, 2, j]
+            if i == j:
+                s -= 1.0
+            g[i, j] = s
+            g[j, i] = s
+            dev = max(dev, abs(s))
+    return dev
+
+
+@njit(cache=True, nogil=True)
+def _rigid_to_rounding(poses):
+    g = np.empty((3, 3))
+    for b in range(poses.shape[0]):
+        if _gram_deviation(poses, b, g) > _RIGID_TO_ROUNDING:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _project_rotations(poses):
+    """Each rotation block, in place, onto its polar factor: see `nearest_rotations`."""
+    g = np.empty((3, 3))
+    for b in range(poses.shape[0]):
+        for _ in range(6):
+            if _gram_deviation(poses, b, g) <= _RIGID_TO_ROUNDING:
+                break
+            for r in range(3):  # row r of R - ½ R g needs only row r of R
+                x0, x1, x2 = poses[b, r, 0], poses[b, r, 1], poses[b, r, 2]
+                for c in range(3):
+                    poses[b, r, c] -= 0.5 * (x0 * g[0, c] + x1 * g[1, c] + x2 * g[2, c])
+
+
+def nearest_rotations(poses: np.ndarray) -> np.ndarray | None:
+    """Poses (B, 4, 4) float64 with each rotation block replaced by the nearest rotation, or
+    None where every block is a rotation to rounding already (|RᵀR - I| <= 1e-13).
+
+    Newton-Schulz steps toward the polar factor, ``R <- R (I - ½ (RᵀR - I))``: quadratic from
+    the deviations the input check lets through (1e-5 -> 1e-10 -> 1e-20). The polar factor is
+    the orthogonal matrix nearest R in the Frobenius norm; det stays +1 this close to a rotation.
+    ~0.1 µs a pose, where numpy's batched products take ~15 µs for a single one.
+    """
+    poses = np.ascontiguousarray(poses, dtype=np.float64)
+    if _rigid_to_rounding(poses):
+        return None
+    out = poses.copy()
+    _project_rotations(out)
+    return out
 
 
 def check_rows(kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, n_threads: int = 1):

@@ -11,7 +11,8 @@ limits; the best candidate so far (converged first, then the lower score) is kep
 targets restart from fresh uniform seeds for every entry of ``retries``. Targets are independent,
 so a batch is split into chunks run in parallel; each target draws its random seeds from its own
 counter-based stream (splitmix64 keyed by the call's seed and the target's index), so results do
-not depend on the thread count or the chunking.
+not depend on the thread count or the chunking. A deadline (``max_time_ms``) is read from
+CLOCK_MONOTONIC every few evaluations, never when there is none.
 
 This is the same algorithm as the torch path of `ikml.solvers.newton` (the tests hold one to the
 other); the torch path stays for CUDA and for differentiable refinement. The compiled loop itself
