@@ -26,6 +26,7 @@ __all__ = [
     "check_seed",
     "check_seeds",
     "check_targets",
+    "nearest_rotations",
     "prepare_targets",
     "target_kind",
 ]
@@ -62,12 +63,26 @@ def prepare_targets(t: Tensor | np.ndarray) -> Tensor | np.ndarray:
     if t.ndim == 2 and t.shape[1] == 6:
         d = t[:, 3:]
         length = (d * d).sum(1) ** 0.5
-        if not bool((length > 1e-9).all()):
-            bad = np.flatnonzero(np.asarray(length <= 1e-9)).tolist()
-            raise ValueError(f"targets rows {bad[:10]} have a zero tool-axis direction")
         if not bool((abs(length - 1.0) < 1e-12).all()):
-            unit = d / length[:, None]
+            # scale by the largest component first: the norm of (1e200, 0, 0) overflows to inf
+            # and of (1e-200, 0, 0) underflows to 0, and either made the direction 0, which
+            # every orientation then met
+            scale = abs(d).max(1)
+            scale = scale.values if not host else scale
+            if not bool((scale > 0).all()):
+                bad = np.flatnonzero(np.asarray(scale <= 0)).tolist()
+                raise ValueError(f"targets rows {bad[:10]} have a zero tool-axis direction")
+            d = d / scale[:, None]
+            unit = d / ((d * d).sum(1) ** 0.5)[:, None]
             t = np.concatenate([t[:, :3], unit], 1) if host else torch.cat([t[:, :3], unit], 1)
+    elif t.ndim == 3 and t.dtype in (np.float64, torch.float64):
+        # a pose rigid only to float32 precision (RᵀR - I ~ 1e-7, as another library's FK gives
+        # it) is asked for as its nearest rotation: the solvers converge to that one, and the
+        # errors are measured against it. A float32 tensor cannot hold a rotation better than
+        # its rounding, so only float64 targets are projected.
+        pose = nearest_rotations(torch.from_numpy(t) if host else t)
+        if pose is not None:
+            t = pose.numpy() if host else pose
     return t
 
 
@@ -360,3 +375,32 @@ def check_device(device: Any, what: str = "device") -> torch.device:
                 f"{what}={device} but there are {torch.cuda.device_count()} CUDA devices"
             )
     return dev
+
+
+def nearest_rotations(poses: Tensor) -> Tensor | None:
+    """Poses (B, 4, 4) float64 with each rotation block replaced by the nearest rotation (its
+    polar factor), or None where every block is a rotation to rounding already.
+
+    Compiled on the CPU (`ikml.kernels.chain.nearest_rotations`, the same steps); elsewhere
+    Newton-Schulz steps ``R <- R (I - ½ (RᵀR - I))`` in torch, quadratic from the
+    `ikml.inputs.POSE_TOL` deviations the input check lets through (1e-5 -> 1e-10 -> 1e-20).
+    """
+    if poses.device.type == "cpu" and not poses.requires_grad and kernels.available():
+        from ikml.kernels.chain import nearest_rotations as compiled
+
+        out = compiled(poses.detach().numpy())
+        return None if out is None else torch.from_numpy(out)
+    r = poses[:, :3, :3]
+    eye = torch.eye(3, dtype=r.dtype, device=r.device)
+    moved = False
+    for _ in range(6):
+        gram = r.transpose(1, 2) @ r - eye
+        if float(gram.detach().abs().max()) <= 1e-13:
+            break
+        r = r - 0.5 * (r @ gram)
+        moved = True
+    if not moved:
+        return None
+    out = poses.clone()
+    out[:, :3, :3] = r
+    return out

@@ -40,9 +40,10 @@ class IKProblem:
             (B, 4, 4) flange poses (position + orientation);
             (B, 6) positions [m] + directions: ``targets[:, 3:]`` is where the flange axis
             ``tool_axis`` must point (position + approach direction, the common grasp; rotation
-            about that axis is free). Directions are normalised; a zero one is refused.
-            Poses must be rigid transforms (see `POSE_TOL`); positions within
-            `MAX_ABS_POSITION_M` per axis.
+            about that axis is free). Directions are normalised (without overflow, at any
+            scale); a zero one is refused. Poses must be rigid transforms (see `POSE_TOL`);
+            float64 ones not rigid to rounding are replaced by their nearest rotation
+            (`ikml.inputs.nearest_rotations`). Positions within `MAX_ABS_POSITION_M` per axis.
         tol_mm: success threshold on position error [mm] (the paper's 1 mm).
         rot_tol_deg: success threshold on orientation error [deg] (poses: the geodesic angle;
             axis targets: the angle between the tool axis and its target direction).

@@ -3,6 +3,7 @@ against targets, in metres and radians; compiled on the CPU, torch elsewhere."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -52,8 +53,9 @@ def pose_errors(
 
     Returns:
         err_m (N,) Euclidean position error [m]; rot_err_rad (N,) the geodesic rotation error
-        (poses) or the angle between the tool axis and its target direction (axis targets)
-        [rad], None for position targets.
+        (poses) or the angle between the tool axis and its target direction (axis targets; inf
+        for a zero direction) [rad], None for position targets. The angle is atan2 of the
+        rotation's sine and cosine terms, accurate near 0 (acos of the trace is not).
     """
     kind = target_kind(targets)
     if host_scorable(q, targets):
@@ -68,11 +70,19 @@ def pose_errors(
         a = pose[:, :3, :3] @ axis  # (N, 3)
         b = targets[:, 3:]
         cross = torch.linalg.cross(a, b, dim=-1).norm(dim=-1)
-        return err_m, torch.atan2(cross, (a * b).sum(dim=-1))
-    # trace(R_target^T R) = 1 + 2 cos(angle)
-    tr = (targets[:, :3, :3] * pose[:, :3, :3]).sum(dim=(-2, -1))
-    rot_err = torch.acos(((tr - 1.0) / 2.0).clamp(-1.0, 1.0))
-    return err_m, rot_err
+        angle = torch.atan2(cross, (a * b).sum(dim=-1))
+        # a zero direction (one that bypassed IKProblem) would make every angle 0: none meets it
+        n2 = (b * b).sum(dim=-1)
+        return err_m, torch.where((n2 > 0) & (n2 < math.inf), angle, math.inf)
+    r, rt = pose[:, :3, :3], targets[:, :3, :3]
+    # Σ_c R[:, c] x R_t[:, c] has norm 2 sin θ, tr(R_tᵀ R) - 1 is 2 cos θ: atan2 of the two is
+    # accurate at every angle, where acos((tr - 1) / 2) reports 0 below ~1e-8 rad and has a floor
+    # near 1e-4 rad on rotations rigid only to float32 precision
+    gap = torch.linalg.cross(r, rt, dim=1).sum(dim=2)  # (N, 3)
+    tr = (r * rt).sum(dim=(-2, -1))
+    # tiny keeps the gradient finite at a zero gap (sqrt's slope is infinite at 0)
+    sin2 = (gap * gap).sum(dim=-1) + torch.finfo(gap.dtype).tiny
+    return err_m, torch.atan2(sin2.sqrt(), tr - 1.0)
 
 
 def host_scorable(q: Tensor, targets: Tensor) -> bool:

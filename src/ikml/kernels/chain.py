@@ -18,13 +18,18 @@ compiled code therefore lives in one file (`tests/test_kernel.py` checks the rul
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from ikml.kernels import run_chunks
 
 __all__ = [
+    "HAS_CLOCK",
     "KIND_AXIS",
     "KIND_POS",
     "KIND_POSE",
@@ -32,6 +37,8 @@ __all__ = [
     "chain_pose",
     "check_rows",
     "clamp_checked",
+    "monotonic_s",
+    "nearest_rotations",
     "position_error_m",
     "score_rows",
 ]
@@ -124,7 +131,8 @@ def target_errors(kind, t, tgt, axis_local):
     """Position error [m] and rotation error [rad] of flange pose t (3, 4) against one target.
 
     The rotation error is the geodesic angle (pose) or the angle between the flange axis and the
-    target direction (axis); 0 for position targets.
+    target direction (axis; inf for a zero or non-finite direction, which nothing meets); 0 for
+    position targets.
     """
     e0 = tgt[0] - t[0, 3] if kind != KIND_POSE else tgt[3] - t[0, 3]
     e1 = tgt[1] - t[1, 3] if kind != KIND_POSE else tgt[7] - t[1, 3]
@@ -132,11 +140,8 @@ def target_errors(kind, t, tgt, axis_local):
     err = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
     rot = 0.0
     if kind == KIND_POSE:
-        tr = 0.0
-        for r in range(3):
-            for c in range(3):
-                tr += tgt[4 * r + c] * t[r, c]
-        rot = math.acos(min(1.0, max(-1.0, 0.5 * (tr - 1.0))))
+        r0, r1, r2, tr = _rotation_gap(t, tgt)
+        rot = _angle_of(r0, r1, r2, tr)
     elif kind == KIND_AXIS:
         a0, a1, a2 = _axis(t, axis_local)
         c0 = a1 * tgt[5] - a2 * tgt[4]
@@ -145,7 +150,42 @@ def target_errors(kind, t, tgt, axis_local):
         rot = math.atan2(
             math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), a0 * tgt[3] + a1 * tgt[4] + a2 * tgt[5]
         )
+        if not _direction_ok(tgt):
+            rot = np.inf
     return err, rot
+
+
+@njit(cache=True, nogil=True)
+def _rotation_gap(t, tgt):
+    """(r0, r1, r2, tr) of flange rotation R = t[:, :3] against target rotation R_t (the 3x3
+    block of a (12,) pose target): r = Σ_c R[:, c] x R_t[:, c] = vee(R_t Rᵀ - R R_tᵀ), whose norm
+    is 2 sin θ, and tr = tr(R_tᵀ R) = 1 + 2 cos θ, θ the angle between the two."""
+    r0 = r1 = r2 = 0.0
+    tr = 0.0
+    for c in range(3):
+        ax, ay, az = t[0, c], t[1, c], t[2, c]
+        bx, by, bz = tgt[c], tgt[4 + c], tgt[8 + c]
+        r0 += ay * bz - az * by
+        r1 += az * bx - ax * bz
+        r2 += ax * by - ay * bx
+        tr += ax * bx + ay * by + az * bz
+    return r0, r1, r2, tr
+
+
+@njit(cache=True, nogil=True)
+def _angle_of(r0, r1, r2, tr):
+    """θ from `_rotation_gap`'s terms, atan2(2 sin θ, 2 cos θ): accurate at every angle, where
+    acos((tr - 1) / 2) loses everything below ~1e-8 rad (cos θ rounds to 1) and has a floor
+    near 1e-4 rad on rotations rigid only to float32 precision."""
+    return math.atan2(math.sqrt(r0 * r0 + r1 * r1 + r2 * r2), tr - 1.0)
+
+
+@njit(cache=True, nogil=True)
+def _direction_ok(tgt):
+    """Whether an axis target's direction tgt[3:6] is usable: not zero, finite (`IKProblem`
+    normalises it; a zero one would make every angle 0 and pass)."""
+    n2 = tgt[3] * tgt[3] + tgt[4] * tgt[4] + tgt[5] * tgt[5]
+    return 0.0 < n2 < np.inf
 
 
 @njit(cache=True, nogil=True)
@@ -187,6 +227,48 @@ def _check_range(
         for j in range(q.shape[1]):
             good = good and limits[j, 0] - 1e-9 <= q[i, j] <= limits[j, 1] + 1e-9
         ok[i] = good
+
+
+# ------------------------------------------------------------------ the clock of max_time_ms
+# POSIX clock_gettime's CLOCK_MONOTONIC, the clock `monotonic_s` reads on the host side too;
+# None where there is none (Windows): the compiled clock then reads 0, and `HAS_CLOCK` tells
+# the callers to set no deadline
+_CLOCK_ID = getattr(time, "CLOCK_MONOTONIC", None)
+HAS_CLOCK = _CLOCK_ID is not None
+
+
+def monotonic_s() -> float:
+    """The host side of the compiled loop's clock [s] (deadlines are on this clock)."""
+    return time.clock_gettime(_CLOCK_ID) if _CLOCK_ID is not None else 0.0
+
+
+@intrinsic
+def _clock_s(typingctx):
+    """CLOCK_MONOTONIC [s] from compiled code: one vDSO call, ~25 ns. The symbol is resolved by
+    name when the code is linked, so the function caches on disk like any other (a ctypes
+    function pointer would bake an address into the cache)."""
+
+    def codegen(context, builder, signature, args):
+        dbl = ir.DoubleType()
+        if _CLOCK_ID is None:
+            return ir.Constant(dbl, 0.0)
+        i32, i64 = ir.IntType(32), ir.IntType(64)
+        ts = cgutils.alloca_once(builder, ir.ArrayType(i64, 2))  # struct timespec (64-bit)
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(i32, [i32, ts.type]), "clock_gettime"
+        )
+        builder.call(fn, [ir.Constant(i32, _CLOCK_ID), ts])
+        zero, one = ir.Constant(i32, 0), ir.Constant(i32, 1)
+        sec = builder.sitofp(builder.load(builder.gep(ts, [zero, zero])), dbl)
+        nsec = builder.sitofp(builder.load(builder.gep(ts, [zero, one])), dbl)
+        return builder.fadd(sec, builder.fmul(nsec, ir.Constant(dbl, 1e-9)))
+
+    return types.float64(), codegen
+
+
+# seed evaluations between two clock reads under a deadline: ~0.3-3 µs each, so the loop looks
+# at the clock every few µs and pays ~1 % for it
+_CLOCK_EVERY = 8
 
 
 # ------------------------------------------------------------------ the Newton loop
@@ -234,15 +316,7 @@ def _residual(kind, t, zs, ps, tgt, axis_local, w, refine, e, jac):
         # Siciliano's orientation error ½ Σ_c r_c x r*_c: the rotation vector to first order,
         # smooth everywhere; its rows and the angular Jacobian rows share the weight w, so the
         # step is Gauss-Newton on the weighted residual
-        r0 = r1 = r2 = 0.0
-        tr = 0.0
-        for c in range(3):
-            ax, ay, az = t[0, c], t[1, c], t[2, c]
-            bx, by, bz = tgt[c], tgt[4 + c], tgt[8 + c]
-            r0 += ay * bz - az * by
-            r1 += az * bx - ax * bz
-            r2 += ax * by - ay * bx
-            tr += ax * bx + ay * by + az * bz
+        r0, r1, r2, tr = _rotation_gap(t, tgt)
         e[3] = 0.5 * w * r0
         e[4] = 0.5 * w * r1
         e[5] = 0.5 * w * r2
@@ -251,7 +325,7 @@ def _residual(kind, t, zs, ps, tgt, axis_local, w, refine, e, jac):
             jac[3, jj] = w * zs[j, 0]
             jac[4, jj] = w * zs[j, 1]
             jac[5, jj] = w * zs[j, 2]
-        return 6, err, math.acos(min(1.0, max(-1.0, 0.5 * (tr - 1.0))))
+        return 6, err, _angle_of(r0, r1, r2, tr)
     # position + axis: the rotation taking the flange axis a onto the target direction b is
     # angle(a, b) about a x b; only its two components across a can be controlled
     a0, a1, a2 = _axis(t, axis_local)
@@ -285,6 +359,11 @@ def _residual(kind, t, zs, ps, tgt, axis_local, w, refine, e, jac):
         j = refine[jj]
         jac[3, jj] = w * (u0 * zs[j, 0] + u1 * zs[j, 1] + u2 * zs[j, 2])
         jac[4, jj] = w * (v0 * zs[j, 0] + v1 * zs[j, 1] + v2 * zs[j, 2])
+    if not _direction_ok(tgt):
+        # no direction to meet: never converged, and no step towards it
+        e[3] = 0.0
+        e[4] = 0.0
+        rot = np.inf
     return 5, err, rot
 
 
@@ -378,11 +457,14 @@ def _wrap(x, lo, hi):
 @njit(cache=True, nogil=True, error_model="numpy")
 def _solve_range(
     lo_b, hi_b, kind, targets, axis_local, seeds, n_draw, pre, post, limits, refine,
-    max_iters, retries, fparams, rng_seed, index_offset,
+    max_iters, retries, fparams, rng_seed, index_offset, deadline_s,
     q_out, f_out, i_out, success_out, hist,
 ):  # fmt: skip
     """Solve targets lo_b..hi_b-1 into the output arrays (see `solve_batch`): q_out (B, n),
-    f_out (2, B) [err_m, rot_rad], i_out (2, B) [steps, evaluations], success_out (B,)."""
+    f_out (2, B) [err_m, rot_rad], i_out (2, B) [steps, evaluations], success_out (B,).
+
+    Past ``deadline_s`` (`monotonic_s`; inf: none) a target stops at its best so far, and the
+    targets after it only evaluate their first seeds: every target has a true answer."""
     n = post.shape[0]
     k = refine.shape[0]
     s_max = max(seeds.shape[1], n_draw)
@@ -402,6 +484,9 @@ def _solve_range(
     lam0, lam_k, max_step, eps_floor = fparams[3], fparams[4], fparams[5], fparams[6]
     first, best_q, dq, e, y = vecs[0], vecs[1], vecs[2], vecs[3], vecs[4]
     record = hist.shape[0] > 0
+    timed = deadline_s < np.inf
+    late = False  # past the deadline, which stays past
+    tick = 0
     for b in range(lo_b, hi_b):
         tgt = targets[b]
         state[0] = (rng_seed + np.uint64(index_offset + b) * _STREAM) ^ _GOLDEN
@@ -412,8 +497,11 @@ def _solve_range(
         best_rot = 0.0
         steps = 0
         evals = 0
+        if timed and not late:
+            late = _clock_s() > deadline_s
+        cap = 0 if late else max_iters
         for rnd in range(retries.shape[0] + 1):
-            if rnd > 0 and best_conv:
+            if rnd > 0 and (best_conv or late):
                 break
             n_seeds = seeds.shape[1] if rnd == 0 else retries[rnd - 1]
             if rnd == 0 and n_seeds == 0:
@@ -430,7 +518,7 @@ def _solve_range(
             if rnd == 0:
                 for j in range(n):
                     first[j] = work[0, j]
-            for it in range(max_iters + 1):
+            for it in range(cap + 1):
                 any_conv = False
                 for s in range(n_seeds):
                     q = work[s]
@@ -438,13 +526,19 @@ def _solve_range(
                     m, err, rot = _residual(kind, t, zs, ps, tgt, axis_local, w, refine, e, jac)
                     conv = err < tol_m and (kind == KIND_POS or rot < rot_tol)
                     score = err + w * rot
-                    if (conv and not best_conv) or (conv == best_conv and score < best_score):
+                    # (the first candidate is taken whatever its score: an infinite rotation
+                    # error, a degenerate axis target, is never lower than the initial inf)
+                    if (
+                        (conv and not best_conv)
+                        or (conv == best_conv and score < best_score)
+                        or best_err == np.inf
+                    ):
                         best_conv, best_score, best_err, best_rot = conv, score, err, rot
                         for j in range(n):
                             best_q[j] = q[j]
                     if conv:
                         any_conv = True
-                    elif it < max_iters:
+                    elif it < cap:
                         # a step from seed s is never evaluated if another seed converged now
                         e2 = 0.0
                         for i in range(m):
@@ -454,10 +548,17 @@ def _solve_range(
                             for jj in range(k):
                                 j = refine[jj]
                                 q[j] = _wrap(q[j] + dq[jj], limits[j, 0], limits[j, 1])
+                    if timed:
+                        tick += 1
+                        if tick >= _CLOCK_EVERY:
+                            tick = 0
+                            if _clock_s() > deadline_s:
+                                late = True
+                                break
                 if record:
                     hist[evals, b] = best_err
                 evals += 1
-                if any_conv or it == max_iters:
+                if any_conv or it == cap or late:
                     break
                 steps += 1
         inside = True
@@ -480,6 +581,66 @@ def _moves(refine, j):
         if refine[jj] == j:
             return True
     return False
+
+
+# |RᵀR - I| at or below which a rotation is one to rounding (float64 FK of a 7-joint chain
+# leaves ~1e-16)
+_RIGID_TO_ROUNDING = 1e-13
+
+
+@njit(cache=True, nogil=True)
+def _gram_deviation(p, b, g):
+    """max |RᵀR - I| of the rotation block R of pose p[b] (4, 4); g (3, 3) out: RᵀR - I."""
+    dev = 0.0
+    for i in range(3):
+        for j in range(i, 3):
+            s = p[b, 0, i] * p[b, 0, j] + p[b, 1, i] * p[b, 1, j] + p[b, 2, i] * p[b, 2, j]
+            if i == j:
+                s -= 1.0
+            g[i, j] = s
+            g[j, i] = s
+            dev = max(dev, abs(s))
+    return dev
+
+
+@njit(cache=True, nogil=True)
+def _rigid_to_rounding(poses):
+    g = np.empty((3, 3))
+    for b in range(poses.shape[0]):
+        if _gram_deviation(poses, b, g) > _RIGID_TO_ROUNDING:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _project_rotations(poses):
+    """Each rotation block, in place, onto its polar factor: see `nearest_rotations`."""
+    g = np.empty((3, 3))
+    for b in range(poses.shape[0]):
+        for _ in range(6):
+            if _gram_deviation(poses, b, g) <= _RIGID_TO_ROUNDING:
+                break
+            for r in range(3):  # row r of R - ½ R g needs only row r of R
+                x0, x1, x2 = poses[b, r, 0], poses[b, r, 1], poses[b, r, 2]
+                for c in range(3):
+                    poses[b, r, c] -= 0.5 * (x0 * g[0, c] + x1 * g[1, c] + x2 * g[2, c])
+
+
+def nearest_rotations(poses: np.ndarray) -> np.ndarray | None:
+    """Poses (B, 4, 4) float64 with each rotation block replaced by the nearest rotation, or
+    None where every block is a rotation to rounding already (|RᵀR - I| <= 1e-13).
+
+    Newton-Schulz steps toward the polar factor, ``R <- R (I - ½ (RᵀR - I))``: quadratic from
+    the deviations the input check lets through (1e-5 -> 1e-10 -> 1e-20). The polar factor is
+    the orthogonal matrix nearest R in the Frobenius norm; det stays +1 this close to a rotation.
+    ~0.1 µs a pose, where numpy's batched products take ~15 µs for a single one.
+    """
+    poses = np.ascontiguousarray(poses, dtype=np.float64)
+    if _rigid_to_rounding(poses):
+        return None
+    out = poses.copy()
+    _project_rotations(out)
+    return out
 
 
 def check_rows(kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, n_threads: int = 1):
