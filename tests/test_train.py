@@ -221,3 +221,50 @@ def test_entry_point_runs_under_hydra(tmp_path):
     assert (tmp_path / "checkpoints" / "iiwa7" / "linear" / "meta.json").is_file()
     runs = list((tmp_path / "outputs" / "train" / "runs").glob("*/metrics.json"))
     assert len(runs) == 1
+
+
+def test_ffnn_trains_from_the_command_line_without_a_logger(tmp_path):
+    """`logger=none` with the default callbacks: the LR monitor, which refuses a Trainer
+    without a logger, is left out; the checkpoint callback still runs."""
+    env = {**os.environ, "IKML_ROOT": str(tmp_path)}
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ikml.train",
+            "model=ffnn",
+            "data=tiny",
+            "logger=none",
+            "trainer.max_epochs=1",
+            "model.hidden=[16,16]",
+            "trainer.enable_progress_bar=false",
+            "n_fitness_targets=200",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "ffnn: r2=" in proc.stdout
+    assert (tmp_path / "checkpoints" / "iiwa7" / "ffnn" / "lightning" / "last.ckpt").is_file()
+
+
+def test_callbacks_that_need_a_logger_are_left_out_only_without_one(root):
+    from omegaconf import OmegaConf
+
+    from ikml.train import _instantiate_dict
+
+    cfg = cfg_for(root, ["model=ffnn"])
+    with_logger = _instantiate_dict(cfg.callbacks, "callbacks", have_logger=True)
+    without = _instantiate_dict(cfg.callbacks, "callbacks", have_logger=False)
+    assert sorted(type(c).__name__ for c in with_logger) == [
+        "LearningRateMonitor",
+        "ModelCheckpoint",
+    ]
+    assert [type(c).__name__ for c in without] == ["ModelCheckpoint"]
+    assert "_needs_logger_" in cfg.callbacks.lr_monitor  # the config itself is left as it was
+    OmegaConf.update(cfg, "callbacks.lr_monitor._needs_logger_", "yes", force_add=True)
+    with pytest.raises(ValueError, match=r"callbacks\.lr_monitor\._needs_logger_"):
+        _instantiate_dict(cfg.callbacks, "callbacks", have_logger=False)

@@ -179,6 +179,248 @@ def test_out_of_range_tree_indices_are_refused(iiwa7, tmp_path):
         load_predictor(folder)
 
 
+def _crafted(robot, folder: Path, estimator, edit, predictor_cls=SklearnPredictor, **init):
+    """Fit ``estimator``, let ``edit`` tamper with the fitted one, and save it with every hash
+    recomputed (save_checkpoint does what a careful attacker would)."""
+    predictor = predictor_cls(estimator, **init) if estimator is not None else predictor_cls(**init)
+    predictor.fit(_data(robot), robot=robot)
+    edit(predictor.estimator)
+    save_checkpoint(predictor, folder, _meta(robot, predictor, predictor.name))
+    return folder
+
+
+def _tree_back_edge(est) -> None:
+    """Root and its left child both lead to that child: a cycle every walk enters."""
+    left, right = est.tree_.children_left, est.tree_.children_right
+    assert left[1] != -1  # node 1 is internal, so the leaf rule still holds
+    left[0] = right[0] = left[1] = right[1] = 1
+
+
+def test_a_tree_whose_children_point_back_is_refused_at_load(iiwa7, tmp_path):
+    from sklearn.tree import DecisionTreeRegressor
+
+    folder = _crafted(
+        iiwa7,
+        tmp_path / "tree",
+        DecisionTreeRegressor(max_depth=4, random_state=0),
+        _tree_back_edge,
+        name="tree",
+    )
+    with pytest.raises(ValueError, match=r"children_left.*after"):
+        load_predictor(folder)
+
+
+def test_a_tree_whose_nodes_share_a_child_is_refused_at_load(iiwa7, tmp_path):
+    from sklearn.tree import DecisionTreeRegressor
+
+    def share(est):
+        left, right = est.tree_.children_left, est.tree_.children_right
+        right[0] = left[0]  # two edges into node 1: not a tree any more
+
+    folder = _crafted(
+        iiwa7, tmp_path / "tree", DecisionTreeRegressor(max_depth=4, random_state=0), share,
+        name="tree",
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="one parent"):
+        load_predictor(folder)
+
+
+def test_the_compiled_tree_walk_is_bounded_by_the_depth():
+    """Second guard: even on a cyclic tree the compiled walk stops after max_depth steps
+    (in a subprocess: before the bound it never returned)."""
+    code = """
+import types
+import numpy as np
+from ikml.kernels.tree import tree_arrays, tree_predict
+
+tree = types.SimpleNamespace(
+    children_left=np.array([1, 1, -1], dtype=np.intp),
+    children_right=np.array([2, 1, -1], dtype=np.intp),
+    feature=np.array([0, 0, -2], dtype=np.intp),
+    threshold=np.array([1.0, 1.0, -2.0]),
+    value=np.zeros((3, 2, 1)),
+    max_depth=2,
+)
+zeros, ones = np.zeros(3), np.ones(3)
+arrays = tree_arrays(tree, zeros, ones, zeros[:2], ones[:2])
+print(tree_predict(np.array([[5.0, 0, 0]]), arrays))  # the right leaf: fine
+try:
+    tree_predict(np.zeros((1, 3)), arrays)
+except ValueError as exc:
+    print("refused:", exc)
+"""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "refused:" in proc.stdout and "max_depth" in proc.stdout
+
+
+def _knn(**kw):
+    from sklearn.neighbors import KNeighborsRegressor
+
+    return KNeighborsRegressor(n_neighbors=1, algorithm="kd_tree", **kw)
+
+
+def _set(**attrs):
+    def edit(est):
+        for name, value in attrs.items():
+            setattr(est, name, value(est) if callable(value) else value)
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    ("attrs", "field"),
+    [
+        ({"n_neighbors": 10**8}, "n_neighbors"),
+        ({"n_neighbors": 1e8}, "n_neighbors"),
+        ({"n_neighbors": -3}, "n_neighbors"),
+        ({"n_neighbors": 0}, "n_neighbors"),
+        ({"_y": lambda e: e._y[:-10]}, "_y"),
+        ({"_y": lambda e: e._y[:, :5]}, "_y"),
+        ({"_y": lambda e: e._y.astype(object)}, "_y"),
+        ({"_fit_X": lambda e: e._fit_X[:-10]}, "_fit_X"),
+        ({"_fit_X": lambda e: e._fit_X[:, :2]}, "_fit_X"),
+        ({"n_samples_fit_": 10**9}, "n_samples_fit_"),
+        ({"weights": "exec"}, "weights"),
+        ({"effective_metric_": "chebyshev"}, "effective_metric_"),
+    ],
+)
+def test_crafted_neighbour_models_are_refused_naming_the_field(iiwa7, tmp_path, attrs, field):
+    folder = _crafted(
+        iiwa7,
+        tmp_path / "knn",
+        _knn(),
+        _set(**attrs),
+        name="knn",
+        normalize_inputs=False,
+        normalize_outputs=False,
+    )
+    with pytest.raises(ValueError, match=field):
+        load_predictor(folder)
+
+
+def test_more_neighbours_than_fitted_rows_are_refused(iiwa7, tmp_path):
+    folder = _crafted(iiwa7, tmp_path / "knn", _knn(), _set(n_neighbors=251), name="knn")
+    with pytest.raises(ValueError, match=r"n_neighbors.*\[1, 250\]"):
+        load_predictor(folder)
+
+
+@pytest.mark.parametrize(
+    ("attrs", "field"),
+    [
+        ({"coef_": lambda e: e.coef_[:5]}, "coef_"),
+        ({"coef_": lambda e: np.zeros((7, 5))}, "coef_"),
+        ({"coef_": lambda e: e.coef_.astype(object)}, "coef_"),
+        ({"intercept_": lambda e: e.intercept_[:3]}, "intercept_"),
+        ({"n_features_in_": 9}, "n_features_in_"),
+    ],
+)
+def test_crafted_linear_models_are_refused_naming_the_field(iiwa7, tmp_path, attrs, field):
+    from sklearn.linear_model import LinearRegression
+
+    folder = _crafted(iiwa7, tmp_path / "lin", LinearRegression(), _set(**attrs), name="linear")
+    with pytest.raises(ValueError, match=field):
+        load_predictor(folder)
+
+
+@pytest.mark.parametrize(
+    ("step", "attrs", "field"),
+    [
+        (0, {"_max_degree": 400}, "PolynomialFeatures"),
+        (0, {"n_output_features_": 10**7}, "PolynomialFeatures"),
+        (0, {"degree": 400, "_max_degree": 400}, "degree"),
+        (1, {"coef_": lambda e: e.coef_[:, :4]}, "coef_"),
+    ],
+)
+def test_crafted_polynomial_models_are_refused_naming_the_field(
+    iiwa7, tmp_path, step, attrs, field
+):
+    from ikml.models.sklearn import PolynomialPredictor
+
+    def edit(pipeline):
+        _set(**attrs)(pipeline.steps[step][1])
+
+    folder = _crafted(iiwa7, tmp_path / "poly", None, edit, PolynomialPredictor, degree=3)
+    with pytest.raises(ValueError, match=field):
+        load_predictor(folder)
+
+
+def test_a_normaliser_of_the_wrong_length_is_refused(iiwa7, tmp_path):
+    folder = tmp_path / "linear"
+    _linear(iiwa7, folder)
+    meta = _read(folder)
+    meta["normalization"]["output"] = {"mean": [0.0] * 5, "std": [1.0] * 5}
+    meta["dof"] = 5  # consistent with itself, not with the fitted arrays nor the robot
+    _rehash(folder, meta)
+    with pytest.raises(ValueError, match="coef_"):
+        load_predictor(folder)
+    meta["normalization"]["output"] = {"mean": [0.0] * 7, "std": [1.0] * 7}
+    _rehash(folder, meta)
+    with pytest.raises(ValueError, match="dof"):
+        load_predictor(folder, robot=iiwa7)
+
+
+def test_resuming_from_a_pickle_payload_is_one_line_and_runs_nothing(tmp_path):
+    """``ckpt_path=last`` pointing at a pickle that would run code: refused before anything
+    runs, one line on stderr, exit status 2, and the payload never executes."""
+    import pickle
+
+    marker = tmp_path / "PWNED"
+    lightning_dir = tmp_path / "checkpoints" / "iiwa7" / "ffnn" / "lightning"
+    lightning_dir.mkdir(parents=True)
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    (lightning_dir / "last.ckpt").write_bytes(pickle.dumps({"state_dict": Payload()}))
+    env = {**os.environ, "IKML_ROOT": str(tmp_path), "PYTHONPATH": os.pathsep.join(sys.path)}
+    proc = subprocess.run(
+        [sys.executable, "-m", "ikml.train", "model=ffnn", "data=tiny", "ckpt_path=last"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr[-3000:]
+    assert lines[0].startswith("ikml.train: ckpt_path") and "last.ckpt" in lines[0]
+    assert not marker.exists()
+    assert not (tmp_path / "datasets").exists() and not (tmp_path / "outputs").exists()
+
+
+def test_a_pickle_payload_given_by_path_is_refused_too(tmp_path):
+    import pickle
+
+    bad = tmp_path / "resume.ckpt"
+    bad.write_bytes(pickle.dumps({"x": (os.system, ("true",))}))
+    from omegaconf import OmegaConf
+
+    from ikml.train import validate
+
+    cfg = OmegaConf.create(
+        {
+            "label": "ffnn",
+            "robot": {"name": "iiwa7"},
+            "data": dict(TINY),
+            "n_fitness_targets": 10,
+            "fitness_seed": 0,
+            "seed": 0,
+            "ckpt_path": str(bad),
+        }
+    )
+    with pytest.raises(ValueError, match=r"ckpt_path.*resume\.ckpt"):
+        validate(cfg)
+    cfg.ckpt_path = str(tmp_path / "missing.ckpt")
+    with pytest.raises(ValueError, match=r"ckpt_path.*missing\.ckpt"):
+        validate(cfg)
+
+
 def test_activation_is_a_closed_set_never_an_import(iiwa7, tmp_path):
     with pytest.raises(ValueError, match="activation must be one of"):
         FFNNPredictor(name="x", hidden=[8], activation="os.system")

@@ -1,4 +1,4 @@
-# Only the resumable checkpoints (for logger=none runs: the lr monitor needs a logger).
+# Only the resumable checkpoints, no learning-rate monitor.
 defaults:
   - default
   - _self_

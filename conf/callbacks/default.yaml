@@ -10,4 +10,5 @@ model_checkpoint:
   auto_insert_metric_name: false
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
+  _needs_logger_: true      # left out of logger=none runs (it refuses a Trainer without one)
   logging_interval: epoch

@@ -15,7 +15,10 @@ and upserts the model's row of ``${paths.log_dir}/table4.csv``.
 
 from __future__ import annotations
 
+import copy
 import logging
+import pickle
+import re
 import resource
 import time
 from datetime import datetime, timezone
@@ -24,13 +27,18 @@ from typing import Any
 
 import hydra
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
-import ikml
 from ikml import cli
 from ikml.config import build, get_int
 from ikml.files import upsert_csv, write_json_atomic
-from ikml.models.base import Predictor, TrainData, input_kind, save_checkpoint
+from ikml.models.base import (
+    Predictor,
+    TrainData,
+    check_resume_checkpoint,
+    input_kind,
+    save_checkpoint,
+)
 from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot, load_robot
 from ikml.tables.table4 import TABLE4_COLUMNS, fitness_mm, fitness_targets, regression_metrics
@@ -56,15 +64,51 @@ def upsert_table4(path: Path, row: dict[str, Any]) -> None:
     upsert_csv(path, row, key=("robot", "model"), columns=TABLE4_COLUMNS)
 
 
-def _instantiate_dict(node: DictConfig | None, what: str) -> list[Any]:
-    """Every entry of a group like ``callbacks``/``logger`` that has a ``_target_``."""
-    if not node:
+# a callback entry marked with this key only runs beside a logger (Lightning's LR monitor
+# refuses a Trainer without one): it is left out of logger=none runs
+_NEEDS_LOGGER = "_needs_logger_"
+# the names Lightning's ModelCheckpoint gives its last checkpoints (last.ckpt, last-v1.ckpt)
+_LAST_CKPT = re.compile(r"last(-v?\d+)?\.ckpt")
+
+
+def _instantiate_dict(node: DictConfig | None, what: str, have_logger: bool = True) -> list[Any]:
+    """Every entry of a group like ``callbacks``/``logger`` that has a ``_target_``; without
+    a logger, not the entries marked ``_needs_logger_: true``."""
+    built = []
+    for key, entry in (node or {}).items():
+        if not (isinstance(entry, DictConfig) and "_target_" in entry):
+            continue
+        entry = copy.deepcopy(entry)  # keeps its parent: interpolations still resolve
+        with open_dict(entry):
+            needs_logger = entry.pop(_NEEDS_LOGGER, False)
+        if needs_logger is not True and needs_logger is not False:
+            raise ValueError(f"{what}.{key}.{_NEEDS_LOGGER} must be true or false")
+        if have_logger or not needs_logger:
+            built.append(build(entry, f"{what}.{key}"))
+    return built
+
+
+def _resume_files(cfg: DictConfig) -> list[Path]:
+    """The files ``ckpt_path`` may resume from: the file it names, or for ``last`` every last
+    checkpoint in the callbacks' ``dirpath`` folders (Lightning takes the newest)."""
+    ckpt_path = OmegaConf.select(cfg, "ckpt_path", default=None)
+    if ckpt_path is None:
         return []
-    return [
-        build(v, f"{what}.{k}")
-        for k, v in node.items()
-        if isinstance(v, DictConfig) and "_target_" in v
-    ]
+    if not isinstance(ckpt_path, str) or not ckpt_path:
+        raise ValueError(f"ckpt_path must be null, 'last' or a .ckpt file, got {ckpt_path!r}")
+    if ckpt_path != "last":
+        if not Path(ckpt_path).is_file():
+            raise ValueError(f"ckpt_path={ckpt_path}: no such checkpoint file")
+        return [Path(ckpt_path)]
+    files = []
+    for entry in (OmegaConf.select(cfg, "callbacks", default=None) or {}).values():
+        try:
+            dirpath = OmegaConf.select(entry, "dirpath", default=None)
+        except Exception:  # resolves only inside the Hydra run, where train() checks again
+            continue
+        if isinstance(dirpath, str) and Path(dirpath).is_dir():
+            files += sorted(p for p in Path(dirpath).iterdir() if _LAST_CKPT.fullmatch(p.name))
+    return files
 
 
 def validate(cfg: DictConfig) -> None:
@@ -77,6 +121,11 @@ def validate(cfg: DictConfig) -> None:
     get_int(cfg, "n_fitness_targets", 1)
     get_int(cfg, "fitness_seed", 0)
     get_int(cfg, "seed", 0)
+    for path in _resume_files(cfg):
+        try:
+            check_resume_checkpoint(path)
+        except ValueError as exc:
+            raise ValueError(f"ckpt_path={cfg.ckpt_path}: {exc}") from None
 
 
 def _inference_time_s(predictor: Predictor, targets: torch.Tensor, repeats: int = 3) -> float:
@@ -88,6 +137,15 @@ def _inference_time_s(predictor: Predictor, targets: torch.Tensor, repeats: int 
         predictor.predict(targets)
         times.append(time.perf_counter() - start)
     return min(times)
+
+
+def _ikml_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ikml")
+    except PackageNotFoundError:  # run from a source tree, not installed
+        return "unknown"
 
 
 def _peak_rss_mb() -> float:
@@ -121,7 +179,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     data = TrainData(ds.pos_train, ds.q_train, ds.pos_test, ds.q_test)
 
     loggers = _instantiate_dict(cfg.get("logger"), "logger")
-    callbacks = _instantiate_dict(cfg.get("callbacks"), "callbacks")
+    callbacks = _instantiate_dict(cfg.get("callbacks"), "callbacks", have_logger=bool(loggers))
     trainer = build(cfg.trainer, "trainer", callbacks=callbacks, logger=loggers or False)
 
     save_dir = Path(cfg.save_dir)
@@ -133,9 +191,16 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         data.pos_val.shape[0],
     )
     start = time.perf_counter()
-    facts = predictor.fit(
-        data, robot=robot, trainer=trainer, ckpt_path=cfg.get("ckpt_path"), seed=int(cfg.seed)
-    )
+    try:
+        facts = predictor.fit(
+            data, robot=robot, trainer=trainer, ckpt_path=cfg.get("ckpt_path"), seed=int(cfg.seed)
+        )
+    except pickle.UnpicklingError as exc:  # replaced after validate checked it: still refused
+        why = " ".join(str(exc).partition("WeightsUnpickler error:")[2].split()[:12])
+        raise ValueError(
+            f"ckpt_path={cfg.get('ckpt_path')}: not a plain-tensor checkpoint ({why}); "
+            "refusing to resume from it"
+        ) from None
     train_time_s = time.perf_counter() - start
     if not trainer.is_global_zero:
         return {}  # data-parallel runs evaluate and save once, on rank 0
@@ -148,7 +213,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     metrics.update({k: v for k, v in facts.items() if isinstance(v, int | float)})
 
     meta = {
-        "ikml_version": ikml.__version__,
+        "ikml_version": _ikml_version(),
         "name": str(cfg.label),
         "kind": predictor.kind,
         "inputs": input_kind(predictor),

@@ -19,7 +19,9 @@ import hashlib
 import json
 import math
 import os
+import pickle
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -38,6 +40,7 @@ __all__ = [
     "Predictor",
     "TrainData",
     "check_input_kind",
+    "check_resume_checkpoint",
     "content_sha256",
     "input_features",
     "input_kind",
@@ -341,11 +344,13 @@ def _check_integrity(folder: Path, meta: dict[str, Any]) -> Path:
 
 
 def check_robot(meta: dict[str, Any], robot: Robot, where: str) -> None:
-    """ValueError unless the checkpoint was trained on ``robot`` (same kinematic hash)."""
-    if meta.get("robot_hash") != robot.hash:
+    """ValueError unless the checkpoint was trained on ``robot`` (same kinematic hash and, when
+    recorded, the same number of joints)."""
+    if meta.get("robot_hash") != robot.hash or meta.get("dof", robot.dof) != robot.dof:
         raise ValueError(
             f"checkpoint {where} was trained on robot {meta.get('robot')!r} "
-            f"(hash {meta.get('robot_hash')}), not on {robot.name!r} (hash {robot.hash}); "
+            f"(hash {meta.get('robot_hash')}, dof {meta.get('dof')}), not on {robot.name!r} "
+            f"(hash {robot.hash}, dof {robot.dof}); "
             f"train one for this robot with `python -m ikml.train robot={robot.name} "
             f"model={meta.get('name', meta.get('kind'))}`"
         )
@@ -391,6 +396,28 @@ def load_predictor(path: str | os.PathLike, robot: Robot | str | None = None) ->
             f"corrupt checkpoint {folder}: {type(exc).__name__}: {exc}; {_train_hint(folder)}"
         ) from exc
     return predictor
+
+
+def check_resume_checkpoint(path: str | os.PathLike) -> None:
+    """ValueError unless the Lightning checkpoint at ``path`` loads with torch's weights-only
+    unpickler (tensors, numbers, strings and containers only): a resumed run reads it whole,
+    and a pickle that names a function would otherwise be code."""
+    path = Path(path)
+    try:
+        with warnings.catch_warnings():
+            # torch warns about the pickle protocol of any non-torch pickle; the refusal says it
+            warnings.simplefilter("ignore")
+            torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # torch's message is a paragraph; its cause is the line after "WeightsUnpickler error:"
+        why = str(exc).partition("WeightsUnpickler error:")[2].strip().split("\n")[0]
+        raise ValueError(
+            f"{path} is not a plain-tensor checkpoint (torch's weights-only unpickler: "
+            f"{why or 'refused'}); refusing to resume from it"
+        ) from None
+    except Exception as exc:  # unreadable, truncated, not a zip: none is resumed from
+        msg = " ".join(str(exc).split())[:200]
+        raise ValueError(f"{path} is not a readable checkpoint: {msg}") from None
 
 
 # ---------------------------------------------------------------------------- saving

@@ -6,8 +6,10 @@ One adapter class wraps the multi-output scikit-learn regressors the configs bui
 Saved models are ``skops`` files, read as data: before anything is constructed, every type and
 node kind in the file must be on `SKOPS_ALLOWLIST` for its top-level estimator (exact names, not
 module prefixes), and the uncompressed size is bounded. After loading, the index arrays sklearn
-walks without bounds checks (tree nodes, KD-tree indices) are checked. Trusting another estimator
-is a code change: add its exact types to `SKOPS_ALLOWLIST`.
+walks without bounds checks (tree nodes, KD-tree indices) and the shapes it allocates from
+(neighbour counts, coefficients, polynomial features) are checked against each other and the
+checkpoint's input kind and dof. Trusting another estimator is a code change: add its exact types
+to `SKOPS_ALLOWLIST` and the check of its fitted state to `_FITTED_CHECKS`.
 """
 
 from __future__ import annotations
@@ -153,40 +155,168 @@ def audit_skops(file: Path) -> list[str]:
     return sorted(untrusted)
 
 
+_MAX_NEIGHBORS = 1024  # each neighbour costs B x dof floats per call; 1 is what ikml trains
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, np.ndarray):
+        return f"a {value.dtype} array of shape {value.shape}"
+    return f"{type(value).__name__} {value!r}"[:120]
+
+
+def _array(value: Any, field: str, shape: tuple[int | None, ...], kinds: str) -> np.ndarray:
+    """``value`` if it is an ndarray of ``shape`` (None: any length) whose dtype kind is in
+    ``kinds`` ("f" float, "i" signed integer); ValueError naming ``field`` otherwise."""
+    ok = (
+        isinstance(value, np.ndarray)
+        and value.dtype.kind in kinds
+        and value.ndim == len(shape)
+        and all(want is None or want == got for want, got in zip(shape, value.shape, strict=True))
+    )
+    if not ok:
+        want = ", ".join("M" if n is None else str(n) for n in shape)
+        raise ValueError(
+            f"{field} must be a {'float' if kinds == 'f' else 'integer'} array of shape "
+            f"({want}), got {_describe(value)}"
+        )
+    return value
+
+
+def _equal(value: Any, expected: Any, field: str, source: str) -> None:
+    """ValueError naming ``field`` unless ``value`` is ``expected`` (same type and value);
+    ``source`` says where the expected value comes from."""
+    if type(value) is not type(expected) or value != expected:
+        raise ValueError(f"{field} is {_describe(value)}, expected {expected!r} ({source})")
+
+
+def _check_tree(est: Any, n_in: int, n_out: int) -> None:
+    """A decision tree's node arrays (sklearn's Cython walk and `ikml.kernels.tree` follow them
+    unchecked): every child comes after its node, so no walk can loop, and every index fits."""
+    tree = est.tree_
+    n = bounded_int(int(tree.node_count), "tree_.node_count", 1, 1 << 40)
+    left = _array(tree.children_left, "tree_.children_left", (n,), "i")
+    right = _array(tree.children_right, "tree_.children_right", (n,), "i")
+    feature = _array(tree.feature, "tree_.feature", (n,), "i")
+    _array(tree.threshold, "tree_.threshold", (n,), "f")
+    _array(tree.value, "tree_.value", (n, n_out, 1), "f")
+    leaf = left == -1
+    if ((right == -1) != leaf).any():
+        node = int(np.argmax((right == -1) != leaf))
+        raise ValueError(f"decision tree node {node} has one child (tree_.children_right)")
+    node_ids = np.arange(n)
+    for field, child in (("children_left", left), ("children_right", right)):
+        bad = ~leaf & ((child <= node_ids) | (child >= n))
+        if bad.any():
+            node = int(np.argmax(bad))
+            raise ValueError(
+                f"decision tree tree_.{field}[{node}] = {int(child[node])} is out of range: a "
+                f"child must come after its node and before node_count ({n})"
+            )
+    parents = np.bincount(np.concatenate([left[~leaf], right[~leaf]]), minlength=n)
+    if parents[0] != 0 or (parents[1:] != 1).any():
+        raise ValueError("decision tree: every node but the root must have exactly one parent")
+    bad = ~leaf & ((feature < 0) | (feature >= n_in))
+    if bad.any():
+        raise ValueError(f"decision tree tree_.feature indices out of range [0, {n_in})")
+    bounded_int(int(tree.max_depth), "tree_.max_depth", 0, n - 1)
+    _equal(int(tree.n_features), n_in, "tree_.n_features", "the input kind")
+    _equal(int(tree.n_outputs), n_out, "tree_.n_outputs", "the robot's dof")
+    _equal(getattr(est, "n_features_in_", None), n_in, "n_features_in_", "the input kind")
+    _equal(getattr(est, "n_outputs_", None), n_out, "n_outputs_", "the robot's dof")
+
+
+def _check_neighbours(est: Any, n_in: int, n_out: int) -> None:
+    """A nearest-neighbour model: the fitted rows and their joints agree in length and width,
+    the neighbour count fits them, and the search index points inside them."""
+    fit_x = _array(getattr(est, "_fit_X", None), "_fit_X", (None, n_in), "f")
+    m = fit_x.shape[0]
+    if m == 0:
+        raise ValueError("_fit_X holds no rows")
+    fit_y = _array(getattr(est, "_y", None), "_y", (None, n_out), "f")
+    if fit_y.shape[0] != m:
+        raise ValueError(f"_fit_X has {m} rows and _y {fit_y.shape[0]}: one target row each")
+    _equal(getattr(est, "n_samples_fit_", None), m, "n_samples_fit_", "_fit_X's row count")
+    _equal(getattr(est, "n_features_in_", None), n_in, "n_features_in_", "the input kind")
+    bounded_int(getattr(est, "n_neighbors", None), "n_neighbors", 1, min(m, _MAX_NEIGHBORS))
+    if getattr(est, "weights", None) not in ("uniform", "distance"):
+        raise ValueError(f"weights must be 'uniform' or 'distance', got {_describe(est.weights)}")
+    # the fast path searches a Euclidean cKDTree, whatever the file says
+    _equal(
+        getattr(est, "effective_metric_", None), "euclidean", "effective_metric_", "ikml's search"
+    )
+    method = getattr(est, "_fit_method", None)
+    if method not in ("kd_tree", "ball_tree", "brute"):
+        raise ValueError(f"_fit_method must be kd_tree, ball_tree or brute, got {method!r}")
+    index = getattr(est, "_tree", None)
+    if method == "brute":
+        return
+    if not hasattr(index, "get_arrays"):
+        raise ValueError(f"_tree must be the {method} index, got {_describe(index)}")
+    data, idx, node_data, _ = index.get_arrays()
+    _array(data, "_tree data", (m, n_in), "f")
+    _array(idx, "_tree idx_array", (m,), "i")
+    starts, ends = node_data["idx_start"], node_data["idx_end"]
+    ok = bool(((idx >= 0) & (idx < m)).all()) and bool(
+        ((starts >= 0) & (starts <= ends) & (ends <= m)).all()
+    )
+    if not ok:
+        raise ValueError("neighbour index arrays are inconsistent (indices out of range)")
+
+
+def _check_linear(est: Any, n_in: int, n_out: int) -> None:
+    """A least-squares fit: coefficients (n_out, n_in) and intercepts (n_out,)."""
+    _array(getattr(est, "coef_", None), "coef_", (n_out, n_in), "f")
+    _array(getattr(est, "intercept_", None), "intercept_", (n_out,), "f")
+    _equal(getattr(est, "n_features_in_", None), n_in, "n_features_in_", "the input kind")
+
+
+def _check_polynomial(est: Any, n_in: int, n_out: int) -> None:
+    """Polynomial features then least squares: the features' fitted state is the one fitting
+    its degree gives (it sizes the (B, features) array transform allocates), and the
+    coefficients match the feature count."""
+    from sklearn.linear_model import LinearRegression
+    from sklearn.preprocessing import PolynomialFeatures
+
+    steps = [step for _, step in est.steps]
+    if [type(s) for s in steps] != [PolynomialFeatures, LinearRegression]:
+        raise ValueError(
+            f"pipeline steps must be [PolynomialFeatures, LinearRegression], got "
+            f"{[type(s).__name__ for s in steps]}"
+        )
+    poly, linear = steps
+    degree = bounded_int(poly.degree, "PolynomialFeatures.degree", 1, _MAX_POLY_DEGREE)
+    flags = {}
+    for flag in ("interaction_only", "include_bias"):
+        flags[flag] = getattr(poly, flag, None)
+        if not isinstance(flags[flag], bool):
+            raise ValueError(f"PolynomialFeatures.{flag} must be a bool, got {flags[flag]!r}")
+    fitted = PolynomialFeatures(degree, **flags).fit(np.zeros((1, n_in)))
+    for attr in ("n_features_in_", "_min_degree", "_max_degree", "n_output_features_"):
+        _equal(
+            getattr(poly, attr, None),
+            getattr(fitted, attr),
+            f"PolynomialFeatures.{attr}",
+            f"degree {degree} on {n_in} inputs",
+        )
+    if getattr(poly, "_n_out_full", None) != fitted._n_out_full:
+        raise ValueError(f"PolynomialFeatures._n_out_full disagrees with degree {degree}")
+    _check_linear(linear, fitted.n_output_features_, n_out)
+
+
+# allowlisted top-level estimator type -> the check of its fitted state; a load runs it
+_FITTED_CHECKS = {
+    _LINEAR: _check_linear,
+    "sklearn.pipeline.Pipeline": _check_polynomial,
+    "sklearn.tree._classes.DecisionTreeRegressor": _check_tree,
+    "sklearn.neighbors._regression.KNeighborsRegressor": _check_neighbours,
+}
+
+
 def _check_fitted_arrays(estimator: Any, n_out: int, n_in: int = 3) -> None:
-    """The index arrays sklearn's C code follows unchecked must point inside their arrays;
-    ``n_in`` features (3 for positions, 9 for poses), ``n_out`` joints."""
-    final = estimator.steps[-1][1] if hasattr(estimator, "steps") else estimator
-    tree = getattr(final, "tree_", None)
-    if tree is not None:
-        n = int(tree.node_count)
-        left, right, feature = tree.children_left, tree.children_right, tree.feature
-        leaf = left == -1
-        ok = (
-            left.shape == right.shape == feature.shape == (n,)
-            and bool(((left >= 1) & (left < n) | leaf).all())
-            and bool(((right >= 1) & (right < n) | leaf).all())
-            and bool(((right == -1) == leaf).all())
-            and bool(((feature >= 0) & (feature < int(tree.n_features)) | leaf).all())
-            and tree.value.shape[:2] == (n, n_out)
-            and int(tree.n_features) == n_in
-        )
-        if not ok:
-            raise ValueError("decision tree arrays are inconsistent (indices out of range)")
-    index = getattr(final, "_tree", None)
-    if index is not None and hasattr(index, "get_arrays"):
-        data, idx, node_data, _ = index.get_arrays()
-        m = data.shape[0]
-        starts, ends = node_data["idx_start"], node_data["idx_end"]
-        ok = (
-            idx.shape == (m,)
-            and bool(((idx >= 0) & (idx < m)).all())
-            and bool(((starts >= 0) & (starts <= ends) & (ends <= m)).all())
-            and data.ndim == 2
-            and data.shape[1] == n_in
-        )
-        if not ok:
-            raise ValueError("neighbour index arrays are inconsistent (indices out of range)")
+    """The fitted state sklearn's C code (and ikml's fast paths) follow unchecked must agree
+    with itself and with the checkpoint: ``n_in`` features (3 for positions, 9 for poses),
+    ``n_out`` joints. ValueError naming the field otherwise."""
+    _FITTED_CHECKS[_type_name(type(estimator))](estimator, n_in, n_out)
 
 
 def _estimator_facts(est: Any) -> dict[str, Any]:
@@ -466,8 +596,11 @@ class SklearnPredictor:
                 f"checkpoint {folder}: {file.name} holds a {top}, meta.json says "
                 f"{meta.get('estimator')}"
             )
-        _check_fitted_arrays(estimator, out_norm.mean.shape[0], INPUT_KINDS[inputs])
-        obj = cls._restore(estimator, dict(meta["init"]))
+        try:
+            _check_fitted_arrays(estimator, out_norm.mean.shape[0], INPUT_KINDS[inputs])
+            obj = cls._restore(estimator, dict(meta["init"]))
+        except ValueError as exc:
+            raise ValueError(f"checkpoint {folder}: {file.name}: {exc}") from exc
         obj.in_norm, obj.out_norm = in_norm, out_norm
         obj.meta = dict(meta)
         return obj
@@ -479,21 +612,11 @@ class PolynomialPredictor(SklearnPredictor):
     Args:
         degree: the polynomial degree (the paper's 8; Appendix 1 sweeps 4-10). Degree d on 3
             inputs has C(d + 3, 3) features (165 at d = 8).
-        name, normalize_inputs, normalize_outputs, inputs, rot_scale_m, search_eps: as
-            `SklearnPredictor`.
+        name: the model's config name.
+        **options: the other `SklearnPredictor` options (``kind``, ``normalize_inputs``, ...).
     """
 
-    def __init__(
-        self,
-        degree: int = 8,
-        name: str = "poly",
-        kind: str = "sklearn",
-        normalize_inputs: bool = True,
-        normalize_outputs: bool = True,
-        inputs: str = "position",
-        rot_scale_m: float = 1.0,
-        search_eps: float = 0.0,
-    ) -> None:
+    def __init__(self, degree: int = 8, name: str = "poly", **options: Any) -> None:
         from sklearn.linear_model import LinearRegression
         from sklearn.pipeline import make_pipeline
         from sklearn.preprocessing import PolynomialFeatures
@@ -503,10 +626,7 @@ class PolynomialPredictor(SklearnPredictor):
         estimator = make_pipeline(
             PolynomialFeatures(self.degree, include_bias=False), LinearRegression()
         )
-        super().__init__(
-            estimator, name, kind, normalize_inputs, normalize_outputs, inputs, rot_scale_m,
-            search_eps,
-        )  # fmt: skip
+        super().__init__(estimator, name, **options)
 
     def save(self, folder: Path) -> dict[str, Any]:
         out = super().save(folder)
@@ -516,5 +636,7 @@ class PolynomialPredictor(SklearnPredictor):
     @classmethod
     def _restore(cls, estimator: Any, init: dict[str, Any]) -> PolynomialPredictor:
         obj = cls(**init)
+        degree = estimator.steps[0][1].degree
+        _equal(degree, obj.degree, "PolynomialFeatures.degree", "meta.json's init.degree")
         obj.estimator = estimator
         return obj
