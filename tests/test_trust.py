@@ -348,6 +348,23 @@ def test_crafted_polynomial_models_are_refused_naming_the_field(
         load_predictor(folder)
 
 
+def test_a_polynomial_degree_other_than_the_pipelines_is_refused(iiwa7, tmp_path):
+    from ikml.models.sklearn import PolynomialPredictor
+
+    folder = _crafted(iiwa7, tmp_path / "poly", None, lambda _: None, PolynomialPredictor, degree=3)
+    meta = _read(folder)
+    meta["init"]["degree"] = 4
+    _rehash(folder, meta)
+    with pytest.raises(ValueError, match=r"degree.*init\.degree"):
+        load_predictor(folder)
+
+
+def test_every_allowlisted_estimator_has_a_check_of_its_fitted_state():
+    from ikml.models.sklearn import _FITTED_CHECKS, SKOPS_ALLOWLIST
+
+    assert set(_FITTED_CHECKS) == set(SKOPS_ALLOWLIST)
+
+
 def test_a_normaliser_of_the_wrong_length_is_refused(iiwa7, tmp_path):
     folder = tmp_path / "linear"
     _linear(iiwa7, folder)
@@ -392,6 +409,46 @@ def test_resuming_from_a_pickle_payload_is_one_line_and_runs_nothing(tmp_path):
     assert lines[0].startswith("ikml.train: ckpt_path") and "last.ckpt" in lines[0]
     assert not marker.exists()
     assert not (tmp_path / "datasets").exists() and not (tmp_path / "outputs").exists()
+
+
+def test_a_payload_planted_after_the_check_is_still_one_valueerror(tmp_path, monkeypatch):
+    """The race: the file is replaced between validate and the fit. Lightning's weights-only
+    load refuses it, and train() turns that into a ValueError naming ckpt_path."""
+    import pickle
+
+    from hydra import compose, initialize_config_dir
+
+    import ikml.train as train_mod
+    from ikml.registry import conf_dir
+
+    marker = tmp_path / "PWNED"
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    with initialize_config_dir(str(conf_dir()), version_base="1.3"):
+        cfg = compose(
+            "train",
+            overrides=[
+                "model=ffnn",
+                "model.hidden=[8,8]",
+                "data=tiny",
+                "logger=none",
+                "ckpt_path=last",
+                f"paths.root_dir={tmp_path}",
+                f"paths.output_dir={tmp_path}/out",
+                "trainer.enable_progress_bar=false",
+                "trainer.enable_model_summary=false",
+            ],
+        )
+    last = Path(cfg.callbacks.model_checkpoint.dirpath) / "last.ckpt"
+    last.parent.mkdir(parents=True)
+    last.write_bytes(pickle.dumps({"state_dict": Payload()}))
+    monkeypatch.setattr(train_mod, "_check_resume_files", lambda cfg: None)
+    with pytest.raises(ValueError, match="ckpt_path=last: not a plain-tensor checkpoint"):
+        train_mod.train(cfg)
+    assert not marker.exists()
 
 
 def test_a_pickle_payload_given_by_path_is_refused_too(tmp_path):

@@ -18,7 +18,6 @@ from __future__ import annotations
 import copy
 import logging
 import pickle
-import re
 import resource
 import time
 from datetime import datetime, timezone
@@ -67,8 +66,6 @@ def upsert_table4(path: Path, row: dict[str, Any]) -> None:
 # a callback entry marked with this key only runs beside a logger (Lightning's LR monitor
 # refuses a Trainer without one): it is left out of logger=none runs
 _NEEDS_LOGGER = "_needs_logger_"
-# the names Lightning's ModelCheckpoint gives its last checkpoints (last.ckpt, last-v1.ckpt)
-_LAST_CKPT = re.compile(r"last(-v?\d+)?\.ckpt")
 
 
 def _instantiate_dict(node: DictConfig | None, what: str, have_logger: bool = True) -> list[Any]:
@@ -102,13 +99,26 @@ def _resume_files(cfg: DictConfig) -> list[Path]:
         return [Path(ckpt_path)]
     files = []
     for entry in (OmegaConf.select(cfg, "callbacks", default=None) or {}).values():
+        if not isinstance(entry, DictConfig):
+            continue
         try:
             dirpath = OmegaConf.select(entry, "dirpath", default=None)
         except Exception:  # resolves only inside the Hydra run, where train() checks again
             continue
         if isinstance(dirpath, str) and Path(dirpath).is_dir():
-            files += sorted(p for p in Path(dirpath).iterdir() if _LAST_CKPT.fullmatch(p.name))
+            # Lightning's rule for a last checkpoint: a .ckpt whose name starts with "last"
+            found = (p for p in Path(dirpath).iterdir() if p.suffix == ".ckpt")
+            files += sorted(p for p in found if p.stem.startswith("last"))
     return files
+
+
+def _check_resume_files(cfg: DictConfig) -> None:
+    """ValueError naming ``ckpt_path`` unless every file it may resume from is plain tensors."""
+    for path in _resume_files(cfg):
+        try:
+            check_resume_checkpoint(path)
+        except ValueError as exc:
+            raise ValueError(f"ckpt_path={cfg.ckpt_path}: {exc}") from None
 
 
 def validate(cfg: DictConfig) -> None:
@@ -121,11 +131,7 @@ def validate(cfg: DictConfig) -> None:
     get_int(cfg, "n_fitness_targets", 1)
     get_int(cfg, "fitness_seed", 0)
     get_int(cfg, "seed", 0)
-    for path in _resume_files(cfg):
-        try:
-            check_resume_checkpoint(path)
-        except ValueError as exc:
-            raise ValueError(f"ckpt_path={cfg.ckpt_path}: {exc}") from None
+    _check_resume_files(cfg)
 
 
 def _inference_time_s(predictor: Predictor, targets: torch.Tensor, repeats: int = 3) -> float:
@@ -195,12 +201,9 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         facts = predictor.fit(
             data, robot=robot, trainer=trainer, ckpt_path=cfg.get("ckpt_path"), seed=int(cfg.seed)
         )
-    except pickle.UnpicklingError as exc:  # replaced after validate checked it: still refused
-        why = " ".join(str(exc).partition("WeightsUnpickler error:")[2].split()[:12])
-        raise ValueError(
-            f"ckpt_path={cfg.get('ckpt_path')}: not a plain-tensor checkpoint ({why}); "
-            "refusing to resume from it"
-        ) from None
+    except pickle.UnpicklingError:  # a file replaced after validate: Lightning refused it
+        _check_resume_files(cfg)  # names it
+        raise ValueError(f"ckpt_path={cfg.ckpt_path}: not a plain-tensor checkpoint") from None
     train_time_s = time.perf_counter() - start
     if not trainer.is_global_zero:
         return {}  # data-parallel runs evaluate and save once, on rank 0
