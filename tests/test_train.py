@@ -197,24 +197,21 @@ def test_ffnn_resumes_from_the_last_lightning_checkpoint(root):
     assert metrics["global_steps"] == 2 * m1["global_steps"] > 0
 
 
-def test_entry_point_runs_under_hydra(tmp_path):
-    env = {**os.environ, "IKML_ROOT": str(tmp_path)}
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "ikml.train",
-            "model=linear",
-            "data=tiny",
-            "n_fitness_targets=500",
-            "logger=none",
-            "callbacks=none",
-        ],
-        cwd=tmp_path,
-        env=env,
+def run_train(root: Path, *overrides: str) -> subprocess.CompletedProcess:
+    """``python -m ikml.train data=tiny <overrides>`` with ``root`` as $IKML_ROOT and cwd."""
+    return subprocess.run(
+        [sys.executable, "-m", "ikml.train", "data=tiny", *overrides],
+        cwd=root,
+        env={**os.environ, "IKML_ROOT": str(root)},
         capture_output=True,
         text=True,
         timeout=300,
+    )
+
+
+def test_entry_point_runs_under_hydra(tmp_path):
+    proc = run_train(
+        tmp_path, "model=linear", "n_fitness_targets=500", "logger=none", "callbacks=none"
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "linear: r2=" in proc.stdout
@@ -226,25 +223,15 @@ def test_entry_point_runs_under_hydra(tmp_path):
 def test_ffnn_trains_from_the_command_line_without_a_logger(tmp_path):
     """`logger=none` with the default callbacks: the LR monitor, which refuses a Trainer
     without a logger, is left out; the checkpoint callback still runs."""
-    env = {**os.environ, "IKML_ROOT": str(tmp_path)}
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "ikml.train",
-            "model=ffnn",
-            "data=tiny",
-            "logger=none",
-            "trainer.max_epochs=1",
-            "model.hidden=[16,16]",
-            "trainer.enable_progress_bar=false",
-            "n_fitness_targets=200",
-        ],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
+    # that command line, made small
+    proc = run_train(
+        tmp_path,
+        "model=ffnn",
+        "logger=none",
+        "trainer.max_epochs=1",
+        "model.hidden=[16,16]",
+        "trainer.enable_progress_bar=false",
+        "n_fitness_targets=200",
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "ffnn: r2=" in proc.stdout

@@ -290,16 +290,16 @@ def _check_polynomial(est: Any, n_in: int, n_out: int) -> None:
         flags[flag] = getattr(poly, flag, None)
         if not isinstance(flags[flag], bool):
             raise ValueError(f"PolynomialFeatures.{flag} must be a bool, got {flags[flag]!r}")
-    fitted = PolynomialFeatures(degree, **flags).fit(np.zeros((1, n_in)))
-    for attr in ("n_features_in_", "_min_degree", "_max_degree", "n_output_features_"):
+    if getattr(poly, "order", None) not in ("C", "F"):
+        raise ValueError(f"PolynomialFeatures.order must be 'C' or 'F', got {poly.order!r}")
+    fitted = PolynomialFeatures(degree, order=poly.order, **flags).fit(np.zeros((1, n_in)))
+    for attr, expected in vars(fitted).items():  # whatever this sklearn's fit sets
         _equal(
             getattr(poly, attr, None),
-            getattr(fitted, attr),
+            expected,
             f"PolynomialFeatures.{attr}",
             f"degree {degree} on {n_in} inputs",
         )
-    if getattr(poly, "_n_out_full", None) != fitted._n_out_full:
-        raise ValueError(f"PolynomialFeatures._n_out_full disagrees with degree {degree}")
     _check_linear(linear, fitted.n_output_features_, n_out)
 
 
