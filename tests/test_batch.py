@@ -435,3 +435,136 @@ def test_ray_engine_on_two_workers_gives_the_local_results(tmp_path, targets):
         assert np.array_equal(
             np.load(tmp_path / "ray" / f"{key}.npy"), np.load(tmp_path / "local" / f"{key}.npy")
         ), key
+
+
+# ------------------------------------------------------------------ chunks prove their place
+TAMPER = ["solver=lm", "solver.retries=[]", "batch.chunk_size=300", "batch.keep_chunks=true"]
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory, targets) -> tuple[Path, Path]:
+    """(input, output) of an untouched run: 900 rows in 3 chunks of 300, chunks kept."""
+    root = tmp_path_factory.mktemp("clean")
+    np.save(root / "t.npy", targets[:900])
+    run_batch(cfg_for(f"batch.input={root / 't.npy'}", f"batch.output={root / 'out'}", *TAMPER))
+    return root / "t.npy", root / "out"
+
+
+def as_if_killed(src: Path, dst: Path) -> Path:
+    """A copy of the finished output ``src`` in the state a kill before assembly leaves."""
+    import shutil
+
+    shutil.copytree(src, dst)
+    record = json.loads((dst / "batch.json").read_text())
+    (dst / "batch.json").write_text(json.dumps({**record, "complete": False}))
+    for name in (*OUTPUTS, "summary"):
+        for p in dst.glob(f"{name}.*"):
+            p.unlink()
+    return dst
+
+
+def chunk_file(out: Path, index: int) -> Path:
+    return out / "chunks" / f"{index:08d}.npz"
+
+
+def rerun_matches_clean(path: Path, out: Path, clean_out: Path, iiwa7, resumed: int) -> None:
+    """Rerun into ``out``: the outputs are the clean run's, every row marked solved is solved."""
+    summary = run_batch(cfg_for(f"batch.input={path}", f"batch.output={out}", *TAMPER))
+    got, ref = load_outputs(out), load_outputs(clean_out)
+    t = np.load(path)
+    err_mm = np.linalg.norm(iiwa7.fk(torch.from_numpy(got["q"])).numpy() - t, axis=1) * 1e3
+    assert np.all(err_mm[got["success"]] < 1.0), "rows marked solved miss their target"
+    for key in OUTPUTS:
+        assert np.array_equal(got[key], ref[key]), key
+    assert summary["chunks_resumed"] == resumed
+
+
+def test_swapped_chunk_files_are_solved_again_not_assembled(tmp_path, clean, iiwa7):
+    path, clean_out = clean
+    out = as_if_killed(clean_out, tmp_path / "o")
+    a, b = chunk_file(out, 1), chunk_file(out, 2)
+    a.rename(tmp_path / "swap")
+    b.rename(a)
+    (tmp_path / "swap").rename(b)
+    rerun_matches_clean(path, out, clean_out, iiwa7, resumed=1)
+
+
+def test_a_chunk_with_zeroed_q_is_never_reported_solved(tmp_path, clean, iiwa7):
+    path, clean_out = clean
+    out = as_if_killed(clean_out, tmp_path / "o")
+    with np.load(chunk_file(out, 1)) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["q"] = np.zeros_like(arrays["q"])
+    with chunk_file(out, 1).open("wb") as f:
+        np.savez(f, **arrays)
+    rerun_matches_clean(path, out, clean_out, iiwa7, resumed=2)
+
+
+@pytest.mark.parametrize("damage", ["flipped", "truncated", "not_npz"])
+def test_a_damaged_chunk_file_is_solved_again(tmp_path, clean, iiwa7, damage):
+    path, clean_out = clean
+    out = as_if_killed(clean_out, tmp_path / "o")
+    f = chunk_file(out, 1)
+    data = bytearray(f.read_bytes())
+    if damage == "flipped":  # inside the stored arrays: the zip's headers still read
+        for k in range(len(data) // 3, len(data) // 3 + 16):
+            data[k] ^= 0xFF
+    elif damage == "truncated":
+        data = data[: len(data) // 2]
+    else:
+        data = bytearray(b"not a zip file at all\n" * 10)
+    f.write_bytes(bytes(data))
+    rerun_matches_clean(path, out, clean_out, iiwa7, resumed=2)
+
+
+def test_a_chunk_of_another_run_is_solved_again(tmp_path, clean, iiwa7):
+    path, clean_out = clean
+    other = tmp_path / "other"
+    run_batch(cfg_for(f"batch.input={path}", f"batch.output={other}", *TAMPER, "batch.seed=1"))
+    out = as_if_killed(clean_out, tmp_path / "o")
+    chunk_file(out, 1).write_bytes(chunk_file(other, 1).read_bytes())
+    rerun_matches_clean(path, out, clean_out, iiwa7, resumed=2)
+
+
+def test_rows_edited_in_place_are_solved_again(tmp_path, clean, iiwa7):
+    """An input rewritten with the same size and mtime: only the rows tell the chunks apart."""
+    path, clean_out = clean
+    moved = tmp_path / "t.npy"
+    rows = np.load(path)
+    rows[300:600] = rows[300:600][::-1]  # chunk 1's rows reversed
+    np.save(moved, np.load(path))
+    out = tmp_path / "o"
+    run_batch(cfg_for(f"batch.input={moved}", f"batch.output={out}", *TAMPER))
+    st = moved.stat()
+    np.save(moved, rows)
+    os.utime(moved, ns=(st.st_atime_ns, st.st_mtime_ns))
+    (out / "summary.json").unlink()
+    summary = run_batch(cfg_for(f"batch.input={moved}", f"batch.output={out}", *TAMPER))
+    got = load_outputs(out)
+    err_mm = np.linalg.norm(iiwa7.fk(torch.from_numpy(got["q"])).numpy() - rows, axis=1) * 1e3
+    assert np.all(err_mm[got["success"]] < 1.0), "rows marked solved miss their target"
+    assert got["success"][300:600].sum() > 200
+    assert summary["chunks_resumed"] == 2
+
+
+@pytest.mark.parametrize("kind", ["npy", "csv"])
+def test_a_run_refused_for_bad_input_does_not_block_the_corrected_rerun(tmp_path, targets, kind):
+    rows = targets[:200].copy()
+    path = tmp_path / f"t.{kind}"
+    bad = rows.copy()
+    bad[150] = np.nan
+    if kind == "npy":
+        np.save(path, bad)
+    else:
+        np.savetxt(path, bad, delimiter=",", fmt="%.17g")
+        path.write_text(path.read_text().replace("nan", "oops"))
+    overrides = [f"batch.input={path}", f"batch.output={tmp_path / 'o'}", *COMMON]
+    with pytest.raises(ValueError, match=r"non-finite targets in rows \[150\]|cannot parse"):
+        run_batch(cfg_for(*overrides))
+    time.sleep(0.01)  # the corrected file's mtime differs
+    if kind == "npy":
+        np.save(path, rows)
+    else:
+        np.savetxt(path, rows, delimiter=",", fmt="%.17g")
+    summary = run_batch(cfg_for(*overrides))
+    assert summary["n_targets"] == 200 and summary["chunks_resumed"] == 0
