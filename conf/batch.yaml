@@ -10,6 +10,9 @@ defaults:
   - optional solver: null
 
 task_name: batch
+hydra:
+  job:
+    name: batch        # the run's log file (batch.log), whichever module holds the entry point
 hybrid: null
 solver: null
 torch_threads: null    # intra-op threads of this process (local engine); e.g. 1 on a busy CPU

@@ -145,7 +145,7 @@ def test_parquet_without_pyarrow_names_the_extra(tmp_path, monkeypatch):
     def missing(module, extra, what):
         raise MissingExtra(f"{what} needs {module}: pip install 'ikml[{extra}]'")
 
-    monkeypatch.setattr(batch_mod, "require", missing)
+    monkeypatch.setattr(batch_mod.sources, "require", missing)
     (tmp_path / "t.parquet").write_bytes(b"PAR1")
     with pytest.raises(MissingExtra, match=r"ikml\[cluster\]"):
         run_batch(
@@ -528,7 +528,7 @@ def test_a_chunk_of_another_run_is_solved_again(tmp_path, clean, iiwa7):
 
 def test_rows_edited_in_place_are_solved_again(tmp_path, clean, iiwa7):
     """An input rewritten with the same size and mtime: only the rows tell the chunks apart."""
-    path, clean_out = clean
+    path, _ = clean
     moved = tmp_path / "t.npy"
     rows = np.load(path)
     rows[300:600] = rows[300:600][::-1]  # chunk 1's rows reversed

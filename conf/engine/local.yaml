@@ -1,2 +1,2 @@
 # Solve the chunks one after another in this process.
-_target_: ikml.batch.LocalEngine
+_target_: ikml.batch.engines.LocalEngine

@@ -19,14 +19,14 @@ from __future__ import annotations
 import os
 import shutil
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from ikml.registry import conf_dir, options, valid_name
+from ikml.registry import check_name, conf_dir, options, valid_name
 
-__all__ = ["failures", "one_line", "run"]
+__all__ = ["failures", "one_line", "run", "stage_options"]
 
 # set by `run` (at run time, never at import): the outermost folder the run's outputs will create
 _STATE: dict[str, Path | None] = {"created": None}
@@ -37,6 +37,25 @@ _HYDRA_ONLY = ("help", "hydra_help", "cfg", "info", "shell_completion", "experim
 def one_line(exc: BaseException) -> str:
     """The exception's message with all whitespace runs (newlines too) collapsed."""
     return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def stage_options(cfg: Any, stage: str, flags: Iterable[str] = ()) -> Any:
+    """The checks a method stage's ``validate`` starts with: exactly one method (``hybrid=``
+    or ``solver=``), a valid robot name, the ``<stage>`` node a mapping whose ``flags`` are
+    true or false. Returns that node; a ValueError names what is wrong."""
+    from omegaconf import DictConfig, OmegaConf
+
+    from ikml.method import pick_method
+
+    pick_method(cfg, stage)
+    check_name(OmegaConf.select(cfg, "robot.name"), "robot")
+    node = cfg.get(stage)
+    if not isinstance(node, DictConfig):
+        raise ValueError(f"{stage} must be a mapping of options, got {node!r}")
+    for flag in flags:
+        if not isinstance(node.get(flag), bool):
+            raise ValueError(f"{stage}.{flag} must be true or false, got {node.get(flag)!r}")
+    return node
 
 
 def _check_group_options(overrides: list) -> None:
