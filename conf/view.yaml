@@ -10,6 +10,9 @@ defaults:
   - optional solver: null
 
 task_name: view
+hydra:
+  job:
+    name: view         # the run's log file (view.log), whichever module holds the entry point
 hybrid: null
 solver: null
 view:

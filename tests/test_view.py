@@ -313,6 +313,8 @@ def test_missing_checkpoint_is_a_clear_error_and_leaves_no_server(tmp_path):
         (["solver=lm", "view.port=70000"], "view.port must be an integer in 0..65535"),
         (["solver=lm", "view.target=[1,2]"], "view.target must be [x, y, z]"),
         (["hybrid=nope"], "unknown hybrid option 'nope'"),
+        (["solver=lm", "view.host=not..a..host"], "view.host 'not..a..host' does not resolve"),
+        (["solver=lm", "view.host=192.0.2.1"], "is not an address of this machine"),
     ],
 )
 def test_a_bad_command_line_is_one_line_before_anything_runs(args, fragment, capsys):
@@ -339,6 +341,25 @@ def test_entry_point_refuses_a_missing_method_in_one_line(tmp_path):
     )
     assert proc.returncode != 0 and "ikml.view: pick exactly one method" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("host", ["not..a..host", "192.0.2.1"])
+def test_entry_point_exits_on_a_host_it_cannot_serve(tmp_path, host):
+    """A name that does not resolve, an address not of this machine: viser's server thread
+    dies on them, and the stage must not wait for it."""
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", "ikml.view", "solver=lm", f"view.host={host}", "view.port=0"],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=90,
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"python -m ikml.view view.host={host} did not exit")
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert len(err) == 1 and err[0].startswith(f"ikml.view: view.host {host!r}"), err
 
 
 def _arm_pixels(png: Path) -> tuple[int, float]:

@@ -1,21 +1,5 @@
-"""`python -m ikml.view hybrid=<name>` or `solver=<name>`: drag an IK target in the browser and
-watch the arm follow, solved live by the chosen method (viser; ``pip install 'ikml[view]'``).
-
-Examples:
-    python -m ikml.view solver=lm                          # http://127.0.0.1:8080
-    python -m ikml.view hybrid=dtnr data=small             # learned seed shown faded
-    python -m ikml.view solver=lm view.full_pose=true view.port=8081
-    python -m ikml.view solver=lm view.screenshot=docs/viewer.png   # headless PNG, then exit
-
-The arm is drawn from its pytorch-kinematics chain: a capsule between consecutive link origins,
-a small frame per link, and the URDF's mesh visuals when it has them and they load. The target is
-a transform gizmo (translation only, or translation and rotation with ``view.full_pose=true``);
-every drag solves the new target with the configured solver (drags arriving during a solve are
-merged into the next one). A pipeline's first stage (the learned predictor of a hybrid) is drawn
-faded beside the refined solution. A target the solver cannot reach keeps its best effort,
-drawn in red with a line to the target. The joint sliders show q within the limits and move the
-arm directly (the target follows the flange).
-"""
+"""The viewer: `IKViewer`, a viser server showing one robot solved live by one solver, and
+`ViewSolution`, what it shows for one target."""
 
 from __future__ import annotations
 
@@ -24,33 +8,31 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
-import hydra
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
 
-from ikml import cli
-from ikml.config import build, get_float, get_int
-from ikml.extras import MissingExtra, require
-from ikml.method import pick_method
+from ikml.extras import require
 from ikml.problem import IKProblem
-from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot
-from ikml.solvers.base import Solver
+from ikml.solvers import Solver
+from ikml.view.scene import (
+    ARM_RGB,
+    BEST_EFFORT_RGB,
+    DATASET_RGB,
+    SEED_RGB,
+    TARGET_RGB,
+    WORKSPACE_RGB,
+    ArmDrawing,
+    add_cloud,
+    height_shaded,
+)
 
-__all__ = ["IKViewer", "ViewSolution", "build_viewer", "main", "validate"]
+__all__ = ["IKViewer", "ViewSolution", "check_host"]
 
 log = logging.getLogger(__name__)
 
-ARM_RGB = (232, 126, 34)  # the refined solution
-BEST_EFFORT_RGB = (200, 30, 60)  # the best effort on an unreachable target
-SEED_RGB = (70, 110, 170)  # the learned seed, drawn faded
-JOINT_RGB = (90, 90, 100)
-TARGET_RGB = (40, 170, 70)
-WORKSPACE_RGB = (120, 150, 200)
-DATASET_RGB = (150, 80, 190)
+_SERVER_START_S = 30.0  # viser binds in well under a second; past this it never will
 
 
 @dataclass(frozen=True)
@@ -80,201 +62,51 @@ class ViewSolution:
     serial: int
 
 
-def _z_to(direction: np.ndarray) -> np.ndarray:
-    """wxyz of the shortest rotation taking +z onto the unit vector ``direction`` (3,)."""
-    z = np.array([0.0, 0.0, 1.0])
-    w = 1.0 + float(z @ direction)
-    if w < 1e-9:  # antiparallel: half a turn about x
-        return np.array([0.0, 1.0, 0.0, 0.0])
-    xyz = np.cross(z, direction)
-    quat = np.array([w, *xyz])
-    return quat / np.linalg.norm(quat)
+def check_host(host) -> None:
+    """ValueError unless ``host`` (a name or an address) resolves, and every address it
+    resolves to can be bound here: viser retries a bad address on 1000 ports and then waits
+    forever."""
+    import socket
 
-
-def _link_poses(robot: Robot, q: np.ndarray) -> list[tuple[str, np.ndarray]]:
-    """(name, 4x4 pose) of every frame of the serial chain at q (n,), base to flange."""
-    qt = torch.as_tensor(q, dtype=torch.float64).reshape(1, -1)
-    chain = robot.chain
-    poses = chain.forward_kinematics(qt, end_only=False)
-    names = chain.get_frame_names(exclude_fixed=False)
-    return [(name, poses[name].get_matrix()[0].numpy()) for name in names if name in poses]
-
-
-def _resolve_mesh(filename: str, urdf_path: Path) -> Path | None:
-    """A URDF mesh reference (``package://pkg/meshes/a.stl``, ``file://…``, relative) as a file
-    inside the URDF's package folder (the URDF's folder or its parent), else None: a name from a
-    file must not reach outside its folder."""
-    root = urdf_path.parent.parent.resolve()
-    rest = filename
-    if rest.startswith("package://"):
-        rest = rest[len("package://") :].split("/", 1)[-1]
-    elif rest.startswith("file://"):
-        rest = rest[len("file://") :]
-    candidates = (
-        [Path(rest)]
-        if Path(rest).is_absolute()
-        else [urdf_path.parent / rest, urdf_path.parent.parent / rest]
-    )
-    for cand in candidates:
-        resolved = cand.resolve()
-        if resolved.is_file() and resolved.is_relative_to(root):
-            return resolved
-    return None
-
-
-def _visual_mesh(vis, urdf: Path, link: str):
-    """A pytorch-kinematics visual as a trimesh, or None (logged) when it cannot be drawn."""
-    import trimesh
-
-    kind, param = vis.geom_type, vis.geom_param
-    if kind == "box" and param is not None:
-        return trimesh.creation.box(extents=np.asarray(param, dtype=float))
-    if kind == "cylinder" and param is not None:
-        return trimesh.creation.cylinder(radius=float(param[0]), height=float(param[1]))
-    if kind == "sphere" and param is not None:
-        return trimesh.creation.icosphere(radius=float(param))
-    if kind != "mesh" or not param:
-        return None
-    ref, scale = str(param[0]), param[1] if len(param) > 1 else None
-    path = _resolve_mesh(ref, urdf)
-    if path is None:
-        log.warning(
-            "mesh %r of link %s is not a file inside %s: skipped", ref, link, urdf.parent.parent
-        )
-        return None
+    if not isinstance(host, str) or not host:
+        raise ValueError(f"view.host must be a host name or address, got {host!r}")
     try:
-        mesh = trimesh.load(path, force="mesh")
-    except Exception as exc:  # trimesh raises assorted loader errors
-        log.warning("mesh %s of link %s does not load (%s): skipped", path, link, exc)
-        return None
-    if scale is not None:
-        mesh.apply_scale(np.broadcast_to(np.asarray(scale, dtype=float), (3,)))
-    return mesh
+        infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (OSError, UnicodeError) as exc:  # "not..a..host" fails in the idna codec
+        raise ValueError(f"view.host {host!r} does not resolve: {exc}") from None
+    for family, kind, proto, _, addr in dict.fromkeys(infos):
+        with socket.socket(family, kind, proto) as sock:
+            try:
+                sock.bind((addr[0], 0, *addr[2:]))
+            except OSError as exc:
+                raise ValueError(
+                    f"view.host {host!r} ({addr[0]}) is not an address of this machine: "
+                    f"{exc.strerror or exc}"
+                ) from None
 
 
-class _ArmDrawing:
-    """One configuration of the arm in the scene: capsules (a cylinder per link, a sphere per
-    joint), optionally link frames and mesh visuals; moved in place by `update`."""
+def _start_server(viser, host: str, port: int):
+    """A started viser server on ``host``; ValueError instead of viser's wait without end when
+    its server thread dies before it binds (it does on an address it cannot bind)."""
+    check_host(host)
+    box: dict = {}
 
-    def __init__(
-        self,
-        server,
-        name: str,
-        robot: Robot,
-        q: np.ndarray,
-        rgb,
-        opacity=None,
-        radius_m: float = 0.035,
-        frames: bool = False,
-        meshes: bool = False,
-    ) -> None:
-        self.server, self.name, self.robot = server, name, robot
-        poses = _link_poses(robot, q)
-        origins = np.stack([p[:3, 3] for _, p in poses])
-        self._segments = [
-            (k, k + 1)
-            for k in range(len(poses) - 1)
-            if np.linalg.norm(origins[k + 1] - origins[k]) > 1e-6
-        ]
-        joint_ids = sorted({k for seg in self._segments for k in seg})
-        scene = server.scene
-        self.cylinders = [
-            scene.add_cylinder(
-                f"{name}/link{i}",
-                radius=radius_m,
-                height=1.0,
-                color=rgb,
-                opacity=opacity,
-                cast_shadow=opacity is None,
-            )
-            for i, _ in enumerate(self._segments)
-        ]
-        self._joint_ids = joint_ids
-        self.joints = [
-            scene.add_icosphere(
-                f"{name}/joint{k}",
-                radius=radius_m * 1.25,
-                color=JOINT_RGB,
-                opacity=opacity,
-                cast_shadow=opacity is None,
-            )
-            for k in joint_ids
-        ]
-        self.frames = []
-        self.meshes = []
-        if frames or meshes:
-            for link, _ in poses:
-                self.frames.append(
-                    scene.add_frame(
-                        f"{name}/frames/{link}",
-                        show_axes=frames,
-                        axes_length=0.07,
-                        axes_radius=0.004,
-                    )
-                )
-        if meshes:
-            self._add_meshes(scene, poses)
-        self.update(q)
+    def start() -> None:
+        try:
+            box["server"] = viser.ViserServer(host=host, port=port, label="ikml", verbose=False)
+        except BaseException as exc:  # handed to the caller below
+            box["error"] = exc
 
-    def _add_meshes(self, scene, poses) -> None:
-        """The URDF's visuals (meshes that resolve inside its package and load; boxes,
-        cylinders, spheres) as children of the link frames."""
-        from viser.transforms import SO3
-
-        source = self.robot.source
-        if source.get("kind") != "urdf":
-            return
-        urdf = Path(source["path"])
-        visuals = {f.link.name: f.link.visuals for f in self.robot.chain._serial_frames}
-        for (link, _), frame in zip(poses, self.frames):
-            for i, vis in enumerate(visuals.get(link, ()) or ()):
-                mesh = _visual_mesh(vis, urdf, link)
-                if mesh is None:
-                    continue
-                offset = (
-                    vis.offset.get_matrix()[0].double().numpy()
-                    if vis.offset is not None
-                    else np.eye(4)
-                )
-                self.meshes.append(
-                    scene.add_mesh_trimesh(
-                        f"{frame.name}/visual{i}",
-                        mesh,
-                        wxyz=SO3.from_matrix(offset[:3, :3]).wxyz,
-                        position=offset[:3, 3],
-                    )
-                )
-
-    def update(self, q: np.ndarray) -> np.ndarray:
-        """Move the drawing to q (n,); returns the flange position (3,) [m]."""
-        from viser.transforms import SO3
-
-        poses = _link_poses(self.robot, q)
-        origins = np.stack([p[:3, 3] for _, p in poses])
-        for cyl, (a, b) in zip(self.cylinders, self._segments):
-            d = origins[b] - origins[a]
-            length = float(np.linalg.norm(d))
-            cyl.position = (origins[a] + origins[b]) / 2
-            cyl.wxyz = _z_to(d / length)
-            cyl.height = length
-        for sphere, k in zip(self.joints, self._joint_ids):
-            sphere.position = origins[k]
-        for frame, (_, pose) in zip(self.frames, poses):
-            frame.position = pose[:3, 3]
-            frame.wxyz = SO3.from_matrix(pose[:3, :3]).wxyz
-        return origins[-1]
-
-    def set_color(self, rgb) -> None:
-        for cyl in self.cylinders:
-            cyl.color = rgb
-
-    def set_visible(self, visible: bool) -> None:
-        for h in (*self.cylinders, *self.joints, *self.frames):
-            h.visible = visible
-
-    def show_frames(self, show: bool) -> None:
-        for frame in self.frames:
-            frame.show_axes = show
+    starter = threading.Thread(target=start, name="ikml-view-start", daemon=True)
+    starter.start()
+    starter.join(_SERVER_START_S)
+    if "error" in box:
+        raise box["error"]
+    if "server" not in box:
+        raise ValueError(
+            f"the viewer's server did not start on {host}:{port} within {_SERVER_START_S:.0f} s"
+        )
+    return box["server"]
 
 
 class IKViewer:
@@ -333,7 +165,7 @@ class IKViewer:
         self.solution: ViewSolution | None = None
         self.last_error: str | None = None
 
-        self.server = viser.ViserServer(host=host, port=int(port), label="ikml", verbose=False)
+        self.server = _start_server(viser, host, int(port))
         self.host = host
         self._worker = threading.Thread(target=self._loop, name="ikml-view-solver", daemon=True)
         self._worker.start()
@@ -385,13 +217,11 @@ class IKViewer:
         scene.add_cylinder(
             "/base", radius=0.09, height=0.03, color=(110, 110, 120), position=(0.0, 0.0, 0.015)
         )
-        self.seed_arm = _ArmDrawing(
+        self.seed_arm = ArmDrawing(
             self.server, "/seed", self.robot, q, SEED_RGB, opacity=0.3, radius_m=0.03
         )
         self.seed_arm.set_visible(self._seed_stage is not None)
-        self.arm = _ArmDrawing(
-            self.server, "/arm", self.robot, q, ARM_RGB, frames=True, meshes=True
-        )
+        self.arm = ArmDrawing(self.server, "/arm", self.robot, q, ARM_RGB, frames=True, meshes=True)
         self.gizmo = scene.add_transform_controls(
             "/target",
             scale=0.3,
@@ -403,29 +233,14 @@ class IKViewer:
         self.gap = scene.add_line_segments(
             "/gap", np.zeros((1, 2, 3)), BEST_EFFORT_RGB, thickness=0.006, visible=False
         )
+        ws = workspace_m if workspace_m is not None and len(workspace_m) else None
         self.workspace_cloud = None
-        if workspace_m is not None and len(workspace_m):
-            z = workspace_m[:, 2]
-            shade = ((z - z.min()) / max(float(np.ptp(z)), 1e-9))[:, None]
-            rgb = (np.array(WORKSPACE_RGB) * (0.55 + 0.45 * shade)).clip(0, 255).astype(np.uint8)
-            self.workspace_cloud = scene.add_point_cloud(
-                "/workspace",
-                workspace_m.astype(np.float32),
-                rgb,
-                point_size=0.005,
-                point_shape="circle",
-                visible=False,
-            )
-        self.dataset_cloud = None
-        if dataset_m is not None and len(dataset_m):
-            self.dataset_cloud = scene.add_point_cloud(
-                "/dataset",
-                dataset_m.astype(np.float32),
-                DATASET_RGB,
-                point_size=0.004,
-                point_shape="circle",
-                visible=False,
-            )
+        if ws is not None:
+            rgb = height_shaded(ws, WORKSPACE_RGB)
+            self.workspace_cloud = add_cloud(scene, "/workspace", ws, rgb, point_size_m=0.005)
+        self.dataset_cloud = add_cloud(
+            scene, "/dataset", dataset_m, DATASET_RGB, point_size_m=0.004
+        )
         # look at the workspace from the front-right, the look-at point moved right of the arm
         # so that the arm sits left of the GUI panel
         forward = np.array([-1.25, 1.0, -0.45])
@@ -723,127 +538,3 @@ class IKViewer:
             )
         self.solution = sol
         self.last_error = None
-
-
-# ---------------------------------------------------------------------------------- stage
-def _dataset_points(cfg: DictConfig, robot: Robot, n: int, gen: torch.Generator):
-    from ikml.data import load_dataset
-
-    if cfg.get("data") is None or n <= 0:
-        return None, "no dataset configured (data=<name>)"
-    try:
-        ds = load_dataset(robot, cfg.data, cfg.paths.data_dir)
-    except ValueError as exc:
-        return None, str(exc)
-    pos = torch.cat([ds.pos_train, ds.pos_test])
-    pick = torch.randperm(pos.shape[0], generator=gen)[:n]
-    return pos[pick].numpy(), f"dataset {ds.id}"
-
-
-def validate(cfg: DictConfig) -> None:
-    """Every view option this stage reads, checked before anything runs (ValueError names it)."""
-    pick_method(cfg, "view")
-    check_name(OmegaConf.select(cfg, "robot.name"), "robot")
-    vcfg = cfg.get("view")
-    if not isinstance(vcfg, DictConfig):
-        raise ValueError(f"view must be a mapping of options, got {vcfg!r}")
-    if not isinstance(vcfg.get("host"), str) or not vcfg.host:
-        raise ValueError(f"view.host must be a host name or address, got {vcfg.get('host')!r}")
-    port = get_int(cfg, "view.port", 0)
-    if port > 65535:
-        raise ValueError(f"view.port must be an integer in 0..65535, got {port}")
-    get_int(cfg, "view.seed", 0)
-    get_int(cfg, "view.n_workspace_points", 0)
-    get_int(cfg, "view.n_dataset_points", 0)
-    get_float(cfg, "view.tol_mm", positive=True)
-    get_float(cfg, "view.rot_tol_deg", positive=True)
-    get_float(cfg, "view.screenshot_settle_s")
-    for flag in ("full_pose", "warm_start", "show_workspace", "show_dataset"):
-        if not isinstance(vcfg.get(flag), bool):
-            raise ValueError(f"view.{flag} must be true or false, got {vcfg.get(flag)!r}")
-    target = vcfg.get("target")
-    if target is not None:
-        values = list(target) if not isinstance(target, str | int | float) else [target]
-        if len(values) != 3 or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-            for v in values
-        ):
-            raise ValueError(f"view.target must be [x, y, z] in metres, got {target!r}")
-    size = list(vcfg.get("screenshot_size") or [])
-    if len(size) != 2 or not all(isinstance(v, int) and v > 0 for v in size):
-        raise ValueError(f"view.screenshot_size must be [width, height] in pixels, got {size}")
-
-
-def build_viewer(cfg: DictConfig) -> IKViewer:
-    """The viewer of a ``view`` config: robot, method, server options, point clouds."""
-    from ikml.targets import sample_reachable
-
-    require("viser", "view", "ikml.view")
-    validate(cfg)
-    group, node = pick_method(cfg, "view")
-    vcfg = cfg.view
-    robot: Robot = build(cfg.robot, "robot")
-    solver = build(node, group, _convert_="partial")
-    if not isinstance(solver, Solver):
-        raise ValueError(f"{group} config built a {type(solver).__name__}, not a Solver")
-    gen = torch.Generator().manual_seed(int(vcfg.seed))
-    n_ws = int(vcfg.n_workspace_points)
-    workspace = sample_reachable(robot, n_ws, gen)[0].numpy() if n_ws > 0 else None
-    dataset, note = _dataset_points(cfg, robot, int(vcfg.n_dataset_points), gen)
-    target = None if vcfg.get("target") is None else np.asarray(list(vcfg.target), dtype=float)
-    return IKViewer(
-        robot,
-        solver,
-        host=str(vcfg.host),
-        port=int(vcfg.port),
-        full_pose=bool(vcfg.full_pose),
-        warm_start=bool(vcfg.warm_start),
-        tol_mm=float(vcfg.tol_mm),
-        rot_tol_deg=float(vcfg.rot_tol_deg),
-        target_m=target,
-        workspace_m=workspace,
-        dataset_m=dataset,
-        dataset_note="" if dataset is not None else note,
-        seed=int(vcfg.seed),
-        method_name=str(getattr(solver, "name", group)),
-        show_workspace=bool(vcfg.show_workspace),
-        show_dataset=bool(vcfg.show_dataset),
-    )
-
-
-@hydra.main(config_path=str(conf_dir()), config_name="view", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    with cli.failures("view", cfg):  # bad config or missing checkpoint: one line, no traceback
-        try:
-            viewer = build_viewer(cfg)
-        except MissingExtra as exc:
-            raise ValueError(str(exc)) from None
-    try:
-        if cfg.view.get("screenshot"):
-            from ikml.viz.browser import screenshot
-
-            url = f"http://127.0.0.1:{viewer.port}/"
-            out = screenshot(
-                url,
-                cfg.view.screenshot,
-                size=tuple(cfg.view.screenshot_size),
-                wait_text="Joints",
-                settle_s=float(cfg.view.screenshot_settle_s),
-            )
-            print(f"ikml.view: screenshot of {url} -> {out}")
-            return
-        print(
-            f"ikml.view: {viewer.method_name} on {viewer.robot.name} at {viewer.url} "
-            "(Ctrl+C to stop)",
-            flush=True,
-        )
-        while True:
-            time.sleep(3600)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        viewer.close()
-
-
-if __name__ == "__main__":
-    cli.run(main, "view", "view", validate)

@@ -1,0 +1,38 @@
+"""`python -m ikml.view hybrid=<name>` or `solver=<name>`: drag an IK target in the browser and
+watch the arm follow, solved live by the chosen method (viser; ``pip install 'ikml[view]'``).
+
+Examples:
+    python -m ikml.view solver=lm                          # http://127.0.0.1:8080
+    python -m ikml.view hybrid=dtnr data=small             # learned seed shown faded
+    python -m ikml.view solver=lm view.full_pose=true view.port=8081
+    python -m ikml.view solver=lm view.screenshot=docs/viewer.png   # headless PNG, then exit
+
+The arm is drawn from its pytorch-kinematics chain: a capsule between consecutive link origins,
+a small frame per link, and the URDF's mesh visuals when it has them and they load. The target is
+a transform gizmo (translation only, or translation and rotation with ``view.full_pose=true``);
+every drag solves the new target with the configured solver (drags arriving during a solve are
+merged into the next one). A pipeline's first stage (the learned predictor of a hybrid) is drawn
+faded beside the refined solution. A target the solver cannot reach keeps its best effort,
+drawn in red with a line to the target. The joint sliders show q within the limits and move the
+arm directly (the target follows the flange).
+
+Modules: `app` (`IKViewer`: the server, the scene, the GUI, the solver thread), `scene` (the
+palette, the arm drawing, point clouds), `meshes` (URDF visuals), `stage` (options,
+`build_viewer`, the entry point; ``__main__`` runs it).
+"""
+
+from ikml.view.app import IKViewer, ViewSolution, check_host
+from ikml.view.scene import ARM_RGB, BEST_EFFORT_RGB, SEED_RGB
+from ikml.view.stage import build_viewer, main, validate
+
+__all__ = [
+    "ARM_RGB",
+    "BEST_EFFORT_RGB",
+    "SEED_RGB",
+    "IKViewer",
+    "ViewSolution",
+    "build_viewer",
+    "check_host",
+    "main",
+    "validate",
+]
