@@ -1,6 +1,6 @@
 """``python -m ikml.batch``: the batch stage's command line (see `ikml.batch`)."""
 
-from ikml import cli
 from ikml.batch.stage import main, validate
+from ikml.cli import run
 
-cli.run(main, "batch", "batch", validate)
+run(main, "batch", "batch", validate)

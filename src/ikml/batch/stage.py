@@ -16,22 +16,12 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from ikml import cli
+import ikml.batch.store as store
 from ikml.batch.assemble import StaleChunks, assemble
 from ikml.batch.engines import Task
 from ikml.batch.solve import ChunkSpec, resolve_device
 from ikml.batch.sources import TargetSource, check_finite, chunk_bounds, open_source
-from ikml.batch.store import (
-    FORMAT_VERSION,
-    ChunkCheck,
-    check_record,
-    chunk_path,
-    finished,
-    rows_digest,
-    settings_digest,
-    write_chunk,
-    write_record,
-)
+from ikml.cli import failures, stage_options
 from ikml.config import build, get_float, get_int
 from ikml.extras import MissingExtra
 from ikml.files import write_json_atomic
@@ -49,7 +39,7 @@ def _to_container(node: DictConfig) -> dict:
 
 def validate(cfg: DictConfig) -> None:
     """Every batch option this stage reads, checked before anything runs (ValueError names it)."""
-    bcfg = cli.stage_options(cfg, "batch", flags=("overwrite", "keep_chunks", "progress"))
+    bcfg = stage_options(cfg, "batch", flags=("overwrite", "keep_chunks", "progress"))
     if bcfg.get("output") is None:
         raise ValueError(
             "batch.output is required: python -m ikml.batch batch.input=targets.npy "
@@ -118,7 +108,7 @@ def _run_batch(cfg: DictConfig, out: Path) -> dict[str, Any]:
     n_chunks = math.ceil(source.n_rows / chunk_size)
     method_cfg = _to_container(node)
     manifest = {
-        "format_version": FORMAT_VERSION,
+        "format_version": store.FORMAT_VERSION,
         "input": source.fingerprint,
         "row_shape": list(source.row_shape),
         "robot": robot.name,
@@ -132,23 +122,23 @@ def _run_batch(cfg: DictConfig, out: Path) -> dict[str, Any]:
     }
     engine = build(cfg.engine, "engine")
     method_name = str(method_cfg.get("name", group))
-    complete = check_record(out, manifest, bool(bcfg.overwrite))
+    complete = store.check_record(out, manifest, bool(bcfg.overwrite))
     if complete and (out / "summary.json").is_file():
         summary = json.loads((out / "summary.json").read_text())
         log.info("%s is already complete; nothing to do", out)
         return {**summary, "chunks_resumed": n_chunks, "time_s": 0.0, "targets_per_s": 0.0}
 
-    settings_sha256 = settings_digest(manifest)
-    check = ChunkCheck(
+    settings_sha256 = store.settings_digest(manifest)
+    check = store.ChunkCheck(
         robot, settings_sha256, bcfg.tol_mm, bcfg.rot_tol_deg, source.row_shape, sampled
     )
-    done = finished(out, n_chunks, check, source.chunk)
+    done = store.finished(out, n_chunks, check, source.chunk)
     if done:
         log.info("resuming %s: %d of %d chunks already finished", out, len(done), n_chunks)
     else:
         check_finite(source, n_chunks)
     # the record only once the input has been read through: a refused input leaves none behind
-    write_record(out, manifest, complete=False)
+    store.write_record(out, manifest, complete=False)
     spec = ChunkSpec(
         robot=robot_cfg,
         method=method_cfg,
@@ -192,10 +182,10 @@ def _run_batch(cfg: DictConfig, out: Path) -> dict[str, Any]:
         "output": str(out),
     }
     write_json_atomic(out / "summary.json", summary)
-    write_record(out, manifest, complete=True)
+    store.write_record(out, manifest, complete=True)
     if not bool(bcfg.keep_chunks):
         for i in range(n_chunks):
-            chunk_path(out, i).unlink(missing_ok=True)
+            store.chunk_path(out, i).unlink(missing_ok=True)
         try:
             (out / "chunks").rmdir()
         except OSError:
@@ -237,7 +227,7 @@ class _ChunkRun:
         def tasks() -> Iterator[Task]:
             for i in indices:
                 chunk = self.source.chunk(i)
-                digests[i] = rows_digest(chunk)
+                digests[i] = store.rows_digest(chunk)
                 if self.sampled:
                     in_flight[i] = chunk
                 yield i, chunk
@@ -262,7 +252,7 @@ class _ChunkRun:
                     arrays = {**arrays, "targets": in_flight.pop(index)}
                 writes.append(
                     pool.submit(
-                        write_chunk,
+                        store.write_chunk,
                         self.out,
                         index,
                         arrays,
@@ -296,7 +286,7 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 @hydra.main(config_path=str(conf_dir()), config_name="batch", version_base="1.3")
 def main(cfg: DictConfig) -> float:
-    with cli.failures("batch", cfg):  # bad input or config: one line, no traceback
+    with failures("batch", cfg):  # bad input or config: one line, no traceback
         try:
             summary = run_batch(cfg)
         except MissingExtra as exc:

@@ -21,8 +21,7 @@ palette, the arm drawing, point clouds), `meshes` (URDF visuals), `stage` (optio
 `build_viewer`, the entry point; ``__main__`` runs it).
 """
 
-from ikml.view.app import IKViewer, ViewSolution, check_host
-from ikml.view.scene import ARM_RGB, BEST_EFFORT_RGB, SEED_RGB
+from ikml.view.app import ARM_RGB, BEST_EFFORT_RGB, SEED_RGB, IKViewer, ViewSolution, check_host
 from ikml.view.stage import build_viewer, main, validate
 
 __all__ = [

@@ -16,21 +16,18 @@ from ikml.extras import require
 from ikml.problem import IKProblem
 from ikml.robot import Robot
 from ikml.solvers import Solver
-from ikml.view.scene import (
-    ARM_RGB,
-    BEST_EFFORT_RGB,
-    DATASET_RGB,
-    SEED_RGB,
-    TARGET_RGB,
-    WORKSPACE_RGB,
-    ArmDrawing,
-    add_cloud,
-    height_shaded,
-)
+from ikml.view.scene import ArmDrawing, add_cloud, height_shaded
 
-__all__ = ["IKViewer", "ViewSolution", "check_host"]
+__all__ = ["ARM_RGB", "BEST_EFFORT_RGB", "SEED_RGB", "IKViewer", "ViewSolution", "check_host"]
 
 log = logging.getLogger(__name__)
+
+ARM_RGB = (232, 126, 34)  # the refined solution
+BEST_EFFORT_RGB = (200, 30, 60)  # the best effort on an unreachable target
+SEED_RGB = (70, 110, 170)  # the learned seed, drawn faded
+TARGET_RGB = (40, 170, 70)
+WORKSPACE_RGB = (120, 150, 200)
+DATASET_RGB = (150, 80, 190)
 
 _SERVER_START_S = 30.0  # viser binds in well under a second; past this it never will
 

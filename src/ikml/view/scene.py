@@ -1,4 +1,4 @@
-"""What the viewer draws: the palette, the arm as capsules, link frames and mesh visuals
+"""What the viewer draws: the arm as capsules, link frames and mesh visuals
 (`ArmDrawing`), and the point clouds."""
 
 from __future__ import annotations
@@ -12,13 +12,7 @@ from ikml.robot import Robot
 from ikml.view.meshes import visual_mesh
 
 __all__ = [
-    "ARM_RGB",
-    "BEST_EFFORT_RGB",
-    "DATASET_RGB",
     "JOINT_RGB",
-    "SEED_RGB",
-    "TARGET_RGB",
-    "WORKSPACE_RGB",
     "ArmDrawing",
     "add_cloud",
     "height_shaded",
@@ -26,13 +20,7 @@ __all__ = [
     "z_to",
 ]
 
-ARM_RGB = (232, 126, 34)  # the refined solution
-BEST_EFFORT_RGB = (200, 30, 60)  # the best effort on an unreachable target
-SEED_RGB = (70, 110, 170)  # the learned seed, drawn faded
 JOINT_RGB = (90, 90, 100)
-TARGET_RGB = (40, 170, 70)
-WORKSPACE_RGB = (120, 150, 200)
-DATASET_RGB = (150, 80, 190)
 
 
 def z_to(direction: np.ndarray) -> np.ndarray:

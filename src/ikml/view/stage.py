@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from ikml import cli
+from ikml.cli import failures, stage_options
 from ikml.config import build, get_float, get_int
 from ikml.extras import MissingExtra, require
 from ikml.method import pick_method
@@ -38,7 +38,7 @@ def _dataset_points(cfg: DictConfig, robot: Robot, n: int, gen: torch.Generator)
 
 def validate(cfg: DictConfig) -> None:
     """Every view option this stage reads, checked before anything runs (ValueError names it)."""
-    vcfg = cli.stage_options(
+    vcfg = stage_options(
         cfg, "view", flags=("full_pose", "warm_start", "show_workspace", "show_dataset")
     )
     check_host(vcfg.get("host"))
@@ -103,7 +103,7 @@ def build_viewer(cfg: DictConfig) -> IKViewer:
 
 @hydra.main(config_path=str(conf_dir()), config_name="view", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    with cli.failures("view", cfg):  # bad config or missing checkpoint: one line, no traceback
+    with failures("view", cfg):  # bad config or missing checkpoint: one line, no traceback
         try:
             viewer = build_viewer(cfg)
         except MissingExtra as exc:
