@@ -568,3 +568,50 @@ def test_a_run_refused_for_bad_input_does_not_block_the_corrected_rerun(tmp_path
         np.savetxt(path, rows, delimiter=",", fmt="%.17g")
     summary = run_batch(cfg_for(*overrides))
     assert summary["n_targets"] == 200 and summary["chunks_resumed"] == 0
+
+
+def test_a_chunk_changed_during_the_run_is_caught_on_assembly(tmp_path, clean, iiwa7, monkeypatch):
+    """Chunk 1 proves its place on resume, then its q is zeroed while chunk 2 is solved: the
+    check on assembly solves it again."""
+    from ikml.batch import store
+
+    path, clean_out = clean
+    out = as_if_killed(clean_out, tmp_path / "o")
+    chunk_file(out, 2).unlink()
+    write = store.write_chunk
+
+    def write_then_tamper(out_dir, index, arrays, *proof):
+        write(out_dir, index, arrays, *proof)
+        if index == 2:
+            with np.load(chunk_file(out_dir, 1)) as z:
+                old = {k: z[k] for k in z.files}
+            with chunk_file(out_dir, 1).open("wb") as f:
+                np.savez(f, **{**old, "q": np.zeros_like(old["q"])})
+
+    monkeypatch.setattr(store, "write_chunk", write_then_tamper)
+    rerun_matches_clean(path, out, clean_out, iiwa7, resumed=1)
+
+
+def test_a_chunk_failing_its_check_right_after_being_solved_stops_the_run(
+    tmp_path, clean, monkeypatch
+):
+    """Chunk 0 of this run is zeroed on disk while chunk 2 is solved: solving it once more
+    would not help against whoever writes there, so the run stops instead of looping."""
+    from ikml.batch import store
+
+    path, _ = clean
+    write = store.write_chunk
+
+    def write_then_zero_chunk_0(out_dir, index, arrays, *proof):
+        write(out_dir, index, arrays, *proof)
+        if index == 2:
+            with np.load(chunk_file(out_dir, 0)) as z:
+                old = {k: z[k] for k in z.files}
+            with chunk_file(out_dir, 0).open("wb") as f:
+                np.savez(f, **{**old, "q": np.zeros_like(old["q"])})
+
+    monkeypatch.setattr(store, "write_chunk", write_then_zero_chunk_0)
+    out = tmp_path / "o"
+    with pytest.raises(ValueError, match=r"chunk 0 .* fails its check right after this run"):
+        run_batch(cfg_for(f"batch.input={path}", f"batch.output={out}", *TAMPER))
+    assert not (out / "q.npy").exists() and not (out / "summary.json").exists()

@@ -149,7 +149,7 @@ def _run_batch(cfg: DictConfig, out: Path) -> dict[str, Any]:
         torch_threads=cfg.get("torch_threads"),
     )
     label = f"batch {method_name} ({engine.name})" if bool(bcfg.progress) else None
-    solve = _ChunkRun(out, source, sampled, engine, spec, settings_sha256, label)
+    solve = _ChunkRun(out, source, sampled, engine, spec, check, label)
     start = time.perf_counter()
     todo = [i for i in range(n_chunks) if i not in done]
     solve(todo)
@@ -204,17 +204,21 @@ class _ChunkRun:
         sampled: bool,
         engine: Any,
         spec: ChunkSpec,
-        settings_sha256: str,
+        check: store.ChunkCheck,
         progress: str | None,
     ) -> None:
         self.out, self.source, self.sampled = out, source, sampled
-        self.engine, self.spec, self.settings_sha256 = engine, spec, settings_sha256
+        self.engine, self.spec, self.check = engine, spec, check
         self.progress = progress  # the progress bar's label; None: no bar
         self.rows_solved = 0
 
     def rows(self, index: int) -> int:
         start, stop = chunk_bounds(index, self.source.chunk_size, self.source.n_rows)
         return stop - start
+
+    def _write(self, index: int, arrays: dict[str, np.ndarray], rows_sha256: str) -> None:
+        store.write_chunk(self.out, index, arrays, rows_sha256, self.check.settings_sha256)
+        self.check.note(self.out, index)
 
     def __call__(self, indices: list[int]) -> None:
         from tqdm.auto import tqdm
@@ -250,16 +254,7 @@ class _ChunkRun:
             for index, arrays in self.engine.map(self.spec, tasks()):
                 if self.sampled:
                     arrays = {**arrays, "targets": in_flight.pop(index)}
-                writes.append(
-                    pool.submit(
-                        store.write_chunk,
-                        self.out,
-                        index,
-                        arrays,
-                        digests.pop(index),
-                        self.settings_sha256,
-                    )
-                )
+                writes.append(pool.submit(self._write, index, arrays, digests.pop(index)))
                 while len(writes) > 2:
                     writes.pop(0).result()
                 solved += self.rows(index)

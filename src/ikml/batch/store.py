@@ -5,6 +5,8 @@ its index, a digest of the input rows it solved and a digest of the run's settin
 record), and its q must reproduce its own errors and success flags by FK. A file that is
 missing, unreadable (flipped bytes, truncated, not an npz), of another place, run or input,
 or whose q does not solve the rows it marks solved is not finished: it is solved again.
+The FK re-check runs once per content: a file this run wrote, or checked on resume, is not
+re-checked on assembly while its members' CRC-32s are the ones it had.
 """
 
 from __future__ import annotations
@@ -83,10 +85,12 @@ def write_chunk(
         np.savez(f, **arrays, **proof)
 
 
-def _headers(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-    """(shape, dtype) of every array in an npz from its headers alone (no data read)."""
+def _headers(path: Path) -> tuple[dict[str, tuple[tuple[int, ...], np.dtype]], tuple]:
+    """(shape, dtype) of every array in an npz from its headers alone (no data read), and the
+    CRC-32 of every member from the zip's directory."""
     layout = {}
     with zipfile.ZipFile(path) as z:
+        crcs = tuple(sorted((info.filename, info.CRC) for info in z.infolist()))
         for name in z.namelist():
             with z.open(name) as f:
                 version = np.lib.format.read_magic(f)
@@ -97,27 +101,30 @@ def _headers(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
                 )
                 shape, _, dtype = read(f)
                 layout[name.removesuffix(".npy")] = (tuple(shape), dtype)
-    return layout
+    return layout, crcs
 
 
 # what reading a damaged npz raises: bad zip structure or CRC, bad npy header, short data
 _DAMAGED = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
 
 
-def read_chunk(path: Path, layout: dict[str, tuple[tuple[int, ...], str]]) -> dict | None:
+def read_chunk(
+    path: Path, layout: dict[str, tuple[tuple[int, ...], str]]
+) -> tuple[dict[str, np.ndarray], tuple] | None:
     """The arrays of a chunk file whose headers match ``layout`` ({key: (shape, dtype)}) key
-    for key, or None (logged) when it is missing, damaged or laid out otherwise. The headers
-    are checked before any data is read, so a damaged header cannot ask for a huge array."""
+    for key, and its members' CRC-32s; or None (logged) when it is missing, damaged or laid out
+    otherwise. The headers are checked before any data is read, so a damaged header cannot ask
+    for a huge array; reading the data checks it against the CRCs."""
     if not path.is_file():
         return None
     try:
-        found = _headers(path)
+        found, crcs = _headers(path)
         want = {k: (tuple(s), np.dtype(d)) for k, (s, d) in layout.items()}
         if found != want:
             log.warning("chunk %s does not hold the arrays of its place; solving it again", path)
             return None
         with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            return {k: z[k] for k in z.files}, crcs
     except _DAMAGED as exc:
         log.warning("chunk %s is unreadable (%s); solving it again", path, exc)
         return None
@@ -145,6 +152,8 @@ class ChunkCheck:
         self.robot, self.settings_sha256 = robot, settings_sha256
         self.tol_mm, self.rot_tol_deg = float(tol_mm), float(rot_tol_deg)
         self.row_shape, self.sampled = tuple(row_shape), bool(sampled)
+        # member CRC-32s of the chunk files whose content this run wrote or FK-checked
+        self._known: dict[int, tuple] = {}
 
     def layout(self, m: int) -> dict[str, tuple[tuple[int, ...], str]]:
         """{key: (shape, dtype)} of a chunk file of m rows."""
@@ -164,21 +173,37 @@ class ChunkCheck:
             layout["targets"] = ((m, *self.row_shape), "<f8")
         return layout
 
+    def note(self, out: Path, index: int) -> None:
+        """Chunk ``index`` was just written by this run from the solver's own results: its
+        content needs no FK re-check while it stays byte for byte the same."""
+        try:
+            self._known[index] = _headers(chunk_path(out, index))[1]
+        except _DAMAGED:  # unreadable already: `load` will say so
+            self._known.pop(index, None)
+
     def load(self, out: Path, index: int, rows: np.ndarray) -> dict[str, np.ndarray] | None:
         """The arrays of chunk ``index`` if it is readable and proves its place for ``rows``
-        (m, *row_shape) float64, else None (logged with the reason)."""
+        (m, *row_shape) float64, else None (logged with the reason). The FK re-check runs once
+        per content: not again for a file this run wrote (`note`) or checked before, unless
+        its bytes changed since."""
         path = chunk_path(out, index)
-        arrays = read_chunk(path, self.layout(rows.shape[0]))
-        if arrays is None:
+        read = read_chunk(path, self.layout(rows.shape[0]))
+        if read is None:
             return None
-        reason = self.mismatch(arrays, index, rows)
+        arrays, crcs = read
+        reason = self.mismatch(arrays, index, rows, fk=self._known.get(index) != crcs)
         if reason is not None:
             log.warning("chunk %s %s; solving it again", path, reason)
+            self._known.pop(index, None)
             return None
+        self._known[index] = crcs
         return arrays
 
-    def mismatch(self, arrays: dict[str, np.ndarray], index: int, rows: np.ndarray) -> str | None:
-        """Why ``arrays`` are not chunk ``index`` of this run for ``rows``, or None."""
+    def mismatch(
+        self, arrays: dict[str, np.ndarray], index: int, rows: np.ndarray, fk: bool = True
+    ) -> str | None:
+        """Why ``arrays`` are not chunk ``index`` of this run for ``rows`` (with ``fk``: or
+        why their q does not reproduce their errors and success flags), or None."""
         if int(arrays["index"]) != index:
             return f"is chunk {int(arrays['index'])}, not chunk {index}"
         if str(arrays["settings_sha256"]) != self.settings_sha256:
@@ -187,7 +212,7 @@ class ChunkCheck:
             return "was solved for other input rows"
         if self.sampled and not np.array_equal(arrays["targets"], rows):
             return "holds other targets than its sampler draws"
-        return self._fk_mismatch(arrays, rows)
+        return self._fk_mismatch(arrays, rows) if fk else None
 
     def _fk_mismatch(self, arrays: dict[str, np.ndarray], rows: np.ndarray) -> str | None:
         """Why q does not reproduce the chunk's errors and success flags, or None."""
