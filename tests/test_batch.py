@@ -615,3 +615,21 @@ def test_a_chunk_failing_its_check_right_after_being_solved_stops_the_run(
     with pytest.raises(ValueError, match=r"chunk 0 .* fails its check right after this run"):
         run_batch(cfg_for(f"batch.input={path}", f"batch.output={out}", *TAMPER))
     assert not (out / "q.npy").exists() and not (out / "summary.json").exists()
+
+
+def test_the_record_of_a_run_that_finished_no_chunk_is_replaced(tmp_path, targets):
+    """A run killed before its first chunk (or one an older version refused late) leaves only
+    its record: a run with other settings replaces it; once a chunk exists it is refused."""
+    np.save(tmp_path / "t.npy", targets[:100])
+    out = tmp_path / "o"
+    out.mkdir()
+    record = {"format_version": 2, "input": {"kind": "npy", "path": "/elsewhere.npy"}}
+    (out / "batch.json").write_text(json.dumps({**record, "complete": False}))
+    overrides = [f"batch.input={tmp_path / 't.npy'}", f"batch.output={out}", *COMMON]
+    assert run_batch(cfg_for(*overrides))["n_targets"] == 100
+    assert json.loads((out / "batch.json").read_text())["input"]["path"] == str(tmp_path / "t.npy")
+    (out / "chunks").mkdir()
+    (out / "chunks" / "00000000.npz").write_bytes(b"a chunk of that run")
+    (out / "batch.json").write_text(json.dumps({**record, "complete": False}))
+    with pytest.raises(ValueError, match=r"holds a run with other settings \(.*input.*differ"):
+        run_batch(cfg_for(*overrides))
