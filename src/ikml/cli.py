@@ -10,6 +10,9 @@ leaves no folder behind:
   ``ikml.<stage>: <message>`` (exit status 1), and the run folder Hydra made for it is removed
   when it holds nothing but Hydra's bookkeeping.
 
+`stage_options` is the common head of the method stages' ``validate`` (batch, view): one method,
+a valid robot name, the stage's node a mapping with boolean flags.
+
 `run` also gives each process its own run folder: ``conf/hydra/default.yaml`` ends the folder
 name with ``$IKML_RUN_ID``, which `run` sets to the process id.
 """

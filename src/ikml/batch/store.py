@@ -216,7 +216,7 @@ class ChunkCheck:
 
     def _fk_mismatch(self, arrays: dict[str, np.ndarray], rows: np.ndarray) -> str | None:
         """Why q does not reproduce the chunk's errors and success flags, or None."""
-        from ikml.scoring import pose_errors
+        from ikml.scoring import pose_errors  # the compiled FK: loaded by the first check only
 
         q = torch.from_numpy(np.ascontiguousarray(arrays["q"]))
         err_m, rot_rad = pose_errors(self.robot, q, torch.from_numpy(rows))
