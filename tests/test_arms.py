@@ -234,8 +234,9 @@ def test_hybrid_refuses_a_checkpoint_of_another_robot(tiny_checkpoints, tmp_path
     monkeypatch.setenv("IKML_ROOT", str(root))
     std = load_robot("iiwa7_std")
     targets = std.fk(_q(std, 4, 0))
-    with pytest.raises(ValueError, match=r"trained on robot 'iiwa7' \(hash \w+\), not on "
-                       r"'iiwa7_std' \(hash \w+\).*robot=iiwa7_std model=knn"):  # fmt: skip
+    refusal = (r"trained on robot 'iiwa7' \(hash \w+, dof \d+\), not on "
+               r"'iiwa7_std' \(hash \w+, dof \d+\).*robot=iiwa7_std model=knn")  # fmt: skip
+    with pytest.raises(ValueError, match=refusal):
         ikml.solve(targets, method="knnlm", robot="iiwa7_std")
     monkeypatch.setenv("IKML_ROOT", str(tiny_checkpoints))
     solver = ikml.get_solver("knnlm", robot="iiwa7")

@@ -19,13 +19,13 @@ LAYERS = [
     ("ikml.options", "ikml.cache", "ikml.files", "ikml.extras", "ikml.registry", "ikml.method",
      "ikml.kernels", "ikml.lsq", "ikml.result", "ikml.robot", "ikml.tables.paper",
      "ikml.tables.table5", "ikml.solvers.timing"),
-    ("ikml.inputs", "ikml.config", "ikml.cli", "ikml.targets", "ikml.viz"),
+    ("ikml.inputs", "ikml.config", "ikml.cli", "ikml.targets", "ikml.viz", "ikml.objectives"),
     ("ikml.scoring",),  # the one error function
     ("ikml.problem", "ikml.tables.table4"),
     ("ikml.models", "ikml.data"),  # learned predictors and their datasets
     ("ikml.solvers",),
     ("ikml.api",),
-    ("ikml.ik",),
+    ("ikml.ik", "ikml.paths"),
     # the stages: what the command line runs
     ("ikml.generate", "ikml.train", "ikml.eval", "ikml.report", "ikml.view", "ikml.batch",
      "ikml.warmup"),

@@ -1,9 +1,11 @@
 """ikml: inverse kinematics of redundant arms, a learned first guess + batched Newton refinement."""
 
+from ikml import objectives
 from ikml.api import available_methods, get_solver, solve
 from ikml.data import IKDataset, ensure_dataset, load_dataset
 from ikml.ik import IK, IKArrays
 from ikml.models.base import load_predictor
+from ikml.paths import PathResult, solve_path
 from ikml.problem import IKProblem
 from ikml.result import IKResult
 from ikml.robot import Robot, load_robot
@@ -15,6 +17,7 @@ __all__ = [
     "IKDataset",
     "IKProblem",
     "IKResult",
+    "PathResult",
     "Robot",
     "available_methods",
     "ensure_dataset",
@@ -22,8 +25,10 @@ __all__ = [
     "load_dataset",
     "load_predictor",
     "load_robot",
+    "objectives",
     "sample_reachable",
     "sample_sphere",
     "solve",
+    "solve_path",
 ]
 __version__ = "0.1.0"

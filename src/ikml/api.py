@@ -24,6 +24,7 @@ from ikml.problem import IKProblem
 from ikml.registry import available_methods, available_robots, check_name, conf_dir, method_group
 from ikml.result import IKResult
 from ikml.robot import Robot, load_robot
+from ikml.solvers.objective import with_objective
 from ikml.solvers.protocol import Solver
 
 __all__ = ["available_methods", "clear_cache", "get_solver", "solve"]
@@ -128,6 +129,14 @@ def solve(
     tol_mm: float = 1.0,
     rot_tol_deg: float = 1.0,
     device: torch.device | str | None = None,
+    *,
+    objective: str | None = None,
+    q_current: Tensor | np.ndarray | None = None,
+    n_solutions: int | None = None,
+    q_ref: Tensor | np.ndarray | None = None,
+    joint_weights: Any = None,
+    n_hypotheses: int | None = None,
+    min_distance_rad: float | None = None,
     **overrides: Any,
 ) -> IKResult:
     """Solve IK for a batch of targets.
@@ -142,6 +151,15 @@ def solve(
         tol_mm: success threshold on position error [mm]; rot_tol_deg on orientation [deg].
         device: where to solve: ``"cpu"``, ``"cuda[:i]"``, ``"auto"`` or a ``torch.device``
             (default: where `targets` are).
+        objective: ``"speed"`` (the first solution, the default), ``"closest"`` to
+            ``q_current``, ``"posture"`` (nearest ``q_ref``) or ``"manipulability"``: TRAC-IK's
+            solve types, as a ranking over ``n_hypotheses`` refined start points per target
+            (`ikml.solvers.objective`); ``joint_weights`` (n,) weigh the joint distances.
+        q_current: (B, n) [rad] the arm's current joints: the warm start, and what
+            ``closest`` measures against.
+        n_solutions: up to this many distinct solutions per target in
+            ``IKResult.candidates`` (B, K, n), NaN rows where fewer were found (distinct =
+            farther apart than ``min_distance_rad``, max over joints).
         **overrides: options of the method's config, e.g. ``max_iters=50``.
 
     Returns:
@@ -153,6 +171,12 @@ def solve(
     targets_t = _as_tensor(targets, "targets", dev)
     problem = IKProblem(robot_obj, targets_t, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
     seeds_t = None if seeds is None else _as_tensor(seeds, "seeds", targets_t.device)
-    solver = get_solver(method, robot=name, **overrides)
+    solver = with_objective(
+        get_solver(method, robot=name, **overrides), objective, n_solutions, q_ref=q_ref,
+        joint_weights=joint_weights, n_hypotheses=n_hypotheses, min_distance_rad=min_distance_rad,
+    )  # fmt: skip
     generator = torch.Generator(device=targets_t.device).manual_seed(seed)
-    return solver.solve(problem, seeds_t, generator=generator)
+    if q_current is None:
+        return solver.solve(problem, seeds_t, generator=generator)
+    q_now = _as_tensor(q_current, "q_current", targets_t.device)
+    return solver.solve(problem, seeds_t, generator=generator, q_current=q_now)

@@ -29,7 +29,8 @@ from ikml.inputs import (
 )
 from ikml.problem import IKProblem
 from ikml.robot import Robot
-from ikml.solvers.protocol import Call, Solver, as_method
+from ikml.solvers.objective import with_objective
+from ikml.solvers.protocol import Call, Solver, as_method, check_q_current
 
 __all__ = ["IK", "IKArrays"]
 
@@ -42,6 +43,7 @@ class IKArrays(NamedTuple):
     err_mm: np.ndarray  # (B,) position error of q [mm]
     rot_err_deg: np.ndarray | None  # (B,) orientation error [deg]; None for position targets
     iterations: np.ndarray  # (B,) int64 iterations spent
+    candidates: np.ndarray | None = None  # (B, K, n) [rad] distinct solutions (n_solutions)
 
 
 _STAND_IN = {  # a target of each kind: the call's problem carries robot, kind and tolerances
@@ -76,6 +78,12 @@ class IK:
         tol_mm: float = 1.0,
         rot_tol_deg: float = 1.0,
         tool_axis: tuple[float, float, float] = (0.0, 0.0, 1.0),
+        objective: str | None = None,
+        n_solutions: int | None = None,
+        q_ref: Any = None,
+        joint_weights: Any = None,
+        n_hypotheses: int | None = None,
+        min_distance_rad: float | None = None,
         **overrides: Any,
     ) -> None:
         from ikml.api import _robot, get_solver
@@ -91,7 +99,12 @@ class IK:
             raise TypeError(
                 f"method must be a method name or a Solver, got {type(method).__name__}"
             )
+        self.solver = with_objective(
+            self.solver, objective, n_solutions, q_ref=q_ref, joint_weights=joint_weights,
+            n_hypotheses=n_hypotheses, min_distance_rad=min_distance_rad,
+        )  # fmt: skip
         axis = tuple(float(a) for a in tool_axis)
+        self._many = n_solutions is not None
         self._problems = {
             kind: IKProblem(
                 self.robot,
@@ -111,6 +124,7 @@ class IK:
         targets: Any,
         seeds: Any = None,
         seed: int | torch.Generator = 0,
+        q_current: Any = None,
     ) -> IKArrays:
         arr = targets
         if type(arr) is not np.ndarray or arr.dtype != np.float64:
@@ -133,6 +147,9 @@ class IK:
             seed, gen = check_seed(seed), None
         rows = np.ascontiguousarray(arr if kind != "pose" else arr[:, :3, :].reshape(b, 12))
         call = Call(spec, True, b, rows, seeds, gen, None if gen else seed)
+        if q_current is not None:
+            q_now = as_real_array(q_current, "q_current")
+            call.q_current = check_q_current(spec, torch.as_tensor(q_now), batch_size=b)
         out = as_method(self.solver).run(call).host()
         rot = out.rot_rad
         return IKArrays(
@@ -141,4 +158,5 @@ class IK:
             out.err_m * 1000.0,
             None if rot is None else np.degrees(rot),
             out.iterations,
+            out.candidates if self._many else None,
         )

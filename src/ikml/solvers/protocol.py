@@ -30,7 +30,15 @@ from ikml.problem import IKProblem
 from ikml.result import IKResult, Outcome
 from ikml.scoring import host_targets, score_host, tensor_targets
 
-__all__ = ["Call", "Solver", "SolverBase", "as_method", "draw_seed", "to_result"]
+__all__ = [
+    "Call",
+    "Solver",
+    "SolverBase",
+    "as_method",
+    "check_q_current",
+    "draw_seed",
+    "to_result",
+]
 
 
 @runtime_checkable
@@ -75,10 +83,12 @@ class Call:
         seeds: (B, S, n) [rad] float64, validated and clamped into the limits, or None.
         scored: whether the caller needs the errors and success of the outcome (a predictor
             followed by a refiner that keeps its best seed does not).
+        q_current: (B, n) [rad] the arm's current joints, validated, or None: what an objective
+            such as ``closest`` measures against (`ikml.solvers.objective`).
     """
 
     __slots__ = ("_np", "_seed", "_stream", "_torch", "batch_size", "host", "problem",
-                 "scored", "seeds")  # fmt: skip
+                 "q_current", "scored", "seeds")  # fmt: skip
 
     def __init__(
         self,
@@ -106,6 +116,7 @@ class Call:
         self._seed = seed
         self.scored = scored
         self._torch = torch_problem
+        self.q_current = None
 
     @classmethod
     def of_tensors(
@@ -122,8 +133,23 @@ class Call:
 
     def with_seeds(self, seeds: np.ndarray | Tensor | None, scored: bool) -> Call:
         """The same targets and random stream, other seeds (a `Pipeline`'s next stage)."""
-        return Call(self.problem, self.host, self.batch_size, self._np, seeds, None, self._seed,
+        call = Call(self.problem, self.host, self.batch_size, self._np, seeds, None, self._seed,
                     scored, self._torch, self._stream)  # fmt: skip
+        call.q_current = self.q_current
+        return call
+
+    def repeated(self, k: int, seeds: np.ndarray | Tensor | None) -> Call:
+        """Each target k times (row ``i * k + j`` is target i), with seeds (B k, S, n): several
+        independent solves of every target in one call. Same random stream."""
+        if self.host:
+            rows = np.repeat(self.np_targets(), k, axis=0)
+            return Call(self.problem, True, self.batch_size * k, rows, seeds, None, self._seed,
+                        True, None, self._stream)  # fmt: skip
+        p = self.torch_problem()
+        rep = IKProblem(p.robot, p.targets.repeat_interleave(k, dim=0), p.tol_mm, p.rot_tol_deg,
+                        p.tool_axis, p.history)  # fmt: skip
+        return Call(rep, False, self.batch_size * k, None, seeds, None, self._seed, True, rep,
+                    self._stream)  # fmt: skip
 
     # ------------------------------------------------------------------ host form
     def np_targets(self) -> np.ndarray:
@@ -272,12 +298,18 @@ class SolverBase:
         seeds: Tensor | None = None,
         *,
         generator: torch.Generator | None = None,
+        q_current: Tensor | None = None,
     ) -> IKResult:
         """Solve every target of ``problem`` from seeds (B, S, n) or (B, n) [rad] or the
-        method's own start points; returns the best q (B, n) per target."""
+        method's own start points; returns the best q (B, n) per target. ``q_current``
+        (B, n) [rad] is the arm's current configuration, for objectives that measure against
+        it (`ikml.solvers.objective`)."""
         check_generator(problem, generator)
         seeds = check_seeds(problem, seeds)
-        return to_result(problem, self.run(Call.of_tensors(problem, seeds, generator)))
+        call = Call.of_tensors(problem, seeds, generator)
+        if q_current is not None:
+            call.q_current = check_q_current(problem, q_current)
+        return to_result(problem, self.run(call))
 
 
 class _Foreign(SolverBase):
@@ -310,6 +342,17 @@ def as_method(solver: Solver) -> SolverBase:
     if not isinstance(solver, Solver):
         raise TypeError(f"{type(solver).__name__} is not a Solver (it needs name and solve)")
     return _Foreign(solver)
+
+
+def check_q_current(problem: IKProblem, q: Tensor, batch_size: int | None = None) -> Tensor:
+    """q_current (B, n) [rad] validated like seeds (finite, within 1e-6 rad of the limits,
+    then clamped), float64."""
+    if isinstance(q, Tensor) and q.ndim != 2:
+        raise ValueError(f"q_current must be (B, {problem.robot.dof}), got {tuple(q.shape)}")
+    try:
+        return check_seeds(problem, q, batch_size=batch_size)[:, 0]
+    except ValueError as exc:
+        raise ValueError(str(exc).replace("seeds", "q_current")) from None
 
 
 def to_result(problem: IKProblem, out: Outcome) -> IKResult:

@@ -1,0 +1,219 @@
+"""`ObjectiveSolver`: several refined hypotheses per target, ranked by an objective (TRAC-IK's
+solve types), and every distinct solution found.
+
+For a redundant arm a target has a whole self-motion manifold of solutions. The objective picks
+among them by ranking: each target is solved from ``n_hypotheses`` start points independently
+(one batch of B x S rows through the refiner, no lockstep stop), and of the solutions (within
+the tolerances and the limits) the one with the lowest objective value is returned. The start
+points are the call's ``q_current`` (a warm start: Newton from the current joints lands on the
+nearest branch), the given seeds, then uniform random joint vectors. Ranking is what ikml does
+for every objective: a null-space term would bend every iteration of the compiled loop for one
+objective, where a ranking of solves that cost microseconds each serves all of them.
+
+With ``n_solutions = K`` the K best distinct solutions per target (farther apart than
+``min_distance_rad`` in joint space, by the max-norm) come back as ``candidates`` (B, K, n), NaN
+rows where fewer were found.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ikml.objectives import OBJECTIVES, objective_values
+from ikml.options import option_float, option_int
+from ikml.problem import DEFAULT_ROT_WEIGHT
+from ikml.result import Outcome
+from ikml.solvers.protocol import Call, Solver, SolverBase, as_method
+from ikml.solvers.search import uniform_seeds
+
+__all__ = ["ObjectiveSolver", "with_objective"]
+
+
+class ObjectiveSolver(SolverBase):
+    """A refiner (or hybrid) run from several start points per target, ranked by an objective.
+
+    Args:
+        inner: the solver that refines each start point (``lm``, ``nr``, a hybrid).
+        objective: ``"speed"``, ``"closest"`` (needs the call's ``q_current``), ``"posture"``
+            (needs ``q_ref``) or ``"manipulability"`` (`ikml.objectives`).
+        n_hypotheses: start points per target (S), q_current and given seeds included.
+        joint_weights: (n,) weights of the joint distances of ``closest`` and ``posture``.
+        q_ref: (n,) or (B, n) [rad] the reference posture of ``posture``.
+        n_solutions: return up to this many distinct solutions per target as ``candidates``.
+        min_distance_rad: solutions closer than this (max over joints) count as one.
+        name: shown in tables (default: the inner solver's name and the objective).
+    """
+
+    keeps_seeds = False
+
+    def __init__(
+        self,
+        inner: Solver,
+        objective: str = "closest",
+        n_hypotheses: int = 8,
+        joint_weights: Sequence[float] | None = None,
+        q_ref: Sequence[float] | Tensor | np.ndarray | None = None,
+        n_solutions: int | None = None,
+        min_distance_rad: float = 0.1,
+        name: str | None = None,
+    ) -> None:
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {list(OBJECTIVES)}, got {objective!r}")
+        self.inner = as_method(inner)
+        self.objective = objective
+        self.n_hypotheses = option_int("n_hypotheses", n_hypotheses, 1)
+        self.n_solutions = (
+            None if n_solutions is None else option_int("n_solutions", n_solutions, 1)
+        )
+        self.min_distance_rad = option_float("min_distance_rad", min_distance_rad, 0.0)
+        self.joint_weights = (
+            None if joint_weights is None else _vector(joint_weights, "joint_weights")
+        )
+        if self.joint_weights is not None and (self.joint_weights < 0).any():
+            raise ValueError(f"joint_weights must be >= 0, got {self.joint_weights.tolist()}")
+        self.q_ref = None if q_ref is None else _vector(q_ref, "q_ref", ndim=(1, 2))
+        if objective == "posture" and self.q_ref is None:
+            raise ValueError("objective='posture' needs q_ref, the reference joints (n,) [rad]")
+        self.rot_weight = getattr(self.inner, "rot_weight", DEFAULT_ROT_WEIGHT)
+        self.name = name or f"{self.inner.name}:{objective}"
+
+    def run(self, call: Call) -> Outcome:
+        problem = call.problem
+        robot, b, n = problem.robot, call.batch_size, problem.robot.dof
+        reference = self._reference(call)
+        hyps = self._hypotheses(call)  # (B, S, n) float64 tensor
+        s = hyps.shape[1]
+        seeds = hyps.reshape(b * s, 1, n)
+        sub = call.repeated(s, seeds.numpy() if call.host else seeds)
+        out = self.inner.run(sub)
+        out = out.host() if call.host else out.torch(hyps.device)
+        q = out.q.reshape(b, s, n)
+        ok = out.success.reshape(b, s)
+        err = out.err_m.reshape(b, s)
+        rot = None if out.rot_rad is None else out.rot_rad.reshape(b, s)
+        if reference is not None and call.host:
+            reference = reference.numpy()
+        weights = self.joint_weights
+        if weights is not None and not call.host:
+            weights = torch.as_tensor(weights, device=hyps.device)
+        value = objective_values(self.objective, robot, q, reference, weights)
+        order = _order(ok, value, problem.score(err, rot, self.rot_weight))
+        pick = order[:, 0]
+        rows = np.arange(b) if call.host else torch.arange(b, device=hyps.device)
+        iterations = out.iterations.reshape(b, s).sum(1)
+        candidates = None
+        if self.n_solutions is not None:
+            candidates = _distinct(q, ok, order, self.n_solutions, self.min_distance_rad)
+        return Outcome(q[rows, pick], err[rows, pick], None if rot is None else rot[rows, pick],
+                       ok[rows, pick], iterations, {self.name: sum(out.times_s.values())},
+                       candidates)  # fmt: skip
+
+    def _reference(self, call: Call) -> Tensor | None:
+        """(B, n) float64: q_current for closest, q_ref for posture, else None."""
+        b, n = call.batch_size, call.problem.robot.dof
+        if self.objective == "closest":
+            if call.q_current is None:
+                raise ValueError(
+                    "objective='closest' needs q_current, the arm's current joints (B, n) [rad]"
+                )
+            return _as_tensor(call.q_current)
+        if self.objective == "posture":
+            ref = torch.as_tensor(self.q_ref, dtype=torch.float64)
+            if ref.shape[-1] != n or (ref.ndim == 2 and ref.shape[0] != b):
+                raise ValueError(f"q_ref must be ({n},) or ({b}, {n}), got {tuple(ref.shape)}")
+            return ref.expand(b, n)
+        return None
+
+    def _hypotheses(self, call: Call) -> Tensor:
+        """(B, S, n): q_current, the given seeds, then uniform random joint vectors."""
+        parts = []
+        if call.q_current is not None:
+            parts.append(_as_tensor(call.q_current)[:, None])
+        if call.seeds is not None:
+            parts.append(_as_tensor(call.seeds))
+        given = sum(p.shape[1] for p in parts)
+        fresh = self.n_hypotheses - given
+        if fresh > 0 or not parts:
+            tp = call.torch_problem()
+            parts.append(uniform_seeds(tp, call.batch_size, max(fresh, 1), torch.float64,
+                                       call.torch_generator()).cpu())  # fmt: skip
+        dev = call.problem.targets.device
+        return torch.cat([p.to(dev) for p in parts], dim=1)
+
+
+def _as_tensor(x) -> Tensor:
+    t = torch.from_numpy(x) if isinstance(x, np.ndarray) else x.detach()
+    return t.to(torch.float64)
+
+
+def _vector(x, name: str, ndim: tuple[int, ...] = (1,)) -> np.ndarray:
+    arr = np.asarray(x.detach().cpu() if isinstance(x, Tensor) else x, dtype=np.float64)
+    if arr.ndim not in ndim or not np.isfinite(arr).all():
+        raise ValueError(f"{name} must be finite numbers of {ndim[-1]} dimension(s), got {x!r}")
+    return arr
+
+
+def _order(ok, value, score):
+    """(B, S) each target's solutions sorted: within tolerance and limits first, by objective
+    value; the rest after them by their error score."""
+    big = math.inf
+    if isinstance(value, np.ndarray):
+        key = np.where(ok, value, big)
+        fallback = np.argsort(score, axis=1, kind="stable")
+        by_key = np.argsort(key, axis=1, kind="stable")
+        none = ~ok.any(1)
+        return np.where(none[:, None], fallback, by_key)
+    key = torch.where(ok, value, big)
+    fallback = score.argsort(dim=1, stable=True)
+    by_key = key.argsort(dim=1, stable=True)
+    return torch.where((~ok.any(1))[:, None], fallback, by_key)
+
+
+def _distinct(q, ok, order, k: int, min_distance_rad: float):
+    """(B, k, n) up to k solutions per target in ``order``, each farther than min_distance_rad
+    (max over joints) from those kept before it; NaN rows where fewer exist."""
+    qn = q.detach().cpu().numpy() if isinstance(q, Tensor) else q
+    okn = ok.cpu().numpy() if isinstance(ok, Tensor) else ok
+    on = order.cpu().numpy() if isinstance(order, Tensor) else order
+    b, s, n = qn.shape
+    out = np.full((b, k, n), np.nan)
+    count = np.zeros(b, dtype=np.int64)
+    # S steps over all targets at once: each step offers every target its next-ranked solution
+    for j in range(s):
+        idx = on[:, j]
+        cand = qn[np.arange(b), idx]  # (B, n)
+        good = okn[np.arange(b), idx] & (count < k)
+        dist = np.abs(out - cand[:, None, :]).max(axis=2)  # (B, k); NaN rows compare False
+        far = ~(dist <= min_distance_rad).any(axis=1)
+        take = good & far
+        out[take, count[take]] = cand[take]
+        count += take
+    if isinstance(q, Tensor):
+        return torch.from_numpy(out).to(q.device)
+    return out
+
+
+def with_objective(
+    solver: Solver,
+    objective: str | None = None,
+    n_solutions: int | None = None,
+    **options,
+) -> Solver:
+    """``solver`` as it is when neither an objective nor n_solutions is asked for (the first
+    solution: TRAC-IK's Speed), else wrapped in an `ObjectiveSolver` with ``options``
+    (``n_hypotheses``, ``joint_weights``, ``q_ref``, ``min_distance_rad``)."""
+    options = {k: v for k, v in options.items() if v is not None}
+    if (objective in (None, "speed")) and n_solutions is None:
+        if options:
+            raise ValueError(
+                f"{sorted(options)} apply to an objective or n_solutions; none was given"
+            )
+        return solver
+    if n_solutions is not None and "n_hypotheses" not in options:
+        options["n_hypotheses"] = max(8, 2 * int(n_solutions))
+    return ObjectiveSolver(solver, objective or "speed", n_solutions=n_solutions, **options)
