@@ -105,6 +105,7 @@ class IK:
         )  # fmt: skip
         axis = tuple(float(a) for a in tool_axis)
         self._many = n_solutions is not None
+        self._method = as_method(self.solver)
         self._problems = {
             kind: IKProblem(
                 self.robot,
@@ -150,7 +151,7 @@ class IK:
         if q_current is not None:
             q_now = as_real_array(q_current, "q_current")
             call.q_current = check_q_current(spec, torch.as_tensor(q_now), batch_size=b)
-        out = as_method(self.solver).run(call).host()
+        out = self._method.run(call).host()
         rot = out.rot_rad
         return IKArrays(
             out.q,

@@ -47,6 +47,11 @@ def prepare_targets(t: Tensor | np.ndarray) -> Tensor | np.ndarray:
     length. Returns the targets to solve, of the type given (the same object where nothing
     changed)."""
     host = isinstance(t, np.ndarray)
+    if host and t.shape == (1, 3):  # one position, the latency-bound case: one check
+        ((x, y, z),) = t.tolist()
+        bound = MAX_ABS_POSITION_M
+        if -bound <= x <= bound and -bound <= y <= bound and -bound <= z <= bound:
+            return t
     if not host:
         if not isinstance(t, Tensor):
             raise TypeError(f"targets must be a torch.Tensor, got {type(t).__name__}")
@@ -59,7 +64,7 @@ def prepare_targets(t: Tensor | np.ndarray) -> Tensor | np.ndarray:
         )
     if t.shape[0] == 0:
         raise ValueError("targets is empty (B = 0)")
-    check_targets(t)
+    ortho = check_targets(t)
     if t.ndim == 2 and t.shape[1] == 6:
         d = t[:, 3:]
         length = (d * d).sum(1) ** 0.5
@@ -75,7 +80,7 @@ def prepare_targets(t: Tensor | np.ndarray) -> Tensor | np.ndarray:
             d = d / scale[:, None]
             unit = d / ((d * d).sum(1) ** 0.5)[:, None]
             t = np.concatenate([t[:, :3], unit], 1) if host else torch.cat([t[:, :3], unit], 1)
-    elif t.ndim == 3 and t.dtype in (np.float64, torch.float64):
+    elif t.ndim == 3 and t.dtype in (np.float64, torch.float64) and ortho > _RIGID_TO_ROUNDING:
         # a pose rigid only to float32 precision (RᵀR - I ~ 1e-7, as another library's FK gives
         # it) is asked for as its nearest rotation: the solvers converge to that one, and the
         # errors are measured against it. A float32 tensor cannot hold a rotation better than
@@ -86,8 +91,14 @@ def prepare_targets(t: Tensor | np.ndarray) -> Tensor | np.ndarray:
     return t
 
 
-def check_targets(t: Tensor | np.ndarray) -> None:
-    """ValueError naming the first offending rows of (B, 3), (B, 6) or (B, 4, 4) targets."""
+# |RᵀR - I| of a float64 rotation computed by a float64 FK chain: ~1e-16. Above this a pose is
+# projected (`nearest_rotations`); below it the projection changes nothing
+_RIGID_TO_ROUNDING = 1e-13
+
+
+def check_targets(t: Tensor | np.ndarray) -> float:
+    """ValueError naming the first offending rows of (B, 3), (B, 6) or (B, 4, 4) targets.
+    Returns the worst |RᵀR - I| of poses (0.0 for the other kinds)."""
     b = t.shape[0]
     if isinstance(t, np.ndarray):
         host, arr = True, t
@@ -96,7 +107,6 @@ def check_targets(t: Tensor | np.ndarray) -> None:
         arr = t.detach().numpy() if host else None
     few = host and b <= 8  # a one-target solve costs microseconds: plain floats for a few rows
     rows = arr.tolist() if few else None
-    pos_of = (lambda x: x[:, :3, 3]) if t.ndim == 3 else (lambda x: x[:, :3])
     if few and b == 1 and t.shape[1] == 3:  # one position: the latency-bound case
         ((x, y, z),) = rows
         ok = (-MAX_ABS_POSITION_M <= x <= MAX_ABS_POSITION_M
@@ -117,7 +127,7 @@ def check_targets(t: Tensor | np.ndarray) -> None:
         # one numpy pass on the CPU: NaN fails the bound too
         ok = (
             host
-            and bool((np.abs(pos_of(arr)) <= MAX_ABS_POSITION_M).all())
+            and bool((np.abs(_positions(arr)) <= MAX_ABS_POSITION_M).all())
             and bool(np.isfinite(arr).all())
         )
     if not ok and isinstance(t, np.ndarray):
@@ -127,7 +137,7 @@ def check_targets(t: Tensor | np.ndarray) -> None:
         if not bool(finite.all()):
             bad = (~finite).nonzero()[:, 0].tolist()
             raise ValueError(f"targets has non-finite values in rows {bad[:10]}")
-        huge = pos_of(t).abs().amax(dim=1) > MAX_ABS_POSITION_M
+        huge = _positions(t).abs().amax(dim=1) > MAX_ABS_POSITION_M
         if bool(huge.any()):
             bad = huge.nonzero()[:, 0].tolist()
             raise ValueError(
@@ -135,11 +145,11 @@ def check_targets(t: Tensor | np.ndarray) -> None:
                 "(positions are in metres)"
             )
     if t.ndim == 2:
-        return
+        return 0.0
     if few:
         per_row = [_rigidity_of(row) for row in rows]
         if max(max(d) for d in per_row) <= POSE_TOL:
-            return
+            return max(d[1] for d in per_row)
         devs = tuple(np.asarray(d) for d in zip(*per_row))
     elif host:
         # entries batch last, m[4 i + j] = T[:, i, j] (16, B)
@@ -162,6 +172,12 @@ def check_targets(t: Tensor | np.ndarray) -> None:
                 f"targets[{rows[0]}] is not a rigid pose: {what} = {float(dev[rows[0]]):.3g} > "
                 f"{POSE_TOL:g}); bad rows {rows[:10]}"
             )
+    return float(devs[1].max())
+
+
+def _positions(x):
+    """(B, 3) the position columns of targets of any kind (numpy or torch)."""
+    return x[:, :3, 3] if x.ndim == 3 else x[:, :3]
 
 
 def _rigidity_of(pose: list) -> tuple[float, float, float]:

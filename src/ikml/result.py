@@ -38,21 +38,25 @@ class Outcome(NamedTuple):
 
     def torch(self, device: torch.device | str = "cpu") -> Outcome:
         """The same outcome as tensors on ``device`` (zero-copy from numpy on the CPU)."""
-        if isinstance(self.q, Tensor) and self.q.device == torch.device(device):
+        dev = device if isinstance(device, torch.device) else torch.device(device)
+        if isinstance(self.q, Tensor) and self.q.device == dev:
             return self
-        return Outcome(*(_t(v, device) for v in self[:5]), self.times_s,
-                       _t(self.candidates, device), _t(self.history_m, device))  # fmt: skip
+        cpu = dev.type == "cpu"
+        return Outcome(*(_t(v, dev, cpu) for v in self[:5]), self.times_s,
+                       _t(self.candidates, dev, cpu), _t(self.history_m, dev, cpu))  # fmt: skip
 
 
 def _np(x: Any) -> Any:
     return x.detach().cpu().numpy() if isinstance(x, Tensor) else x
 
 
-def _t(x: Any, device: torch.device | str) -> Any:
+def _t(x: Any, device: torch.device, cpu: bool) -> Any:
     if x is None:
         return None
-    t = torch.from_numpy(x) if isinstance(x, np.ndarray) else x
-    return t if t.device == torch.device(device) else t.to(device)
+    if isinstance(x, np.ndarray):
+        t = torch.from_numpy(x)
+        return t if cpu else t.to(device)
+    return x if x.device == device else x.to(device)
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ subclass's own `step` needs torch. Results never leave the joint limits.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
@@ -126,6 +127,7 @@ class LeastSquaresRefiner(IterativeSolver):
         )
         self._compiled = None
         self._plans: KeyedCache[tuple] = KeyedCache()
+        self._last: tuple = (None, ())  # (problem, plan) of the last host call
 
     # -------------------------------------------------------------- the step (subclasses)
     def damping(self) -> tuple[float, float, float | None]:
@@ -177,7 +179,14 @@ class LeastSquaresRefiner(IterativeSolver):
         run the restart rounds on the targets still unsolved: on the compiled kernel where
         `backend_for` picks it and the call is on the host, else the torch loop."""
         problem = call.problem
-        plan = self._kernel_plan(problem) if call.host else None
+        if not call.host:
+            plan = None
+        elif problem is self._last[0]:  # the same problem as the last call (`ikml.IK`'s)
+            plan = self._last[1]
+        else:
+            plan = self._kernel_plan(problem)
+            if problem.batch_size <= 8:  # kept alive by this: only small ones (IK's stand-ins)
+                self._last = (problem, plan)
         if not plan:
             self._joints(problem.robot)
             return super().run(call)
@@ -228,7 +237,7 @@ class LeastSquaresRefiner(IterativeSolver):
         n_draw = self.n_seeds or 1
         rows = call.batch_size * (n_draw if seeds is None else max(seeds.shape[1], n_draw))
         solve_batch, deadline_after = _compiled_solve()
-        deadline_s = deadline_after(self.max_time_ms)
+        deadline_s = math.inf if self.max_time_ms is None else deadline_after(self.max_time_ms)
         out = solve_batch(
             code, targets, axis, no_seeds if seeds is None else seeds, n_draw,
             pre, post, limits, joints, self.max_iters, retries, fparams, call.draw(), record,
@@ -244,7 +253,8 @@ class LeastSquaresRefiner(IterativeSolver):
                           None, history)  # fmt: skip
         else:  # float32 iterations: scored in float64 like every other result
             res = call.outcome(out["q"], out["iterations"], times, history_m=history)
-        self.replay(res)
+        if self.callback is not None:
+            self.replay(res)
         return res
 
     # -------------------------------------------------------------- the torch backend

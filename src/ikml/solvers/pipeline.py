@@ -75,15 +75,18 @@ class Pipeline(SolverBase):
         histories = []
         times: dict[str, float] = {}
         scored = self._scored[call.scored]
+        # one call for every stage, its seeds and scoring set per stage (a stage keeps no
+        # reference to its call once it returns)
+        stage_call = call.with_seeds(pending, scored[0])
         for i, (key, stage) in enumerate(zip(self._keys, self.stages)):
-            if best is None:
-                stage_seeds = pending
-            else:
-                stage_seeds = handoff if pending is None else _cat(handoff, pending)
+            if best is not None:
+                stage_call.seeds = handoff if pending is None else _cat(handoff, pending)
+                stage_call.scored = scored[i]
             start = time.perf_counter()
-            out = stage.run(call.with_seeds(stage_seeds, scored[i]))
+            out = stage.run(stage_call)
             times[key] = time.perf_counter() - start
-            out = out.host() if call.host else out.torch(_device(call))
+            if call.host != isinstance(out.q, np.ndarray):
+                out = out.host() if call.host else out.torch(_device(call))
             if stage.uses_seeds:
                 pending = None
             iterations = out.iterations if iterations is None else iterations + out.iterations
@@ -96,13 +99,17 @@ class Pipeline(SolverBase):
             handoff = (
                 out.candidates if out.candidates is not None and best is out else best.q[:, None]
             )
-            handoff = _as_float64(handoff)
+            if handoff.dtype != _F64[call.host]:
+                handoff = _as_float64(handoff)
         assert best is not None
         history = None
         if histories:
             history = np.concatenate(histories) if call.host else torch.cat(histories)
         return Outcome(best.q, best.err_m, best.rot_rad, best.success, iterations, times,
                        best.candidates, history)  # fmt: skip
+
+
+_F64 = {True: np.float64, False: torch.float64}
 
 
 def _rot_weight(stage) -> float:

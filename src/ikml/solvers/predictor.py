@@ -105,14 +105,19 @@ class PredictorSolver(SolverBase):
 
     def run(self, call: Call) -> Outcome:
         problem = call.problem
-        predictor, inputs, host = self._checked(problem)
+        predictor, inputs, host, lo, hi = self._checked(problem)
         robot = problem.robot
         start = time.perf_counter()
         own = self.n_samples > 1 and self.jitter_rad == 0.0  # the predictor's own hypotheses
         if host is not None and call.host:
-            q = host(self._host_input(call, inputs))
-            lo, hi = robot.limit_bounds(np.float64)
-            q = np.maximum(np.minimum(q, hi), lo)  # a new array: never the predictor's own
+            rows = call.np_targets()
+            if inputs == "pose":
+                x = rows.reshape(-1, 3, 4)  # the pose rows [R | p]
+            elif problem.kind == "position":
+                x = rows
+            else:
+                x = np.ascontiguousarray(rows[:, _POSITION_COLUMNS[problem.kind]])
+            q = np.maximum(np.minimum(host(x), hi), lo)  # a new array: never the predictor's
         else:
             tp = call.torch_problem()
             x = tp.positions if inputs == "position" else tp.targets
@@ -123,8 +128,8 @@ class PredictorSolver(SolverBase):
             q = robot.clamp(q)
             if call.host:
                 q = q.detach().numpy()
-        shape = (call.batch_size, *((self.n_samples,) if own else ()), robot.dof)
-        if tuple(q.shape) != shape:
+        if q.shape[0] != call.batch_size or q.shape[-1] != robot.dof or q.ndim != 2 + own:
+            shape = (call.batch_size, *((self.n_samples,) if own else ()), robot.dof)
             raise ValueError(f"predictor {self.name!r} returned {tuple(q.shape)}, expected {shape}")
         times = {"predict": time.perf_counter() - start}
         candidates = None
@@ -150,6 +155,8 @@ class PredictorSolver(SolverBase):
             iterations = np.zeros(call.batch_size, dtype=np.int64)
         else:
             iterations = torch.zeros(call.batch_size, dtype=torch.long, device=q.device)
+        if not call.scored:  # a refiner that keeps its best seed follows: no scoring needed
+            return Outcome(q, None, None, None, iterations, times, candidates)
         return call.outcome(q, iterations, times, candidates=candidates)
 
     def _checked(self, problem: IKProblem):
@@ -165,7 +172,9 @@ class PredictorSolver(SolverBase):
         inputs = input_kind(predictor)
         check_kind(problem, _KINDS_OF_INPUT[inputs], f"{self.name} (a {inputs} predictor)")
         own = self.n_samples > 1 and self.jitter_rad == 0.0
-        value = predictor, inputs, self._host_predict(predictor, self.n_samples if own else None)
+        lo, hi = problem.robot.limit_bounds(np.float64)
+        fast = self._host_predict(predictor, self.n_samples if own else None)
+        value = predictor, inputs, fast, lo, hi
         self._check_key, self._check_value = key, value
         return value
 
@@ -183,18 +192,6 @@ class PredictorSolver(SolverBase):
         if many is None:
             return lambda x: fast(x, 1)[:, 0]
         return lambda x: fast(x, many)
-
-    @staticmethod
-    def _host_input(call: Call, inputs: str) -> np.ndarray:
-        """What a host prediction takes: positions (B, 3), or for a pose predictor the pose rows
-        (B, 3, 4) [R | p]."""
-        rows = call.np_targets()
-        kind = call.problem.kind
-        if inputs == "pose":
-            return rows.reshape(-1, 3, 4)
-        if kind == "position":
-            return rows
-        return np.ascontiguousarray(rows[:, _POSITION_COLUMNS[kind]])
 
     def _many(self, predictor: Predictor, x: Tensor) -> Tensor:
         """The predictor's n_samples hypotheses per target (B, S, n)."""

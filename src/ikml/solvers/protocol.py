@@ -133,6 +133,8 @@ class Call:
 
     def with_seeds(self, seeds: np.ndarray | Tensor | None, scored: bool) -> Call:
         """The same targets and random stream, other seeds (a `Pipeline`'s next stage)."""
+        if self.host and self._np is None:
+            self._np = host_targets(self.problem.targets)  # every host stage reads them
         call = Call(self.problem, self.host, self.batch_size, self._np, seeds, None, self._seed,
                     scored, self._torch, self._stream)  # fmt: skip
         call.q_current = self.q_current
@@ -358,13 +360,30 @@ def check_q_current(problem: IKProblem, q: Tensor, batch_size: int | None = None
 def to_result(problem: IKProblem, out: Outcome) -> IKResult:
     """The `IKResult` of an outcome of ``problem`` (mm and degrees, on the targets' device)."""
     t = problem.targets
-    out = out.torch(t.device)
     if out.err_m is None:
         call = Call.of_tensors(problem, None, None)
         err, rot, ok = call.score(out.q)
         out = out._replace(err_m=err, rot_rad=rot, success=ok)
     # errors in the targets' precision, but never coarser than float32 (bf16 would round 1 mm)
     dt = t.dtype if t.dtype in (torch.float32, torch.float64) else torch.float64
+    if isinstance(out.q, np.ndarray) and t.device.type == "cpu":
+        # the host form: one conversion per field, no intermediate Outcome
+        rot = out.rot_rad
+        cands, hist = out.candidates, out.history_m
+        err_mm = torch.from_numpy(out.err_m * 1000.0)
+        rot_deg = None if rot is None else torch.from_numpy(np.degrees(rot))
+        return IKResult(
+            q=torch.from_numpy(out.q),
+            err_mm=err_mm if err_mm.dtype == dt else err_mm.to(dt),
+            success=torch.from_numpy(out.success),
+            iterations=torch.from_numpy(out.iterations),
+            time_s=float(sum(out.times_s.values())),
+            stage_times_s=dict(out.times_s),
+            history_mm=None if hist is None else torch.from_numpy(hist * 1000.0),
+            rot_err_deg=rot_deg if rot_deg is None or rot_deg.dtype == dt else rot_deg.to(dt),
+            candidates=None if cands is None else torch.from_numpy(cands),
+        )
+    out = out.torch(t.device)
     err_mm = out.err_m * 1000.0
     rot_deg = None if out.rot_rad is None else torch.rad2deg(out.rot_rad)
     return IKResult(
@@ -378,4 +397,3 @@ def to_result(problem: IKProblem, out: Outcome) -> IKResult:
         rot_err_deg=rot_deg if rot_deg is None or rot_deg.dtype == dt else rot_deg.to(dt),
         candidates=out.candidates,
     )
-
