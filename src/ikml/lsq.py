@@ -13,7 +13,7 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["columns", "cross_cols", "damped_step", "norm0", "residual", "spd_solve"]
+__all__ = ["columns", "cross_cols", "damped_step", "norm0", "residual", "spd_solve", "unrolled_lm"]
 
 _SMALL_N = 512  # rows below which per-op overhead, not memory traffic, bounds an iteration
 
@@ -148,3 +148,53 @@ def columns(targets: Tensor) -> Tensor:
     """Targets (N, ...) in the torch loop's batch-last layout: (3, N), (4, 3, N) pose columns
     or (6, N)."""
     return (targets.T if targets.ndim == 2 else targets[:, :3, :].permute(2, 1, 0)).contiguous()
+
+
+def unrolled_lm(
+    robot,
+    q0: Tensor,
+    targets: Tensor,
+    steps: int,
+    k: float = 0.1,
+    lambda_min: float = 1e-9,
+    rot_weight: float = 0.5,
+    tool_axis: Tensor | tuple[float, float, float] | None = None,
+) -> Tensor:
+    """``steps`` Levenberg-Marquardt steps from q0 on the autograd graph, nothing else.
+
+    The step of `ikml.solvers.newton.LevenbergMarquardt` (its torch backend): ``dq = Jᵀ (J Jᵀ
+    + λ I)⁻¹ e``, ``λ = lambda_min + k · ½‖e‖²``, on the `residual` of the target kind, the
+    result wrapped into the joint limits (`ikml.robot.Robot.wrap`) after every step. Unlike
+    the refiner it checks no convergence, keeps no best-so-far and restarts nothing, so the
+    map q0 -> q_K is smooth enough to train through (refinement-aware seeds).
+
+    Args:
+        robot: the arm (`ikml.robot.Robot`).
+        q0: (N, n) seeds [rad]; their dtype is the loop's (float32 for training is fine:
+            `damped_step` keeps its floor in the working precision).
+        targets: (N, 3) positions [m], (N, 4, 4) poses or (N, 6) position + direction.
+        steps: K >= 0 (0 returns q0).
+        k, lambda_min: the damping (`conf/solver/lm.yaml`'s defaults).
+        rot_weight: residual metres per radian (pose and axis targets).
+        tool_axis: (3,) the flange axis that axis targets direct (default z).
+
+    Returns:
+        q_K (N, n) [rad], in q0's dtype and device.
+    """
+    if int(steps) < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}")
+    if q0.ndim != 2 or q0.shape[0] != targets.shape[0]:
+        raise ValueError(
+            f"q0 must be (N, n) beside targets (N, ...), got {tuple(q0.shape)} and "
+            f"{tuple(targets.shape)}"
+        )
+    axis = torch.as_tensor((0.0, 0.0, 1.0) if tool_axis is None else tool_axis)
+    axis = axis.to(dtype=q0.dtype, device=q0.device)
+    tgt = columns(targets.to(q0.dtype))
+    qt = q0.T
+    for _ in range(int(steps)):
+        flange, jac6 = robot.fk_jacobian_cols(qt.contiguous())
+        e, jac, _, _ = residual(flange, jac6, tgt, rot_weight, axis)
+        lam = lambda_min + k * 0.5 * (e * e).sum(dim=0)
+        qt = robot.wrap(qt + damped_step(jac, e, lam), dim=0)
+    return qt.T

@@ -1,59 +1,176 @@
-"""A feed-forward network's forward pass, compiled (numba), for small batches on a CPU.
+"""A feed-forward network's forward pass, compiled (numba), for CPU inference off torch.
 
-torch runs a 13-layer MLP on one row as ~40 ops of a few microseconds each; the arithmetic is
-~0.2 MFLOP. This loop runs it row by row from one flat float32 parameter array.
+torch runs a small MLP on one row as a few dozen ops of a few microseconds each; the arithmetic
+is ~0.05-0.2 MFLOP. This loop runs it row by row from one flat float32 parameter array, with the
+feature gather and both standardisations in the same call (one dispatch per batch), batches
+split over threads by `ikml.kernels.run_chunks`.
 
 Layout of ``params``: for each layer l (n_in = dims[l], n_out = dims[l + 1]), the weight
-(n_out, n_in) row-major, then the bias (n_out,). ``act``: `ACTIVATIONS` code of the activation
+(n_out, n_in) row-major with each row padded with zeros to a multiple of 8 (a 9-wide input row
+costs two SIMD steps, not nine scalar ones), then the bias (n_out,). ``act``: `ACTIVATIONS` code of the activation
 between layers (none after the last).
 """
 
 from __future__ import annotations
 
-import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-__all__ = ["ACTIVATIONS", "mlp_forward", "pack"]
+from ikml.kernels import run_chunks, threads_for
+
+__all__ = ["ACTIVATIONS", "MLP", "mlp_forward", "mlp_predict", "pack", "pack_mlp"]
 
 ACTIVATIONS = {"torch.nn.SiLU": 0, "torch.nn.ReLU": 1, "torch.nn.Tanh": 2}
+_PAD = 8  # weight rows padded with zeros to a multiple of 8 floats: no scalar tail loops
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _forward(x, params, dims, act, out):
+def _affine(h, params, off, n_in, n_out, g):
+    """g[:n_out] = W h[:n_in] + b, W (n_out, n_in) and b at ``params[off:]`` (n_in: the padded
+    row length, `pack`).
+
+    Four outputs per pass: each input is loaded once for four weight rows. The rows are slices,
+    so the inner index is the loop's own (a computed index defeats SIMD here)."""
+    bias = off + n_in * n_out
+    o = 0
+    while o + 4 <= n_out:
+        w0 = params[off + o * n_in : off + (o + 1) * n_in]
+        w1 = params[off + (o + 1) * n_in : off + (o + 2) * n_in]
+        w2 = params[off + (o + 2) * n_in : off + (o + 3) * n_in]
+        w3 = params[off + (o + 3) * n_in : off + (o + 4) * n_in]
+        s0 = s1 = s2 = s3 = np.float32(0.0)
+        for i in range(n_in):
+            hi = h[i]
+            s0 += w0[i] * hi
+            s1 += w1[i] * hi
+            s2 += w2[i] * hi
+            s3 += w3[i] * hi
+        g[o] = s0 + params[bias + o]
+        g[o + 1] = s1 + params[bias + o + 1]
+        g[o + 2] = s2 + params[bias + o + 2]
+        g[o + 3] = s3 + params[bias + o + 3]
+        o += 4
+    while o < n_out:
+        w0 = params[off + o * n_in : off + (o + 1) * n_in]
+        s0 = np.float32(0.0)
+        for i in range(n_in):
+            s0 += w0[i] * h[i]
+        g[o] = s0 + params[bias + o]
+        o += 1
+
+
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _predict(x, cols, norm, params, dims, act, out):
+    """out (B, dims[-1]) float64 = decode(net(encode(x[:, cols]))).
+
+    x (B, C) float64 rows; cols (D,) the columns of x that are the net's D inputs; norm
+    (2 D + 2 K,) float64: input mean, input std, output mean, output std (K = dims[-1]).
+    """
     n_layers = dims.shape[0] - 1
+    d_in, k_out = dims[0], dims[n_layers]
+    width = 0
+    for layer in range(n_layers + 1):
+        width = max(width, _padded(dims[layer]))
+    h = np.zeros(width, dtype=np.float32)  # the padding stays 0: padded weight columns meet 0
+    g = np.zeros(width, dtype=np.float32)
+    one = np.float32(1.0)
     for b in range(x.shape[0]):
-        h = x[b].copy()
+        for d in range(d_in):
+            h[d] = np.float32((x[b, cols[d]] - norm[d]) / norm[d_in + d])
         off = 0
         for layer in range(n_layers):
-            n_in, n_out = dims[layer], dims[layer + 1]
-            w = params[off : off + n_out * n_in].reshape((n_out, n_in))
-            off += n_out * n_in
-            h = np.dot(w, h) + params[off : off + n_out]  # BLAS gemv
-            off += n_out
+            n_in, n_out = _padded(dims[layer]), dims[layer + 1]
+            bias = off + n_in * n_out
+            _affine(h, params, off, n_in, n_out, g)
+            off = bias + n_out
             if layer < n_layers - 1:
                 for o in range(n_out):
-                    s = h[o]
+                    s = g[o]
                     if act == 0:
-                        h[o] = s / (1.0 + math.exp(-s))
+                        g[o] = s / (one + np.exp(-s))
                     elif act == 1:
-                        h[o] = max(s, 0.0)
+                        g[o] = max(s, np.float32(0.0))
                     else:
-                        h[o] = math.tanh(s)
-        for o in range(dims[n_layers]):
-            out[b, o] = h[o]
+                        g[o] = np.tanh(s)
+            for o in range(n_out):  # a copy, not a swap of h and g: a swap defeats SIMD
+                h[o] = g[o]
+        m0, s0_ = 2 * d_in, 2 * d_in + k_out
+        for o in range(k_out):
+            out[b, o] = np.float64(h[o]) * norm[s0_ + o] + norm[m0 + o]
+
+
+@njit(cache=True, nogil=True)
+def _padded(n):
+    """A weight row's stored length: n rounded up to a multiple of `_PAD`."""
+    return (n + _PAD - 1) // _PAD * _PAD
 
 
 def pack(layers: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
     """[(weight (n_out, n_in), bias (n_out,)), ...] -> (params (P,) float32, dims (L + 1,))."""
     dims = [layers[0][0].shape[1]] + [w.shape[0] for w, _ in layers]
-    flat = np.concatenate([np.concatenate([w.ravel(), b.ravel()]) for w, b in layers])
+    parts = []
+    for w, b in layers:
+        n_out, n_in = w.shape
+        padded = np.zeros((n_out, -(-n_in // _PAD) * _PAD), dtype=np.float32)
+        padded[:, :n_in] = w
+        parts += [padded.ravel(), np.asarray(b, dtype=np.float32).ravel()]
+    flat = np.concatenate(parts)
     return np.ascontiguousarray(flat, dtype=np.float32), np.asarray(dims, dtype=np.int64)
 
 
-def mlp_forward(x: np.ndarray, params: np.ndarray, dims: np.ndarray, act: int) -> np.ndarray:
-    """x (B, dims[0]) -> (B, dims[-1]) float32."""
-    out = np.empty((x.shape[0], int(dims[-1])), dtype=np.float32)
-    _forward(np.ascontiguousarray(x, dtype=np.float32), params, dims, act, out)
+class MLP(NamedTuple):
+    """A packed net with its input gather and standardisations (`pack_mlp`)."""
+
+    cols: np.ndarray  # (D,) int64: the input columns that are the features
+    norm: np.ndarray  # (2 D + 2 K,) float64: in mean, in std, out mean, out std
+    params: np.ndarray  # (P,) float32, `pack`'s layout
+    dims: np.ndarray  # (L + 1,) int64
+    act: int  # `ACTIVATIONS` code
+
+
+def pack_mlp(
+    layers: list[tuple[np.ndarray, np.ndarray]],
+    act: int,
+    cols: np.ndarray,
+    in_mean: np.ndarray,
+    in_std: np.ndarray,
+    out_mean: np.ndarray,
+    out_std: np.ndarray,
+) -> MLP:
+    """Everything `mlp_predict` needs, packed once: the layers as `pack` takes them, the input
+    columns (D,), the input standardisation (D,) and the output one (K,) (K = the last layer's
+    width; a net with M heads of n joints repeats the (n,) joint statistics M times)."""
+    params, dims = pack(layers)
+    cols = np.ascontiguousarray(cols, dtype=np.int64)
+    stats = [np.asarray(v, dtype=np.float64).ravel() for v in (in_mean, in_std, out_mean, out_std)]
+    d, k = int(dims[0]), int(dims[-1])
+    if cols.shape != (d,) or [s.shape[0] for s in stats] != [d, d, k, k]:
+        raise ValueError(
+            f"pack_mlp: a {d} -> {k} net needs {d} columns and (D, D, K, K) statistics, got "
+            f"{cols.shape[0]} and {[s.shape[0] for s in stats]}"
+        )
+    return MLP(cols, np.ascontiguousarray(np.concatenate(stats)), params, dims, int(act))
+
+
+def mlp_predict(x: np.ndarray, net: MLP, threads: int | None = None) -> np.ndarray:
+    """x (B, C) float64 -> (B, K) float64: ``net((x[:, cols] - in_mean) / in_std) * out_std +
+    out_mean``, the net in float32 (as torch runs it). ``threads``: None = `threads_for`."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    out = np.empty((x.shape[0], int(net.dims[-1])), dtype=np.float64)
+    args = (net.cols, net.norm, net.params, net.dims, net.act)
+    n_threads = threads_for(x.shape[0], threads)
+    if n_threads <= 1:
+        _predict(x, *args, out)
+    else:
+        run_chunks(lambda lo, hi: _predict(x[lo:hi], *args, out[lo:hi]), x.shape[0], n_threads)
     return out
+
+
+def mlp_forward(x: np.ndarray, params: np.ndarray, dims: np.ndarray, act: int) -> np.ndarray:
+    """x (B, dims[0]) -> (B, dims[-1]) float32: the bare net, no standardisation."""
+    d, k = int(dims[0]), int(dims[-1])
+    norm = np.concatenate([np.zeros(d), np.ones(d), np.zeros(k), np.ones(k)])
+    net = MLP(np.arange(d, dtype=np.int64), norm, params, np.asarray(dims, np.int64), int(act))
+    return mlp_predict(x, net).astype(np.float32)

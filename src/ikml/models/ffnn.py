@@ -54,8 +54,26 @@ _HPARAM_KEYS = frozenset(
         "limit_weight",
     }
 )
-# keys added with pose inputs: checkpoints from before them have neither
-_HPARAM_OPTIONAL = frozenset({"inputs", "rot_weight", "rot_warmup_epochs"})
+# keys added with pose inputs and with refinement-aware training: checkpoints from before them
+# have none (M = 1 hypothesis)
+_HPARAM_OPTIONAL = frozenset(
+    {
+        "inputs",
+        "rot_weight",
+        "rot_warmup_epochs",
+        "hypotheses",
+        "refine_steps",
+        "seed_weight",
+        "mean_weight",
+        "refine_k",
+        "refine_lambda_min",
+    }
+)
+_MAX_HYPOTHESES = 256
+_MAX_REFINE_STEPS = 64
+# the columns of the host rows that are the net's features: positions (B, 3); pose rows
+# [R | p] (B, 3, 4) or (B, 4, 4) flattened row-major: p, then R's first two columns
+_HOST_COLS = {"position": (0, 1, 2), "pose": (3, 7, 11, 0, 4, 8, 1, 5, 9)}
 
 
 class FFNNPredictor:
@@ -66,9 +84,10 @@ class FFNNPredictor:
         hidden: hidden widths (12 for the paper's 13 layers).
         activation: import path of the activation class.
         optimizer: ``_partial_`` optimizer; scheduler: ``_partial_`` scheduler or None.
-        loss: ``"mse"`` (paper) or ``"fk"`` (position error through FK; pose nets: + the
-            weighted geodesic rotation error).
-        limit_weight: weight of the limit penalty of the ``fk`` loss.
+        loss: ``"mse"`` (paper), ``"fk"`` (position error through FK; pose nets: + the
+            weighted geodesic rotation error) or ``"refined"`` (that error after
+            ``refine_steps`` unrolled LM steps; `ikml.models.losses`).
+        limit_weight: weight of the limit penalty of the ``fk`` and ``refined`` losses.
         inputs: ``"position"`` (B, 3) [m] or ``"pose"`` (B, 4, 4), fed to the net as position +
             6-D rotation (`ikml.models.base.pose_features`).
         rot_weight: metres of ``fk`` loss per radian of rotation error (pose nets).
@@ -79,6 +98,14 @@ class FFNNPredictor:
         max_epochs: epochs (read by ``conf/trainer``; recorded in meta).
         kind: the family, ``"ffnn"``.
         predict_batch: rows per forward pass at inference.
+        hypotheses: M joint vectors per target (winner-takes-all training; needs the
+            ``refined`` loss when M > 1). `predict` gives the first head, `predict_many` and
+            `host_predict_many` all of them (unranked: a predictor solver ranks them).
+        refine_steps: K, the LM steps the ``refined`` loss unrolls (`ikml.lsq.unrolled_lm`).
+        seed_weight: ``refined``: weight of the winning seed's own error.
+        mean_weight: ``refined`` with M > 1: weight of the mean error over all heads.
+        refine_k, refine_lambda_min: ``refined``: the unrolled LM's damping, as the refiner's
+            (``conf/solver/lm.yaml``).
     """
 
     def __init__(
@@ -99,10 +126,26 @@ class FFNNPredictor:
         inputs: str = "position",
         rot_weight: float = 0.5,
         rot_warmup_epochs: int = 0,
+        hypotheses: int = 1,
+        refine_steps: int = 2,
+        seed_weight: float = 0.1,
+        mean_weight: float = 0.05,
+        refine_k: float = 0.1,
+        refine_lambda_min: float = 1e-9,
     ) -> None:
         if loss not in LOSSES:
             raise ValueError(f"unknown loss {loss!r}; choose one of {sorted(LOSSES)}")
         self.name, self.kind = str(name), str(kind)
+        self.hypotheses = bounded_int(hypotheses, "hypotheses", 1, _MAX_HYPOTHESES)
+        if self.hypotheses > 1 and loss != "refined":
+            raise ValueError(
+                f"hypotheses={hypotheses} needs loss='refined' (winner takes all), got {loss!r}"
+            )
+        self.refine_steps = bounded_int(refine_steps, "refine_steps", 0, _MAX_REFINE_STEPS)
+        self.seed_weight = _nonnegative(seed_weight, "seed_weight")
+        self.mean_weight = _nonnegative(mean_weight, "mean_weight")
+        self.refine_k = _nonnegative(refine_k, "refine_k")
+        self.refine_lambda_min = _nonnegative(refine_lambda_min, "refine_lambda_min")
         self.inputs = check_input_kind(inputs)
         self.rot_weight = finite_float(rot_weight, "rot_weight")
         if self.rot_weight < 0:
@@ -127,11 +170,12 @@ class FFNNPredictor:
         self.predict_batch = bounded_int(predict_batch, "predict_batch", 1, 1 << 24)
         self.module: FFNNModule | None = None
         self.meta: dict[str, Any] = {}
-        self._compiled = None  # the small-batch compiled forward pass; False: not available
+        self._compiled = None  # the compiled net (`ikml.kernels.mlp.MLP`); False: not available
 
     def __repr__(self) -> str:
         return (
-            f"FFNNPredictor(name={self.name!r}, layers={len(self.hidden) + 1}, loss={self.loss!r})"
+            f"FFNNPredictor(name={self.name!r}, layers={len(self.hidden) + 1}, loss={self.loss!r}, "
+            f"hypotheses={self.hypotheses})"
         )
 
     def build(self, data: TrainData, robot: Robot) -> FFNNModule:
@@ -155,6 +199,12 @@ class FFNNPredictor:
             inputs=self.inputs,
             rot_weight=self.rot_weight,
             rot_warmup_epochs=self.rot_warmup_epochs,
+            hypotheses=self.hypotheses,
+            refine_steps=self.refine_steps,
+            seed_weight=self.seed_weight,
+            mean_weight=self.mean_weight,
+            refine_k=self.refine_k,
+            refine_lambda_min=self.refine_lambda_min,
         )
 
     def fit(
@@ -187,39 +237,92 @@ class FFNNPredictor:
             "epochs": int(trainer.current_epoch),
             "global_steps": int(trainer.global_step),
             "loss": self.loss,
+            "hypotheses": self.hypotheses,
+            "refine_steps": self.refine_steps,
             "n_parameters": sum(p.numel() for p in self.module.parameters()),
         }
 
     @torch.no_grad()
     def predict(self, targets: Tensor) -> Tensor:
         """targets -> q (B, n) [rad], float64 on the targets' device (unclamped): positions
-        (B, 3) [m], or poses (B, 4, 4) for ``inputs="pose"``."""
+        (B, 3) [m], or poses (B, 4, 4) for ``inputs="pose"``. With M hypotheses, the first."""
+        return self._heads(targets)[:, 0]
+
+    @torch.no_grad()
+    def predict_many(self, targets: Tensor, k: int) -> Tensor:
+        """targets -> the first k of the M heads' q (B, k, n) [rad], float64 on the targets'
+        device (unclamped, unranked: `ikml.solvers.predictor.PredictorSolver` ranks them);
+        ValueError for k outside [1, M]."""
+        k = bounded_int(k, "k (hypotheses asked for)", 1, self.hypotheses)
+        return self._heads(targets)[:, :k]
+
+    def host_predict(self, x: np.ndarray) -> np.ndarray:
+        """Positions x (B, 3) float64 [m] -> q (B, n) float64 [rad] on numpy arrays (the
+        `ikml.solvers.base.host_path_of` protocol), the first head: the compiled forward pass
+        for small batches, else `predict`."""
+        if self.module is not None and self.inputs == "position":
+            if x.shape[0] <= _COMPILED_MAX_ROWS:
+                net = self._compiled_net()
+                if net is not None:
+                    return self._host_heads(x, net)[:, 0]
+        return self.predict(torch.from_numpy(x)).numpy()
+
+    def host_predict_many(self, x: np.ndarray) -> np.ndarray:
+        """Every head on numpy arrays, compiled (`ikml.kernels.mlp`): x float64, (B, 3)
+        positions [m] for a position net, pose rows [R | p] (B, 3, 4) (or (B, 4, 4), or
+        (B, 12) flattened) for a pose net -> q (B, M, n) float64 [rad], unclamped, unranked.
+        The same features and normalisation as `predict_many` (equal to float32 precision);
+        `predict_many` itself where numba or the activation's compiled form is missing."""
+        if self.module is None:
+            raise ValueError(f"predictor {self.name!r} is not fitted")
+        if not isinstance(x, np.ndarray) or x.ndim not in (2, 3):
+            raise ValueError(f"host_predict_many takes a numpy array (B, ...), got {type(x)}")
+        rows = x.reshape(x.shape[0], -1)
+        want = (3,) if self.inputs == "position" else (12, 16)
+        if rows.shape[1] not in want:
+            shapes = "(B, 3) positions" if self.inputs == "position" else "(B, 3, 4) pose rows"
+            raise ValueError(f"a {self.inputs} net takes {shapes}, got {x.shape}")
+        net = self._compiled_net()
+        if net is None:
+            t = torch.from_numpy(np.ascontiguousarray(rows, dtype=np.float64))
+            if self.inputs == "pose":
+                bottom = torch.zeros(t.shape[0], 1, 4, dtype=t.dtype)
+                bottom[..., 3] = 1.0
+                t = torch.cat([t[:, :12].reshape(-1, 3, 4), bottom], dim=1)
+            return self.predict_many(t, self.hypotheses).numpy()
+        if rows.shape[1] == 16:
+            rows = rows[:, :12]
+        return self._host_heads(rows, net)
+
+    @torch.no_grad()
+    def _heads(self, targets: Tensor) -> Tensor:
+        """targets -> all M heads (B, M, n) [rad], float64 on the targets' device: the compiled
+        net for small CPU batches, torch otherwise."""
         if self.module is None:
             raise ValueError(f"predictor {self.name!r} is not fitted")
         features = input_features(self.inputs, targets).detach()
         if features.device.type == "cpu" and features.shape[0] <= _COMPILED_MAX_ROWS:
-            compiled = self._compiled_forward()
-            if compiled is not None:
-                return torch.from_numpy(compiled(features.to(torch.float64).numpy()))
+            net = self._compiled_net()
+            if net is not None:
+                own = net._replace(cols=np.arange(features.shape[1], dtype=np.int64))
+                q = self._host_heads(features.to(torch.float64).numpy(), own)
+                return torch.from_numpy(q)
         module = self.module.to(features.device).eval()
         x = features.to(torch.float32)
-        out = [module(chunk) for chunk in x.split(self.predict_batch)]
+        out = [module.forward_many(chunk) for chunk in x.split(self.predict_batch)]
         return torch.cat(out).to(torch.float64)
 
-    def host_predict(self, x: np.ndarray) -> np.ndarray:
-        """Positions x (B, 3) float64 [m] -> q (B, n) float64 [rad] on numpy arrays (the
-        `ikml.solvers.base.host_path_of` protocol): the compiled forward pass for small
-        batches, else `predict`."""
-        if self.module is not None and self.inputs == "position":
-            if x.shape[0] <= _COMPILED_MAX_ROWS:
-                compiled = self._compiled_forward()
-                if compiled is not None:
-                    return compiled(x)
-        return self.predict(torch.from_numpy(x)).numpy()
+    def _host_heads(self, rows: np.ndarray, net) -> np.ndarray:
+        """Rows (B, C) float64 -> (B, M, n) float64 through the compiled ``net``."""
+        from ikml.kernels.mlp import mlp_predict
 
-    def _compiled_forward(self):
-        """The small-batch forward pass on the compiled MLP (`ikml.kernels.mlp`), or None where
-        numba or the activation is not available. Built once per fitted module."""
+        q = mlp_predict(rows, net)
+        return q.reshape(rows.shape[0], self.hypotheses, -1)
+
+    def _compiled_net(self):
+        """The net packed for `ikml.kernels.mlp.mlp_predict` (input columns of this kind's
+        host rows, both standardisations), or None where numba or the activation is not
+        available. Built once per fitted module."""
         if self._compiled is not None:
             return self._compiled or None
         from ikml import kernels
@@ -227,7 +330,7 @@ class FFNNPredictor:
         self._compiled = False
         if not kernels.available():
             return None
-        from ikml.kernels.mlp import ACTIVATIONS, mlp_forward, pack
+        from ikml.kernels.mlp import ACTIVATIONS, pack_mlp
 
         act = ACTIVATIONS.get(self.activation)
         if act is None:
@@ -238,16 +341,17 @@ class FFNNPredictor:
             for layer in m.net.layers
             if isinstance(layer, nn.Linear)
         ]
-        params, dims = pack(layers)
-        in_mean, in_std = m.in_mean.double().numpy(), m.in_std.double().numpy()
-        out_mean, out_std = m.out_mean.double().numpy(), m.out_std.double().numpy()
-
-        def forward(x: np.ndarray) -> np.ndarray:
-            z = mlp_forward((x - in_mean) / in_std, params, dims, act)
-            return z.astype(np.float64) * out_std + out_mean
-
-        self._compiled = forward
-        return forward
+        heads = self.hypotheses
+        self._compiled = pack_mlp(
+            layers,
+            act,
+            np.asarray(_HOST_COLS[self.inputs]),
+            m.in_mean.double().numpy(),
+            m.in_std.double().numpy(),
+            np.tile(m.out_mean.double().numpy(), heads),
+            np.tile(m.out_std.double().numpy(), heads),
+        )
+        return self._compiled
 
     def save(self, folder: Path) -> dict[str, Any]:
         if self.module is None:
@@ -283,7 +387,15 @@ class FFNNPredictor:
                 "inputs": self.inputs,
                 "rot_weight": self.rot_weight,
                 "rot_warmup_epochs": self.rot_warmup_epochs,
+                "hypotheses": self.hypotheses,
+                "refine_steps": self.refine_steps,
+                "seed_weight": self.seed_weight,
+                "mean_weight": self.mean_weight,
+                "refine_k": self.refine_k,
+                "refine_lambda_min": self.refine_lambda_min,
             },
+            "hypotheses": self.hypotheses,
+            "refine_steps": self.refine_steps,
         }
 
     @classmethod
@@ -353,18 +465,29 @@ def _checked_hparams(hp: Any, predictor: FFNNPredictor, dof: Any) -> dict[str, A
     finite_float(hp["limit_weight"], "checkpoint limit_weight")
     finite_float(hp.get("rot_weight", 0.5), "checkpoint rot_weight")
     bounded_int(hp.get("rot_warmup_epochs", 0), "checkpoint rot_warmup_epochs", 0, 1 << 20)
+    heads = bounded_int(hp.get("hypotheses", 1), "checkpoint hypotheses", 1, _MAX_HYPOTHESES)
+    if heads != predictor.hypotheses:
+        raise ValueError(
+            f"checkpoint net has {heads} hypotheses, meta.json's init says {predictor.hypotheses}"
+        )
+    if heads > 1 and hp["loss"] != "refined":
+        raise ValueError(f"checkpoint has {heads} hypotheses with loss {hp['loss']!r}")
+    bounded_int(hp.get("refine_steps", 0), "checkpoint refine_steps", 0, _MAX_REFINE_STEPS)
+    for key in ("seed_weight", "mean_weight", "refine_k", "refine_lambda_min"):
+        if key in hp:
+            finite_float(hp[key], f"checkpoint {key}")
     return dict(hp)
 
 
 def _check_state_dict(state: dict[str, Any], hp: dict[str, Any]) -> None:
     """Every stored tensor has exactly the shape the validated layout gives it."""
     n_in = INPUT_KINDS[hp.get("inputs", "position")]
-    dims = [n_in, *hp["hidden"], len(hp["out_mean"])]
+    dims = [n_in, *hp["hidden"], hp.get("hypotheses", 1) * len(hp["out_mean"])]
     expected: dict[str, tuple[int, ...]] = {}
     for i, (a, b) in enumerate(itertools.pairwise(dims)):
         expected[f"net.layers.{2 * i}.weight"] = (b, a)
         expected[f"net.layers.{2 * i}.bias"] = (b,)
-    n = dims[-1]
+    n = len(hp["out_mean"])
     expected |= {
         "in_mean": (n_in,),
         "in_std": (n_in,),
@@ -383,3 +506,10 @@ def _check_state_dict(state: dict[str, Any], hp: dict[str, Any]) -> None:
         if not isinstance(tensor, Tensor) or tuple(tensor.shape) != shape:
             got = tuple(tensor.shape) if isinstance(tensor, Tensor) else type(tensor).__name__
             raise ValueError(f"checkpoint tensor {key} is {got}, the layout needs {shape}")
+
+
+def _nonnegative(value: Any, what: str) -> float:
+    v = finite_float(value, what)
+    if v < 0:
+        raise ValueError(f"{what} must be >= 0, got {value!r}")
+    return v

@@ -40,8 +40,9 @@ class FFNNModule(L.LightningModule):
         in_mean, in_std: (D,) input standardisation (D = 3 positions [m], 9 pose features).
         out_mean, out_std: (n,) [rad].
         limits: (n, 2) joint limits [rad] (limit penalty, clamped validation error).
-        loss: a key of `LOSSES` (``"mse"`` or ``"fk"``).
-        limit_weight: weight of the limit penalty of the ``fk`` loss [1/rad^2 in m].
+        loss: a key of `LOSSES` (``"mse"``, ``"fk"`` or ``"refined"``).
+        limit_weight: weight of the limit penalty of the ``fk`` and ``refined`` losses
+            [1/rad^2 in m].
         optimizer: ``torch.optim`` class partial (``_partial_: true``), called with the params.
         scheduler: optional ``lr_scheduler`` partial, called with the optimizer (stepped per epoch).
         robot: the arm, needed for the ``fk`` loss and the validation position error.
@@ -51,6 +52,12 @@ class FFNNModule(L.LightningModule):
             ``rot_weight`` over this many epochs (0: from the start). With the full weight from
             the first step the net settles on matching orientations and gives up on positions,
             with a small one the reverse; positions first, then orientations, gets both closer.
+        hypotheses: M joint vectors per target (the last layer has M n outputs); M > 1 needs
+            the ``refined`` loss (winner takes all).
+        refine_steps: K, the LM steps the ``refined`` loss unrolls.
+        seed_weight: ``refined``: weight of the winning seed's own error.
+        mean_weight: ``refined``, M > 1: weight of the mean error over all heads.
+        refine_k, refine_lambda_min: ``refined``: the unrolled LM's damping (`ikml.lsq`).
     """
 
     def __init__(
@@ -70,10 +77,23 @@ class FFNNModule(L.LightningModule):
         inputs: str = "position",
         rot_weight: float = 0.5,
         rot_warmup_epochs: int = 0,
+        hypotheses: int = 1,
+        refine_steps: int = 2,
+        seed_weight: float = 0.1,
+        mean_weight: float = 0.05,
+        refine_k: float = 0.1,
+        refine_lambda_min: float = 1e-9,
     ) -> None:
         super().__init__()
         if loss not in LOSSES:
             raise ValueError(f"unknown loss {loss!r}; choose one of {sorted(LOSSES)}")
+        self.hypotheses = int(hypotheses)
+        if self.hypotheses < 1:
+            raise ValueError(f"hypotheses must be >= 1, got {hypotheses}")
+        if self.hypotheses > 1 and loss != "refined":
+            raise ValueError(
+                f"hypotheses={hypotheses} needs loss='refined' (winner takes all), got {loss!r}"
+            )
         self.inputs = check_input_kind(inputs)
         if len(in_mean) != INPUT_KINDS[self.inputs]:
             raise ValueError(
@@ -97,9 +117,16 @@ class FFNNModule(L.LightningModule):
                 "inputs": self.inputs,
                 "rot_weight": self.rot_weight,
                 "rot_warmup_epochs": self.rot_warmup_epochs,
+                "hypotheses": self.hypotheses,
+                "refine_steps": int(refine_steps),
+                "seed_weight": float(seed_weight),
+                "mean_weight": float(mean_weight),
+                "refine_k": float(refine_k),
+                "refine_lambda_min": float(refine_lambda_min),
             }
         )
-        self.net = FFNN(hidden, activation, in_dim=len(in_mean), out_dim=len(out_mean))
+        n = len(out_mean)
+        self.net = FFNN(hidden, activation, in_dim=len(in_mean), out_dim=self.hypotheses * n)
         f32 = torch.float32
         self.register_buffer("in_mean", torch.tensor(list(in_mean), dtype=f32))
         self.register_buffer("in_std", torch.tensor(list(in_std), dtype=f32))
@@ -127,10 +154,18 @@ class FFNNModule(L.LightningModule):
     def decode_q(self, z: Tensor) -> Tensor:
         return self.out_norm.decode(z)
 
+    def heads(self, z: Tensor) -> Tensor:
+        """The net's output z (B, M n) -> the M joint vectors (B, M, n) [rad], unclamped."""
+        return self.decode_q(z.reshape(z.shape[0], self.hypotheses, -1))
+
     def forward(self, x: Tensor) -> Tensor:
         """x (B, D) input features (positions [m] or pose features) -> q (B, n) [rad],
-        unclamped."""
-        return self.decode_q(self.net(self.in_norm.encode(x)))
+        unclamped: the first head (`forward_many` gives all)."""
+        return self.forward_many(x)[:, 0]
+
+    def forward_many(self, x: Tensor) -> Tensor:
+        """x (B, D) input features -> the M heads' q (B, M, n) [rad], unclamped."""
+        return self.heads(self.net(self.in_norm.encode(x)))
 
     def _step(self, batch: tuple[Tensor, Tensor], stage: str) -> Tensor:
         x, q = batch
@@ -147,7 +182,7 @@ class FFNNModule(L.LightningModule):
             sync_dist=stage != "train",
         )
         if stage == "val":
-            q_pred = self.decode_q(z)
+            q_pred = self.heads(z)[:, 0]
             self.log(
                 "val/mse_rad2",
                 torch.mean((q_pred - q) ** 2),
@@ -156,7 +191,7 @@ class FFNNModule(L.LightningModule):
             )
             if self.robot is not None:
                 targets = pos if self.inputs == "position" else pose_from_features(x)
-                err_m, rot_rad = pose_errors(self.robot, self.robot.clamp(q_pred), targets)
+                err_m, rot_rad = self._best_head_errors(self.heads(z), targets)
                 self.log(
                     "val/pos_err_mm",
                     err_m.mean() * 1e3,
@@ -173,6 +208,20 @@ class FFNNModule(L.LightningModule):
                         sync_dist=True,
                     )
         return loss
+
+    def _best_head_errors(self, q: Tensor, targets: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Errors (B,) [m] and [rad] (or None) of each target's best clamped head of q
+        (B, M, n), the best by position error + rot_weight x rotation error."""
+        b, m, n = q.shape
+        rep = targets.repeat_interleave(m, dim=0) if m > 1 else targets
+        err_m, rot = pose_errors(self.robot, self.robot.clamp(q.reshape(b * m, n)), rep)
+        if m == 1:
+            return err_m, rot
+        err_m = err_m.reshape(b, m)
+        rot = None if rot is None else rot.reshape(b, m)
+        score = err_m if rot is None else err_m + float(self.hparams.rot_weight) * rot
+        best = score.argmin(dim=1, keepdim=True)
+        return err_m.gather(1, best)[:, 0], None if rot is None else rot.gather(1, best)[:, 0]
 
     def on_train_epoch_start(self) -> None:
         full = float(self.hparams.rot_weight)
