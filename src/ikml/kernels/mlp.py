@@ -6,9 +6,9 @@ feature gather and both standardisations in the same call (one dispatch per batc
 split over threads by `ikml.kernels.run_chunks`.
 
 Layout of ``params``: for each layer l (n_in = dims[l], n_out = dims[l + 1]), the weight
-(n_out, n_in) row-major with each row padded with zeros to a multiple of 8 (a 9-wide input row
-costs two SIMD steps, not nine scalar ones), then the bias (n_out,). ``act``: `ACTIVATIONS` code of the activation
-between layers (none after the last).
+(n_out, n_in) row-major with each row padded with zeros to a multiple of 8 (a 9-wide input
+row costs two SIMD steps, not nine scalar ones), then the bias (n_out,). ``act``:
+`ACTIVATIONS` code of the activation between layers (none after the last).
 """
 
 from __future__ import annotations

@@ -1,0 +1,302 @@
+"""Learned seeds against random seeds, end to end: iterations, success, latency, throughput.
+
+One row per arm and target kind (iiwa7 position, iiwa7 pose, panda pose at ``panda_link8`` and
+at ``panda_hand_tcp``, xarm7 pose) and method: ``lm`` from random seeds beside every learned
+hybrid whose checkpoint exists under ``--ckpt-root``. For each: mean LM iterations and success
+(< 1 mm and < 0.01 rad, within the limits) of one batched call, that call's time per target,
+single-target latency (p50 / p99 / max of one `ikml.IK` call per target, predictor included) and
+the predictor's training time (its checkpoint's ``train_time_s``). Then cuRobo's and PyRoki's
+IK protocol (their ``benchmark/ik_benchmark.py``): Panda to ``panda_hand_tcp``, q uniform in
+the URDF limits, one call per batch of 1, 10, 100, 1000 and 2000 poses, success < 5 mm and
+< 0.05 rad, 98th-percentile errors, with their published 2000-pose times beside ours. Everything
+runs quiet and again with a background process burning one core; ratios are taken within a run.
+
+    pip install -e '.[robots]'
+    python benchmarks/bench_seeds.py --ckpt-root /tmp/iks --train --data small --quick  # minutes
+    python benchmarks/bench_seeds.py --ckpt-root /tmp/iks --train --data paper         # ~1.5 h
+    python benchmarks/bench_seeds.py --ckpt-root /tmp/iks                    # trained already
+
+``--train`` fits each case's predictors first (pose: ``ffnn_pose``, ``knn_pose``; position:
+``ffnn_fk`` with ``model.loss=refined``, ``tree``) with the stages' own train function.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from _common import core_hog
+
+import ikml
+from ikml.files import write_json_atomic
+
+TOL_MM = 1.0
+ROT_TOL_DEG = math.degrees(0.01) * (1 - 1e-9)  # ikml's threshold is strict: < 0.01 rad
+# arm/kind -> robot config overrides, target kind, (model, extra train overrides), hybrids
+CASES = {
+    "iiwa7-position": {
+        "robot": [],
+        "kind": "position",
+        "models": [
+            ("ffnn_fk", ["model.loss=refined", "model.hidden=[128,128,128]", "model.max_epochs=5"]),
+            ("tree", []),
+        ],
+        "hybrids": {"nnfknr": {}, "dtnr": {}, "dtlm": {}},
+        "base": "iiwa7",
+    },
+    "iiwa7-pose": {"robot": [], "base": "iiwa7", "kind": "pose"},
+    "panda-pose": {"robot": [], "base": "panda", "kind": "pose"},
+    "panda_tcp-pose": {
+        "robot": ["robot.end_link=panda_hand_tcp", "robot.name=panda_tcp"],
+        "base": "panda",
+        "kind": "pose",
+    },
+    "xarm7-pose": {"robot": [], "base": "xarm7", "kind": "pose"},
+}
+POSE_MODELS = [("ffnn_pose", []), ("knn_pose", [])]
+POSE_HYBRIDS = {
+    "ffnn_pose_lm": {},
+    "ffnn_pose_lm hand_on=1": {"stages.0.hand_on": 1},
+    "knn_pose_lm": {},
+}
+PUBLISHED_2000_MS = {"PyRoki (RTX 4090)": 29.8, "cuRobo (RTX 4090)": 50.3}
+PROTOCOL_BATCHES = (1, 10, 100, 1000, 2000)
+
+
+def _compose(primary: str, overrides: list[str]):
+    from hydra import compose, initialize_config_dir
+
+    from ikml.registry import conf_dir
+
+    with initialize_config_dir(str(conf_dir()), version_base="1.3"):
+        return compose(primary, overrides=overrides)
+
+
+def _robot(case: dict):
+    from omegaconf import OmegaConf
+
+    cfg = _compose("train", [f"robot={case['base']}", *case["robot"]])
+    return ikml.load_robot(OmegaConf.to_container(cfg.robot, resolve=True))
+
+
+def train_case(case: dict, data: str, root: Path) -> None:
+    """Fit the case's predictors into ``root/checkpoints`` (the train stage's function)."""
+    from omegaconf import open_dict
+
+    from ikml.train import train
+
+    for model, extra in case.get("models", POSE_MODELS):
+        cfg = _compose("train", [f"robot={case['base']}", *case["robot"], f"data={data}",
+                                 f"model={model}", "logger=none", "callbacks=none",
+                                 "n_fitness_targets=20000", "trainer.enable_progress_bar=false",
+                                 "torch_threads=1", *extra])  # fmt: skip
+        with open_dict(cfg):
+            cfg.paths.root_dir = str(root)
+            cfg.paths.output_dir = str(root / "outputs" / "train" / f"{cfg.robot.name}-{model}")
+        metrics = train(cfg)
+        print(f"  trained {cfg.robot.name}/{model} on data={data} in "
+              f"{metrics['train_time_s']:.0f} s", flush=True)  # fmt: skip
+
+
+def _train_time_s(root: str | None, robot: str, hybrid: str) -> float | None:
+    """The training time of the hybrid's predictor, from its checkpoint's meta.json."""
+    model = {"nnfknr": "ffnn_fk", "dtnr": "tree", "dtlm": "tree", "knn_pose_lm": "knn_pose"}.get(
+        hybrid.split()[0], "ffnn_pose"
+    )
+    try:
+        meta = json.loads((Path(root or ".") / "checkpoints" / robot / model / "meta.json")
+                          .read_text())  # fmt: skip
+        return float(meta["metrics"]["train_time_s"])
+    except (OSError, KeyError, ValueError, TypeError):
+        return None
+
+
+def _targets(robot, kind: str, n: int, seed: int) -> np.ndarray:
+    pose = robot.fk_pose(robot.sample_q(n, torch.Generator().manual_seed(seed)))
+    return (pose[:, :3, 3] if kind == "position" else pose).numpy()
+
+
+def _single_latencies_us(ik, targets: np.ndarray) -> np.ndarray:
+    ik(targets[:1])  # warm: compiled kernels loaded, checkpoint read
+    out = np.empty(targets.shape[0])
+    for i in range(targets.shape[0]):
+        one = targets[i : i + 1]
+        start = time.perf_counter()
+        ik(one, seed=i)
+        out[i] = time.perf_counter() - start
+    return out * 1e6
+
+
+def measure_case(name: str, case: dict, args, load: str) -> list[dict]:
+    robot = _robot(case)
+    methods = {"lm": {}, **case.get("hybrids", POSE_HYBRIDS)}
+    batch = _targets(robot, case["kind"], args.batch, args.seed)
+    single = batch[: args.n_single]
+    rows = []
+    for label, options in methods.items():
+        method = label.split()[0]
+        try:
+            ik = ikml.IK(method, robot=robot, tol_mm=TOL_MM, rot_tol_deg=ROT_TOL_DEG, **options)
+            ik(batch[:64])
+        except ValueError as exc:  # no checkpoint for this arm
+            print(f"  skip {label} on {name}: {str(exc)[:100]}")
+            continue
+        best_s, out = math.inf, None
+        for _ in range(args.repeats):
+            start = time.perf_counter()
+            out = ik(batch, seed=1)
+            best_s = min(best_s, time.perf_counter() - start)
+        lat = _single_latencies_us(ik, single)
+        row = {
+            "case": name, "method": label, "load": load, "n": int(batch.shape[0]),
+            "success_rate": float(out.success.mean()),
+            "mean_iterations": float(out.iterations.mean()),
+            "batch_us_per_target": best_s / batch.shape[0] * 1e6,
+            "single_us_p50": float(np.percentile(lat, 50)),
+            "single_us_p99": float(np.percentile(lat, 99)),
+            "single_us_max": float(lat.max()),
+            "train_time_s": None if method == "lm" else _train_time_s(
+                args.ckpt_root, robot.name, label),
+        }  # fmt: skip
+        rows.append(row)
+        print(f"  [{name} {load}] {label:24s} success={row['success_rate']:.4f} "
+              f"iters={row['mean_iterations']:5.2f} batch={row['batch_us_per_target']:7.1f} us "
+              f"single p50={row['single_us_p50']:7.1f} p99={row['single_us_p99']:7.1f} "
+              f"max={row['single_us_max']:8.1f} us", flush=True)  # fmt: skip
+    return rows
+
+
+def protocol(args, load: str) -> list[dict]:
+    """cuRobo / PyRoki's IK benchmark: Panda to panda_hand_tcp, one call per batch."""
+    case = CASES["panda_tcp-pose"]
+    robot = _robot(case)
+    rows = []
+    batches = [b for b in PROTOCOL_BATCHES if b <= args.protocol_max]
+    for label in ("lm", "ffnn_pose_lm", "ffnn_pose_lm hand_on=1"):
+        options = POSE_HYBRIDS.get(label, {})
+        try:
+            ik = ikml.IK(label.split()[0], robot=robot, tol_mm=5.0,
+                         rot_tol_deg=math.degrees(0.05), **options)  # fmt: skip
+            ik(_targets(robot, "pose", 8, 99))
+        except ValueError as exc:
+            print(f"  skip {label} (protocol): {str(exc)[:100]}")
+            continue
+        for b in batches:
+            targets = _targets(robot, "pose", b, args.seed + b)
+            best_s, out = math.inf, None
+            for _ in range(args.repeats):
+                start = time.perf_counter()
+                out = ik(targets, seed=1)
+                best_s = min(best_s, time.perf_counter() - start)
+            rot_rad = np.radians(out.rot_err_deg)
+            row = {
+                "method": label, "load": load, "batch": b, "time_ms": best_s * 1e3,
+                "success_rate": float(out.success.mean()),
+                "err_mm_p98": float(np.percentile(out.err_mm, 98)),
+                "rot_err_rad_p98": float(np.percentile(rot_rad, 98)),
+                "mean_iterations": float(out.iterations.mean()),
+            }  # fmt: skip
+            rows.append(row)
+            print(f"  [protocol {load}] {label:24s} batch={b:5d} {row['time_ms']:8.2f} ms "
+                  f"success={row['success_rate']:.4f} p98 {row['err_mm_p98']:.2e} mm "
+                  f"{row['rot_err_rad_p98']:.2e} rad", flush=True)  # fmt: skip
+    return rows
+
+
+def _ratios(rows: list[dict]) -> None:
+    """Each hybrid against lm of the same case and load: iterations, p50, p99, throughput."""
+    by = {(r["case"], r["load"], r["method"]): r for r in rows}
+    for r in rows:
+        base = by.get((r["case"], r["load"], "lm"))
+        if base is None or r["method"] == "lm":
+            continue
+        r["iterations_x_fewer"] = base["mean_iterations"] / max(r["mean_iterations"], 1e-9)
+        r["p50_vs_lm"] = r["single_us_p50"] / base["single_us_p50"]
+        r["p99_vs_lm"] = r["single_us_p99"] / base["single_us_p99"]
+        r["throughput_vs_lm"] = base["batch_us_per_target"] / r["batch_us_per_target"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", default=",".join(CASES), help=f"of {list(CASES)}")
+    parser.add_argument("--ckpt-root", default=None, help="IKML_ROOT with checkpoints/<arm>/")
+    parser.add_argument("--train", action="store_true", help="fit the predictors first")
+    parser.add_argument("--data", default="paper", choices=["small", "paper"])
+    quick = "one arm (panda_tcp pose), 200 targets, 50 single, protocol batches to 100"
+    parser.add_argument("--quick", action="store_true", help=quick)
+    parser.add_argument("--batch", type=int, default=1000, help="targets per case")
+    parser.add_argument("--n-single", type=int, default=300, help="targets timed one by one")
+    parser.add_argument("--protocol-max", type=int, default=2000, help="largest protocol batch")
+    parser.add_argument("--repeats", type=int, default=3, help="batched calls timed (best)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-hog", action="store_true", help="skip the runs with a core hog")
+    parser.add_argument("--out", default="outputs/benchmarks/bench_seeds.json")
+    args = parser.parse_args()
+    names = args.cases.split(",")
+    if args.quick:
+        names, args.batch, args.n_single, args.protocol_max = ["panda_tcp-pose"], 200, 50, 100
+    unknown = sorted(set(names) - set(CASES))
+    if unknown:
+        parser.error(f"unknown cases {unknown}; choose from {list(CASES)}")
+    if args.ckpt_root:
+        os.environ["IKML_ROOT"] = args.ckpt_root
+    if args.train:
+        if not args.ckpt_root:
+            parser.error("--train needs --ckpt-root (where the checkpoints go)")
+        for name in names:
+            train_case(CASES[name], args.data, Path(args.ckpt_root))
+
+    rows, proto = [], []
+    for load in ("quiet",) if args.no_hog else ("quiet", "hog"):
+        with core_hog(load == "hog"):
+            for name in names:
+                rows += measure_case(name, CASES[name], args, load)
+            proto += protocol(args, load)
+    _ratios(rows)
+
+    head = (f"{'case':15s} {'method':24s} {'load':5s} {'success':>8s} {'iters':>6s} "
+            f"{'it x':>5s} {'batch us':>9s} {'thr x':>6s} {'p50 us':>8s} {'p99 us':>8s} "
+            f"{'max us':>9s} {'train s':>8s}")  # fmt: skip
+    print("\n" + head + "\n" + "-" * len(head))
+    for r in rows:
+        train_s = r["train_time_s"]
+        print(f"{r['case']:15s} {r['method']:24s} {r['load']:5s} {r['success_rate']:>8.4f} "
+              f"{r['mean_iterations']:>6.2f} {r.get('iterations_x_fewer', math.nan):>5.2f} "
+              f"{r['batch_us_per_target']:>9.1f} {r.get('throughput_vs_lm', math.nan):>6.2f} "
+              f"{r['single_us_p50']:>8.1f} {r['single_us_p99']:>8.1f} {r['single_us_max']:>9.1f} "
+              f"{math.nan if train_s is None else train_s:>8.0f}")  # fmt: skip
+    print(
+        "\ncuRobo/PyRoki protocol (Panda, panda_hand_tcp, < 5 mm and < 0.05 rad); published "
+        "2000-pose times: " + ", ".join(f"{k} {v} ms" for k, v in PUBLISHED_2000_MS.items())
+    )
+    for r in proto:
+        print(f"  {r['method']:24s} {r['load']:5s} batch={r['batch']:5d} {r['time_ms']:9.2f} ms "
+              f"success={r['success_rate']:.4f} p98 {r['err_mm_p98']:.2e} mm "
+              f"{r['rot_err_rad_p98']:.2e} rad")  # fmt: skip
+    meta = {
+        "machine": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "torch": torch.__version__,
+        "seed": args.seed,
+        "quick": bool(args.quick),
+        "data": args.data if args.train else None,
+        "success": f"< {TOL_MM} mm and < 0.01 rad, within the limits",
+        "protocol_success": "< 5 mm and < 0.05 rad (cuRobo / PyRoki ik_benchmark.py)",
+        "published_2000_ms": PUBLISHED_2000_MS,
+        "note": "it x: lm iterations over the method's; thr x: batched throughput over lm's; "
+        "single: one ikml.IK call per target, predictor included",
+    }
+    out = Path(args.out)
+    write_json_atomic(out, {"meta": meta, "rows": rows, "protocol": proto})
+    print(f"\nwrote {out}")
+
+
+if __name__ == "__main__":
+    main()
