@@ -62,13 +62,17 @@ def _affine(h, params, off, n_in, n_out, g):
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _predict(x, cols, norm, params, dims, act, out):
-    """out (B, dims[-1]) float64 = decode(net(encode(x[:, cols]))).
+def _predict(x, spec, norm, params, out):
+    """out (B, K) float64 = decode(net(encode(x[:, cols]))).
 
-    x (B, C) float64 rows; cols (D,) the columns of x that are the net's D inputs; norm
-    (2 D + 2 K,) float64: input mean, input std, output mean, output std (K = dims[-1]).
+    x (B, C) float64 rows; spec (2 + L + 1 + D,) int64: the activation code, L, dims (L + 1,),
+    then cols (D,), the columns of x that are the net's D = dims[0] inputs; norm (2 D + 2 K,)
+    float64: input mean, input std, output mean, output std (K = dims[L]). Few arguments: each
+    array argument costs a share of the call's fixed cost, which is much of a one-row call.
     """
-    n_layers = dims.shape[0] - 1
+    act, n_layers = spec[0], spec[1]
+    dims = spec[2 : 3 + n_layers]
+    cols = spec[3 + n_layers :]
     d_in, k_out = dims[0], dims[n_layers]
     width = 0
     for layer in range(n_layers + 1):
@@ -123,11 +127,16 @@ def pack(layers: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.nd
 class MLP(NamedTuple):
     """A packed net with its input gather and standardisations (`pack_mlp`)."""
 
-    cols: np.ndarray  # (D,) int64: the input columns that are the features
+    spec: np.ndarray  # (2 + L + 1 + D,) int64: activation code, L, dims, input columns
     norm: np.ndarray  # (2 D + 2 K,) float64: in mean, in std, out mean, out std
     params: np.ndarray  # (P,) float32, `pack`'s layout
-    dims: np.ndarray  # (L + 1,) int64
-    act: int  # `ACTIVATIONS` code
+    n_out: int  # K
+
+    def with_cols(self, cols: np.ndarray) -> MLP:
+        """The same net reading other input columns (D,)."""
+        n_layers = int(self.spec[1])
+        head = self.spec[: 3 + n_layers]
+        return self._replace(spec=np.concatenate([head, np.asarray(cols, dtype=np.int64)]))
 
 
 def pack_mlp(
@@ -151,20 +160,24 @@ def pack_mlp(
             f"pack_mlp: a {d} -> {k} net needs {d} columns and (D, D, K, K) statistics, got "
             f"{cols.shape[0]} and {[s.shape[0] for s in stats]}"
         )
-    return MLP(cols, np.ascontiguousarray(np.concatenate(stats)), params, dims, int(act))
+    spec = np.concatenate([[int(act), dims.shape[0] - 1], dims, cols]).astype(np.int64)
+    return MLP(spec, np.ascontiguousarray(np.concatenate(stats)), params, k)
 
 
 def mlp_predict(x: np.ndarray, net: MLP, threads: int | None = None) -> np.ndarray:
     """x (B, C) float64 -> (B, K) float64: ``net((x[:, cols] - in_mean) / in_std) * out_std +
     out_mean``, the net in float32 (as torch runs it). ``threads``: None = `threads_for`."""
-    x = np.ascontiguousarray(x, dtype=np.float64)
-    out = np.empty((x.shape[0], int(net.dims[-1])), dtype=np.float64)
-    args = (net.cols, net.norm, net.params, net.dims, net.act)
-    n_threads = threads_for(x.shape[0], threads)
+    if x.dtype != np.float64 or not x.flags.c_contiguous:
+        x = np.ascontiguousarray(x, dtype=np.float64)
+    n = x.shape[0]
+    out = np.empty((n, net.n_out), dtype=np.float64)
+    spec, norm, params = net.spec, net.norm, net.params
+    n_threads = 1 if n <= 1 else threads_for(n, threads)
     if n_threads <= 1:
-        _predict(x, *args, out)
+        _predict(x, spec, norm, params, out)
     else:
-        run_chunks(lambda lo, hi: _predict(x[lo:hi], *args, out[lo:hi]), x.shape[0], n_threads)
+        run_chunks(lambda lo, hi: _predict(x[lo:hi], spec, norm, params, out[lo:hi]), n,
+                   n_threads)  # fmt: skip
     return out
 
 
@@ -172,5 +185,6 @@ def mlp_forward(x: np.ndarray, params: np.ndarray, dims: np.ndarray, act: int) -
     """x (B, dims[0]) -> (B, dims[-1]) float32: the bare net, no standardisation."""
     d, k = int(dims[0]), int(dims[-1])
     norm = np.concatenate([np.zeros(d), np.ones(d), np.zeros(k), np.ones(k)])
-    net = MLP(np.arange(d, dtype=np.int64), norm, params, np.asarray(dims, np.int64), int(act))
+    spec = np.concatenate([[int(act), len(dims) - 1], dims, np.arange(d)]).astype(np.int64)
+    net = MLP(spec, norm, params, k)
     return mlp_predict(x, net).astype(np.float32)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -74,6 +75,7 @@ _MAX_REFINE_STEPS = 64
 # the columns of the host rows that are the net's features: positions (B, 3); pose rows
 # [R | p] (B, 3, 4) or (B, 4, 4) flattened row-major: p, then R's first two columns
 _HOST_COLS = {"position": (0, 1, 2), "pose": (3, 7, 11, 0, 4, 8, 1, 5, 9)}
+_HOST_WIDTHS = {"position": (3,), "pose": (12, 16)}
 
 
 class FFNNPredictor:
@@ -271,17 +273,20 @@ class FFNNPredictor:
         """Every head on numpy arrays, compiled (`ikml.kernels.mlp`): x float64, (B, 3)
         positions [m] for a position net, pose rows [R | p] (B, 3, 4) (or (B, 4, 4), or
         (B, 12) flattened) for a pose net -> q (B, M, n) float64 [rad], unclamped, unranked.
-        The same features and normalisation as `predict_many` (equal to float32 precision);
-        `predict_many` itself where numba or the activation's compiled form is missing."""
-        if self.module is None:
-            raise ValueError(f"predictor {self.name!r} is not fitted")
-        if not isinstance(x, np.ndarray) or x.ndim not in (2, 3):
+        The same features and normalisation as `predict_many` (equal to float32 precision):
+        small batches on the compiled net, larger ones on torch (its own thread count);
+        `predict_many` where numba or the activation's compiled form is missing."""
+        if type(x) is not np.ndarray or x.ndim not in (2, 3):
             raise ValueError(f"host_predict_many takes a numpy array (B, ...), got {type(x)}")
-        rows = x.reshape(x.shape[0], -1)
-        want = (3,) if self.inputs == "position" else (12, 16)
-        if rows.shape[1] not in want:
+        rows = x.reshape(x.shape[0], math.prod(x.shape[1:]))
+        if rows.shape[1] not in _HOST_WIDTHS[self.inputs]:
             shapes = "(B, 3) positions" if self.inputs == "position" else "(B, 3, 4) pose rows"
             raise ValueError(f"a {self.inputs} net takes {shapes}, got {x.shape}")
+        net = self._compiled
+        if net and rows.shape[0] <= _COMPILED_MAX_ROWS:  # the one-target path: nothing more
+            return self._mlp_predict(rows, net).reshape(rows.shape[0], self.hypotheses, -1)
+        if self.module is None:
+            raise ValueError(f"predictor {self.name!r} is not fitted")
         net = self._compiled_net()
         if net is None:
             t = torch.from_numpy(np.ascontiguousarray(rows, dtype=np.float64))
@@ -290,9 +295,16 @@ class FFNNPredictor:
                 bottom[..., 3] = 1.0
                 t = torch.cat([t[:, :12].reshape(-1, 3, 4), bottom], dim=1)
             return self.predict_many(t, self.hypotheses).numpy()
-        if rows.shape[1] == 16:
-            rows = rows[:, :12]
-        return self._host_heads(rows, net)
+        if rows.shape[0] <= _COMPILED_MAX_ROWS:  # (B, 16) rows too: the columns are the same
+            return self._host_heads(rows, net)
+        # a large batch: torch's matrix products beat the row-by-row loop several times (on
+        # torch's own threads: switching its count per call costs milliseconds)
+        cols = list(_HOST_COLS[self.inputs])
+        x = torch.from_numpy(np.ascontiguousarray(rows[:, cols], dtype=np.float32))
+        with torch.no_grad():
+            module = self.module.cpu().eval()
+            q = torch.cat([module.forward_many(chunk) for chunk in x.split(self.predict_batch)])
+        return q.to(torch.float64).numpy()
 
     @torch.no_grad()
     def _heads(self, targets: Tensor) -> Tensor:
@@ -304,7 +316,7 @@ class FFNNPredictor:
         if features.device.type == "cpu" and features.shape[0] <= _COMPILED_MAX_ROWS:
             net = self._compiled_net()
             if net is not None:
-                own = net._replace(cols=np.arange(features.shape[1], dtype=np.int64))
+                own = net.with_cols(np.arange(features.shape[1]))
                 q = self._host_heads(features.to(torch.float64).numpy(), own)
                 return torch.from_numpy(q)
         module = self.module.to(features.device).eval()
@@ -314,9 +326,7 @@ class FFNNPredictor:
 
     def _host_heads(self, rows: np.ndarray, net) -> np.ndarray:
         """Rows (B, C) float64 -> (B, M, n) float64 through the compiled ``net``."""
-        from ikml.kernels.mlp import mlp_predict
-
-        q = mlp_predict(rows, net)
+        q = self._mlp_predict(rows, net)  # set with the net: no import per call
         return q.reshape(rows.shape[0], self.hypotheses, -1)
 
     def _compiled_net(self):
@@ -330,7 +340,7 @@ class FFNNPredictor:
         self._compiled = False
         if not kernels.available():
             return None
-        from ikml.kernels.mlp import ACTIVATIONS, pack_mlp
+        from ikml.kernels.mlp import ACTIVATIONS, mlp_predict, pack_mlp
 
         act = ACTIVATIONS.get(self.activation)
         if act is None:
@@ -342,6 +352,7 @@ class FFNNPredictor:
             if isinstance(layer, nn.Linear)
         ]
         heads = self.hypotheses
+        self._mlp_predict = mlp_predict
         self._compiled = pack_mlp(
             layers,
             act,
