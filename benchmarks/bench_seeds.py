@@ -174,7 +174,10 @@ def measure_case(name: str, case: dict, args, load: str) -> list[dict]:
 
 
 def protocol(args, load: str) -> list[dict]:
-    """cuRobo / PyRoki's IK benchmark: Panda to panda_hand_tcp, one call per batch."""
+    """cuRobo / PyRoki's IK benchmark: Panda to panda_hand_tcp, one call per batch. The solve
+    stops at ``--stop-mm`` / ``--stop-rad`` (their p98 figures are far below the 5 mm / 0.05
+    rad success threshold, so stopping at that threshold would not compare); success is then
+    counted at 5 mm and 0.05 rad."""
     case = CASES["panda_tcp-pose"]
     robot = _robot(case)
     rows = []
@@ -182,8 +185,8 @@ def protocol(args, load: str) -> list[dict]:
     for label in ("lm", "ffnn_pose_lm", "ffnn_pose_lm hand_on=1"):
         options = POSE_HYBRIDS.get(label, {})
         try:
-            ik = ikml.IK(label.split()[0], robot=robot, tol_mm=5.0,
-                         rot_tol_deg=math.degrees(0.05), **options)  # fmt: skip
+            ik = ikml.IK(label.split()[0], robot=robot, tol_mm=args.stop_mm,
+                         rot_tol_deg=math.degrees(args.stop_rad), **options)  # fmt: skip
             ik(_targets(robot, "pose", 8, 99))
         except ValueError as exc:
             print(f"  skip {label} (protocol): {str(exc)[:100]}")
@@ -196,9 +199,10 @@ def protocol(args, load: str) -> list[dict]:
                 out = ik(targets, seed=1)
                 best_s = min(best_s, time.perf_counter() - start)
             rot_rad = np.radians(out.rot_err_deg)
+            ok = (out.err_mm < 5.0) & (rot_rad < 0.05)  # IK's q stay within the limits
             row = {
                 "method": label, "load": load, "batch": b, "time_ms": best_s * 1e3,
-                "success_rate": float(out.success.mean()),
+                "success_rate": float(ok.mean()), "stopped_rate": float(out.success.mean()),
                 "err_mm_p98": float(np.percentile(out.err_mm, 98)),
                 "rot_err_rad_p98": float(np.percentile(rot_rad, 98)),
                 "mean_iterations": float(out.iterations.mean()),
@@ -234,6 +238,8 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=1000, help="targets per case")
     parser.add_argument("--n-single", type=int, default=300, help="targets timed one by one")
     parser.add_argument("--protocol-max", type=int, default=2000, help="largest protocol batch")
+    parser.add_argument("--stop-mm", type=float, default=1e-3, help="protocol: solve to [mm]")
+    parser.add_argument("--stop-rad", type=float, default=1e-5, help="protocol: solve to [rad]")
     parser.add_argument("--repeats", type=int, default=3, help="batched calls timed (best)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-hog", action="store_true", help="skip the runs with a core hog")
@@ -288,7 +294,8 @@ def main() -> None:
         "quick": bool(args.quick),
         "data": args.data if args.train else None,
         "success": f"< {TOL_MM} mm and < 0.01 rad, within the limits",
-        "protocol_success": "< 5 mm and < 0.05 rad (cuRobo / PyRoki ik_benchmark.py)",
+        "protocol_success": "< 5 mm and < 0.05 rad (cuRobo / PyRoki ik_benchmark.py), solved "
+        f"to {args.stop_mm} mm and {args.stop_rad} rad",
         "published_2000_ms": PUBLISHED_2000_MS,
         "note": "it x: lm iterations over the method's; thr x: batched throughput over lm's; "
         "single: one ikml.IK call per target, predictor included",
