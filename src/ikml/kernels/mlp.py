@@ -89,17 +89,23 @@ def _predict(x, spec, norm, params, out):
             bias = off + n_in * n_out
             _affine(h, params, off, n_in, n_out, g)
             off = bias + n_out
-            if layer < n_layers - 1:
+            # the activation writes the next layer's input: one pass, and a branch per layer,
+            # not per element
+            if layer == n_layers - 1:
+                for o in range(n_out):
+                    h[o] = g[o]
+            elif act == 0:
                 for o in range(n_out):
                     s = g[o]
-                    if act == 0:
-                        g[o] = s / (one + np.exp(-s))
-                    elif act == 1:
-                        g[o] = max(s, np.float32(0.0))
-                    else:
-                        g[o] = np.tanh(s)
-            for o in range(n_out):  # a copy, not a swap of h and g: a swap defeats SIMD
-                h[o] = g[o]
+                    h[o] = s / (one + np.exp(-s))
+            elif act == 1:
+                for o in range(n_out):
+                    h[o] = max(g[o], np.float32(0.0))
+            else:
+                for o in range(n_out):
+                    h[o] = np.tanh(g[o])
+            for o in range(n_out, _padded(n_out)):  # a wider layer's values, met by 0 weights
+                h[o] = 0.0
         m0, s0_ = 2 * d_in, 2 * d_in + k_out
         for o in range(k_out):
             out[b, o] = np.float64(h[o]) * norm[s0_ + o] + norm[m0 + o]
