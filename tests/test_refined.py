@@ -242,16 +242,21 @@ def test_host_predict_many_equals_predict_many(iiwa7, pose_net, position_net):
         position_net.host_predict_many(np.zeros((2, 3, 4)))
 
 
-def test_compiled_mlp_matches_torch():
-    from ikml.kernels.mlp import mlp_forward, pack
+@pytest.mark.parametrize("act", ["SiLU", "ReLU", "Tanh"])
+def test_compiled_mlp_matches_torch(act):
+    """Widths off the 8-float padding, a wider layer before a narrower one, several rows."""
+    from ikml.kernels.mlp import ACTIVATIONS, mlp_forward, pack
 
     torch.manual_seed(0)
-    net = torch.nn.Sequential(torch.nn.Linear(9, 20), torch.nn.SiLU(), torch.nn.Linear(20, 13))
+    cls = getattr(torch.nn, act)
+    net = torch.nn.Sequential(torch.nn.Linear(9, 20), cls(), torch.nn.Linear(20, 11), cls(),
+                              torch.nn.Linear(11, 13))  # fmt: skip
     layers = [(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in net[::2]]
     x = np.random.default_rng(0).standard_normal((5, 9))
     with torch.no_grad():
         want = net(torch.from_numpy(x).float()).numpy()
-    np.testing.assert_allclose(mlp_forward(x, *pack(layers), 0), want, atol=1e-5, rtol=0)
+    got = mlp_forward(x, *pack(layers), ACTIVATIONS[f"torch.nn.{act}"])
+    np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
 
 
 # ----------------------------------------------------------------------------- configs
