@@ -182,16 +182,16 @@ class PredictorSolver(SolverBase):
     def _host_predict(predictor: Predictor, many: int | None):
         """The predictor's numpy prediction ``x -> q`` ((B, n), or (B, many, n)), or None where
         it has none (then the torch prediction runs). Predictors offer ``host_predict(x)``
-        (positions (B, 3) -> (B, n)) and ``host_predict_many(x, k)`` ((B, 3) positions or
-        (B, 3, 4) pose rows for a pose predictor -> (B, k, n))."""
+        (positions (B, 3) -> (B, n)) and ``host_predict_many(x)`` (positions (B, 3), or pose
+        rows (B, 3, 4) for a pose predictor -> all its M hypotheses (B, M, n))."""
         if many is None and input_kind(predictor) == "position":
             return getattr(predictor, "host_predict", None)
         fast = getattr(predictor, "host_predict_many", None)
         if fast is None:
             return None
         if many is None:
-            return lambda x: fast(x, 1)[:, 0]
-        return lambda x: fast(x, many)
+            return lambda x: fast(x)[:, 0]
+        return lambda x: fast(x)[:, :many]
 
     def _many(self, predictor: Predictor, x: Tensor) -> Tensor:
         """The predictor's n_samples hypotheses per target (B, S, n)."""
