@@ -112,6 +112,14 @@ class IKProblem:
         return IKProblem(self.robot, self.targets[index], self.tol_mm, self.rot_tol_deg,
                          self.tool_axis, self.history)  # fmt: skip
 
+    def axis_array(self) -> np.ndarray:
+        """(3,) `tool_axis` as a float64 numpy array (the compiled kernels' argument), kept."""
+        axis = self.__dict__.get("_axis_np")
+        if axis is None:
+            axis = np.asarray(self.tool_axis, dtype=np.float64)
+            object.__setattr__(self, "_axis_np", axis)
+        return axis
+
     def axis_tensor(self, dtype: torch.dtype = torch.float64) -> Tensor:
         """(3,) `tool_axis` as a tensor on the targets' device."""
         return torch.tensor(self.tool_axis, dtype=dtype, device=self.targets.device)
@@ -166,14 +174,12 @@ class IKProblem:
         """(B, K) each target's candidates sorted by the rule of `best_of` (stable: ties keep
         their order, so ``order[:, 0]`` is `best_of`)."""
         conv = self.converged(err_m, rot_err_rad)
-        score = self.score(err_m, rot_err_rad, rot_weight)
-        if isinstance(score, Tensor):
-            by_score = score.argsort(dim=1, stable=True)
-            first = (~conv).gather(1, by_score).to(torch.uint8).argsort(dim=1, stable=True)
-            return by_score.gather(1, first)
-        by_score = np.argsort(score, axis=1, kind="stable")
-        unconv = np.take_along_axis(~conv, by_score, axis=1)
-        return np.take_along_axis(by_score, np.argsort(unconv, axis=1, kind="stable"), axis=1)
+        # an unconverged candidate's key lies past every converged one's: scores are below
+        # 1e7 (positions are bounded by MAX_ABS_POSITION_M, angles by pi)
+        key = self.score(err_m, rot_err_rad, rot_weight) + (~conv) * 1e12
+        if isinstance(key, Tensor):
+            return key.argsort(dim=1, stable=True)
+        return np.argsort(key, axis=1, kind="stable")
 
     # ------------------------------------------------------------------ errors
     def errors(self, q: Tensor) -> tuple[Tensor, Tensor | None]:

@@ -114,7 +114,7 @@ def score_host(
     from ikml.kernels.chain import check_rows  # numba loads on first use
 
     pre, post, limits = problem.robot.kernel_chain(np.float64)
-    axis = _AXIS_Z64 if problem.tool_axis is Z_AXIS else np.asarray(problem.tool_axis)
+    axis = problem.axis_array()
     threads = kernels.threads_for(q.shape[0])
     err, rot, ok = check_rows(KIND_CODES[kind], q, targets, axis, pre, post, limits,
                               problem.tol_m, problem.rot_tol_rad, threads)  # fmt: skip

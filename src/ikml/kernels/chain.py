@@ -700,3 +700,60 @@ def clamp_checked(q, lo_tol, hi_tol, lo, hi):
     [lo_tol, hi_tol] or non-finite (-1: none): the seed check of every solver, in one call."""
     out = np.empty_like(q)
     return out, _clamp_checked(q, lo_tol, hi_tol, lo, hi, out)
+
+
+# ------------------------------------------------------------------ ranking candidates
+@njit(cache=True, nogil=True)
+def _rank_range(lo, hi, kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, weight,
+                out, err_m, rot_rad, ok):  # fmt: skip
+    """For targets lo..hi: their K candidates q (B, K, n) clamped into the limits and sorted
+    (stable) by the ranking rule, converged first, then the lower err + weight * rot."""
+    k, n = q.shape[1], q.shape[2]
+    t = np.empty((3, 4), dtype=q.dtype)
+    cand = np.empty((k, n), dtype=q.dtype)
+    key = np.empty(k)
+    e = np.empty(k)
+    r = np.empty(k)
+    good = np.empty(k, dtype=np.bool_)
+    idx = np.empty(k, dtype=np.int64)
+    for b in range(lo, hi):
+        for j in range(k):
+            for c in range(n):
+                cand[j, c] = min(max(q[b, j, c], limits[c, 0]), limits[c, 1])
+            chain_pose(cand[j], pre, post, t)
+            e[j], r[j] = target_errors(kind, t, targets[b], axis_local)
+            good[j] = e[j] < tol_m and (kind == KIND_POS or r[j] < rot_tol)
+            key[j] = e[j] + weight * r[j] + (0.0 if good[j] else 1e12)
+            idx[j] = j
+        for j in range(1, k):  # insertion sort: K is a handful, and it keeps ties in order
+            x = idx[j]
+            i = j - 1
+            while i >= 0 and key[idx[i]] > key[x]:
+                idx[i + 1] = idx[i]
+                i -= 1
+            idx[i + 1] = x
+        for j in range(k):
+            s = idx[j]
+            for c in range(n):
+                out[b, j, c] = cand[s, c]
+            err_m[b, j], rot_rad[b, j], ok[b, j] = e[s], r[s], good[s]
+
+
+def rank_candidates(kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, weight,
+                    n_threads: int = 1):  # fmt: skip
+    """K candidates per target q (B, K, n) clamped into the limits and sorted per target by
+    the ranking rule (converged first, then the lower err_m + weight * rot_rad; stable), with
+    their err_m, rot_rad and converged flags (B, K): a predictor's hypotheses ranked in one
+    call. The limits are those of `check_rows` (candidates are clamped into them)."""
+    b, k = q.shape[0], q.shape[1]
+    out = np.empty_like(q)
+    err_m = np.empty((b, k), dtype=q.dtype)
+    rot_rad = np.zeros((b, k), dtype=q.dtype)
+    ok = np.empty((b, k), dtype=np.bool_)
+    args = (kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, float(weight), out,
+            err_m, rot_rad, ok)  # fmt: skip
+    if n_threads <= 1:
+        _rank_range(0, b, *args)
+    else:
+        run_chunks(lambda lo, hi: _rank_range(lo, hi, *args), b, n_threads)
+    return out, err_m, rot_rad, ok

@@ -11,11 +11,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ikml import kernels
 from ikml.inputs import check_kind
 from ikml.models.base import Predictor, check_robot, input_kind, load_predictor
 from ikml.options import option_float, option_int
 from ikml.problem import DEFAULT_ROT_WEIGHT, IKProblem
 from ikml.result import Outcome
+from ikml.scoring import KIND_CODES
 from ikml.solvers.protocol import Call, SolverBase
 
 __all__ = ["PredictorSolver"]
@@ -216,17 +218,29 @@ class PredictorSolver(SolverBase):
 
     def _ranked(self, call: Call, cands):
         """Candidates (B, S, n), clamped into the limits and sorted per target by the ranking
-        rule (`IKProblem.order`: converged first, then the lower score)."""
-        robot = call.problem.robot
+        rule (`IKProblem.order`: converged first, then the lower score); on the host in one
+        compiled call (`ikml.kernels.chain.rank_candidates`, the same rule)."""
+        problem = call.problem
+        robot = problem.robot
+        if isinstance(cands, np.ndarray) and kernels.available():
+            from ikml.kernels.chain import rank_candidates  # numba loads on first use
+
+            pre, post, limits = robot.kernel_chain(np.float64)
+            ranked = rank_candidates(
+                KIND_CODES[problem.kind], np.ascontiguousarray(cands), call.np_targets(),
+                problem.axis_array(), pre, post, limits, problem.tol_m, problem.rot_tol_rad,
+                self.rot_weight, kernels.threads_for(cands.shape[0]),
+            )[0]  # fmt: skip
+            return ranked
         if isinstance(cands, np.ndarray):
             lo, hi = robot.limit_bounds(np.float64)
             cands = np.maximum(np.minimum(cands, hi), lo)
         else:
             cands = robot.clamp(cands)
         err_m, rot = call.errors(cands)
-        order = call.problem.order(err_m, rot, self.rot_weight)
+        order = problem.order(err_m, rot, self.rot_weight)
         if isinstance(cands, np.ndarray):
-            return np.take_along_axis(cands, order[..., None], axis=1)
+            return cands[np.arange(cands.shape[0])[:, None], order]
         return cands.gather(1, order[..., None].expand(-1, -1, cands.shape[2]))
 
 
