@@ -14,6 +14,7 @@ also needs the rotation error below ``eval.rot_tol_deg``, and the rows carry rot
 from __future__ import annotations
 
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,7 @@ import hydra
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torch import Tensor
 from tqdm.auto import tqdm
 
 from ikml import cli
@@ -36,7 +38,7 @@ from ikml.solvers import LevenbergMarquardt, Solver
 from ikml.tables.table5 import TABLE5_COLUMNS, convergence_curve, pad_histories, table5_row
 from ikml.targets import TARGET_KINDS
 
-__all__ = ["evaluate", "main", "validate"]
+__all__ = ["evaluate", "main", "sample_joint_paths", "validate"]
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +69,64 @@ def validate(cfg: DictConfig) -> None:
     label = cfg.eval.get("label")
     if label is not None:
         check_name(label, "eval.label")
+
+
+def sample_joint_paths(
+    robot: Robot,
+    n_paths: int,
+    n_waypoints: int,
+    generator: torch.Generator | None = None,
+    span_rad: float = 1.0,
+    wiggle_rad: float = 0.05,
+    margin: float = 0.05,
+) -> Tensor:
+    """Smooth random joint-space paths inside the limits, whose FK are reachable target paths.
+
+    q(t) = q_a + (q_b - q_a) * smoothstep(t) + wiggle_rad * sin(2π f t + φ), t in [0, 1], with
+    q_a uniform in the limits shrunk by ``margin`` of each joint's range at both ends (so the
+    sinusoid has room), q_b = q_a + U(-span_rad, span_rad) per joint, f in {1, 2} cycles per
+    joint and path, then clamped into the shrunk limits. The joints stay a continuous curve, so
+    every path has a solution whose step between waypoints is at most about
+    (1.5 span_rad + 2π 2 wiggle_rad) / (n_waypoints - 1).
+
+    Args:
+        robot: the arm.
+        n_paths, n_waypoints: P >= 1 and T >= 2.
+        generator: the source of randomness.
+        span_rad: half-width of the uniform joint offset from start to end [rad], >= 0.
+        wiggle_rad: the sinusoid's amplitude [rad], >= 0.
+        margin: share of each joint's range kept free at both ends, in [0, 0.5).
+
+    Returns:
+        (P, T, n) [rad] float64 joint paths.
+    """
+    p, t = int(n_paths), int(n_waypoints)
+    if p != n_paths or p < 1:
+        raise ValueError(f"n_paths must be an integer >= 1, got {n_paths!r}")
+    if t != n_waypoints or t < 2:
+        raise ValueError(f"n_waypoints must be an integer >= 2, got {n_waypoints!r}")
+    for name, value in (("span_rad", span_rad), ("wiggle_rad", wiggle_rad)):
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
+    if not 0 <= margin < 0.5:
+        raise ValueError(f"margin must be in [0, 0.5), got {margin!r}")
+    f64 = torch.float64
+    lim = robot.limits.to(f64)
+    width = lim[:, 1] - lim[:, 0]
+    lo, hi = lim[:, 0] + margin * width, lim[:, 1] - margin * width
+    n = robot.dof
+    u = torch.rand(p, n, generator=generator, dtype=f64)
+    q_a = lo + u * (hi - lo)
+    offset = (2 * torch.rand(p, n, generator=generator, dtype=f64) - 1) * span_rad
+    q_b = torch.minimum(torch.maximum(q_a + offset, lo), hi)
+    freq = 1 + torch.randint(0, 2, (p, 1, n), generator=generator).to(f64)
+    phase = 2 * math.pi * torch.rand(p, 1, n, generator=generator, dtype=f64)
+    s = torch.linspace(0, 1, t, dtype=f64)[None, :, None]  # (1, T, 1)
+    smooth = s * s * (3 - 2 * s)
+    # the sinusoid starts at 0 so that q(0) = q_a exactly
+    wiggle = wiggle_rad * (torch.sin(2 * math.pi * freq * s + phase) - torch.sin(phase))
+    q = q_a[:, None] + (q_b - q_a)[:, None] * smooth + wiggle
+    return torch.minimum(torch.maximum(q, lo), hi)
 
 
 def _sync(device: torch.device) -> None:
