@@ -19,7 +19,8 @@ TRAC-IK's solve types on the same URDFs and the same targets.
   answer, on the first ``--path-anchor`` paths (5 ms a waypoint: 1000 paths would take 500 s).
 - ``n_solutions`` (panda, full pose): ``ikml.solve(..., n_solutions=8, min_distance_rad=0.1)``
   vs TRAC-IK ``Speed`` from 8 random seeds per target; each side's solutions re-checked by FK and
-  counted distinct greedily (farther than ``min_distance_rad`` from every one kept, Euclidean).
+  counted distinct greedily (farther than ``min_distance_rad`` from every one kept, by the
+  largest joint difference, as ikml defines distinct).
 
 Success everywhere: < 1 mm and < 0.01 rad by ikml's float64 FK, within the limits (1e-6 rad of
 slack: TRAC-IK keeps its limits in float32). Speed ratios are TRAC-IK's time per target over
@@ -82,11 +83,11 @@ def manipulability(robot, q: np.ndarray) -> np.ndarray:
 
 
 def distinct_count(sols: np.ndarray, min_distance_rad: float) -> int:
-    """Greedy count of rows of sols (K, n) farther than min_distance_rad (Euclidean) from every
-    row kept before them."""
+    """Greedy count of rows of sols (K, n) farther than min_distance_rad from every row kept
+    before them, by the largest joint difference (ikml's definition of distinct)."""
     kept: list[np.ndarray] = []
     for s in sols:
-        if all(np.linalg.norm(s - k) > min_distance_rad for k in kept):
+        if all(np.abs(s - k).max() > min_distance_rad for k in kept):
             kept.append(s)
     return len(kept)
 
