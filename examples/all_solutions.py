@@ -28,7 +28,8 @@ rows = ~torch.isnan(cand).any(dim=2)  # (n, k)
 err_m, rot_rad = ikml.IKProblem(robot, poses[:, None].expand(-1, args.k, 4, 4)[rows]).errors(
     cand[rows]
 )
-print(f"worst error over all found: {err_m.max() * 1e3:.3g} mm, {rot_rad.max():.2e} rad")
+# (the default tolerances: 1 mm and 1 deg)
+print(f"worst error over all found: {err_m.max() * 1e3:.3g} mm, {rot_rad.max().rad2deg():.3g} deg")
 
 # the spread of joint 3 (the Panda's upper-arm roll: the elbow's swivel) over each target's
 # solutions, where it has several

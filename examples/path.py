@@ -27,6 +27,7 @@ circle = start.repeat(args.waypoints, 1, 1)  # (T, 4, 4)
 circle[:, 1, 3] += args.radius_m * torch.sin(angle)
 circle[:, 2, 3] += args.radius_m * (1 - torch.cos(angle))
 
+ikml.solve_path(circle[:2], q0, method="lm", robot="panda")  # loads the kernel: untimed
 path = ikml.solve_path(circle, q0, method="lm", robot="panda", max_step_rad=0.3)
 print(f"circle: {int(path.success.sum())}/{args.waypoints} waypoints solved, "
       f"{int(path.flips.sum())} flips, largest step {path.step_rad.max():.3f} rad, "
