@@ -125,3 +125,162 @@ def test_every_hybrid_config_composes():
             assert list(stages) == ["0", "1"], path.stem
             assert stages["1"].max_iters == 7
             assert stages["0"]._target_ == "ikml.solvers.predictor.PredictorSolver"
+
+
+# --------------------------------------------------------------------------- objectives, paths
+def test_objective_and_path_columns_match_hand_computed_values():
+    from ikml.tables.table5 import objective_columns, path_columns
+
+    ok = torch.tensor([True, False, True, True])
+    cols = objective_columns(
+        ok,
+        torch.tensor([0.1, 9.0, 0.3, 0.2]),
+        dist_rad=torch.tensor([1.0, 0.0, 3.0, 2.0]),
+        solutions_found=torch.tensor([2, 0, 4, 3]),
+    )
+    # medians over the successful targets only; the count over all
+    assert cols["manipulability_p50"] == pytest.approx(0.2)
+    assert cols["dist_q_current_rad_p50"] == pytest.approx(2.0)
+    assert cols["solutions_found"] == pytest.approx(9 / 4)
+    assert "dist_q_current_rad_p50" not in objective_columns(ok, torch.ones(4))
+
+    success = torch.tensor([[True, True, True], [True, True, True], [True, False, True]])
+    flips = torch.tensor([[False, False], [True, False], [False, False]])
+    step = torch.tensor([[0.1, 0.2], [0.5, 0.1], [0.1, 0.1]], dtype=torch.float64)
+    cols = path_columns(success, flips, step, max_step_rad=0.3)
+    assert cols["success_rate"] == pytest.approx(1 / 3)  # path 1 flipped, path 2 failed a point
+    assert cols["waypoint_success_rate"] == pytest.approx(8 / 9)
+    assert (cols["flips"], cols["silent_flips"], cols["n_paths"]) == (1, 0, 3)
+    assert cols["step_rad_max"] == pytest.approx(0.5)
+    # a step over the bound that the solve did not flag is counted, and fails its path
+    unflagged = path_columns(success, torch.zeros(3, 2, dtype=torch.bool), step, 0.3)
+    assert unflagged["silent_flips"] == 1 and unflagged["success_rate"] == pytest.approx(1 / 3)
+
+
+def test_sample_joint_paths_are_smooth_inside_the_limits(iiwa7):
+    from ikml.eval import sample_joint_paths
+
+    gen = torch.Generator().manual_seed(3)
+    q = sample_joint_paths(iiwa7, 5, 50, gen, span_rad=1.0, wiggle_rad=0.05)
+    assert q.shape == (5, 50, 7) and q.dtype == torch.float64
+    assert bool(iiwa7.within_limits(q.reshape(-1, 7)).all())
+    step = (q[:, 1:] - q[:, :-1]).abs().max()
+    assert float(step) <= (1.5 * 1.0 + 2 * math.pi * 2 * 0.05) / 49 + 1e-12
+    again = sample_joint_paths(iiwa7, 5, 50, torch.Generator().manual_seed(3))
+    assert torch.equal(q, again)
+    with pytest.raises(ValueError, match="n_waypoints"):
+        sample_joint_paths(iiwa7, 5, 1)
+    with pytest.raises(ValueError, match="span_rad"):
+        sample_joint_paths(iiwa7, 5, 10, span_rad=-1.0)
+
+
+def _saved(tmp_path):
+    return json.loads((tmp_path / "run" / "metrics.json").read_text())
+
+
+def test_eval_closest_lands_nearer_q_current_than_speed(tmp_path):
+    common = ("solver=lm", "eval.n_targets=12", "eval.batch=true", "eval.targets=pose")
+    closest = evaluate(_cfg(tmp_path, *common, "eval.objective=closest"))
+    saved = _saved(tmp_path)
+    q_now = torch.tensor(saved["q_current"], dtype=torch.float64)
+    dist = torch.linalg.norm(torch.tensor(saved["q"], dtype=torch.float64) - q_now, dim=1)
+    assert closest["eval/success_rate"] >= 0.9
+    assert saved["row"]["method"] == "lm:closest" and saved["row"]["objective"] == "closest"
+    ok = torch.tensor(saved["success"])
+    assert closest["eval/dist_q_current_rad_p50"] == pytest.approx(float(dist[ok].quantile(0.5)))
+    evaluate(_cfg(tmp_path, *common))  # speed: the same targets, no q_current
+    speed = _saved(tmp_path)
+    assert speed["q_current"] is None and speed["row"]["objective"] == "speed"
+    speed_dist = torch.linalg.norm(torch.tensor(speed["q"], dtype=torch.float64) - q_now, dim=1)
+    assert float(dist.median()) < float(speed_dist.median())
+    with (tmp_path / "outputs" / "table5.csv").open() as f:
+        rows = {r["method"]: r for r in csv.DictReader(f)}
+    assert set(rows) == {"lm", "lm:closest"}  # one row each, side by side
+    assert rows["lm"]["dist_q_current_rad_p50"] == ""
+
+
+def test_eval_manipulability_and_n_solutions_columns(tmp_path):
+    common = ("solver=lm", "eval.n_targets=12", "eval.batch=true", "eval.targets=pose")
+    speed = evaluate(_cfg(tmp_path, *common))
+    manip = evaluate(_cfg(tmp_path, *common, "eval.objective=manipulability"))
+    assert manip["eval/success_rate"] >= 0.9
+    assert manip["eval/manipulability_p50"] > speed["eval/manipulability_p50"]
+    many = evaluate(_cfg(tmp_path, *common, "eval.n_solutions=4"))
+    saved = _saved(tmp_path)
+    assert saved["row"]["method"] == "lm:speed:k4"
+    assert 1 < many["eval/solutions_found"] <= 4
+    assert many["eval/solutions_found"] == pytest.approx(sum(saved["solutions_found"]) / 12)
+
+
+@pytest.mark.parametrize("batch", [True, False])
+def test_eval_path_protocol(tmp_path, batch):
+    metrics = evaluate(
+        _cfg(
+            tmp_path,
+            "solver=lm",
+            "eval.targets=path",
+            "eval.n_targets=4",
+            "eval.path.n_waypoints=15",
+            f"eval.batch={str(batch).lower()}",
+        )
+    )
+    saved = _saved(tmp_path)
+    row = saved["row"]
+    assert (row["targets"], row["n_paths"], row["n_targets"]) == ("path", 4, 60)
+    assert metrics["eval/silent_flips"] == 0
+    # the row's path success is what the saved waypoints say
+    ok = torch.tensor(saved["success"])
+    flips = torch.tensor(saved["flips"])
+    step = torch.tensor(saved["step_rad"], dtype=torch.float64)
+    solved = ok.all(1) & ~flips.any(1) & (step <= 0.3).all(1)
+    assert metrics["eval/success_rate"] == pytest.approx(float(solved.double().mean()))
+    assert metrics["eval/success_rate"] >= 0.75
+    q = torch.tensor(saved["q"], dtype=torch.float64)
+    assert torch.allclose((q[:, 1:] - q[:, :-1]).abs().amax(2), step)
+
+
+def test_eval_path_protocol_flags_steps_over_the_bound(tmp_path):
+    # 8 waypoints over a span of 1 rad: steps far above a 0.01 rad bound, none of them silent
+    metrics = evaluate(
+        _cfg(
+            tmp_path,
+            "solver=lm",
+            "eval.targets=path",
+            "eval.n_targets=3",
+            "eval.path.n_waypoints=8",
+            "eval.path.max_step_rad=0.01",
+            "eval.batch=true",
+        )
+    )
+    assert metrics["eval/flips"] > 0 and metrics["eval/silent_flips"] == 0
+    assert metrics["eval/success_rate"] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ("eval.objective=fastest", "eval.objective must be one of"),
+        ("eval.n_solutions=0", "eval.n_solutions"),
+        ("eval.noise_rad=-0.1", "eval.noise_rad"),
+        ("eval.joint_weights=[1,-1,1,1,1,1,1]", "eval.joint_weights must be >= 0"),
+        ("eval.q_ref=abc", "eval.q_ref must be null or a list"),
+        ("eval.targets=paths", "eval.targets must be one of"),
+    ],
+)
+def test_eval_refuses_bad_objective_options(tmp_path, override, match):
+    from ikml.eval import validate
+
+    with pytest.raises(ValueError, match=match):
+        validate(_cfg(tmp_path, "solver=lm", override))
+
+
+def test_eval_path_protocol_refuses_options_it_does_not_use(tmp_path):
+    from ikml.eval import validate
+
+    with pytest.raises(ValueError, match=r"eval\.targets=path ranks each waypoint"):
+        validate(_cfg(tmp_path, "solver=lm", "eval.targets=path", "eval.objective=closest"))
+    with pytest.raises(ValueError, match=r"eval\.path\.max_step_rad"):
+        validate(_cfg(tmp_path, "solver=lm", "eval.targets=path", "eval.path.max_step_rad=0"))
+    with pytest.raises(ValueError, match=r"eval\.joint_weights must have 7 values"):
+        evaluate(_cfg(tmp_path, "solver=lm", "eval.objective=closest", "eval.n_targets=2",
+                      "eval.joint_weights=[1,1]"))  # fmt: skip

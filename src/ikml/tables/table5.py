@@ -24,6 +24,18 @@ Definitions (the paper names the columns but not all formulas; ours are these):
 - ``targets``: the target kind (``position``, the paper's; ``pose``; ``axis``); for pose and axis
   targets success also needs the rotation error below its tolerance, and ``rot_err_deg_p50`` /
   ``_p95`` / ``worst_rot_err_deg`` give the final rotation error over all targets [deg].
+- ``objective``: what ranked the solutions (``eval.objective``: ``speed``, the first found;
+  ``closest``, ``posture``, ``manipulability``); ``manipulability_p50``: the median of
+  √det(J Jᵀ) (full 6 x n Jacobian) over the successful targets, every row; with ``closest``,
+  ``dist_q_current_rad_p50`` / ``_p95``: the joint distance (weighted by ``eval.joint_weights``,
+  else 1) of the answer to ``q_current`` over the successful targets [rad]; with
+  ``eval.n_solutions``, ``solutions_found``: the mean number of distinct solutions per target.
+- paths (``targets`` = ``path``, `path_columns`): ``n_targets`` counts waypoints and the error,
+  time and rotation columns are over waypoints; ``success_rate`` is the share of *paths* solved
+  completely (every waypoint within tolerance and limits, no flip, every step within
+  ``max_step_rad``), ``waypoint_success_rate`` that of waypoints; ``flips`` the steps over the
+  bound that the solve flagged, ``silent_flips`` those it did not flag (a bug when not 0);
+  ``step_rad_max`` the largest joint step taken between waypoints [rad].
 """
 
 from __future__ import annotations
@@ -33,7 +45,14 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["TABLE5_COLUMNS", "convergence_curve", "pad_histories", "table5_row"]
+__all__ = [
+    "TABLE5_COLUMNS",
+    "convergence_curve",
+    "objective_columns",
+    "pad_histories",
+    "path_columns",
+    "table5_row",
+]
 
 TABLE5_COLUMNS = [
     "method",
@@ -62,6 +81,17 @@ TABLE5_COLUMNS = [
     "limit_violations",
     "n_unreachable",
     "time_s",
+    "objective",
+    "manipulability_p50",
+    "dist_q_current_rad_p50",
+    "dist_q_current_rad_p95",
+    "solutions_found",
+    "n_paths",
+    "waypoint_success_rate",
+    "flips",
+    "silent_flips",
+    "max_step_rad",
+    "step_rad_max",
 ]
 
 
@@ -123,6 +153,63 @@ def table5_row(
         **rot,
         "solves_per_s": float(err.numel() / t.sum()) if float(t.sum()) > 0 else nan,
         "limit_violations": int((~limit_ok.cpu().bool()).sum()),
+    }
+
+
+def objective_columns(
+    success: Tensor,
+    manipulability: Tensor,
+    dist_rad: Tensor | None = None,
+    solutions_found: Tensor | None = None,
+) -> dict[str, float]:
+    """The objective columns of one method's row (NaN medians when nothing succeeded).
+
+    Args:
+        success: (B,) bool.
+        manipulability: (B,) √det(J Jᵀ) of each answer.
+        dist_rad: (B,) joint distance of each answer to q_current [rad], or None.
+        solutions_found: (B,) distinct solutions found per target, or None.
+    """
+    ok = success.detach().cpu().bool()
+
+    def over_ok(x: Tensor, q: float) -> float:
+        x = x.detach().double().cpu()[ok]
+        return float(torch.quantile(x, q)) if x.numel() else math.nan
+
+    out = {"manipulability_p50": over_ok(manipulability, 0.5)}
+    if dist_rad is not None:
+        out["dist_q_current_rad_p50"] = over_ok(dist_rad, 0.5)
+        out["dist_q_current_rad_p95"] = over_ok(dist_rad, 0.95)
+    if solutions_found is not None:
+        out["solutions_found"] = float(solutions_found.detach().double().cpu().mean())
+    return out
+
+
+def path_columns(
+    success: Tensor, flips: Tensor, step_rad: Tensor, max_step_rad: float
+) -> dict[str, float]:
+    """The path columns, over P paths of T waypoints.
+
+    Args:
+        success: (P, T) bool, each waypoint within tolerance and the limits (re-scored).
+        flips: (P, T - 1) bool, the steps the solve flagged.
+        step_rad: (P, T - 1) the largest joint step between consecutive waypoints [rad],
+            measured on the answer.
+        max_step_rad: the bound on a step [rad].
+    """
+    ok = success.detach().cpu().bool()
+    flagged = flips.detach().cpu().bool()
+    over = step_rad.detach().double().cpu() > max_step_rad
+    solved = ok.all(dim=1) & ~flagged.any(dim=1) & ~over.any(dim=1)
+    return {
+        "n_paths": int(ok.shape[0]),
+        "success_rate": float(solved.double().mean()),
+        "success_rate_reachable": float(solved.double().mean()),  # reachable by construction
+        "waypoint_success_rate": float(ok.double().mean()),
+        "flips": int(flagged.sum()),
+        "silent_flips": int((over & ~flagged).sum()),
+        "max_step_rad": float(max_step_rad),
+        "step_rad_max": float(step_rad.detach().double().max()) if step_rad.numel() else 0.0,
     }
 
 
