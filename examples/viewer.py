@@ -1,9 +1,11 @@
-"""The viewer: live IK in the browser (viser), solved by LM as the gizmo is dragged.
+"""The viewer: live IK in the browser (viser), solved by LM as the gizmo is dragged, and a
+circle through the target solved as a path and replayed (the "Path through the target" panel).
 
 Usage: python examples/viewer.py [--port 8080] [--no-serve]
 
 ``--no-serve`` (or IKML_EXAMPLES_NO_SERVE=1 in the environment, as the tests set) builds the
-viewer, solves one target, prints what it shows and exits instead of serving until Ctrl-C.
+viewer, solves one target and one path, prints what they show and exits instead of serving until
+Ctrl-C.
 Needs ``pip install -e '.[view]'``.
 """
 
@@ -28,6 +30,11 @@ try:
     sol = viewer.set_target(np.array([0.45, 0.10, -0.35]))  # [m]: this arm hangs below its base
     print(f"viewer at {viewer.url}: target reached {sol.success}, error {sol.err_mm:.3g} mm, "
           f"{sol.iterations} iterations")  # fmt: skip
+    # a 10 cm circle through the target, each waypoint warm-started from the previous one
+    path = viewer.plan_path("circle", size_m=0.1, n_waypoints=60)
+    shown = viewer.replay(fps=30.0 if serve else 1000.0)
+    print(f"path: {int(path.success.sum())}/60 waypoints solved, {int(path.flips.sum())} flips, "
+          f"replayed {shown} waypoints")  # fmt: skip
     while serve:  # drag the gizmo in the browser; Ctrl-C stops
         time.sleep(1.0)
 except KeyboardInterrupt:

@@ -90,6 +90,7 @@ def test_batch_solve_and_the_batch_stage(tmp_path):
 def test_viewer_builds_and_solves_without_serving(tmp_path):
     out = run_example("viewer.py", "--no-serve", tmp_path=tmp_path)
     assert re.search(r"viewer at http://127\.0\.0\.1:\d+/: target reached True", out), out
+    assert "path: 60/60 waypoints solved, 0 flips, replayed 60 waypoints" in out
 
 
 @needs_robots

@@ -178,6 +178,78 @@ def test_a_drag_from_a_client_is_solved_live(lm_viewer, iiwa7):
     assert np.allclose(lm_viewer.gizmo.position, flange, atol=1e-9)
 
 
+def test_path_targets_start_and_end_at_the_target():
+    from viser.transforms import SO3
+
+    from ikml.view import path_targets
+
+    target = np.array([0.4, -0.1, 0.3])
+    circle = path_targets(target, None, "circle", 0.05, 21)
+    assert circle.shape == (21, 3)
+    assert np.allclose(circle[0], target) and np.allclose(circle[-1], target)
+    centre = target + np.array([0.0, 0.0, 0.05])
+    assert np.allclose(np.linalg.norm(circle - centre, axis=1), 0.05)  # on the circle
+    assert np.allclose(circle[:, 0], target[0])  # in the y-z plane through the target
+    line = path_targets(target, None, "line", 0.2, 41)
+    assert np.allclose(line[:, [0, 2]], target[[0, 2]])
+    assert line[:, 1].max() == pytest.approx(target[1] + 0.1)
+    assert line[:, 1].min() == pytest.approx(target[1] - 0.1)
+    wxyz = SO3.from_rpy_radians(0.3, -0.2, 1.0).wxyz
+    poses = path_targets(target, wxyz, "circle", 0.05, 21)
+    assert poses.shape == (21, 4, 4) and np.allclose(poses[:, :3, 3], circle)
+    assert np.allclose(poses[:, :3, :3], SO3(np.asarray(wxyz)).as_matrix())
+    for kwargs, match in (
+        ({"shape": "square"}, "shape must be one of"),
+        ({"size_m": 0.0}, "size_m must be"),
+        ({"n_waypoints": 1}, "n_waypoints must be"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            path_targets(target, **kwargs)
+
+
+def test_a_path_through_the_target_is_drawn_and_replayed(lm_viewer, iiwa7):
+    from ikml.view.app import PATH_BROKEN_RGB, PATH_RGB
+
+    q = torch.tensor([[0.4, 0.8, -0.3, -1.1, 0.2, 0.7, 0.1]], dtype=torch.float64)
+    target = iiwa7.fk(q)[0].numpy()
+    start = lm_viewer.set_target(target)
+    res = lm_viewer.plan_path("circle", 0.05, 24)
+    assert res.q.shape == (24, 7) and bool(res.success.all()) and not bool(res.flips.any())
+    # the first waypoint is solved from the shown solution: the arm does not jump
+    assert float(np.abs(res.q[0].numpy() - start.q).max()) < 0.3
+    points = np.asarray(lm_viewer.path_line.points)
+    assert points.shape == (23, 2, 3) and lm_viewer.path_line.visible
+    assert np.allclose(points[0, 0], target) and np.allclose(points[1:, 0], points[:-1, 1])
+    assert (np.asarray(lm_viewer.path_line.colors) == PATH_RGB).all()
+    before = lm_viewer.solution.serial
+    assert lm_viewer.replay(fps=1000.0) == 24
+    sol = lm_viewer.solution
+    assert sol.serial == before + 24 and np.allclose(sol.q, res.q[-1].numpy())
+    # the drawn arm follows: its flange frame is on the last waypoint (the target again)
+    assert np.linalg.norm(np.asarray(lm_viewer.arm.frames[-1].position) - target) < 1e-3
+    # a bound no step meets: every step flagged, drawn red, never hidden
+    broken = lm_viewer.plan_path("line", 0.3, 4, max_step_rad=1e-4)
+    assert bool(broken.flips.all())
+    assert (np.asarray(lm_viewer.path_line.colors) == PATH_BROKEN_RGB).all()
+    with pytest.raises(ValueError, match="fps must be"):
+        lm_viewer.replay(fps=0.0)
+
+
+def test_the_path_button_solves_and_replays_from_a_client(lm_viewer, iiwa7):
+    from viser import _messages as vm
+
+    q = torch.tensor([[-0.5, 0.6, 0.4, -1.3, -0.2, 0.9, 0.0]], dtype=torch.float64)
+    lm_viewer.set_target(iiwa7.fk(q)[0].numpy())
+    before = lm_viewer.solution.serial
+    button = lm_viewer.path_button
+    client_send(lm_viewer.port, [vm.GuiUpdateMessage(button._impl.uuid, {"value": True})])
+    # the replay moves the arm through all 60 waypoints of the default circle
+    sol = lm_viewer.wait_for(before + 59, timeout_s=60.0)
+    assert lm_viewer.path is not None and lm_viewer.path.q.shape == (60, 7)
+    assert "60/60 waypoints solved, 0 flips" in lm_viewer.path_md.content
+    assert sol.serial > before
+
+
 def test_full_pose_targets_use_the_gizmo_orientation(tmp_path, iiwa7):
     from viser.transforms import SO3
 

@@ -14,24 +14,37 @@ every drag solves the new target with the configured solver (drags arriving duri
 merged into the next one). A pipeline's first stage (the learned predictor of a hybrid) is drawn
 faded beside the refined solution. A target the solver cannot reach keeps its best effort,
 drawn in red with a line to the target. The joint sliders show q within the limits and move the
-arm directly (the target follows the flange).
+arm directly (the target follows the flange). "Path through the target" solves a circle or a
+line through the target with `ikml.solve_path` from the shown solution, draws it (red where a
+waypoint failed or a step was flagged a flip) and replays the arm along it.
 
 Modules: `app` (`IKViewer`: the server, the scene, the GUI, the solver thread), `scene` (the
 palette, the arm drawing, point clouds), `meshes` (URDF visuals), `stage` (options,
 `build_viewer`, the entry point; ``__main__`` runs it).
 """
 
-from ikml.view.app import ARM_RGB, BEST_EFFORT_RGB, SEED_RGB, IKViewer, ViewSolution, check_host
+from ikml.view.app import (
+    ARM_RGB,
+    BEST_EFFORT_RGB,
+    PATH_SHAPES,
+    SEED_RGB,
+    IKViewer,
+    ViewSolution,
+    check_host,
+    path_targets,
+)
 from ikml.view.stage import build_viewer, main, validate
 
 __all__ = [
     "ARM_RGB",
     "BEST_EFFORT_RGB",
+    "PATH_SHAPES",
     "SEED_RGB",
     "IKViewer",
     "ViewSolution",
     "build_viewer",
     "check_host",
     "main",
+    "path_targets",
     "validate",
 ]

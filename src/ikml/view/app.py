@@ -18,7 +18,16 @@ from ikml.robot import Robot
 from ikml.solvers import Solver
 from ikml.view.scene import ArmDrawing, add_cloud, height_shaded
 
-__all__ = ["ARM_RGB", "BEST_EFFORT_RGB", "SEED_RGB", "IKViewer", "ViewSolution", "check_host"]
+__all__ = [
+    "ARM_RGB",
+    "BEST_EFFORT_RGB",
+    "PATH_SHAPES",
+    "SEED_RGB",
+    "IKViewer",
+    "ViewSolution",
+    "check_host",
+    "path_targets",
+]
 
 log = logging.getLogger(__name__)
 
@@ -28,6 +37,12 @@ SEED_RGB = (70, 110, 170)  # the learned seed, drawn faded
 TARGET_RGB = (40, 170, 70)
 WORKSPACE_RGB = (120, 150, 200)
 DATASET_RGB = (150, 80, 190)
+PATH_RGB = (40, 170, 70)  # a path step solved within the bound
+PATH_BROKEN_RGB = (200, 30, 60)  # a failed waypoint or a flagged flip
+
+#: the paths the viewer draws through its target: a circle in the world y-z plane that starts
+#: and ends at the target, or a line along y swept out and back through it
+PATH_SHAPES = ("circle", "line")
 
 _SERVER_START_S = 30.0  # viser binds in well under a second; past this it never will
 
@@ -57,6 +72,48 @@ class ViewSolution:
     iterations: int
     time_s: float
     serial: int
+
+
+def path_targets(
+    position_m, wxyz=None, shape: str = "circle", size_m: float = 0.1, n_waypoints: int = 60
+) -> np.ndarray:
+    """The waypoints of a path through a target, starting and ending at it.
+
+    Args:
+        position_m: (3,) the target [m].
+        wxyz: (4,) its orientation (a quaternion, w first) for full-pose waypoints, or None.
+        shape: ``"circle"`` (in the world y-z plane, radius ``size_m``, the target its lowest
+            point) or ``"line"`` (along world y, ``size_m`` long, centred on the target, swept
+            target -> +y end -> -y end -> target).
+        size_m: the circle's radius or the line's length [m], > 0.
+        n_waypoints: T >= 2.
+
+    Returns:
+        (T, 3) positions [m], or (T, 4, 4) poses with the target's orientation throughout.
+    """
+    if shape not in PATH_SHAPES:
+        raise ValueError(f"path shape must be one of {list(PATH_SHAPES)}, got {shape!r}")
+    if not (isinstance(size_m, int | float) and math.isfinite(size_m) and size_m > 0):
+        raise ValueError(f"path size_m must be a finite number > 0 [m], got {size_m!r}")
+    if isinstance(n_waypoints, bool) or int(n_waypoints) != n_waypoints or n_waypoints < 2:
+        raise ValueError(f"path n_waypoints must be an integer >= 2, got {n_waypoints!r}")
+    centre = np.asarray(position_m, dtype=np.float64).reshape(3)
+    phase = np.linspace(0.0, 2 * math.pi, int(n_waypoints))
+    offset = np.zeros((phase.shape[0], 3))
+    if shape == "circle":
+        offset[:, 1] = size_m * np.sin(phase)
+        offset[:, 2] = size_m * (1 - np.cos(phase))
+    else:
+        offset[:, 1] = 0.5 * size_m * np.sin(phase)
+    points = centre + offset
+    if wxyz is None:
+        return points
+    from viser.transforms import SO3
+
+    poses = np.broadcast_to(np.eye(4), (points.shape[0], 4, 4)).copy()
+    poses[:, :3, :3] = SO3(np.asarray(wxyz, dtype=np.float64).reshape(4)).as_matrix()
+    poses[:, :3, 3] = points
+    return poses
 
 
 def check_host(host) -> None:
@@ -124,6 +181,14 @@ class IKViewer:
         seed: the solver generator's seed (each solve restarts from it: same target, same answer).
         method_name: shown in the GUI.
         show_workspace, show_dataset: start with the point clouds shown.
+        path_method: the method `ikml.solve_path` solves paths with, by name (it takes names);
+            None: the solver's name when that names a method (`ikml.available_methods`), else
+            the path controls are disabled.
+
+    A path (`plan_path`: a circle or a line through the target, `PATH_SHAPES`) is solved
+    waypoint to waypoint from the shown solution, drawn through the target (green where every
+    step is solved within ``max_step_rad``, red at a failed waypoint or a flagged flip), and
+    `replay` moves the arm along it.
     """
 
     def __init__(
@@ -145,8 +210,16 @@ class IKViewer:
         method_name: str | None = None,
         show_workspace: bool = False,
         show_dataset: bool = False,
+        path_method: str | None = None,
     ) -> None:
         viser = require("viser", "view", "ikml.view")
+        from ikml.registry import available_methods
+
+        name = getattr(solver, "name", None)
+        self.path_method = path_method or (name if name in available_methods() else None)
+        self.path = None  # the last planned ikml.paths.PathResult
+        self._path_targets: np.ndarray | None = None  # (T, 3) its waypoints' positions [m]
+        self._path_serial = 0
         self.robot, self.solver = robot, solver
         self.full_pose, self.warm_start = bool(full_pose), bool(warm_start)
         self.tol_mm, self.rot_tol_deg = float(tol_mm), float(rot_tol_deg)
@@ -230,6 +303,9 @@ class IKViewer:
         self.gap = scene.add_line_segments(
             "/gap", np.zeros((1, 2, 3)), BEST_EFFORT_RGB, thickness=0.006, visible=False
         )
+        self.path_line = scene.add_line_segments(
+            "/path", np.zeros((1, 2, 3)), PATH_RGB, thickness=0.005, visible=False
+        )
         ws = workspace_m if workspace_m is not None and len(workspace_m) else None
         self.workspace_cloud = None
         if ws is not None:
@@ -280,6 +356,17 @@ class IKViewer:
                 )
                 for i, (lo, hi) in enumerate(lim)
             ]
+        with gui.add_folder("Path through the target"):
+            disabled = self.path_method is None
+            self.path_shape_gui = gui.add_dropdown("shape", PATH_SHAPES, disabled=disabled)
+            self.path_size_gui = gui.add_number("size [m]", 0.1, min=0.01, max=1.0, step=0.01,
+                                                disabled=disabled)  # fmt: skip
+            self.path_points_gui = gui.add_number("waypoints", 60, min=2, max=500, step=1,
+                                                  disabled=disabled)  # fmt: skip
+            self.path_button = gui.add_button("solve and replay", disabled=disabled)
+            self.path_md = gui.add_markdown(
+                "" if not disabled else "<small>paths need a method by name</small>"
+            )
         with gui.add_folder("Show"):
             self.show_seed_gui = gui.add_checkbox(
                 "learned seed (faded)",
@@ -311,6 +398,24 @@ class IKViewer:
             self.full_pose = bool(self.full_pose_gui.value)
             self.gizmo.disable_rotations = not self.full_pose
             self._request(np.array(self.gizmo.position), np.array(self.gizmo.wxyz))
+
+        @self.path_button.on_click
+        def _(event) -> None:
+            def plan_and_replay() -> None:
+                try:
+                    self.plan_path(
+                        str(self.path_shape_gui.value),
+                        float(self.path_size_gui.value),
+                        int(self.path_points_gui.value),
+                    )
+                    self.replay()
+                except Exception as exc:  # keep serving: the message goes on screen
+                    log.exception("path failed")
+                    self.last_error = str(exc)
+                    self.path_md.content = f"**error:** {exc}"
+
+            # replaying takes seconds: off viser's callback thread
+            threading.Thread(target=plan_and_replay, name="ikml-view-path", daemon=True).start()
 
         @reset.on_click
         def _(event) -> None:
@@ -408,6 +513,87 @@ class IKViewer:
             )
             self._show(sol, note="joints set by hand")
             return sol
+
+    def plan_path(
+        self,
+        shape: str = "circle",
+        size_m: float = 0.1,
+        n_waypoints: int = 60,
+        max_step_rad: float = 0.3,
+    ):
+        """Solve a path through the current target (`path_targets`), from the shown solution,
+        and draw it; returns the `ikml.paths.PathResult` (q (T, n) [rad], success (T,),
+        flips (T - 1,), step_rad (T - 1,)), also kept as ``path``."""
+        from ikml.paths import solve_path
+
+        if self.path_method is None:
+            raise ValueError(
+                f"{self.method_name} is not a method by name: paths need path_method=<name>"
+            )
+        with self._lock:
+            position = np.array(self.gizmo.position, dtype=np.float64)
+            wxyz = np.array(self.gizmo.wxyz, dtype=np.float64) if self.full_pose else None
+            targets = path_targets(position, wxyz, shape, size_m, n_waypoints)
+            q0 = self.solution.q if self.solution is not None else self._home_q()
+            res = solve_path(
+                targets,
+                q0,
+                method=self.path_method,
+                robot=self.robot,
+                max_step_rad=max_step_rad,
+                tol_mm=self.tol_mm,
+                rot_tol_deg=self.rot_tol_deg,
+                seed=self.seed,
+            )
+            points = targets[:, :3, 3] if targets.ndim == 3 else targets
+            good = res.success[1:] & res.success[:-1] & ~res.flips  # (T - 1,) per step
+            colors = np.where(good.numpy()[:, None, None], PATH_RGB, PATH_BROKEN_RGB)
+            self.path_line.points = np.stack([points[:-1], points[1:]], axis=1)  # (T-1, 2, 3)
+            self.path_line.colors = np.broadcast_to(colors, (points.shape[0] - 1, 2, 3)).astype(
+                np.uint8
+            )
+            self.path_line.visible = True
+            self.path = res
+            self._path_targets = points
+            self.path_md.content = (
+                f"{shape}: {int(res.success.sum())}/{points.shape[0]} waypoints solved, "
+                f"{int(res.flips.sum())} flips, largest step {float(res.step_rad.max()):.3f} rad, "
+                f"{1000 * res.time_s:.1f} ms"
+            )
+            return res
+
+    def replay(self, fps: float = 30.0) -> int:
+        """Move the arm along the last planned path, ``fps`` waypoints a second (blocking);
+        returns the waypoints shown (fewer when the viewer closes meanwhile)."""
+        if self.path is None:
+            raise ValueError("no path to replay: plan_path first")
+        if not (math.isfinite(fps) and fps > 0):
+            raise ValueError(f"fps must be a finite number > 0, got {fps!r}")
+        res, points = self.path, self._path_targets
+        shown = 0
+        for k in range(res.q.shape[0]):
+            if self._closed:
+                break
+            with self._lock:
+                sol = ViewSolution(
+                    target_m=points[k].copy(),
+                    target_wxyz=np.array(self.gizmo.wxyz) if self.full_pose else None,
+                    q=res.q[k].detach().double().numpy(),
+                    seed_q=None,
+                    err_mm=float(res.err_mm[k]),
+                    rot_err_deg=None if res.rot_err_deg is None else float(res.rot_err_deg[k]),
+                    seed_err_mm=None,
+                    success=bool(res.success[k]),
+                    iterations=0,
+                    time_s=0.0,
+                    serial=self._next_serial(),
+                )
+                flip = k > 0 and bool(res.flips[k - 1])
+                self._show(sol, note=f"path waypoint {k + 1}/{res.q.shape[0]}"
+                           + (" · flip flagged" if flip else ""))  # fmt: skip
+            shown += 1
+            time.sleep(1.0 / fps)
+        return shown
 
     def wait_for(self, serial: int, timeout_s: float = 30.0) -> ViewSolution:
         """Block until a solution with a serial above ``serial`` is shown (a drag was solved)."""
