@@ -24,7 +24,7 @@ TRAC-IK's solve types on the same URDFs and the same targets.
 
 Success everywhere: < 1 mm and < 0.01 rad by ikml's float64 FK, within the limits (1e-6 rad of
 slack: TRAC-IK keeps its limits in float32). Speed ratios are TRAC-IK's time per target over
-ikml's (> 1: ikml is faster), for ikml batched (one call on all targets) and single
+ikml's (> 1: ikml is faster), for ikml batched (one call on all targets, the best of 3) and single
 (``ikml.IK``, one target per call). Every case runs quiet and again with a process burning one
 core (``_common.core_hog``).
 
@@ -58,6 +58,7 @@ ROT_TOL_DEG = math.degrees(ROT_TOL_RAD) * (1 - 1e-9)  # ikml's threshold is stri
 LIMIT_SLACK_RAD = 1e-6  # TRAC-IK keeps its joint limits in float32
 TRACIK_TIMEOUT_S = 0.005  # its default, and the budget of the targets
 TRACIK_EPS = 1e-5
+SAME_BRANCH_RAD = 0.05  # closest: a miss by less than this is on TRAC-IK's branch
 
 
 # --------------------------------------------------------------------------- checks
@@ -134,11 +135,17 @@ class TracIK:
 
 
 # --------------------------------------------------------------------------- ikml
+REPEATS = 3  # ikml's timings: the best of this many calls (a shared machine's noise is one-sided)
+
+
 def _timed(fn):
     fn()  # warm: compile, caches, the config
-    start = time.perf_counter()
-    out = fn()
-    return out, time.perf_counter() - start
+    best = math.inf
+    for _ in range(REPEATS):
+        start = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - start)
+    return out, best
 
 
 def ikml_batch(arm: str, poses: torch.Tensor, seed: int, **options):
@@ -201,6 +208,13 @@ def case_closest(args, arm: str, load: str) -> dict:
         "dist_rad_p50_tracik": float(np.median(d_tr[ok_tr])) if ok_tr.any() else math.nan,
         # where both solved: how much farther ikml's answer is, when it is
         "worst_excess_rad": float((a_ik - a_tr)[both].max()) if both.any() else math.nan,
+        # the misses where both solved, by how much: a small excess is the same branch, LM's
+        # landing point from q_current short of the manifold's nearest point (TRAC-IK's SQP
+        # minimises the distance itself); a large one another branch
+        "miss_excess_rad_p50": _p50((a_ik - a_tr)[both & ~win]),
+        "misses_same_branch": int((both & ~win & (a_ik - a_tr < SAME_BRANCH_RAD)).sum()),
+        "misses_other_branch": int((both & ~win & (a_ik - a_tr >= SAME_BRANCH_RAD)).sum()),
+        "misses_ikml_failed": int((~ok_ik[:m]).sum()),
         "noise_rad_true_q": float(np.median(np.linalg.norm(q_true.numpy() - q_cur, axis=1))),
         **_speed(t_batch / args.n, t_single / m, t_tr / m),
     }
@@ -241,6 +255,8 @@ def case_manip(args, arm: str, load: str) -> dict:
         # where both solved: ikml's value over TRAC-IK's at its worst and median
         "worst_ratio": float((m_ik[:m] / m_tr)[both].min()) if both.any() else math.nan,
         "median_ratio": float(np.median((m_ik[:m] / m_tr)[both])) if both.any() else math.nan,
+        "miss_ratio_p50": _p50((m_ik[:m] / m_tr)[both & ~win]),
+        "misses_ikml_failed": int((~ok_ik[:m]).sum()),
         **_speed(t_batch / args.n, t_single / m, t_tr / m),
     }
 
@@ -345,6 +361,10 @@ def case_solutions(args, load: str) -> dict:
     }
 
 
+def _p50(x: np.ndarray) -> float:
+    return float(np.median(x)) if x.size else math.nan
+
+
 def _speed(ikml_batch_s: float, ikml_single_s: float, tracik_s: float) -> dict:
     return {
         "us_per_target_ikml_batch": ikml_batch_s * 1e6,
@@ -395,6 +415,26 @@ def print_table(rows: list[dict]) -> None:
             f"{goal:>6.2f} {ikml_us:>9.1f} {tr_us:>9.1f} {r['x_tracik_batch']:>7.1f} "
             f"{r.get('x_tracik_single', math.nan):>8.1f} {goal_x:>6.0f}"
         )
+    print()
+    for r in rows:  # the closing note: where a goal is missed, by how much and why
+        key, goal, goal_x = GOALS[r["case"]]
+        tag = f"{r['case']} {r['arm']} [{r['load']}]"
+        if r[key] < goal and r["case"] == "closest":
+            print(
+                f"{tag}: {r[key]:.3f} < {goal}: of {r['n_anchor']} targets, "
+                f"{r['misses_same_branch']} farther on the same branch (median excess "
+                f"{r['miss_excess_rad_p50']:.4f} rad over TRAC-IK's), "
+                f"{r['misses_other_branch']} on another branch, {r['misses_ikml_failed']} unsolved"
+            )
+        elif r[key] < goal and r["case"] == "manipulability":
+            print(
+                f"{tag}: {r[key]:.3f} < {goal}: the misses reach {r['miss_ratio_p50']:.3f} of "
+                f"TRAC-IK's value (median), {r['misses_ikml_failed']} unsolved"
+            )
+        elif r[key] < goal:
+            print(f"{tag}: {key} {r[key]:.3f} < {goal}")
+        if r["x_tracik_batch"] < goal_x:
+            print(f"{tag}: batched speed {r['x_tracik_batch']:.1f}x < {goal_x:.0f}x TRAC-IK's")
     extra = [r for r in rows if r["case"] == "paths"]
     for r in extra:
         print(
