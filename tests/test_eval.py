@@ -284,3 +284,36 @@ def test_eval_path_protocol_refuses_options_it_does_not_use(tmp_path):
     with pytest.raises(ValueError, match=r"eval\.joint_weights must have 7 values"):
         evaluate(_cfg(tmp_path, "solver=lm", "eval.objective=closest", "eval.n_targets=2",
                       "eval.joint_weights=[1,1]"))  # fmt: skip
+
+
+def test_eval_posture_pulls_toward_q_ref(tmp_path):
+    q_ref = [0.3, -0.4, 0.2, -1.0, 0.1, 0.6, 0.0]
+    common = ("solver=lm", "eval.n_targets=12", "eval.batch=true", "eval.targets=pose")
+    evaluate(_cfg(tmp_path, *common, "eval.objective=posture", f"eval.q_ref={q_ref}"))
+    posture = _saved(tmp_path)
+    evaluate(_cfg(tmp_path, *common))
+    speed = _saved(tmp_path)
+    ref = torch.tensor(q_ref, dtype=torch.float64)
+
+    def dist(saved):
+        return float(torch.linalg.norm(torch.tensor(saved["q"]) - ref, dim=1).median())
+
+    assert posture["row"]["method"] == "lm:posture" and dist(posture) < dist(speed)
+    with pytest.raises(ValueError, match=r"eval\.q_ref must have 7 values"):
+        evaluate(_cfg(tmp_path, *common, "eval.objective=posture", "eval.q_ref=[0.1]"))
+
+
+def test_path_protocol_hands_the_command_line_options_to_solve_path(tmp_path):
+    from ikml.eval import _method_overrides
+
+    with initialize_config_dir(str(conf_dir()), version_base="1.3"):
+        lm = compose("eval", overrides=["solver=lm", "solver.max_iters=30", "solver.retries=[]"])
+        dtnr = compose("eval", overrides=["hybrid=dtnr", f"paths.root_dir={tmp_path}"])
+    assert _method_overrides("solver", "lm", lm.solver, "iiwa7") == {
+        "max_iters": 30,
+        "retries": [],
+    }
+    # a hybrid's checkpoint under this run's artefact root, not the default one
+    assert _method_overrides("hybrid", "dtnr", dtnr.hybrid, "iiwa7") == {
+        "stages.0.predictor": f"{tmp_path}/checkpoints/iiwa7/tree"
+    }
