@@ -191,6 +191,8 @@ def case_closest(args, arm: str, load: str) -> dict:
     a_ik, a_tr = d_ik[:m], d_tr
     win = ok_ik[:m] & (~ok_tr | (a_ik <= a_tr + args.tie_rad))
     both = ok_ik[:m] & ok_tr
+    same = both & ~win & (a_ik - a_tr < SAME_BRANCH_RAD)
+    other = both & ~win & (a_ik - a_tr >= SAME_BRANCH_RAD)
     return {
         "case": "closest",
         "arm": arm,
@@ -211,9 +213,10 @@ def case_closest(args, arm: str, load: str) -> dict:
         # the misses where both solved, by how much: a small excess is the same branch, LM's
         # landing point from q_current short of the manifold's nearest point (TRAC-IK's SQP
         # minimises the distance itself); a large one another branch
-        "miss_excess_rad_p50": _p50((a_ik - a_tr)[both & ~win]),
-        "misses_same_branch": int((both & ~win & (a_ik - a_tr < SAME_BRANCH_RAD)).sum()),
-        "misses_other_branch": int((both & ~win & (a_ik - a_tr >= SAME_BRANCH_RAD)).sum()),
+        "misses_same_branch": int(same.sum()),
+        "same_branch_excess_rad_p50": _p50((a_ik - a_tr)[same]),
+        "misses_other_branch": int(other.sum()),
+        "other_branch_excess_rad_p50": _p50((a_ik - a_tr)[other]),
         "misses_ikml_failed": int((~ok_ik[:m]).sum()),
         "noise_rad_true_q": float(np.median(np.linalg.norm(q_true.numpy() - q_cur, axis=1))),
         **_speed(t_batch / args.n, t_single / m, t_tr / m),
@@ -423,8 +426,9 @@ def print_table(rows: list[dict]) -> None:
             print(
                 f"{tag}: {r[key]:.3f} < {goal}: of {r['n_anchor']} targets, "
                 f"{r['misses_same_branch']} farther on the same branch (median excess "
-                f"{r['miss_excess_rad_p50']:.4f} rad over TRAC-IK's), "
-                f"{r['misses_other_branch']} on another branch, {r['misses_ikml_failed']} unsolved"
+                f"{r['same_branch_excess_rad_p50']:.4f} rad over TRAC-IK's), "
+                f"{r['misses_other_branch']} on another branch (median excess "
+                f"{r['other_branch_excess_rad_p50']:.3f} rad), {r['misses_ikml_failed']} unsolved"
             )
         elif r[key] < goal and r["case"] == "manipulability":
             print(
@@ -440,7 +444,8 @@ def print_table(rows: list[dict]) -> None:
         print(
             f"paths [{r['load']}]: {r['silent_flips']} silent flips, {r['flagged_flips']} flagged, "
             f"{r['success_flag_wrong']} success flags FK disagrees with; TRAC-IK on "
-            f"{r['n_paths_tracik']} paths: {r['tracik_complete_paths']:.3f} complete"
+            f"{r['n_paths_tracik']} paths: {r['tracik_complete_paths']:.3f} complete, "
+            f"{r['tracik_steps_over_bound']} steps over the bound or into a failed waypoint"
         )
 
 
