@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ikml import kernels
 from ikml.robot import Robot
 
 __all__ = ["OBJECTIVES", "manipulability", "objective_values"]
@@ -25,12 +26,18 @@ OBJECTIVES = ("speed", "closest", "posture", "manipulability")
 def manipulability(robot: Robot, q: Tensor | np.ndarray) -> Tensor | np.ndarray:
     """Yoshikawa's manipulability √det(J Jᵀ) of joint vectors q (B, n) [rad] -> (B,), in q's form
     (numpy or torch), from the full 6 x n geometric Jacobian in float64."""
-    qt = torch.from_numpy(q) if isinstance(q, np.ndarray) else q
-    jac = robot.jacobian(qt.detach().to(torch.float64))  # (B, 6, n)
+    host = isinstance(q, np.ndarray)
+    qt = torch.from_numpy(q) if host else q.detach()
+    if host:
+        # small host batches: torch's intra-op threads on tiny ops stall on a busy core
+        with kernels.torch_threads(kernels.threads_for(qt.shape[0])):
+            jac = robot.jacobian(qt.to(torch.float64)).numpy()  # (B, 6, n)
+        gram = jac @ jac.transpose(0, 2, 1)
+        # clamp: a singular configuration's determinant rounds to a tiny negative number
+        return np.sqrt(np.maximum(np.linalg.det(gram), 0.0))
+    jac = robot.jacobian(qt.to(torch.float64))
     gram = jac @ jac.transpose(1, 2)
-    # clamp: a singular configuration's determinant rounds to a tiny negative number
-    value = torch.linalg.det(gram).clamp_min(0.0).sqrt()
-    return value.numpy() if isinstance(q, np.ndarray) else value.to(q.device)
+    return torch.linalg.det(gram).clamp_min(0.0).sqrt().to(q.device)
 
 
 def objective_values(

@@ -6,9 +6,13 @@ among them by ranking: each target is solved from ``n_hypotheses`` start points 
 (one batch of B x S rows through the refiner, no lockstep stop), and of the solutions (within
 the tolerances and the limits) the one with the lowest objective value is returned. The start
 points are the call's ``q_current`` (a warm start: Newton from the current joints lands on the
-nearest branch), the given seeds, then uniform random joint vectors. Ranking is what ikml does
-for every objective: a null-space term would bend every iteration of the compiled loop for one
-objective, where a ranking of solves that cost microseconds each serves all of them.
+nearest branch), the given seeds, then fresh ones: for ``closest`` and ``posture`` drawn around
+the reference (the branch the answer should be on), else uniform within the limits. Newton lands
+somewhere on the reference's branch, not at its nearest point; ``pull_rounds`` solve again from
+part way along the chord from the best solution to the reference and keep what lands nearer.
+Ranking is what ikml does for every objective: a null-space term would bend every iteration of
+the compiled loop for one objective, where a ranking of solves that cost microseconds each
+serves all of them.
 
 With ``n_solutions = K`` the K best distinct solutions per target (farther apart than
 ``min_distance_rad`` in joint space, by the max-norm) come back as ``candidates`` (B, K, n), NaN
@@ -33,6 +37,8 @@ from ikml.solvers.search import uniform_seeds
 
 __all__ = ["ObjectiveSolver", "with_objective"]
 
+_ALPHAS = np.array([0.3, 0.6, 0.9])  # how far along the chord to the reference the pulls start
+
 
 class ObjectiveSolver(SolverBase):
     """A refiner (or hybrid) run from several start points per target, ranked by an objective.
@@ -46,6 +52,10 @@ class ObjectiveSolver(SolverBase):
         q_ref: (n,) or (B, n) [rad] the reference posture of ``posture``.
         n_solutions: return up to this many distinct solutions per target as ``candidates``.
         min_distance_rad: solutions closer than this (max over joints) count as one.
+        spread_rad: the standard deviation [rad] of the fresh start points around the reference
+            (``closest``, ``posture``).
+        pull_rounds: rounds that solve again from part way along the chord from the best
+            solution to the reference, keeping what lands nearer (``closest``, ``posture``).
         name: shown in tables (default: the inner solver's name and the objective).
     """
 
@@ -60,6 +70,8 @@ class ObjectiveSolver(SolverBase):
         q_ref: Sequence[float] | Tensor | np.ndarray | None = None,
         n_solutions: int | None = None,
         min_distance_rad: float = 0.1,
+        spread_rad: float = 0.1,
+        pull_rounds: int = 6,
         name: str | None = None,
     ) -> None:
         if objective not in OBJECTIVES:
@@ -71,6 +83,8 @@ class ObjectiveSolver(SolverBase):
             None if n_solutions is None else option_int("n_solutions", n_solutions, 1)
         )
         self.min_distance_rad = option_float("min_distance_rad", min_distance_rad, 0.0)
+        self.spread_rad = option_float("spread_rad", spread_rad, 0.0)
+        self.pull_rounds = option_int("pull_rounds", pull_rounds, 0)
         self.joint_weights = (
             None if joint_weights is None else _vector(joint_weights, "joint_weights")
         )
@@ -84,34 +98,59 @@ class ObjectiveSolver(SolverBase):
 
     def run(self, call: Call) -> Outcome:
         problem = call.problem
-        robot, b, n = problem.robot, call.batch_size, problem.robot.dof
+        robot, b = problem.robot, call.batch_size
         reference = self._reference(call)
-        hyps = self._hypotheses(call)  # (B, S, n) float64 tensor
-        s = hyps.shape[1]
-        seeds = hyps.reshape(b * s, 1, n)
-        sub = call.repeated(s, seeds.numpy() if call.host else seeds)
-        out = self.inner.run(sub)
-        out = out.host() if call.host else out.torch(hyps.device)
-        q = out.q.reshape(b, s, n)
-        ok = out.success.reshape(b, s)
-        err = out.err_m.reshape(b, s)
-        rot = None if out.rot_rad is None else out.rot_rad.reshape(b, s)
+        hyps = self._hypotheses(call, reference)  # (B, S, n) float64 tensor
         if reference is not None and call.host:
             reference = reference.numpy()
         weights = self.joint_weights
         if weights is not None and not call.host:
             weights = torch.as_tensor(weights, device=hyps.device)
+        q, ok, err, rot, iterations, time_s = self._solve_from(call, hyps)
         value = objective_values(self.objective, robot, q, reference, weights)
         order = _order(ok, value, problem.score(err, rot, self.rot_weight))
         pick = order[:, 0]
         rows = np.arange(b) if call.host else torch.arange(b, device=hyps.device)
-        iterations = out.iterations.reshape(b, s).sum(1)
+        best = [q[rows, pick], ok[rows, pick], err[rows, pick],
+                None if rot is None else rot[rows, pick], value[rows, pick]]  # fmt: skip
         candidates = None
         if self.n_solutions is not None:
             candidates = _distinct(q, ok, order, self.n_solutions, self.min_distance_rad)
-        return Outcome(q[rows, pick], err[rows, pick], None if rot is None else rot[rows, pick],
-                       ok[rows, pick], iterations, {self.name: sum(out.times_s.values())},
+        for _ in range(self.pull_rounds if reference is not None else 0):
+            # the chord toward the reference: the ranking's best lies on the branch nearest
+            # it, but where Newton landed on the self-motion manifold, not its nearest point.
+            # Starts part way along the chord converge nearer, on the same branch.
+            q_best = best[0]
+            alphas = _ALPHAS if call.host else torch.as_tensor(_ALPHAS, device=hyps.device)
+            starts = q_best[:, None] + alphas[None, :, None] * (reference - q_best)[:, None]
+            starts_t = torch.from_numpy(starts) if call.host else starts
+            q2, ok2, err2, rot2, it2, t2 = self._solve_from(call, starts_t)
+            iterations, time_s = iterations + it2, time_s + t2
+            v2 = objective_values(self.objective, robot, q2, reference, weights)
+            o2 = _order(ok2, v2, problem.score(err2, rot2, self.rot_weight))[:, 0]
+            cand = [q2[rows, o2], ok2[rows, o2], err2[rows, o2],
+                    None if rot2 is None else rot2[rows, o2], v2[rows, o2]]  # fmt: skip
+            # never trade a solution for a non-solution: solved first, then the lower value
+            take = (cand[1] & ~best[1]) | ((cand[1] == best[1]) & (cand[4] < best[4]))
+            where = np.where if call.host else torch.where
+            best = [
+                None if x is None else where(take[:, None] if x.ndim == 2 else take, y, x)
+                for x, y in zip(best, cand)
+            ]
+        return Outcome(best[0], best[2], best[3], best[1], iterations, {self.name: time_s},
                        candidates)  # fmt: skip
+
+    def _solve_from(self, call: Call, starts: Tensor):
+        """Every start point (B, S, n) refined on its own (one batch of B S rows): q (B, S, n),
+        success, err_m, rot_rad (B, S), iterations (B,) summed, and the time [s]."""
+        b, s, n = starts.shape
+        seeds = starts.reshape(b * s, 1, n)
+        sub = call.repeated(s, seeds.numpy() if call.host else seeds)
+        out = self.inner.run(sub)
+        out = out.host() if call.host else out.torch(starts.device)
+        rot = None if out.rot_rad is None else out.rot_rad.reshape(b, s)
+        return (out.q.reshape(b, s, n), out.success.reshape(b, s), out.err_m.reshape(b, s), rot,
+                out.iterations.reshape(b, s).sum(1), sum(out.times_s.values()))  # fmt: skip
 
     def _reference(self, call: Call) -> Tensor | None:
         """(B, n) float64: q_current for closest, q_ref for posture, else None."""
@@ -129,8 +168,10 @@ class ObjectiveSolver(SolverBase):
             return ref.expand(b, n)
         return None
 
-    def _hypotheses(self, call: Call) -> Tensor:
-        """(B, S, n): q_current, the given seeds, then uniform random joint vectors."""
+    def _hypotheses(self, call: Call, reference: Tensor | None) -> Tensor:
+        """(B, S, n): q_current, the given seeds, then fresh start points: for ``closest`` and
+        ``posture`` within ``spread_rad`` (Gaussian) of the reference, whose branch the answer
+        should be on; otherwise uniform within the limits."""
         parts = []
         if call.q_current is not None:
             parts.append(_as_tensor(call.q_current)[:, None])
@@ -140,8 +181,13 @@ class ObjectiveSolver(SolverBase):
         fresh = self.n_hypotheses - given
         if fresh > 0 or not parts:
             tp = call.torch_problem()
-            parts.append(uniform_seeds(tp, call.batch_size, max(fresh, 1), torch.float64,
-                                       call.torch_generator()).cpu())  # fmt: skip
+            gen = call.torch_generator()
+            b, k, robot = call.batch_size, max(fresh, 1), tp.robot
+            if reference is None:
+                parts.append(uniform_seeds(tp, b, k, torch.float64, gen).cpu())
+            else:
+                noise = torch.randn(b, k, robot.dof, generator=gen, dtype=torch.float64)
+                parts.append(robot.clamp(reference.cpu()[:, None] + self.spread_rad * noise))
         dev = call.problem.targets.device
         return torch.cat([p.to(dev) for p in parts], dim=1)
 
