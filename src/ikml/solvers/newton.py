@@ -226,14 +226,14 @@ class LeastSquaresRefiner(IterativeSolver):
     def _run_kernel(self, call: Call, plan: tuple) -> Outcome:
         start = time.perf_counter()
         problem = call.problem
-        exact = self.dtype == torch.float64
+        exact = self.dtype is torch.float64
         np_dtype = np.float64 if exact else np.float32
         record = problem.history or self.callback is not None
         code, pre, post, limits, axis, joints, retries, fparams, no_seeds = plan
         targets = call.np_targets()
         if not exact:
             targets = targets.astype(np.float32)
-        seeds = call.np_seeds(np_dtype)
+        seeds = None if call.seeds is None else call.np_seeds(np_dtype)
         n_draw = self.n_seeds or 1
         rows = call.batch_size * (n_draw if seeds is None else max(seeds.shape[1], n_draw))
         solve_batch, deadline_after = _compiled_solve()

@@ -72,6 +72,7 @@ class Pipeline(SolverBase):
         best: Outcome | None = None
         handoff = None  # (B, S, n) what the previous stage hands on
         iterations = None
+        zero_so_far = True  # only one-shot stages so far: no iterations to add
         histories = []
         times: dict[str, float] = {}
         scored = self._scored[call.scored]
@@ -89,7 +90,11 @@ class Pipeline(SolverBase):
                 out = out.host() if call.host else out.torch(_device(call))
             if stage.uses_seeds:
                 pending = None
-            iterations = out.iterations if iterations is None else iterations + out.iterations
+            if iterations is None or zero_so_far:
+                iterations = out.iterations
+            elif not stage.one_shot:
+                iterations = iterations + out.iterations
+            zero_so_far = zero_so_far and stage.one_shot
             if out.history_m is not None:
                 histories.append(out.history_m)
             # a stage that starts from the best so far and keeps its best seed holds the merge

@@ -67,6 +67,8 @@ class PredictorSolver(SolverBase):
     """
 
     uses_seeds = False
+    #: a one-shot stage: zero iterations (a `Pipeline` adds nothing for it)
+    one_shot = True
 
     def __init__(
         self,
@@ -89,6 +91,7 @@ class PredictorSolver(SolverBase):
         self._stamp: tuple | None = None
         self._check_key: tuple | None = None
         self._check_value: tuple = ()
+        self._check_problem: IKProblem | None = None
         self.name = str(name)
 
     @property
@@ -119,7 +122,8 @@ class PredictorSolver(SolverBase):
                 x = rows
             else:
                 x = np.ascontiguousarray(rows[:, _POSITION_COLUMNS[problem.kind]])
-            q = np.maximum(np.minimum(host(x), hi), lo)  # a new array: never the predictor's
+            q = np.minimum(host(x), hi)  # a new array: never the predictor's own
+            np.maximum(q, lo, out=q)
         else:
             tp = call.torch_problem()
             x = tp.positions if inputs == "position" else tp.targets
@@ -165,9 +169,12 @@ class PredictorSolver(SolverBase):
         """(predictor, its input kind, its host prediction or None), the predictor checked
         against the problem's robot and target kind; the check is kept until either changes."""
         predictor = self.predictor
+        value = self._check_value
+        if value and value[0] is predictor and self._check_problem is problem:
+            return value  # the same problem as the last call (`ikml.IK`'s stand-in)
         key = (id(predictor), id(problem.robot), problem.robot.hash, problem.kind)
         if self._check_key == key:
-            return self._check_value
+            return value
         meta: dict[str, Any] = getattr(predictor, "meta", None) or {}
         if "robot_hash" in meta:
             check_robot(meta, problem.robot, f"of solver {self.name!r}")
@@ -178,6 +185,8 @@ class PredictorSolver(SolverBase):
         fast = self._host_predict(predictor, self.n_samples if own else None)
         value = predictor, inputs, fast, lo, hi
         self._check_key, self._check_value = key, value
+        # kept alive by this: only small problems (a big batch's targets would stay in memory)
+        self._check_problem = problem if problem.batch_size <= 8 else None
         return value
 
     @staticmethod

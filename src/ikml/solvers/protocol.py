@@ -282,13 +282,14 @@ class SolverBase:
 
     A subclass defines ``name`` and ``run(call) -> Outcome`` and may set ``uses_seeds`` (it
     starts from given seeds), ``keeps_seeds`` (its result is never worse than its best seed: a
-    `Pipeline` then needs no merge before it) and ``rot_weight`` (the metres per radian its
-    rankings use, `IKProblem.score`).
+    `Pipeline` then needs no merge before it), ``one_shot`` (it reports zero iterations) and
+    ``rot_weight`` (the metres per radian its rankings use, `IKProblem.score`).
     """
 
     name: str = "solver"
     uses_seeds = True
     keeps_seeds = False
+    one_shot = False  # every outcome reports zero iterations (a predictor)
 
     def run(self, call: Call) -> Outcome:
         """The method: one solve of the call's targets (see the module doc for the forms)."""
