@@ -64,6 +64,7 @@ POSE_MODELS = [("ffnn_pose", []), ("knn_pose", [])]
 POSE_HYBRIDS = {
     "ffnn_pose_lm": {},
     "ffnn_pose_lm hand_on=1": {"stages.0.hand_on": 1},
+    "ffnn_pose_lm hand_on=8": {"stages.0.hand_on": 8},
     "knn_pose_lm": {},
 }
 PUBLISHED_2000_MS = {"PyRoki (RTX 4090)": 29.8, "cuRobo (RTX 4090)": 50.3}
