@@ -260,7 +260,7 @@ def test_compiled_mlp_matches_torch(act):
 
 
 # ----------------------------------------------------------------------------- configs
-def test_ffnn_pose_configs_hand_every_hypothesis_to_lm():
+def test_ffnn_pose_configs_rank_every_hypothesis_and_hand_the_best_to_lm():
     with initialize_config_dir(str(conf_dir()), version_base="1.3"):
         model = compose("train", overrides=["model=ffnn_pose"]).model
         old = compose("train", overrides=["model=ffnn_pose_fk"]).model
@@ -268,4 +268,6 @@ def test_ffnn_pose_configs_hand_every_hypothesis_to_lm():
     assert model.loss == "refined" and model.hypotheses > 1 and model.refine_steps >= 1
     assert old.loss == "fk" and old.hypotheses == 1
     first = hybrid.stages["0"]
-    assert first.n_samples == first.hand_on == model.hypotheses and first.jitter_rad == 0.0
+    # every head is ranked; the best few seed LM (each costs a lockstep seed in the kernel)
+    assert first.n_samples == model.hypotheses and first.jitter_rad == 0.0
+    assert 1 <= first.hand_on <= first.n_samples
