@@ -3,6 +3,7 @@ tiny checkpoints of every learned model."""
 
 from __future__ import annotations
 
+import importlib.metadata
 from pathlib import Path
 
 import pytest
@@ -28,6 +29,21 @@ TINY_MODELS = {
     "knn_pose": [],
     "ffnn_pose": TINY_FFNN,
 }
+
+
+def installed(dist: str) -> bool:
+    """Whether a distribution is installed (found by its metadata; nothing is imported)."""
+    try:
+        importlib.metadata.distribution(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return False
+    return True
+
+
+needs_robots = pytest.mark.skipif(
+    not installed("example-robot-data"),
+    reason="example-robot-data is not installed (the real arms' URDFs): pip install -e '.[robots]'",
+)
 
 
 @pytest.fixture(scope="session")

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import pytorch_kinematics as pk
 import torch
+from conftest import needs_robots
 
 from ikml.robot import find_package_urdf, from_package_urdf, load_robot
 
@@ -23,19 +24,6 @@ ARMS = {  # config name -> (URDF in example-robot-data, end link, root link, dof
     "xarm7": ("xarm_description/urdf/xarm7.urdf", "link_eef", "link_base", 7),
 }
 
-
-def _installed(dist: str) -> bool:
-    try:
-        importlib.metadata.distribution(dist)
-    except importlib.metadata.PackageNotFoundError:
-        return False
-    return True
-
-
-needs_robots = pytest.mark.skipif(
-    not _installed("example-robot-data"),
-    reason="example-robot-data is not installed (the arms' URDFs): pip install -e '.[robots]'",
-)
 
 
 def _q(robot, n: int, seed: int) -> torch.Tensor:

@@ -12,24 +12,12 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import needs_robots
 
 import ikml
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
-
-def _installed(dist: str) -> bool:
-    try:
-        importlib.metadata.distribution(dist)
-    except importlib.metadata.PackageNotFoundError:
-        return False
-    return True
-
-
-needs_robots = pytest.mark.skipif(
-    not _installed("example-robot-data"),
-    reason="example-robot-data is not installed (the Panda's URDF): pip install -e '.[robots]'",
-)
 
 
 def run_example(name: str, *args: str, tmp_path: Path) -> str:

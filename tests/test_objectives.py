@@ -154,3 +154,8 @@ def test_one_path_and_its_errors(iiwa7):
         ikml.solve_path(poses[0], q0[0], max_step_rad=0)
     with pytest.raises(ValueError, match="targets must be"):
         ikml.solve_path(torch.zeros(4), q0[0])
+    # a built solver works as the method, the same as its name
+    built = ikml.solve_path(poses[0], q0[0], method=LevenbergMarquardt(), max_step_rad=0.3)
+    torch.testing.assert_close(built.q, res.q)
+    with pytest.raises(ValueError, match="need a method name"):
+        ikml.solve_path(poses[0], q0[0], method=LevenbergMarquardt(), max_iters=3)

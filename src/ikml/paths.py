@@ -28,7 +28,7 @@ from ikml.options import option_float, option_int
 from ikml.problem import IKProblem
 from ikml.robot import Robot
 from ikml.solvers.objective import ObjectiveSolver
-from ikml.solvers.protocol import check_q_current
+from ikml.solvers.protocol import Solver, check_q_current
 
 __all__ = ["PathResult", "solve_path"]
 
@@ -64,7 +64,7 @@ class PathResult:
 def solve_path(
     targets: Tensor | np.ndarray,
     q0: Tensor | np.ndarray,
-    method: str = "lm",
+    method: str | Solver = "lm",
     robot: str | Robot | Mapping = "iiwa7",
     max_step_rad: float = 0.3,
     tol_mm: float = 1.0,
@@ -80,7 +80,8 @@ def solve_path(
     Args:
         targets: (T, 3 | 4 x 4 | 6) one path, or (P, T, ...) P paths solved together.
         q0: (n,) or (P, n) [rad] the joints at the start of each path.
-        method: the refiner (a name from `ikml.available_methods`).
+        method: the refiner: a name from `ikml.available_methods`, or a built `Solver` (then
+            ``overrides`` must be empty).
         robot: a robot config name, config mapping or `Robot`.
         max_step_rad: the largest joint step allowed between consecutive waypoints [rad].
         retry_hypotheses: start points of the second try at a waypoint that broke the bound.
@@ -109,7 +110,14 @@ def solve_path(
     q_start = q_start[None] if q_start.ndim == 1 else q_start
     if q_start.shape[0] != p:
         raise ValueError(f"q0 must be (n,) or (P, n) with P = {p} paths, got {tuple(q0.shape)}")
-    inner = get_solver(method, robot=name, **overrides)
+    if isinstance(method, str):
+        inner = get_solver(method, robot=name, **overrides)
+    elif isinstance(method, Solver):
+        if overrides:
+            raise ValueError(f"overrides {sorted(overrides)} need a method name, not a Solver")
+        inner = method
+    else:
+        raise TypeError(f"method must be a method name or a Solver, got {type(method).__name__}")
     warm = ObjectiveSolver(inner, "closest", n_hypotheses=1, joint_weights=joint_weights)
     wide = ObjectiveSolver(inner, "closest", n_hypotheses=retry_hypotheses,
                            joint_weights=joint_weights)  # fmt: skip
