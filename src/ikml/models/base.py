@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import pickle
 import re
@@ -448,17 +447,3 @@ def save_checkpoint(predictor: Predictor, folder: str | os.PathLike, meta: dict[
             if stale.is_file() and _MODEL_FILE.fullmatch(stale.name) and stale.name not in keep:
                 stale.unlink(missing_ok=True)
     return meta
-
-
-def bounded_int(value: Any, what: str, low: int, high: int) -> int:
-    """An integer in [low, high] from an untrusted record; ValueError naming ``what``."""
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise ValueError(f"{what} must be an integer in [{low}, {high}], got {value!r}")
-    return value
-
-
-def finite_float(value: Any, what: str) -> float:
-    """A finite number from an untrusted record; ValueError naming ``what``."""
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"{what} must be a finite number, got {value!r}")
-    return float(value)

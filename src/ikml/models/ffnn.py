@@ -26,15 +26,14 @@ from ikml.models.base import (
     INPUT_KINDS,
     Normalizer,
     TrainData,
-    bounded_int,
     check_input_kind,
-    finite_float,
     input_features,
     model_file,
 )
 from ikml.models.losses import LOSSES
 from ikml.models.net import ACTIVATIONS, activation_class, check_layout
 from ikml.models.training import FFNNModule, RowsDataModule
+from ikml.options import option_float, option_int
 from ikml.robot import Robot
 
 __all__ = ["ACTIVATIONS", "FFNNPredictor"]
@@ -138,21 +137,21 @@ class FFNNPredictor:
         if loss not in LOSSES:
             raise ValueError(f"unknown loss {loss!r}; choose one of {sorted(LOSSES)}")
         self.name, self.kind = str(name), str(kind)
-        self.hypotheses = bounded_int(hypotheses, "hypotheses", 1, _MAX_HYPOTHESES)
+        self.hypotheses = option_int("hypotheses", hypotheses, 1, _MAX_HYPOTHESES)
         if self.hypotheses > 1 and loss != "refined":
             raise ValueError(
                 f"hypotheses={hypotheses} needs loss='refined' (winner takes all), got {loss!r}"
             )
-        self.refine_steps = bounded_int(refine_steps, "refine_steps", 0, _MAX_REFINE_STEPS)
+        self.refine_steps = option_int("refine_steps", refine_steps, 0, _MAX_REFINE_STEPS)
         self.seed_weight = _nonnegative(seed_weight, "seed_weight")
         self.mean_weight = _nonnegative(mean_weight, "mean_weight")
         self.refine_k = _nonnegative(refine_k, "refine_k")
         self.refine_lambda_min = _nonnegative(refine_lambda_min, "refine_lambda_min")
         self.inputs = check_input_kind(inputs)
-        self.rot_weight = finite_float(rot_weight, "rot_weight")
+        self.rot_weight = option_float("rot_weight", rot_weight)
         if self.rot_weight < 0:
             raise ValueError(f"rot_weight must be >= 0, got {rot_weight}")
-        self.rot_warmup_epochs = bounded_int(rot_warmup_epochs, "rot_warmup_epochs", 0, 1 << 20)
+        self.rot_warmup_epochs = option_int("rot_warmup_epochs", rot_warmup_epochs, 0, 1 << 20)
         self.hidden = check_layout(
             list(hidden) if not isinstance(hidden, str) else hidden, INPUT_KINDS[self.inputs]
         )
@@ -160,16 +159,16 @@ class FFNNPredictor:
         activation_class(self.activation)
         self.optimizer, self.scheduler = optimizer, scheduler
         self.loss = loss
-        self.limit_weight = finite_float(limit_weight, "limit_weight")
+        self.limit_weight = option_float("limit_weight", limit_weight)
         if self.limit_weight < 0:
             raise ValueError(f"limit_weight must be >= 0, got {limit_weight}")
-        self.batch_size = bounded_int(batch_size, "batch_size", 1, 1 << 24)
+        self.batch_size = option_int("batch_size", batch_size, 1, 1 << 24)
         self.normalize_inputs, self.normalize_outputs = (
             bool(normalize_inputs),
             bool(normalize_outputs),
         )
         self.max_epochs = max_epochs
-        self.predict_batch = bounded_int(predict_batch, "predict_batch", 1, 1 << 24)
+        self.predict_batch = option_int("predict_batch", predict_batch, 1, 1 << 24)
         self.module: FFNNModule | None = None
         self.meta: dict[str, Any] = {}
         self._compiled = None  # the compiled net (`ikml.kernels.mlp.MLP`); False: not available
@@ -255,7 +254,7 @@ class FFNNPredictor:
         """targets -> the first k of the M heads' q (B, k, n) [rad], float64 on the targets'
         device (unclamped, unranked: `ikml.solvers.predictor.PredictorSolver` ranks them);
         ValueError for k outside [1, M]."""
-        k = bounded_int(k, "k (hypotheses asked for)", 1, self.hypotheses)
+        k = option_int("k (hypotheses asked for)", k, 1, self.hypotheses)
         return self._heads(targets)[:, :k]
 
     def host_predict(self, x: np.ndarray) -> np.ndarray:
@@ -464,7 +463,7 @@ def _checked_hparams(hp: Any, predictor: FFNNPredictor, dof: Any) -> dict[str, A
         if not isinstance(values, list) or len(values) != length or length < 1:
             raise ValueError(f"checkpoint {key} must be a list of {length} numbers")
         for v in values:
-            finite_float(v, f"checkpoint {key}")
+            option_float(f"checkpoint {key}", v)
     limits = hp["limits"]
     if not isinstance(limits, list) or len(limits) != n_out:
         raise ValueError(f"checkpoint limits must be ({n_out}, 2)")
@@ -472,21 +471,21 @@ def _checked_hparams(hp: Any, predictor: FFNNPredictor, dof: Any) -> dict[str, A
         if not isinstance(row, list) or len(row) != 2:
             raise ValueError(f"checkpoint limits must be ({n_out}, 2)")
         for v in row:
-            finite_float(v, "checkpoint limits")
-    finite_float(hp["limit_weight"], "checkpoint limit_weight")
-    finite_float(hp.get("rot_weight", 0.5), "checkpoint rot_weight")
-    bounded_int(hp.get("rot_warmup_epochs", 0), "checkpoint rot_warmup_epochs", 0, 1 << 20)
-    heads = bounded_int(hp.get("hypotheses", 1), "checkpoint hypotheses", 1, _MAX_HYPOTHESES)
+            option_float("checkpoint limits", v)
+    option_float("checkpoint limit_weight", hp["limit_weight"])
+    option_float("checkpoint rot_weight", hp.get("rot_weight", 0.5))
+    option_int("checkpoint rot_warmup_epochs", hp.get("rot_warmup_epochs", 0), 0, 1 << 20)
+    heads = option_int("checkpoint hypotheses", hp.get("hypotheses", 1), 1, _MAX_HYPOTHESES)
     if heads != predictor.hypotheses:
         raise ValueError(
             f"checkpoint net has {heads} hypotheses, meta.json's init says {predictor.hypotheses}"
         )
     if heads > 1 and hp["loss"] != "refined":
         raise ValueError(f"checkpoint has {heads} hypotheses with loss {hp['loss']!r}")
-    bounded_int(hp.get("refine_steps", 0), "checkpoint refine_steps", 0, _MAX_REFINE_STEPS)
+    option_int("checkpoint refine_steps", hp.get("refine_steps", 0), 0, _MAX_REFINE_STEPS)
     for key in ("seed_weight", "mean_weight", "refine_k", "refine_lambda_min"):
         if key in hp:
-            finite_float(hp[key], f"checkpoint {key}")
+            option_float(f"checkpoint {key}", hp[key])
     return dict(hp)
 
 
@@ -520,7 +519,7 @@ def _check_state_dict(state: dict[str, Any], hp: dict[str, Any]) -> None:
 
 
 def _nonnegative(value: Any, what: str) -> float:
-    v = finite_float(value, what)
+    v = option_float(what, value)
     if v < 0:
         raise ValueError(f"{what} must be >= 0, got {value!r}")
     return v

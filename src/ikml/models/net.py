@@ -9,7 +9,7 @@ from typing import Any
 
 from torch import Tensor, nn
 
-from ikml.models.base import bounded_int
+from ikml.options import option_int
 
 __all__ = ["ACTIVATIONS", "FFNN", "activation_class", "check_layout"]
 
@@ -48,7 +48,7 @@ def check_layout(hidden: Sequence[Any], in_dim: int = 3, out_dim: int = 7) -> li
         raise ValueError(f"hidden must be a list of layer widths, got {hidden!r}")
     if not 1 <= len(hidden) <= _MAX_HIDDEN_LAYERS:
         raise ValueError(f"hidden must have 1 to {_MAX_HIDDEN_LAYERS} widths, got {len(hidden)}")
-    widths = [bounded_int(h, "hidden width", 1, _MAX_WIDTH) for h in hidden]
+    widths = [option_int("hidden width", h, 1, _MAX_WIDTH) for h in hidden]
     dims = [in_dim, *widths, out_dim]
     n_params = sum((a + 1) * b for a, b in itertools.pairwise(dims))
     if n_params > _MAX_PARAMETERS:

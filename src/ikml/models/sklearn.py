@@ -29,12 +29,11 @@ from ikml.models.base import (
     INPUT_KINDS,
     Normalizer,
     TrainData,
-    bounded_int,
     check_input_kind,
-    finite_float,
     input_features,
     model_file,
 )
+from ikml.options import option_float, option_int
 from ikml.robot import Robot
 
 __all__ = ["SKOPS_ALLOWLIST", "PolynomialPredictor", "SklearnPredictor", "audit_skops"]
@@ -193,7 +192,7 @@ def _check_tree(est: Any, n_in: int, n_out: int) -> None:
     """A decision tree's node arrays (sklearn's Cython walk and `ikml.kernels.tree` follow them
     unchecked): every child comes after its node, so no walk can loop, and every index fits."""
     tree = est.tree_
-    n = bounded_int(int(tree.node_count), "tree_.node_count", 1, 1 << 40)
+    n = option_int("tree_.node_count", int(tree.node_count), 1, 1 << 40)
     left = _array(tree.children_left, "tree_.children_left", (n,), "i")
     right = _array(tree.children_right, "tree_.children_right", (n,), "i")
     feature = _array(tree.feature, "tree_.feature", (n,), "i")
@@ -218,7 +217,7 @@ def _check_tree(est: Any, n_in: int, n_out: int) -> None:
     bad = ~leaf & ((feature < 0) | (feature >= n_in))
     if bad.any():
         raise ValueError(f"decision tree tree_.feature indices out of range [0, {n_in})")
-    bounded_int(int(tree.max_depth), "tree_.max_depth", 0, n - 1)
+    option_int("tree_.max_depth", int(tree.max_depth), 0, n - 1)
     _equal(int(tree.n_features), n_in, "tree_.n_features", "the input kind")
     _equal(int(tree.n_outputs), n_out, "tree_.n_outputs", "the robot's dof")
     _equal(getattr(est, "n_features_in_", None), n_in, "n_features_in_", "the input kind")
@@ -237,7 +236,7 @@ def _check_neighbours(est: Any, n_in: int, n_out: int) -> None:
         raise ValueError(f"_fit_X has {m} rows and _y {fit_y.shape[0]}: one target row each")
     _equal(getattr(est, "n_samples_fit_", None), m, "n_samples_fit_", "_fit_X's row count")
     _equal(getattr(est, "n_features_in_", None), n_in, "n_features_in_", "the input kind")
-    bounded_int(getattr(est, "n_neighbors", None), "n_neighbors", 1, min(m, _MAX_NEIGHBORS))
+    option_int("n_neighbors", getattr(est, "n_neighbors", None), 1, min(m, _MAX_NEIGHBORS))
     if getattr(est, "weights", None) not in ("uniform", "distance"):
         raise ValueError(f"weights must be 'uniform' or 'distance', got {_describe(est.weights)}")
     # the fast path searches a Euclidean cKDTree, whatever the file says
@@ -284,7 +283,7 @@ def _check_polynomial(est: Any, n_in: int, n_out: int) -> None:
             f"{[type(s).__name__ for s in steps]}"
         )
     poly, linear = steps
-    degree = bounded_int(poly.degree, "PolynomialFeatures.degree", 1, _MAX_POLY_DEGREE)
+    degree = option_int("PolynomialFeatures.degree", poly.degree, 1, _MAX_POLY_DEGREE)
     flags = {}
     for flag in ("interaction_only", "include_bias"):
         flags[flag] = getattr(poly, flag, None)
@@ -469,10 +468,10 @@ class SklearnPredictor:
         self.normalize_inputs = bool(normalize_inputs)
         self.normalize_outputs = bool(normalize_outputs)
         self.inputs = check_input_kind(inputs)
-        self.rot_scale_m = finite_float(rot_scale_m, "rot_scale_m")
+        self.rot_scale_m = option_float("rot_scale_m", rot_scale_m)
         if self.rot_scale_m <= 0:
             raise ValueError(f"rot_scale_m must be > 0, got {rot_scale_m}")
-        self.search_eps = finite_float(search_eps, "search_eps")
+        self.search_eps = option_float("search_eps", search_eps)
         if self.search_eps < 0:
             raise ValueError(f"search_eps must be >= 0, got {search_eps}")
         self.in_norm: Normalizer | None = None
@@ -523,7 +522,7 @@ class SklearnPredictor:
                 f"predictor {self.name!r} ({type(self.estimator).__name__}) makes one prediction "
                 "per target; more candidates come from jitter (n_samples with jitter_rad > 0)"
             )
-        k = bounded_int(k, "k", 1, self._fast.neighbours[1].shape[0])
+        k = option_int("k", k, 1, self._fast.neighbours[1].shape[0])
         return torch.from_numpy(self._fast.many(x, k)).to(targets.device)
 
     def _features(self, targets: Tensor) -> np.ndarray:
@@ -621,7 +620,7 @@ class PolynomialPredictor(SklearnPredictor):
         from sklearn.pipeline import make_pipeline
         from sklearn.preprocessing import PolynomialFeatures
 
-        self.degree = bounded_int(degree, "degree", 1, _MAX_POLY_DEGREE)
+        self.degree = option_int("degree", degree, 1, _MAX_POLY_DEGREE)
         # the constant column comes from the intercept, so the features omit it
         estimator = make_pipeline(
             PolynomialFeatures(self.degree, include_bias=False), LinearRegression()
