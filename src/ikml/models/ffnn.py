@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ikml import kernels
 from ikml.files import write_content_addressed
 from ikml.models.base import (
     INPUT_KINDS,
@@ -296,14 +297,27 @@ class FFNNPredictor:
             return self.predict_many(t, self.hypotheses).numpy()
         if rows.shape[0] <= _COMPILED_MAX_ROWS:  # (B, 16) rows too: the columns are the same
             return self._host_heads(rows, net)
-        # a large batch: torch's matrix products beat the row-by-row loop several times (on
-        # torch's own threads: switching its count per call costs milliseconds)
+        # a large batch: torch's matrix products beat the row-by-row loop several times. They
+        # run in chunks on the kernels' thread pool, one torch thread each: torch's own
+        # intra-op threads wait on each other at every op when another process holds a core
+        # (10x slower with one core busy), where a pool thread that shares its core just takes
+        # fewer chunks
         cols = list(_HOST_COLS[self.inputs])
         x = torch.from_numpy(np.ascontiguousarray(rows[:, cols], dtype=np.float32))
+        module = self.module.cpu().eval()
         with torch.no_grad():
-            module = self.module.cpu().eval()
-            q = torch.cat([module.forward_many(chunk) for chunk in x.split(self.predict_batch)])
-        return q.to(torch.float64).numpy()
+            n = module.forward_many(x[:1]).shape[2]
+        out = np.empty((rows.shape[0], self.hypotheses, n))
+
+        def part(lo: int, hi: int) -> None:
+            with torch.no_grad():
+                for start in range(lo, hi, self.predict_batch):
+                    end = min(hi, start + self.predict_batch)
+                    out[start:end] = module.forward_many(x[start:end]).to(torch.float64).numpy()
+
+        with kernels.torch_threads(1):
+            kernels.run_chunks(part, rows.shape[0], kernels.threads_for(rows.shape[0]))
+        return out
 
     @torch.no_grad()
     def _heads(self, targets: Tensor) -> Tensor:
