@@ -259,9 +259,9 @@ class FFNNPredictor:
         return self._heads(targets)[:, :k]
 
     def host_predict(self, x: np.ndarray) -> np.ndarray:
-        """Positions x (B, 3) float64 [m] -> q (B, n) float64 [rad] on numpy arrays (the
-        `ikml.solvers.base.host_path_of` protocol), the first head: the compiled forward pass
-        for small batches, else `predict`."""
+        """Positions x (B, 3) float64 [m] -> q (B, n) float64 [rad] on numpy arrays (the host
+        form of `ikml.solvers.predictor.PredictorSolver`), the first head: the compiled forward
+        pass for small batches, else `predict`."""
         if self.module is not None and self.inputs == "position":
             if x.shape[0] <= _COMPILED_MAX_ROWS:
                 net = self._compiled_net()

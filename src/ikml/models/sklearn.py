@@ -505,7 +505,7 @@ class SklearnPredictor:
 
     def host_predict(self, x: np.ndarray) -> np.ndarray:
         """Positions x (B, 3) float64 [m] -> q (B, n) float64 [rad] on numpy arrays (the
-        `ikml.solvers.base.host_path_of` protocol); position predictors only."""
+        host form of `ikml.solvers.predictor.PredictorSolver`); position predictors only."""
         if self.inputs != "position":
             raise ValueError(f"predictor {self.name!r} takes poses, not positions")
         if self._fast is None:

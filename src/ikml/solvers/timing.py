@@ -36,7 +36,3 @@ class Stopwatch:
             torch.cuda.synchronize(self.device)
         key, start = self._open.pop()
         self.times_s[key] = self.times_s.get(key, 0.0) + time.perf_counter() - start
-
-    @property
-    def total_s(self) -> float:
-        return sum(self.times_s.values())
