@@ -42,6 +42,7 @@ import torch
 from torch import Tensor
 
 from ikml.files import file_sha256, glob_escape, is_stale, remove_stale, writer_tag
+from ikml.kernels import torch_threads
 from ikml.registry import check_name, valid_name
 from ikml.robot import Robot, load_robot
 
@@ -220,7 +221,10 @@ def make_dataset(
         pos[start : start + _CHUNK_ROWS] = robot.fk_unchecked(q[start : start + _CHUNK_ROWS])
 
     check = torch.randperm(rows, generator=gen)[:FK_CHECK_ROWS]
-    pos_pk = robot.fk_pk(q[check])[:, :3, 3]
+    # the reference on one torch thread: torch's multi-threaded float64 cos/sin were seen off
+    # by ~1e-8 in some processes (about one in fifteen here), 10x the tolerance of the check
+    with torch_threads(1):
+        pos_pk = robot.fk_pk(q[check])[:, :3, 3]
     max_dev_m = float(torch.linalg.norm(pos_pk - pos[check], dim=-1).max()) if rows else 0.0
     if not max_dev_m <= FK_CHECK_TOL_M:
         raise ValueError(

@@ -313,7 +313,8 @@ class Robot:
         rotation (its z column is that joint's axis); frame n is the flange."""
         k = self._consts(q.dtype, q.device)
         pre, mc, ms, m0 = k.pre, k.mc, k.ms, k.m0
-        c, s = torch.cos(q)[..., None, None], torch.sin(q)[..., None, None]
+        c, s = _cos_sin(q)
+        c, s = c[..., None, None], s[..., None, None]
         a = (c * mc + s * ms + m0).unbind(1)  # n x (N, 4, 4): Rz(q_i) · P_i
         t = pre.expand(q.shape[0], 4, 4)
         frames = [t]
@@ -328,7 +329,8 @@ class Robot:
         n_rows = qt.shape[1]
         k = self._consts(qt.dtype, qt.device)
         post_t, cols, sign = k.post_t, k.pre_cols, k.sign
-        c, s = torch.cos(qt)[:, None, None], torch.sin(qt)[:, None, None]  # (n, 1, 1, N)
+        c, s = _cos_sin(qt)
+        c, s = c[:, None, None], s[:, None, None]  # (n, 1, 1, N)
         t = cols.expand(4, 3, n_rows)
         frames = []
         for i in range(self.dof):
@@ -473,3 +475,14 @@ def _cross(a: Tensor, b: Tensor, dim: int) -> Tensor:
     a0, a1, a2 = a.unbind(dim)
     b0, b1, b2 = b.unbind(dim)
     return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=dim)
+
+
+def _cos_sin(x: Tensor) -> tuple[Tensor, Tensor]:
+    """cos and sin of joint angles x. Float64 on the CPU off the autograd graph goes through
+    numpy's libm: torch's multi-threaded float64 cos was seen off by up to 1e-8 in some
+    processes (about one in fifteen, depending on how its threads started), where FK must hold
+    pytorch-kinematics to 1e-12 m."""
+    if x.dtype == torch.float64 and x.device.type == "cpu" and not x.requires_grad:
+        a = x.numpy()
+        return torch.from_numpy(np.cos(a)), torch.from_numpy(np.sin(a))
+    return torch.cos(x), torch.sin(x)
