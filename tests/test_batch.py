@@ -570,6 +570,14 @@ def test_a_run_refused_for_bad_input_does_not_block_the_corrected_rerun(tmp_path
     assert summary["n_targets"] == 200 and summary["chunks_resumed"] == 0
 
 
+def _zero_q(out_dir, index: int) -> None:
+    """Overwrite chunk ``index``'s q with zeros, its other arrays (and proof) kept."""
+    with np.load(chunk_file(out_dir, index)) as z:
+        old = {k: z[k] for k in z.files}
+    with chunk_file(out_dir, index).open("wb") as f:
+        np.savez(f, **{**old, "q": np.zeros_like(old["q"])})
+
+
 def test_a_chunk_changed_during_the_run_is_caught_on_assembly(tmp_path, clean, iiwa7, monkeypatch):
     """Chunk 1 proves its place on resume, then its q is zeroed while chunk 2 is solved: the
     check on assembly solves it again."""
@@ -583,10 +591,7 @@ def test_a_chunk_changed_during_the_run_is_caught_on_assembly(tmp_path, clean, i
     def write_then_tamper(out_dir, index, arrays, *proof):
         write(out_dir, index, arrays, *proof)
         if index == 2:
-            with np.load(chunk_file(out_dir, 1)) as z:
-                old = {k: z[k] for k in z.files}
-            with chunk_file(out_dir, 1).open("wb") as f:
-                np.savez(f, **{**old, "q": np.zeros_like(old["q"])})
+            _zero_q(out_dir, 1)
 
     monkeypatch.setattr(store, "write_chunk", write_then_tamper)
     rerun_matches_clean(path, out, clean_out, iiwa7, resumed=1)
@@ -605,10 +610,7 @@ def test_a_chunk_failing_its_check_right_after_being_solved_stops_the_run(
     def write_then_zero_chunk_0(out_dir, index, arrays, *proof):
         write(out_dir, index, arrays, *proof)
         if index == 2:
-            with np.load(chunk_file(out_dir, 0)) as z:
-                old = {k: z[k] for k in z.files}
-            with chunk_file(out_dir, 0).open("wb") as f:
-                np.savez(f, **{**old, "q": np.zeros_like(old["q"])})
+            _zero_q(out_dir, 0)
 
     monkeypatch.setattr(store, "write_chunk", write_then_zero_chunk_0)
     out = tmp_path / "o"
