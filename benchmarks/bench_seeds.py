@@ -62,9 +62,11 @@ CASES = {
 }
 POSE_MODELS = [("ffnn_pose", []), ("knn_pose", [])]
 POSE_HYBRIDS = {
-    "ffnn_pose_lm": {},
+    "ffnn_pose_lm": {},  # 8 ranked heads, one at a time, best first (its config)
     "ffnn_pose_lm hand_on=1": {"stages.0.hand_on": 1},
-    "ffnn_pose_lm hand_on=8": {"stages.0.hand_on": 8},
+    # the best two heads in lockstep (the config before seed rounds)
+    "ffnn_pose_lm lockstep=2": {"stages.0.hand_on": 2, "stages.1.seeds_per_round": None,
+                                "stages.1.seed_round_iters": None},  # fmt: skip
     "knn_pose_lm": {},
 }
 PUBLISHED_2000_MS = {"PyRoki (RTX 4090)": 29.8, "cuRobo (RTX 4090)": 50.3}
@@ -183,7 +185,7 @@ def protocol(args, load: str) -> list[dict]:
     robot = _robot(case)
     rows = []
     batches = [b for b in PROTOCOL_BATCHES if b <= args.protocol_max]
-    for label in ("lm", "ffnn_pose_lm", "ffnn_pose_lm hand_on=1"):
+    for label in ("lm", "ffnn_pose_lm", "ffnn_pose_lm lockstep=2"):
         options = POSE_HYBRIDS.get(label, {})
         try:
             ik = ikml.IK(label.split()[0], robot=robot, tol_mm=args.stop_mm,

@@ -37,7 +37,9 @@ def test_hybrid_solves_reachable_targets(name, tiny_checkpoints, targets, iiwa7,
     else:  # restarts back up a learned seed that does not converge
         assert res.success_rate >= 0.95, (name, res.success_rate)
     assert bool(iiwa7.within_limits(res.q).all())
-    assert set(res.stage_times_s) == {f"0:{solver.stages[0].name}", f"1:{solver.stages[1].name}"}
+    keys = [f"0:{solver.stages[0].name}", f"1:{solver.stages[1].name}"]
+    # stage by stage, or (a compiled net and the refiner it seeds) one call of both
+    assert list(res.stage_times_s) in (keys, ["+".join(keys)])
 
 
 def test_dtnr_paper_moves_only_joints_1_to_3(tiny_checkpoints, targets, iiwa7, monkeypatch):

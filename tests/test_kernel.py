@@ -108,6 +108,43 @@ def test_restarts_reach_the_same_success_on_both_backends(iiwa7, method):
     assert bool((a.iterations[restarted] >= kern.max_iters).all())
 
 
+@pytest.mark.parametrize("kind", ["position", "pose"])
+def test_given_seeds_run_a_round_at_a_time_on_both_backends(iiwa7, kind):
+    """seeds_per_round=1: seed 0, then seed 1 only where seed 0 failed, each for
+    seed_round_iters steps; the exact solution as the last seed is reached last, not first."""
+    q_true, targets = _targets(iiwa7, 48, kind, seed=12)
+    far = iiwa7.sample_q(48 * 2, torch.Generator().manual_seed(13)).reshape(48, 2, 7)
+    seeds = torch.cat([far, q_true[:, None]], dim=1)  # (48, 3, 7): two far, then the answer
+    problem = IKProblem(iiwa7, targets, history=True)
+    got = {}
+    for backend in ("kernel", "torch"):
+        grouped = LevenbergMarquardt(backend=backend, retries=[], seeds_per_round=1,
+                                     seed_round_iters=2)  # fmt: skip
+        got[backend] = grouped.solve(problem, seeds)
+        lockstep = LevenbergMarquardt(backend=backend, retries=[], max_iters=2)
+        together = lockstep.solve(problem, seeds)
+        assert bool((together.iterations == 0).all())  # the answer is among the first round's
+        res = got[backend]
+        assert res.success_rate == 1.0
+        # the same as solving from each seed alone, in order, until one converges
+        one = [lockstep.solve(problem, seeds[:, i : i + 1]) for i in range(3)]
+        first, second = one[0].success, ~one[0].success & one[1].success
+        third = ~one[0].success & ~one[1].success
+        assert int(third.sum()) >= 10  # most far seeds need more than two steps
+        for rows, alone, before in ((first, one[0], 0), (second, one[1], 2), (third, one[2], 4)):
+            torch.testing.assert_close(res.q[rows], alone.q[rows], atol=0, rtol=0)
+            assert bool((res.iterations[rows] == alone.iterations[rows] + before).all())
+        torch.testing.assert_close(res.q[third], q_true[third], atol=0, rtol=0)
+        torch.testing.assert_close(res.history_mm[-1], res.err_mm)  # rounds fill the history
+    a, b = got["kernel"], got["torch"]
+    assert bool((a.iterations == b.iterations).all())
+    torch.testing.assert_close(a.q, b.q, atol=1e-8, rtol=0)
+    with pytest.raises(ValueError, match="seeds_per_round"):
+        LevenbergMarquardt(seeds_per_round=0)
+    with pytest.raises(ValueError, match="seed_round_iters"):
+        LevenbergMarquardt(seed_round_iters=-1)
+
+
 def test_refine_joints_and_their_restarts_keep_the_other_joints(iiwa7):
     q_true, targets = _targets(iiwa7, 64, "position", seed=5)
     seeds = q_true.clone()

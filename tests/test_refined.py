@@ -259,6 +259,75 @@ def test_compiled_mlp_matches_torch(act):
     np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
 
 
+# ----------------------------------------------------------------------------- fused hybrid
+def _unfused(pipe: Pipeline):
+    """The same pipeline run stage by stage (the oracle of the fused call)."""
+    twin = Pipeline(pipe.stages, name=pipe.name)
+    twin._fused = False
+    return twin
+
+
+@pytest.mark.parametrize(
+    "stage_kw, lm_kw",
+    [
+        ({"n_samples": 4, "hand_on": 2}, {}),
+        ({"n_samples": 4, "hand_on": 4}, {"seeds_per_round": 1, "seed_round_iters": 3}),
+        ({"n_samples": 4, "hand_on": 1}, {"retries": [2]}),
+        ({"n_samples": 1}, {}),
+    ],
+)
+def test_a_compiled_net_and_its_refiner_run_as_one_call_bit_for_bit(iiwa7, pose_net, stage_kw,
+                                                                      lm_kw):  # fmt: skip
+    """Predict, rank and refine in one compiled call: the stage-by-stage result exactly."""
+    pipe = Pipeline([PredictorSolver(pose_net, name="net", **stage_kw),
+                     LevenbergMarquardt(**lm_kw)])  # fmt: skip
+    slow = _unfused(pipe)
+    poses = iiwa7.fk_pose(iiwa7.sample_q(64, torch.Generator().manual_seed(21)))
+    for b in (1, 5, 64):
+        problem = IKProblem(iiwa7, poses[:b])
+        a = pipe.solve(problem, generator=torch.Generator().manual_seed(3))
+        c = slow.solve(problem, generator=torch.Generator().manual_seed(3))
+        assert list(a.stage_times_s) == ["0:net+1:lm"]  # one call
+        assert list(c.stage_times_s) == ["0:net", "1:lm"]
+        for field in ("q", "err_mm", "rot_err_deg", "success", "iterations"):
+            torch.testing.assert_close(getattr(a, field), getattr(c, field), atol=0, rtol=0)
+        assert a.success_rate >= 0.9
+
+
+def test_a_position_net_fuses_with_newton_on_position_targets(iiwa7, position_net):
+    from ikml.solvers import NewtonRaphson
+
+    pipe = Pipeline([PredictorSolver(position_net, name="nn"), NewtonRaphson()])
+    targets = iiwa7.fk(iiwa7.sample_q(20, torch.Generator().manual_seed(22)))
+    a = pipe.solve(IKProblem(iiwa7, targets), generator=torch.Generator().manual_seed(1))
+    c = _unfused(pipe).solve(IKProblem(iiwa7, targets), generator=torch.Generator().manual_seed(1))
+    assert list(a.stage_times_s) == ["0:nn+1:nr"]
+    torch.testing.assert_close(a.q, c.q, atol=0, rtol=0)
+    torch.testing.assert_close(a.iterations, c.iterations, atol=0, rtol=0)
+
+
+def test_the_hybrid_runs_stage_by_stage_where_one_call_cannot(iiwa7, pose_net):
+    """Given seeds, a batch past the compiled net's size, a history, float32 LM, jitter and a
+    tensor call on the graph all take the stage-by-stage path (and still solve)."""
+    poses = iiwa7.fk_pose(iiwa7.sample_q(80, torch.Generator().manual_seed(23)))
+    stage = PredictorSolver(pose_net, name="net", n_samples=4, hand_on=2)
+    pipe = Pipeline([stage, LevenbergMarquardt()])
+    seeds = iiwa7.sample_q(3, torch.Generator().manual_seed(24))[:, None]
+    cases = [
+        (pipe, IKProblem(iiwa7, poses[:3]), seeds),
+        (pipe, IKProblem(iiwa7, poses), None),
+        (pipe, IKProblem(iiwa7, poses[:3], history=True), None),
+        (Pipeline([stage, LevenbergMarquardt(dtype="float32")]), IKProblem(iiwa7, poses[:3]),
+         None),
+        (Pipeline([PredictorSolver(pose_net, name="net", n_samples=4, jitter_rad=0.1),
+                   LevenbergMarquardt()]), IKProblem(iiwa7, poses[:3]), None),
+    ]  # fmt: skip
+    for solver, problem, given in cases:
+        res = solver.solve(problem, given, generator=torch.Generator().manual_seed(0))
+        assert list(res.stage_times_s) == ["0:net", "1:lm"]
+        assert res.success_rate >= 0.9
+
+
 # ----------------------------------------------------------------------------- configs
 def test_ffnn_pose_configs_rank_every_hypothesis_and_hand_the_best_to_lm():
     with initialize_config_dir(str(conf_dir()), version_base="1.3"):
@@ -268,6 +337,8 @@ def test_ffnn_pose_configs_rank_every_hypothesis_and_hand_the_best_to_lm():
     assert model.loss == "refined" and model.hypotheses > 1 and model.refine_steps >= 1
     assert old.loss == "fk" and old.hypotheses == 1
     first = hybrid.stages["0"]
-    # every head is ranked; the best few seed LM (each costs a lockstep seed in the kernel)
+    # every head is ranked; LM tries them best first, one round each, before random restarts
     assert first.n_samples == model.hypotheses and first.jitter_rad == 0.0
     assert 1 <= first.hand_on <= first.n_samples
+    lm = hybrid.stages["1"]
+    assert lm.seeds_per_round == 1 and 1 <= lm.seed_round_iters < lm.max_iters

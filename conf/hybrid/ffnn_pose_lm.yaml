@@ -1,8 +1,11 @@
-# ffnn_pose's hypotheses of a full pose (its 8 heads), ranked by FK pose error; the best two refined
-# by LM in full-pose mode (position + orientation residual) in lockstep: a target's round ends when
-# the first converges; restarts when none does. Pose targets (B, 4, 4) only. The compiled loop pays
-# for every seed in lockstep, so two beat eight on time (fewer iterations, 8x the cost of each):
-# hybrid.stages.0.hand_on=8 refines every head, =1 the best one only.
+# ffnn_pose's hypotheses of a full pose (its 8 heads), ranked by FK pose error, refined by LM in
+# full-pose mode (position + orientation residual) one at a time, best first: each head gets
+# seed_round_iters steps (a learned seed converges in one to three or sits in another basin),
+# the next head only where it did not converge, random restarts only where no head did. One
+# target's prediction, ranking and refinement run in one compiled call (Pipeline fuses a compiled
+# predictor with the refiner it seeds). Pose targets (B, 4, 4) only.
+# hybrid.stages.1.seeds_per_round=8 refines every head in lockstep (8x the cost per step);
+# hybrid.stages.0.hand_on=1 hands on the best head only.
 defaults:
   - /solver@stages.0: ffnn_pose
   - /solver@stages.1: lm
@@ -12,4 +15,7 @@ _target_: ikml.solvers.Pipeline
 name: ffnn_pose_lm
 stages:
   "0":
-    hand_on: 2          # the two best-ranked heads seed LM in lockstep
+    hand_on: 8            # every ranked head may seed LM ...
+  "1":
+    seeds_per_round: 1    # ... one at a time, best first
+    seed_round_iters: 6   # steps per head before the next one gets its turn

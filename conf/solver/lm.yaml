@@ -14,3 +14,5 @@ compile: false         # torch path: fuse each iteration with torch.compile
 backend: auto          # auto: the compiled kernel on CPU (torch on CUDA / differentiable) | kernel | torch
 threads: null          # null: $IKML_NUM_THREADS, else 1 below 256 rows, else the physical cores
 max_time_ms: null      # a time bound per call [ms] (a batch: the whole call); past it, the best so far
+seeds_per_round: null  # given seeds (a hybrid's ranked hypotheses) this many at a time, best first; null: all at once
+seed_round_iters: null # steps of each round of given seeds; null: max_iters

@@ -105,6 +105,13 @@ def check_targets(t: Tensor | np.ndarray) -> float:
     else:
         host = t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
         arr = t.detach().numpy() if host else None
+    if host and arr.ndim == 3 and arr.dtype == np.float64 and kernels.available():
+        from ikml.kernels.chain import pose_rows_check  # numba loads on first use
+
+        ok, *devs = pose_rows_check(arr, MAX_ABS_POSITION_M)
+        if ok and max(devs) <= POSE_TOL:
+            return devs[1]
+        # else the checks below name what is wrong
     few = host and b <= 8  # a one-target solve costs microseconds: plain floats for a few rows
     rows = arr.tolist() if few else None
     if few and b == 1 and t.shape[1] == 3:  # one position: the latency-bound case

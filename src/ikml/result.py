@@ -69,7 +69,9 @@ class IKResult:
         success: (B,) bool: error below tolerance AND q within the joint limits.
         iterations: (B,) iterations used (0 for one-shot predictors; summed over stages).
         time_s: wall time of the whole solve [s].
-        stage_times_s: wall time per stage of a pipeline [s].
+        stage_times_s: wall time per stage of a pipeline [s] (``"0:tree"``); a compiled
+            predictor and the refiner it seeds that ran as one call share one key
+            (``"0:ffnn_pose+1:lm"``).
         history_mm: (T, B) best error so far after each iteration [mm], or None.
         rot_err_deg: (B,) orientation error [deg] for pose and axis targets, else None.
         candidates: (B, S, n) [rad] the ranked candidates (best first, ``q`` among them) that a

@@ -39,6 +39,7 @@ __all__ = [
     "clamp_checked",
     "monotonic_s",
     "nearest_rotations",
+    "pose_rows_check",
     "position_error_m",
     "score_rows",
 ]
@@ -456,17 +457,26 @@ def _wrap(x, lo, hi):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _solve_range(
-    lo_b, hi_b, kind, targets, axis_local, seeds, n_draw, pre, post, limits, refine,
+    lo_b, hi_b, kind, targets, axis_local, seeds, n_draw, group, group_iters, pre, post,
+    limits, refine,
     max_iters, retries, fparams, rng_seed, index_offset, deadline_s,
     q_out, f_out, i_out, success_out, hist,
 ):  # fmt: skip
     """Solve targets lo_b..hi_b-1 into the output arrays (see `solve_batch`): q_out (B, n),
     f_out (2, B) [err_m, rot_rad], i_out (2, B) [steps, evaluations], success_out (B,).
 
+    Given seeds (S > 0) run ``group`` at a time (0: all S at once), in order, one round each
+    of at most ``group_iters`` steps (<= 0: max_iters) while the target is unsolved, before the
+    restart rounds.
+
     Past ``deadline_s`` (`monotonic_s`; inf: none) a target stops at its best so far, and the
     targets after it only evaluate their first seeds: every target has a true answer."""
     n = post.shape[0]
     k = refine.shape[0]
+    n_given = seeds.shape[1]
+    if group <= 0 or group >= n_given:
+        group = n_given
+    n_groups = 1 if n_given == 0 else (n_given + group - 1) // group
     s_max = max(seeds.shape[1], n_draw)
     for r in range(retries.shape[0]):
         s_max = max(s_max, retries[r])
@@ -499,18 +509,26 @@ def _solve_range(
         evals = 0
         if timed and not late:
             late = _clock_s() > deadline_s
-        cap = 0 if late else max_iters
-        for rnd in range(retries.shape[0] + 1):
+        for rnd in range(n_groups + retries.shape[0]):
             if rnd > 0 and (best_conv or late):
                 break
-            n_seeds = seeds.shape[1] if rnd == 0 else retries[rnd - 1]
-            if rnd == 0 and n_seeds == 0:
-                n_seeds = n_draw
+            given = rnd < n_groups and n_given > 0
+            cap = max_iters
+            if given:
+                s0 = rnd * group
+                n_seeds = min(group, n_given - s0)
+                if group_iters > 0:
+                    cap = group_iters
+            else:
+                s0 = 0
+                n_seeds = n_draw if rnd == 0 else retries[rnd - n_groups]
+            if late:
+                cap = 0
             for s in range(n_seeds):
                 for j in range(n):
-                    if rnd == 0 and seeds.shape[1] > 0:
-                        work[s, j] = seeds[b, s, j]
-                    elif rnd == 0 or (rnd > 0 and _moves(refine, j)):
+                    if given:
+                        work[s, j] = seeds[b, s0 + s, j]
+                    elif rnd == 0 or _moves(refine, j):
                         work[s, j] = limits[j, 0] + _uniform(state) * (limits[j, 1] - limits[j, 0])
                     else:
                         # only the refined joints restart; the others keep the first seed's
@@ -702,6 +720,44 @@ def clamp_checked(q, lo_tol, hi_tol, lo, hi):
     return out, _clamp_checked(q, lo_tol, hi_tol, lo, hi, out)
 
 
+# ------------------------------------------------------------------ checking pose targets
+@njit(cache=True, nogil=True)
+def pose_rows_check(t, bound):
+    """Poses t (B, 4, 4): (ok, worst |bottom row - [0 0 0 1]|, worst |RᵀR - I|, worst
+    |det R - 1|), ok = every entry finite and every position within ±bound [m]. The arithmetic
+    of `ikml.inputs.check_targets` for a few rows, in one compiled pass (a one-pose solve
+    spent a third of its time checking its target in Python)."""
+    ok = True
+    w_bottom = 0.0
+    w_ortho = 0.0
+    w_det = 0.0
+    for k in range(t.shape[0]):
+        for r in range(4):
+            for c in range(4):
+                if not math.isfinite(t[k, r, c]):
+                    ok = False
+        for r in range(3):
+            if not (-bound <= t[k, r, 3] <= bound):
+                ok = False
+        a, b, c = t[k, 0, 0], t[k, 0, 1], t[k, 0, 2]
+        d, e, f = t[k, 1, 0], t[k, 1, 1], t[k, 1, 2]
+        g, h, i = t[k, 2, 0], t[k, 2, 1], t[k, 2, 2]
+        ortho = max(
+            abs(a * a + d * d + g * g - 1.0),
+            abs(b * b + e * e + h * h - 1.0),
+            abs(c * c + f * f + i * i - 1.0),
+            abs(a * b + d * e + g * h),
+            abs(a * c + d * f + g * i),
+            abs(b * c + e * f + h * i),
+        )
+        det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+        bottom = max(abs(t[k, 3, 0]), abs(t[k, 3, 1]), abs(t[k, 3, 2]), abs(t[k, 3, 3] - 1.0))
+        w_bottom = max(w_bottom, bottom)
+        w_ortho = max(w_ortho, ortho)
+        w_det = max(w_det, abs(det - 1.0))
+    return ok, w_bottom, w_ortho, w_det
+
+
 # ------------------------------------------------------------------ ranking candidates
 @njit(cache=True, nogil=True)
 def _rank_range(lo, hi, kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, weight,
@@ -757,3 +813,164 @@ def rank_candidates(kind, q, targets, axis_local, pre, post, limits, tol_m, rot_
     else:
         run_chunks(lambda lo, hi: _rank_range(lo, hi, *args), b, n_threads)
     return out, err_m, rot_rad, ok
+
+
+# ------------------------------------------------------------------ the MLP forward pass
+# (`ikml.kernels.mlp` packs the nets and documents the layout of ``params``)
+_PAD = 8  # weight rows padded with zeros to a multiple of 8 floats: no scalar tail loops
+_LOG2E_F = np.float32(1.4426950408889634)
+# Cephes exp2f: 2^f = 1 + f P(f) on [-1/2, 1/2], P's coefficients highest power first
+_E2_0, _E2_1, _E2_2 = np.float32(1.535336188319500e-4), np.float32(1.339887440266574e-3), \
+    np.float32(9.618437357674640e-3)
+_E2_3, _E2_4, _E2_5 = np.float32(5.550332471162809e-2), np.float32(2.402264791363012e-1), \
+    np.float32(6.931472028550421e-1)
+
+
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _affine(h, params, off, n_in, n_out, g):
+    """g[:n_out] = W h[:n_in] + b, W (n_out, n_in) and b at ``params[off:]`` (n_in: the padded
+    row length, `pack`).
+
+    Four outputs per pass: each input is loaded once for four weight rows. The rows are slices,
+    so the inner index is the loop's own (a computed index defeats SIMD here)."""
+    bias = off + n_in * n_out
+    o = 0
+    while o + 4 <= n_out:
+        w0 = params[off + o * n_in : off + (o + 1) * n_in]
+        w1 = params[off + (o + 1) * n_in : off + (o + 2) * n_in]
+        w2 = params[off + (o + 2) * n_in : off + (o + 3) * n_in]
+        w3 = params[off + (o + 3) * n_in : off + (o + 4) * n_in]
+        s0 = s1 = s2 = s3 = np.float32(0.0)
+        for i in range(n_in):
+            hi = h[i]
+            s0 += w0[i] * hi
+            s1 += w1[i] * hi
+            s2 += w2[i] * hi
+            s3 += w3[i] * hi
+        g[o] = s0 + params[bias + o]
+        g[o + 1] = s1 + params[bias + o + 1]
+        g[o + 2] = s2 + params[bias + o + 2]
+        g[o + 3] = s3 + params[bias + o + 3]
+        o += 4
+    while o < n_out:
+        w0 = params[off + o * n_in : off + (o + 1) * n_in]
+        s0 = np.float32(0.0)
+        for i in range(n_in):
+            s0 += w0[i] * h[i]
+        g[o] = s0 + params[bias + o]
+        o += 1
+
+
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _predict(x, spec, norm, params, out):
+    """out (B, K) float64 = decode(net(encode(x[:, cols]))).
+
+    x (B, C) float64 rows; spec (2 + L + 1 + D,) int64: the activation code, L, dims (L + 1,),
+    then cols (D,), the columns of x that are the net's D = dims[0] inputs; norm (2 D + 2 K,)
+    float64: input mean, input std, output mean, output std (K = dims[L]). Few arguments: each
+    array argument costs a share of the call's fixed cost, which is much of a one-row call.
+    """
+    act, n_layers = spec[0], spec[1]
+    dims = spec[2 : 3 + n_layers]
+    cols = spec[3 + n_layers :]
+    d_in, k_out = dims[0], dims[n_layers]
+    width = 0
+    for layer in range(n_layers + 1):
+        width = max(width, _padded(dims[layer]))
+    h = np.zeros(width, dtype=np.float32)  # the padding stays 0: padded weight columns meet 0
+    g = np.zeros(width, dtype=np.float32)
+    e = np.zeros(width, dtype=np.float32)  # SiLU: 2^f, and the bits of 2^k beside it
+    k_bits = np.zeros(width, dtype=np.int32)
+    k_pow = k_bits.view(np.float32)
+    one = np.float32(1.0)
+    for b in range(x.shape[0]):
+        for d in range(d_in):
+            h[d] = np.float32((x[b, cols[d]] - norm[d]) / norm[d_in + d])
+        off = 0
+        for layer in range(n_layers):
+            n_in, n_out = _padded(dims[layer]), dims[layer + 1]
+            bias = off + n_in * n_out
+            _affine(h, params, off, n_in, n_out, g)
+            off = bias + n_out
+            # the activation writes the next layer's input: one pass, and a branch per layer,
+            # not per element
+            if layer == n_layers - 1:
+                for o in range(n_out):
+                    h[o] = g[o]
+            elif act == 0:
+                # s / (1 + exp(-s)) with exp(-s) = 2^k 2^f: numba's exp is a scalar libm call
+                # (without Intel's SVML) and was a third of the forward pass; these two loops
+                # vectorise. 2^f on [-1/2, 1/2] by Cephes' exp2f polynomial (~2e-7 relative)
+                for o in range(n_out):
+                    t = min(max(-g[o] * _LOG2E_F, np.float32(-126.0)), np.float32(126.0))
+                    kf = np.floor(t + np.float32(0.5))
+                    f = t - kf
+                    e[o] = one + f * (_E2_5 + f * (_E2_4 + f * (_E2_3 + f * (_E2_2 + f * (
+                        _E2_1 + f * _E2_0)))))  # fmt: skip
+                    k_bits[o] = (np.int32(kf) + np.int32(127)) << np.int32(23)
+                for o in range(n_out):
+                    h[o] = g[o] / (one + e[o] * k_pow[o])
+            elif act == 1:
+                for o in range(n_out):
+                    h[o] = max(g[o], np.float32(0.0))
+            else:
+                for o in range(n_out):
+                    h[o] = np.tanh(g[o])
+            for o in range(n_out, _padded(n_out)):  # a wider layer's values, met by 0 weights
+                h[o] = 0.0
+        m0, s0_ = 2 * d_in, 2 * d_in + k_out
+        for o in range(k_out):
+            out[b, o] = np.float64(h[o]) * norm[s0_ + o] + norm[m0 + o]
+
+
+@njit(cache=True, nogil=True)
+def _padded(n):
+    """A weight row's stored length: n rounded up to a multiple of `_PAD`."""
+    return (n + _PAD - 1) // _PAD * _PAD
+
+
+# ------------------------------------------------------------------ predict, rank, refine
+@njit(cache=True, nogil=True)
+def _seeded_range(
+    lo_b, hi_b, x, spec, norm, params, ints, q_bounds, rank_weight, targets, axis_local, pre,
+    post, limits, refine, retries, fparams, rng_seed, deadline_s, q_out, f_out, i_out,
+    success_out,
+):  # fmt: skip
+    """Targets lo_b..hi_b-1: a net's heads as seeds of the Newton loop, in one compiled call.
+
+    The net (`_predict`, ``spec``/``norm``/``params``) maps rows x (B, C) to n_heads heads of
+    n joints per target; the first n_use heads are clamped into q_bounds (2, n) [lo, hi],
+    ranked by `_rank_range` (when n_use > 1) and the best hand_on of them refine as given
+    seeds (`_solve_range`, which documents the rest). ints: [kind, n_use, hand_on, max_iters,
+    group, group_iters]. The same arithmetic as predicting, ranking and refining in three
+    calls, without the Python between them (most of a one-target call); few arguments, as
+    each one costs a share of a one-target call."""
+    kind, n_use, hand_on, max_iters = ints[0], ints[1], ints[2], ints[3]
+    group, group_iters = ints[4], ints[5]
+    n = post.shape[0]
+    nb = hi_b - lo_b
+    heads = np.empty((nb, spec[2 + spec[1]]))
+    cands = np.empty((hi_b, n_use, n))  # rows below lo_b unused: `_rank_range` indexes by b
+    ranked = np.empty((hi_b, n_use, n))
+    rank_f = np.empty((2, hi_b, n_use))
+    rank_ok = np.empty((hi_b, n_use), dtype=np.bool_)
+    seeds = np.empty((hi_b, hand_on, n))
+    _predict(x[lo_b:hi_b], spec, norm, params, heads)
+    for b in range(lo_b, hi_b):
+        for h in range(n_use):
+            for j in range(n):
+                cands[b, h, j] = min(max(heads[b - lo_b, h * n + j], q_bounds[0, j]),
+                                     q_bounds[1, j])  # fmt: skip
+    src = cands
+    if n_use > 1:
+        _rank_range(lo_b, hi_b, kind, cands, targets, axis_local, pre, post, limits, fparams[0],
+                    fparams[1], rank_weight, ranked, rank_f[0], rank_f[1], rank_ok)  # fmt: skip
+        src = ranked
+    for b in range(lo_b, hi_b):
+        for h in range(hand_on):
+            for j in range(n):
+                seeds[b, h, j] = src[b, h, j]
+    hist = np.empty((0, 0), dtype=q_out.dtype)
+    _solve_range(lo_b, hi_b, kind, targets, axis_local, seeds, 0, group, group_iters, pre,
+                 post, limits, refine, max_iters, retries, fparams, rng_seed, 0, deadline_s,
+                 q_out, f_out, i_out, success_out, hist)  # fmt: skip

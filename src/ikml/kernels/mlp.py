@@ -9,6 +9,9 @@ Layout of ``params``: for each layer l (n_in = dims[l], n_out = dims[l + 1]), th
 (n_out, n_in) row-major with each row padded with zeros to a multiple of 8 (a 9-wide input
 row costs two SIMD steps, not nine scalar ones), then the bias (n_out,). ``act``:
 `ACTIVATIONS` code of the activation between layers (none after the last).
+
+The compiled loop itself is in `ikml.kernels.chain` (``_predict``), beside the refinement that
+a fused predict-rank-refine call runs it with (see there why compiled code shares one file).
 """
 
 from __future__ import annotations
@@ -16,105 +19,13 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
 from ikml.kernels import run_chunks, threads_for
+from ikml.kernels.chain import _PAD, _predict
 
 __all__ = ["ACTIVATIONS", "MLP", "mlp_forward", "mlp_predict", "pack", "pack_mlp"]
 
 ACTIVATIONS = {"torch.nn.SiLU": 0, "torch.nn.ReLU": 1, "torch.nn.Tanh": 2}
-_PAD = 8  # weight rows padded with zeros to a multiple of 8 floats: no scalar tail loops
-
-
-@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _affine(h, params, off, n_in, n_out, g):
-    """g[:n_out] = W h[:n_in] + b, W (n_out, n_in) and b at ``params[off:]`` (n_in: the padded
-    row length, `pack`).
-
-    Four outputs per pass: each input is loaded once for four weight rows. The rows are slices,
-    so the inner index is the loop's own (a computed index defeats SIMD here)."""
-    bias = off + n_in * n_out
-    o = 0
-    while o + 4 <= n_out:
-        w0 = params[off + o * n_in : off + (o + 1) * n_in]
-        w1 = params[off + (o + 1) * n_in : off + (o + 2) * n_in]
-        w2 = params[off + (o + 2) * n_in : off + (o + 3) * n_in]
-        w3 = params[off + (o + 3) * n_in : off + (o + 4) * n_in]
-        s0 = s1 = s2 = s3 = np.float32(0.0)
-        for i in range(n_in):
-            hi = h[i]
-            s0 += w0[i] * hi
-            s1 += w1[i] * hi
-            s2 += w2[i] * hi
-            s3 += w3[i] * hi
-        g[o] = s0 + params[bias + o]
-        g[o + 1] = s1 + params[bias + o + 1]
-        g[o + 2] = s2 + params[bias + o + 2]
-        g[o + 3] = s3 + params[bias + o + 3]
-        o += 4
-    while o < n_out:
-        w0 = params[off + o * n_in : off + (o + 1) * n_in]
-        s0 = np.float32(0.0)
-        for i in range(n_in):
-            s0 += w0[i] * h[i]
-        g[o] = s0 + params[bias + o]
-        o += 1
-
-
-@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def _predict(x, spec, norm, params, out):
-    """out (B, K) float64 = decode(net(encode(x[:, cols]))).
-
-    x (B, C) float64 rows; spec (2 + L + 1 + D,) int64: the activation code, L, dims (L + 1,),
-    then cols (D,), the columns of x that are the net's D = dims[0] inputs; norm (2 D + 2 K,)
-    float64: input mean, input std, output mean, output std (K = dims[L]). Few arguments: each
-    array argument costs a share of the call's fixed cost, which is much of a one-row call.
-    """
-    act, n_layers = spec[0], spec[1]
-    dims = spec[2 : 3 + n_layers]
-    cols = spec[3 + n_layers :]
-    d_in, k_out = dims[0], dims[n_layers]
-    width = 0
-    for layer in range(n_layers + 1):
-        width = max(width, _padded(dims[layer]))
-    h = np.zeros(width, dtype=np.float32)  # the padding stays 0: padded weight columns meet 0
-    g = np.zeros(width, dtype=np.float32)
-    one = np.float32(1.0)
-    for b in range(x.shape[0]):
-        for d in range(d_in):
-            h[d] = np.float32((x[b, cols[d]] - norm[d]) / norm[d_in + d])
-        off = 0
-        for layer in range(n_layers):
-            n_in, n_out = _padded(dims[layer]), dims[layer + 1]
-            bias = off + n_in * n_out
-            _affine(h, params, off, n_in, n_out, g)
-            off = bias + n_out
-            # the activation writes the next layer's input: one pass, and a branch per layer,
-            # not per element
-            if layer == n_layers - 1:
-                for o in range(n_out):
-                    h[o] = g[o]
-            elif act == 0:
-                for o in range(n_out):
-                    s = g[o]
-                    h[o] = s / (one + np.exp(-s))
-            elif act == 1:
-                for o in range(n_out):
-                    h[o] = max(g[o], np.float32(0.0))
-            else:
-                for o in range(n_out):
-                    h[o] = np.tanh(g[o])
-            for o in range(n_out, _padded(n_out)):  # a wider layer's values, met by 0 weights
-                h[o] = 0.0
-        m0, s0_ = 2 * d_in, 2 * d_in + k_out
-        for o in range(k_out):
-            out[b, o] = np.float64(h[o]) * norm[s0_ + o] + norm[m0 + o]
-
-
-@njit(cache=True, nogil=True)
-def _padded(n):
-    """A weight row's stored length: n rounded up to a multiple of `_PAD`."""
-    return (n + _PAD - 1) // _PAD * _PAD
 
 
 def pack(layers: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:

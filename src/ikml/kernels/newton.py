@@ -26,9 +26,9 @@ import math
 import numpy as np
 
 from ikml.kernels import run_chunks
-from ikml.kernels.chain import HAS_CLOCK, _solve_range, monotonic_s
+from ikml.kernels.chain import HAS_CLOCK, _seeded_range, _solve_range, monotonic_s
 
-__all__ = ["deadline_after", "solve_batch"]
+__all__ = ["deadline_after", "solve_batch", "solve_seeded"]
 
 # (0, 0): nothing is recorded into them, so one pair serves every call
 _NO_HISTORY = (np.empty((0, 0), dtype=np.float64), np.empty((0, 0), dtype=np.float32))
@@ -52,6 +52,8 @@ def solve_batch(
     n_threads: int = 1,
     index_offset: int = 0,
     deadline_s: float = math.inf,
+    group: int = 0,
+    group_iters: int = 0,
 ) -> dict[str, np.ndarray]:
     """Refine a batch of B targets in compiled code.
 
@@ -83,11 +85,17 @@ def solve_batch(
     i_out = np.empty((2, b), dtype=np.int64)
     success = np.empty(b, dtype=np.bool_)
     if history:
-        hist = np.empty(((max_iters + 1) * (1 + retries.shape[0]), b), dtype=dt)
+        n_given = seeds.shape[1]
+        size = n_given if group <= 0 or group >= n_given else group
+        n_groups = 1 if n_given == 0 else -(-n_given // size)
+        cap = group_iters if group_iters > 0 and n_given > 0 else max_iters
+        rows = n_groups * (cap + 1) + retries.shape[0] * (max_iters + 1)
+        hist = np.empty((rows, b), dtype=dt)
     else:
         hist = _NO_HISTORY[0] if dt == np.float64 else _NO_HISTORY[1]
     args = (
-        kind, targets, axis_local, seeds, n_draw, pre, post, limits, refine, max_iters, retries,
+        kind, targets, axis_local, seeds, n_draw, int(group), int(group_iters), pre,
+        post, limits, refine, max_iters, retries,
         fparams, np.uint64(rng_seed), index_offset, float(deadline_s), q_out, f_out, i_out,
         success, hist,
     )  # fmt: skip
@@ -112,3 +120,58 @@ def deadline_after(max_time_ms: float | None) -> float:
     if max_time_ms is None or not HAS_CLOCK:
         return math.inf
     return monotonic_s() + max_time_ms * 1e-3
+
+
+def solve_seeded(
+    x: np.ndarray,
+    net,
+    n_use: int,
+    hand_on: int,
+    q_bounds: np.ndarray,
+    rank_weight: float,
+    kind: int,
+    targets: np.ndarray,
+    axis_local: np.ndarray,
+    pre: np.ndarray,
+    post: np.ndarray,
+    limits: np.ndarray,
+    refine: np.ndarray,
+    max_iters: int,
+    retries: np.ndarray,
+    fparams: np.ndarray,
+    rng_seed: int,
+    n_threads: int = 1,
+    deadline_s: float = math.inf,
+    group: int = 0,
+    group_iters: int = 0,
+) -> dict[str, np.ndarray]:
+    """A net's hypotheses refined in one compiled call: `solve_batch` from the seeds that
+    predicting rows x (B, C) float64 with ``net`` (`ikml.kernels.mlp.MLP`, n_heads * n
+    outputs), clamping its first ``n_use`` heads into ``q_bounds`` (2, n) [lo, hi] and ranking
+    them (`ikml.kernels.chain.rank_candidates` with ``rank_weight``; not for n_use = 1) would give,
+    the best ``hand_on`` per target handed on. float64 throughout; no history. Returns what
+    `solve_batch` returns (history None)."""
+    b, n = targets.shape[0], post.shape[0]
+    q_out = np.empty((b, n))
+    f_out = np.empty((2, b))
+    i_out = np.empty((2, b), dtype=np.int64)
+    success = np.empty(b, dtype=np.bool_)
+    ints = np.array([kind, n_use, hand_on, max_iters, group, group_iters], dtype=np.int64)
+    args = (
+        x, net.spec, net.norm, net.params, ints, q_bounds, float(rank_weight), targets,
+        axis_local, pre, post, limits, refine, retries, fparams, np.uint64(rng_seed),
+        float(deadline_s), q_out, f_out, i_out, success,
+    )  # fmt: skip
+    if n_threads <= 1:
+        _seeded_range(0, b, *args)
+    else:
+        run_chunks(lambda lo, hi: _seeded_range(lo, hi, *args), b, n_threads)
+    return {
+        "q": q_out,
+        "err_m": f_out[0],
+        "rot_rad": f_out[1],
+        "success": success,
+        "iterations": i_out[0],
+        "evaluations": i_out[1],
+        "history": None,
+    }

@@ -269,6 +269,15 @@ class FFNNPredictor:
                     return self._host_heads(x, net)[:, 0]
         return self.predict(torch.from_numpy(x)).numpy()
 
+    def kernel_net(self, rows: int):
+        """The compiled net (`ikml.kernels.mlp.MLP`: every head, reading the columns of this
+        kind's host rows) that `host_predict` / `host_predict_many` run for a batch of ``rows``
+        targets, or None where they run on torch (large batches, no numba): a hybrid then
+        predicts and refines in one compiled call (`ikml.solvers.pipeline.Pipeline`)."""
+        if self.module is None or rows > _COMPILED_MAX_ROWS:
+            return None
+        return self._compiled_net()
+
     def host_predict_many(self, x: np.ndarray) -> np.ndarray:
         """Every head on numpy arrays, compiled (`ikml.kernels.mlp`): x float64, (B, 3)
         positions [m] for a position net, pose rows [R | p] (B, 3, 4) (or (B, 4, 4), or

@@ -89,6 +89,9 @@ class LeastSquaresRefiner(IterativeSolver):
             past it every target returns its best so far, ``success`` still true only where
             that meets the tolerances; the kernel reads its clock every few evaluations, the
             torch loop between iterations. None = no bound.
+        seeds_per_round: given seeds run this many at a time, best first (a hybrid's ranked
+            hypotheses), a round each while unsolved, before the restarts; None: all at once.
+        seed_round_iters: steps of each round of given seeds (None: max_iters).
     """
 
     def __init__(
@@ -106,10 +109,13 @@ class LeastSquaresRefiner(IterativeSolver):
         backend: str = "auto",
         threads: int | None = None,
         max_time_ms: float | None = None,
+        seeds_per_round: int | None = None,
+        seed_round_iters: int | None = None,
     ) -> None:
         super().__init__(
             name, max_iters, n_seeds, list(retries), rot_weight, dtype, compact=True,
             callback=callback, differentiable=differentiable, threads=threads,
+            seeds_per_round=seeds_per_round, seed_round_iters=seed_round_iters,
         )  # fmt: skip
         if backend not in _BACKENDS:
             raise ValueError(f"backend must be one of {list(_BACKENDS)}, got {backend!r}")
@@ -192,6 +198,38 @@ class LeastSquaresRefiner(IterativeSolver):
             return super().run(call)
         return self._run_kernel(call, plan)
 
+    def run_seeded(self, call: Call, stage) -> Outcome | None:
+        """`run` from the seeds a compiled predictor stage (`ikml.solvers.predictor.SeedNet`)
+        hands on, with the prediction and ranking inside the same compiled call
+        (`ikml.kernels.newton.solve_seeded`): the result `run` would give on those seeds, bit
+        for bit, without the Python between the stages. None where that needs `run` (the torch
+        loop, float32 iterations, a history or callback)."""
+        problem = call.problem
+        if self.dtype is not torch.float64 or problem.history or self.callback is not None:
+            return None
+        if problem is self._last[0]:
+            plan = self._last[1]
+        else:
+            plan = self._kernel_plan(problem)
+            if problem.batch_size <= 8:
+                self._last = (problem, plan)
+        if not plan:
+            return None
+        start = time.perf_counter()
+        code, pre, post, limits, axis, joints, retries, fparams, _ = plan
+        rows = call.batch_size * max(stage.hand_on, self.n_seeds or 1)
+        deadline_s = math.inf if self.max_time_ms is None else _compiled_solve()[1](
+            self.max_time_ms)
+        out = _compiled_seeded()(
+            stage.x, stage.net, stage.n_use, stage.hand_on, stage.q_bounds, stage.rank_weight,
+            code, call.np_targets(), axis, pre, post, limits, joints, self.max_iters, retries,
+            fparams, call.draw(), kernels.threads_for(rows, self.threads), deadline_s,
+            self.seeds_per_round or 0, self.seed_round_iters or 0,
+        )  # fmt: skip
+        rot = None if code == 0 else out["rot_rad"]  # KIND_CODES["position"]
+        return Outcome(out["q"], out["err_m"], rot, out["success"], out["iterations"],
+                       {self.name: time.perf_counter() - start})  # fmt: skip
+
     # -------------------------------------------------------------- the compiled backend
     def _kernel_plan(self, problem: IKProblem) -> tuple:
         """What a kernel call for problems like ``problem`` needs (its robot, target kind,
@@ -236,12 +274,13 @@ class LeastSquaresRefiner(IterativeSolver):
         seeds = None if call.seeds is None else call.np_seeds(np_dtype)
         n_draw = self.n_seeds or 1
         rows = call.batch_size * (n_draw if seeds is None else max(seeds.shape[1], n_draw))
-        solve_batch, deadline_after = _compiled_solve()
+        solve_batch, deadline_after, _ = _compiled_solve()
         deadline_s = math.inf if self.max_time_ms is None else deadline_after(self.max_time_ms)
         out = solve_batch(
             code, targets, axis, no_seeds if seeds is None else seeds, n_draw,
             pre, post, limits, joints, self.max_iters, retries, fparams, call.draw(), record,
             kernels.threads_for(rows, self.threads), deadline_s=deadline_s,
+            group=self.seeds_per_round or 0, group_iters=self.seed_round_iters or 0,
         )  # fmt: skip
         times = {self.name: time.perf_counter() - start}
         history = out["history"] if record else None
@@ -321,10 +360,15 @@ def _compiled_solve():
     measurable share of it."""
     global _SOLVE_BATCH
     if _SOLVE_BATCH is None:
-        from ikml.kernels.newton import deadline_after, solve_batch
+        from ikml.kernels.newton import deadline_after, solve_batch, solve_seeded
 
-        _SOLVE_BATCH = solve_batch, deadline_after
+        _SOLVE_BATCH = solve_batch, deadline_after, solve_seeded
     return _SOLVE_BATCH
+
+
+def _compiled_seeded():
+    """`ikml.kernels.newton.solve_seeded`, imported on first use (numba loads then)."""
+    return _compiled_solve()[2]
 
 
 class NewtonRaphson(LeastSquaresRefiner):

@@ -53,6 +53,14 @@ class Pipeline(SolverBase):
         self.stages = [as_method(stage) for stage in stages]
         self.name = name
         self._keys = [f"{i}:{stage.name}" for i, stage in enumerate(self.stages)]
+        # a predictor and the refiner it seeds, as one compiled call where both can
+        # (`PredictorSolver.kernel_seeds`, `LeastSquaresRefiner.run_seeded`)
+        self._fused = (
+            len(self.stages) == 2
+            and callable(getattr(self.stages[0], "kernel_seeds", None))
+            and callable(getattr(self.stages[1], "run_seeded", None))
+        )
+        self._fused_key = "+".join(self._keys)
         # a stage's result needs scoring only where the merge after it compares it: not when
         # the next stage starts from it and is never worse than its seeds
         self._merges = [True] + [s.uses_seeds and s.keeps_seeds for s in self.stages[1:]]
@@ -68,6 +76,14 @@ class Pipeline(SolverBase):
         }
 
     def run(self, call: Call) -> Outcome:
+        if self._fused:
+            # one compiled call where both stages can: the result of the loop below, without
+            # the Python between the stages (most of a one-target hybrid's time)
+            start = time.perf_counter()
+            seeds = self.stages[0].kernel_seeds(call)
+            out = None if seeds is None else self.stages[1].run_seeded(call, seeds)
+            if out is not None:
+                return out._replace(times_s={self._fused_key: time.perf_counter() - start})
         pending = call.seeds  # given seeds, until a stage that uses seeds has taken them
         best: Outcome | None = None
         handoff = None  # (B, S, n) what the previous stage hands on

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -20,7 +20,18 @@ from ikml.result import Outcome
 from ikml.scoring import KIND_CODES
 from ikml.solvers.protocol import Call, SolverBase
 
-__all__ = ["PredictorSolver"]
+__all__ = ["PredictorSolver", "SeedNet"]
+
+
+class SeedNet(NamedTuple):
+    """A predictor stage in compiled form (`PredictorSolver.kernel_seeds`)."""
+
+    x: np.ndarray  # (B, C) float64 host rows of the targets, the net's input
+    net: Any  # `ikml.kernels.mlp.MLP`, M heads of n joints
+    n_use: int  # the first n_use heads are the candidates (ranked when > 1)
+    hand_on: int  # the best hand_on of them seed the next stage
+    q_bounds: np.ndarray  # (2, n) [lo, hi] [rad] the candidates' clamp
+    rank_weight: float  # metres per radian of the ranking score
 
 # target kinds a predictor of each input kind can predict (position ones use the position of any)
 _KINDS_OF_INPUT = {"position": ("position", "pose", "axis"), "pose": ("pose",)}
@@ -92,6 +103,7 @@ class PredictorSolver(SolverBase):
         self._check_key: tuple | None = None
         self._check_value: tuple = ()
         self._check_problem: IKProblem | None = None
+        self._q_bounds: tuple = (None, None)
         self.name = str(name)
 
     @property
@@ -164,6 +176,31 @@ class PredictorSolver(SolverBase):
         if not call.scored:  # a refiner that keeps its best seed follows: no scoring needed
             return Outcome(q, None, None, None, iterations, times, candidates)
         return call.outcome(q, iterations, times, candidates=candidates)
+
+    def kernel_seeds(self, call: Call) -> SeedNet | None:
+        """What a refiner needs to run this stage inside its own compiled call
+        (`ikml.solvers.newton.LeastSquaresRefiner.run_seeded`): the predictor's compiled net and
+        the candidate rule, or None where `run` must (a tensor or seeded call, jitter, a
+        predictor without a compiled net for this batch). Raises what `run` raises for a
+        predictor that does not fit the problem."""
+        if not call.host or call.seeds is not None:
+            return None
+        problem = call.problem
+        predictor, inputs, host, lo, hi = self._checked(problem)
+        own = self.n_samples > 1 and self.jitter_rad == 0.0
+        if host is None or not (own or self.n_samples == 1):
+            return None
+        if inputs == "position" and problem.kind != "position":
+            return None
+        kernel_net = getattr(predictor, "kernel_net", None)
+        net = None if kernel_net is None else kernel_net(call.batch_size)
+        if net is None:
+            return None
+        bounds = self._q_bounds
+        if bounds[0] is not lo:  # the robot's cached bounds: stacked once per robot
+            bounds = self._q_bounds = (lo, np.stack([lo, hi]))
+        return SeedNet(call.np_targets(), net, self.n_samples, self.hand_on, bounds[1],
+                       self.rot_weight)  # fmt: skip
 
     def _checked(self, problem: IKProblem):
         """(predictor, its input kind, its host prediction or None), the predictor checked

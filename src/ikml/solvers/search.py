@@ -85,6 +85,11 @@ class IterativeSolver(SolverBase):
             rounds), replayed from the history after the solve.
         differentiable: keep the iterations on the autograd graph.
         threads: torch intra-op threads for the solve; None = the policy of `ikml.kernels`.
+        seeds_per_round: given seeds (B, S, n) are searched this many at a time, in their order,
+            a round each on the targets still unsolved, before the restart rounds: a predictor's
+            ranked hypotheses are then tried best first, and the later ones cost nothing where
+            the first converges. None: all S together in the first round.
+        seed_round_iters: iterations of each round of given seeds (None: max_iters).
     """
 
     #: the target kinds this method solves (`IKProblem.kind`)
@@ -110,8 +115,18 @@ class IterativeSolver(SolverBase):
         callback: Callable[[int, Tensor], None] | None = None,
         differentiable: bool = False,
         threads: int | None = None,
+        seeds_per_round: int | None = None,
+        seed_round_iters: int | None = None,
     ) -> None:
         self.name = name
+        self.seeds_per_round = (
+            None if seeds_per_round is None else option_int("seeds_per_round", seeds_per_round, 1)
+        )
+        self.seed_round_iters = (
+            None
+            if seed_round_iters is None
+            else option_int("seed_round_iters", seed_round_iters, 1)
+        )
         self.max_iters = option_int("max_iters", max_iters, 1)
         self.n_seeds = None if n_seeds is None else option_int("n_seeds", n_seeds, 1)
         self.retries = [option_int("retries", r, 1) for r in retries]
@@ -211,15 +226,25 @@ class IterativeSolver(SolverBase):
         with watch(self.name):
             targets = problem.targets.to(self.dtype)
             x0 = self.start(problem, seeds, gen)
-            best, iters, trace = self._round(problem, targets, x0, gen, record, deadline_s)
+            group, cap = x0.shape[1], self.max_iters
+            if seeds is not None:
+                group = min(group, self.seeds_per_round or group)
+                cap = self.seed_round_iters or cap
+            best, iters, trace = self._round(problem, targets, x0[:, :group], gen, record,
+                                             deadline_s, cap)  # fmt: skip
             history = [torch.stack(trace)] if record else []
-            for k in self.retries:
+            # the later groups of the given seeds, then the restart rounds (-k: k fresh seeds)
+            rounds = [*range(group, x0.shape[1], group), *(-k for k in self.retries)]
+            for r in rounds:
                 todo = (~best.converged).nonzero()[:, 0]
                 if todo.numel() == 0 or _past(deadline_s):
                     break
-                fresh = self.restart(problem, x0[todo, 0], k, gen)
+                if r >= 0:
+                    fresh, cap_r = x0[todo, r : r + group], cap
+                else:
+                    fresh, cap_r = self.restart(problem, x0[todo, 0], -r, gen), self.max_iters
                 sub, it_r, trace_r = self._round(problem, targets[todo], fresh, gen, record,
-                                                 deadline_s)  # fmt: skip
+                                                 deadline_s, cap_r)  # fmt: skip
                 old = _Best(*(None if t is None else t[todo] for t in best))
                 take = problem.better(sub.err_m, sub.rot_rad, old.err_m, old.rot_rad,
                                       self.rot_weight)  # fmt: skip
@@ -246,11 +271,12 @@ class IterativeSolver(SolverBase):
 
     def _round(
         self, problem: IKProblem, targets: Tensor, x0: Tensor, gen, record: bool,
-        deadline_s: float | None = None,
+        deadline_s: float | None = None, max_iters: int | None = None,
     ) -> tuple[_Best, Tensor, list[Tensor]]:  # fmt: skip
         """One search of targets (B, ...) from x0 (B, S, n): the best per target, the steps each
         took, and after the start and after every iteration the best's (3, B) [converged, score,
-        err_m]. Past ``deadline_s`` (`time.monotonic`) no further iteration starts."""
+        err_m]. Past ``deadline_s`` (`time.monotonic`) no further iteration starts; at most
+        ``max_iters`` iterations (None: the solver's)."""
         b, dev = x0.shape[0], x0.device
         state, cand = self.init(problem, targets, x0, gen)
         first = _Best(x0[:, 0], *(torch.full((b,), math.inf, dtype=x0.dtype, device=dev),) * 2,
@@ -264,7 +290,7 @@ class IterativeSolver(SolverBase):
         # the working set: rows[i] is the target of working row i; `out` holds every target
         rows, out, out_iters = torch.arange(b, device=dev), best, iters
         trace = [_trace_row(best, problem, self.rot_weight)] if record else []
-        for it in range(self.max_iters):
+        for it in range(self.max_iters if max_iters is None else max_iters):
             n_active = int(active.sum())
             if n_active == 0 or _past(deadline_s):
                 break
