@@ -8,8 +8,10 @@ single-target latency (p50 / p99 / max of one `ikml.IK` call per target, predict
 the predictor's training time (its checkpoint's ``train_time_s``). Then cuRobo's and PyRoki's
 IK protocol (their ``benchmark/ik_benchmark.py``): Panda to ``panda_hand_tcp``, q uniform in
 the URDF limits, one call per batch of 1, 10, 100, 1000 and 2000 poses, success < 5 mm and
-< 0.05 rad, 98th-percentile errors, with their published 2000-pose times beside ours. Everything
-runs quiet and again with a background process burning one core; ratios are taken within a run.
+< 0.05 rad, 98th-percentile errors, with their published 2000-pose times beside ours. Then the
+time per target against batch size (1 ... ``--scale-max``), and (``--knn-rows``) knn_pose_lm
+against the k-NN model's dataset rows. Everything runs quiet and again with a background
+process burning one core; ratios are taken within a run.
 
     pip install -e '.[robots]'
     python benchmarks/bench_seeds.py --ckpt-root /tmp/iks --train --data small --quick  # minutes
@@ -65,8 +67,11 @@ POSE_HYBRIDS = {
     "ffnn_pose_lm": {},  # 8 ranked heads, one at a time, best first (its config)
     "ffnn_pose_lm hand_on=1": {"stages.0.hand_on": 1},
     # the best two heads in lockstep (the config before seed rounds)
-    "ffnn_pose_lm lockstep=2": {"stages.0.hand_on": 2, "stages.1.seeds_per_round": None,
-                                "stages.1.seed_round_iters": None},  # fmt: skip
+    "ffnn_pose_lm lockstep=2": {
+        "stages.0.hand_on": 2,
+        "stages.1.seeds_per_round": None,
+        "stages.1.seed_round_iters": None,
+    },
     "knn_pose_lm": {},
 }
 PUBLISHED_2000_MS = {"PyRoki (RTX 4090)": 29.8, "cuRobo (RTX 4090)": 50.3}
@@ -217,6 +222,80 @@ def protocol(args, load: str) -> list[dict]:
     return rows
 
 
+def scaling(args, load: str) -> list[dict]:
+    """Time per target against batch size (1 ... ``--scale-max``), Panda to panda_hand_tcp,
+    predictor included: ``lm`` beside the learned pose hybrids."""
+    case = CASES["panda_tcp-pose"]
+    robot = _robot(case)
+    sizes = [b for b in (1, 10, 100, 1000, 10**4, 10**5, 10**6) if b <= args.scale_max]
+    rows = []
+    for label in ("lm", "ffnn_pose_lm", "knn_pose_lm"):
+        try:
+            ik = ikml.IK(label, robot=robot, tol_mm=TOL_MM, rot_tol_deg=ROT_TOL_DEG)
+            ik(_targets(robot, "pose", 8, 98))
+        except ValueError as exc:
+            print(f"  skip {label} (scaling): {str(exc)[:100]}")
+            continue
+        for b in sizes:
+            targets = _targets(robot, "pose", b, args.seed + 7 * b)
+            reps = 50 if b == 1 else 2 if b < 10**5 else 1
+            times = []
+            for r in range(reps):
+                start = time.perf_counter()
+                out = ik(targets, seed=r)
+                times.append(time.perf_counter() - start)
+            row = {"method": label, "load": load, "batch": b,
+                   "us_per_target": float(np.median(times) if b == 1 else min(times)) / b * 1e6,
+                   "success_rate": float(out.success.mean()),
+                   "mean_iterations": float(out.iterations.mean())}  # fmt: skip
+            rows.append(row)
+            print(f"  [scaling {load}] {label:14s} batch={b:8d} {row['us_per_target']:8.2f} "
+                  f"us/target success={row['success_rate']:.4f}", flush=True)  # fmt: skip
+    return rows
+
+
+def knn_rows(args, load: str) -> list[dict]:
+    """``knn_pose_lm`` against the k-NN model's dataset rows (``--knn-rows``): the paper's
+    grid subsampled (``data.max_rows``), a model per size under ``--ckpt-root`` (fitted on
+    first use), Panda to panda_hand_tcp."""
+    from omegaconf import open_dict
+
+    from ikml.train import train
+
+    case = CASES["panda_tcp-pose"]
+    robot = _robot(case)
+    root = Path(args.ckpt_root)
+    targets = _targets(robot, "pose", args.batch, args.seed)
+    out_rows = []
+    for n in (int(v) for v in args.knn_rows.split(",") if v):
+        label = f"knn_pose_r{n}"
+        if not (root / "checkpoints" / robot.name / label / "meta.json").exists():
+            cfg = _compose("train", [f"robot={case['base']}", *case["robot"], "data=paper",
+                                     f"data.name=paper_r{n}", f"data.max_rows={n}",
+                                     "model=knn_pose", f"label={label}", "logger=none",
+                                     "callbacks=none", "n_fitness_targets=2000"])  # fmt: skip
+            with open_dict(cfg):
+                cfg.paths.root_dir = str(root)
+                cfg.paths.output_dir = str(root / "outputs" / "train" / f"{robot.name}-{label}")
+            train(cfg)
+        ik = ikml.IK("knn_pose_lm", robot=robot, tol_mm=TOL_MM, rot_tol_deg=ROT_TOL_DEG,
+                     **{"stages.0.name": label})  # fmt: skip
+        ik(targets[:8])
+        start = time.perf_counter()
+        res = ik(targets, seed=1)
+        batch_s = time.perf_counter() - start
+        lat = _single_latencies_us(ik, targets[: args.n_single])
+        row = {"rows": n, "load": load, "batch_us_per_target": batch_s / len(targets) * 1e6,
+               "single_us_p50": float(np.percentile(lat, 50)),
+               "success_rate": float(res.success.mean()),
+               "mean_iterations": float(res.iterations.mean())}  # fmt: skip
+        out_rows.append(row)
+        print(f"  [knn rows {load}] rows={n:8d} batch={row['batch_us_per_target']:7.1f} us "
+              f"single p50={row['single_us_p50']:7.1f} us iters={row['mean_iterations']:.2f} "
+              f"success={row['success_rate']:.4f}", flush=True)  # fmt: skip
+    return out_rows
+
+
 def _ratios(rows: list[dict]) -> None:
     """Each hybrid against lm of the same case and load: iterations, p50, p99, throughput."""
     by = {(r["case"], r["load"], r["method"]): r for r in rows}
@@ -246,11 +325,18 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="batched calls timed (best)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-hog", action="store_true", help="skip the runs with a core hog")
+    parser.add_argument("--scale-max", type=int, default=10**5, help="largest scaling batch")
+    parser.add_argument("--knn-rows", default="", help="k-NN dataset sizes, e.g. 10000,100000")
+    parser.add_argument("--no-cases", action="store_true", help="only protocol/scaling/knn")
+    parser.add_argument("--no-protocol", action="store_true", help="skip the protocol")
     parser.add_argument("--out", default="outputs/benchmarks/bench_seeds.json")
     args = parser.parse_args()
     names = args.cases.split(",")
     if args.quick:
         names, args.batch, args.n_single, args.protocol_max = ["panda_tcp-pose"], 200, 50, 100
+        args.scale_max = min(args.scale_max, 1000)
+    if args.knn_rows and not args.ckpt_root:
+        parser.error("--knn-rows needs --ckpt-root (where the k-NN models go)")
     unknown = sorted(set(names) - set(CASES))
     if unknown:
         parser.error(f"unknown cases {unknown}; choose from {list(CASES)}")
@@ -262,12 +348,16 @@ def main() -> None:
         for name in names:
             train_case(CASES[name], args.data, Path(args.ckpt_root))
 
-    rows, proto = [], []
+    rows, proto, scale, knn = [], [], [], []
     for load in ("quiet",) if args.no_hog else ("quiet", "hog"):
         with core_hog(load == "hog"):
-            for name in names:
+            for name in [] if args.no_cases else names:
                 rows += measure_case(name, CASES[name], args, load)
-            proto += protocol(args, load)
+            if not args.no_protocol:
+                proto += protocol(args, load)
+            scale += scaling(args, load)
+            if args.knn_rows:
+                knn += knn_rows(args, load)
     _ratios(rows)
 
     head = (f"{'case':15s} {'method':24s} {'load':5s} {'success':>8s} {'iters':>6s} "
@@ -304,7 +394,18 @@ def main() -> None:
         "single: one ikml.IK call per target, predictor included",
     }
     out = Path(args.out)
-    write_json_atomic(out, {"meta": meta, "rows": rows, "protocol": proto})
+    print("\ntime per target against batch size (panda_hand_tcp, predictor included)")
+    for r in scale:
+        print(f"  {r['method']:14s} {r['load']:5s} batch={r['batch']:8d} "
+              f"{r['us_per_target']:8.2f} us/target success={r['success_rate']:.4f}")  # fmt: skip
+    if knn:
+        print("\nknn_pose_lm against the k-NN model's dataset rows")
+        for r in knn:
+            print(f"  rows={r['rows']:8d} {r['load']:5s} batch={r['batch_us_per_target']:7.1f} "
+                  f"us/target single p50={r['single_us_p50']:7.1f} us "
+                  f"iters={r['mean_iterations']:.2f}")  # fmt: skip
+    write_json_atomic(out, {"meta": meta, "rows": rows, "protocol": proto, "scaling": scale,
+                            "knn_rows": knn})  # fmt: skip
     print(f"\nwrote {out}")
 
 

@@ -102,6 +102,28 @@ def test_eval_stage_writes_table5_metrics_and_curves(tmp_path, batch):
         assert len(list(csv.DictReader(f))) == 1
 
 
+def test_eval_rows_carry_latency_percentiles_and_the_predictors_training_time(
+    tmp_path, tiny_checkpoints
+):
+    common = ("eval.n_targets=12", "eval.sampler._target_=ikml.targets.ReachableSampler")
+    cfg = _cfg(tmp_path, "hybrid=dtnr", *common)
+    with open_dict(cfg):
+        cfg.paths.ckpt_dir = str(tiny_checkpoints / "checkpoints")
+    hybrid = evaluate(cfg)
+    plain = evaluate(_cfg(tmp_path, "solver=lm", *common))
+    meta = json.loads((tiny_checkpoints / "checkpoints" / "iiwa7" / "tree" / "meta.json")
+                      .read_text())  # fmt: skip
+    assert hybrid["eval/train_time_s"] == pytest.approx(meta["metrics"]["train_time_s"])
+    assert math.isnan(plain["eval/train_time_s"])  # no learned stage
+    for m in (hybrid, plain):
+        times = [m[f"eval/{k}"] for k in ("best_time_s", "time_s_p50", "time_s_p99",
+                                          "worst_time_s")]  # fmt: skip
+        assert times == sorted(times) and times[0] > 0
+    with (tmp_path / "outputs" / "table5.csv").open() as f:
+        rows = {r["method"]: r for r in csv.DictReader(f)}
+    assert float(rows["dtnr"]["train_time_s"]) > 0 and rows["dtnr"]["time_s_p99"]
+
+
 def test_eval_counts_unreachable_sphere_targets(tmp_path):
     cfg = _cfg(tmp_path, "solver=lm", "eval.n_targets=30", "eval.batch=true")
     metrics = evaluate(cfg)

@@ -259,6 +259,21 @@ def test_compiled_mlp_matches_torch(act):
     np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
 
 
+def test_table4_scores_a_multi_head_net_on_its_best_head(iiwa7, pose_net):
+    from ikml.tables.table4 import best_head, fitness_mm, fitness_targets
+    from ikml.train import evaluate_predictor
+
+    metrics = evaluate_predictor(pose_net, iiwa7, _data(iiwa7, 400, 5), 300, 0)
+    targets = fitness_targets(iiwa7, 300, 0, "pose")
+    head0 = fitness_mm(iiwa7, pose_net.predict(targets), targets)
+    assert metrics["fitness_mm"] < head0["fitness_mm"]  # WTA heads: head 0 covers a share
+    heads = pose_net.predict_many(targets, 4)
+    best = best_head(iiwa7, heads, targets)
+    err = [fitness_mm(iiwa7, heads[:, h], targets)["fitness_mm_p50"] for h in range(4)]
+    assert fitness_mm(iiwa7, best, targets)["fitness_mm_p50"] <= min(err)
+    assert metrics["fitness_mm"] == pytest.approx(fitness_mm(iiwa7, best, targets)["fitness_mm"])
+
+
 # ----------------------------------------------------------------------------- fused hybrid
 def _unfused(pipe: Pipeline):
     """The same pipeline run stage by stage (the oracle of the fused call)."""
@@ -307,15 +322,15 @@ def test_a_position_net_fuses_with_newton_on_position_targets(iiwa7, position_ne
 
 
 def test_the_hybrid_runs_stage_by_stage_where_one_call_cannot(iiwa7, pose_net):
-    """Given seeds, a batch past the compiled net's size, a history, float32 LM, jitter and a
-    tensor call on the graph all take the stage-by-stage path (and still solve)."""
+    """Given seeds, a history, float32 LM, jitter and a tensor call on the graph take the
+    stage-by-stage path (and still solve); a large batch stays one call."""
     poses = iiwa7.fk_pose(iiwa7.sample_q(80, torch.Generator().manual_seed(23)))
     stage = PredictorSolver(pose_net, name="net", n_samples=4, hand_on=2)
     pipe = Pipeline([stage, LevenbergMarquardt()])
     seeds = iiwa7.sample_q(3, torch.Generator().manual_seed(24))[:, None]
     cases = [
         (pipe, IKProblem(iiwa7, poses[:3]), seeds),
-        (pipe, IKProblem(iiwa7, poses), None),
+        (pipe, IKProblem(iiwa7, poses[:3].clone().requires_grad_()), None),
         (pipe, IKProblem(iiwa7, poses[:3], history=True), None),
         (Pipeline([stage, LevenbergMarquardt(dtype="float32")]), IKProblem(iiwa7, poses[:3]),
          None),
@@ -326,6 +341,8 @@ def test_the_hybrid_runs_stage_by_stage_where_one_call_cannot(iiwa7, pose_net):
         res = solver.solve(problem, given, generator=torch.Generator().manual_seed(0))
         assert list(res.stage_times_s) == ["0:net", "1:lm"]
         assert res.success_rate >= 0.9
+    big = pipe.solve(IKProblem(iiwa7, poses), generator=torch.Generator().manual_seed(0))
+    assert list(big.stage_times_s) == ["0:net+1:lm"] and big.success_rate >= 0.9
 
 
 # ----------------------------------------------------------------------------- configs

@@ -226,6 +226,22 @@ def reference_reachable(
     return reference_solve(robot, targets, tol_mm, rot_tol_deg).success
 
 
+def _train_time_s(solver: Solver) -> float:
+    """The training time [s] of the solver's learned predictors (a hybrid's stages, the solver
+    an objective wraps), from their checkpoints' metadata; NaN when it has none."""
+    found, todo = [], [solver]
+    while todo:
+        s = todo.pop()
+        todo += list(getattr(s, "stages", ()))
+        todo += [w for w in (getattr(s, "inner", None), getattr(s, "solver", None)) if w]
+        predictor = getattr(s, "predictor", None)
+        meta = getattr(predictor, "meta", None) if predictor is not None else None
+        t = (meta or {}).get("metrics", {}).get("train_time_s") if isinstance(meta, dict) else None
+        if isinstance(t, int | float):
+            found.append(float(t))
+    return float(sum(found)) if found else math.nan
+
+
 def _solve_per_target(solver: Solver, robot: Robot, targets, cfg, q_current=None) -> dict:
     device = targets.device
     extra = (lambda i: {}) if q_current is None else (lambda i: {"q_current": q_current[i : i + 1]})
@@ -411,6 +427,7 @@ def _evaluate_targets(cfg, robot: Robot, solver: Solver, device, out_dir: Path):
         ),
         "n_unreachable": int((~reachable).sum()),
         "time_s": float(run["time_s"].sum()),
+        "train_time_s": _train_time_s(solver),
         "objective": objective,
         **objective_columns(scored.success, manipulability(robot, q_cpu), dist, found),
     }

@@ -141,7 +141,7 @@ class IK:
         if seeds is not None:
             s = as_real_array(seeds, "seeds")
             seeds = check_seeds(spec, torch.as_tensor(s), batch_size=b)
-        if isinstance(seed, torch.Generator):
+        if type(seed) is not int and isinstance(seed, torch.Generator):  # (isinstance: ~1 µs)
             check_generator(spec, seed)
             gen = seed
         else:

@@ -40,7 +40,13 @@ from ikml.models.base import (
 )
 from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot, load_robot
-from ikml.tables.table4 import TABLE4_COLUMNS, fitness_mm, fitness_targets, regression_metrics
+from ikml.tables.table4 import (
+    TABLE4_COLUMNS,
+    best_head,
+    fitness_mm,
+    fitness_targets,
+    regression_metrics,
+)
 
 __all__ = ["main", "train", "upsert_table4", "validate"]
 
@@ -167,7 +173,13 @@ def evaluate_predictor(
     inputs = input_kind(predictor)
     metrics = regression_metrics(predictor.predict(data.targets("val", inputs, robot)), data.q_val)
     targets = fitness_targets(robot, n_fitness_targets, fitness_seed, inputs)
-    metrics.update(fitness_mm(robot, predictor.predict(targets), targets))
+    heads = getattr(predictor, "hypotheses", 1)
+    if heads > 1 and hasattr(predictor, "predict_many"):  # scored as its solver ranks the heads
+        q_fit = best_head(robot, predictor.predict_many(targets, heads), targets,
+                          getattr(predictor, "rot_weight", 0.5))  # fmt: skip
+    else:
+        q_fit = predictor.predict(targets)
+    metrics.update(fitness_mm(robot, q_fit, targets))
     metrics["infer_time_s_per_1e4"] = _inference_time_s(predictor, targets[:10_000])
     return metrics
 

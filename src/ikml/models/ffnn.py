@@ -269,12 +269,14 @@ class FFNNPredictor:
                     return self._host_heads(x, net)[:, 0]
         return self.predict(torch.from_numpy(x)).numpy()
 
-    def kernel_net(self, rows: int):
+    def kernel_net(self):
         """The compiled net (`ikml.kernels.mlp.MLP`: every head, reading the columns of this
-        kind's host rows) that `host_predict` / `host_predict_many` run for a batch of ``rows``
-        targets, or None where they run on torch (large batches, no numba): a hybrid then
-        predicts and refines in one compiled call (`ikml.solvers.pipeline.Pipeline`)."""
-        if self.module is None or rows > _COMPILED_MAX_ROWS:
+        kind's host rows), or None without numba or the activation's compiled form: a hybrid
+        then predicts, ranks and refines in one compiled call (`ikml.solvers.pipeline.Pipeline`)
+        at every batch size. (On its own, `host_predict_many` runs large batches on torch; inside
+        the refiner's call the row-by-row forward pass beat that plus a separate ranking pass
+        at 100, 10^3 and 10^4 targets: 9.1 vs 13.5, 8.7 vs 10.3, 4.5 vs 4.9 µs per target.)"""
+        if self.module is None:
             return None
         return self._compiled_net()
 

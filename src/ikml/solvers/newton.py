@@ -198,12 +198,13 @@ class LeastSquaresRefiner(IterativeSolver):
             return super().run(call)
         return self._run_kernel(call, plan)
 
-    def run_seeded(self, call: Call, stage) -> Outcome | None:
+    def run_seeded(self, call: Call, stage, key: str | None = None) -> Outcome | None:
         """`run` from the seeds a compiled predictor stage (`ikml.solvers.predictor.SeedNet`)
         hands on, with the prediction and ranking inside the same compiled call
         (`ikml.kernels.newton.solve_seeded`): the result `run` would give on those seeds, bit
         for bit, without the Python between the stages. None where that needs `run` (the torch
-        loop, float32 iterations, a history or callback)."""
+        loop, float32 iterations, a history or callback). ``key``: the name of its time in the
+        outcome (default: this solver's)."""
         problem = call.problem
         if self.dtype is not torch.float64 or problem.history or self.callback is not None:
             return None
@@ -217,18 +218,19 @@ class LeastSquaresRefiner(IterativeSolver):
             return None
         start = time.perf_counter()
         code, pre, post, limits, axis, joints, retries, fparams, _ = plan
-        rows = call.batch_size * max(stage.hand_on, self.n_seeds or 1)
         deadline_s = math.inf if self.max_time_ms is None else _compiled_solve()[1](
             self.max_time_ms)
+        b = call.batch_size
         out = _compiled_seeded()(
             stage.x, stage.net, stage.n_use, stage.hand_on, stage.q_bounds, stage.rank_weight,
             code, call.np_targets(), axis, pre, post, limits, joints, self.max_iters, retries,
-            fparams, call.draw(), kernels.threads_for(rows, self.threads), deadline_s,
-            self.seeds_per_round or 0, self.seed_round_iters or 0,
+            fparams, call.draw(), 1 if b == 1 else kernels.threads_for(b * stage.hand_on,
+                                                                     self.threads),
+            deadline_s, self.seeds_per_round or 0, self.seed_round_iters or 0,
         )  # fmt: skip
         rot = None if code == 0 else out["rot_rad"]  # KIND_CODES["position"]
         return Outcome(out["q"], out["err_m"], rot, out["success"], out["iterations"],
-                       {self.name: time.perf_counter() - start})  # fmt: skip
+                       {key or self.name: time.perf_counter() - start})  # fmt: skip
 
     # -------------------------------------------------------------- the compiled backend
     def _kernel_plan(self, problem: IKProblem) -> tuple:

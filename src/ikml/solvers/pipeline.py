@@ -79,11 +79,10 @@ class Pipeline(SolverBase):
         if self._fused:
             # one compiled call where both stages can: the result of the loop below, without
             # the Python between the stages (most of a one-target hybrid's time)
-            start = time.perf_counter()
             seeds = self.stages[0].kernel_seeds(call)
-            out = None if seeds is None else self.stages[1].run_seeded(call, seeds)
+            out = None if seeds is None else self.stages[1].run_seeded(call, seeds, self._fused_key)
             if out is not None:
-                return out._replace(times_s={self._fused_key: time.perf_counter() - start})
+                return out
         pending = call.seeds  # given seeds, until a stage that uses seeds has taken them
         best: Outcome | None = None
         handoff = None  # (B, S, n) what the previous stage hands on

@@ -181,8 +181,9 @@ class PredictorSolver(SolverBase):
         """What a refiner needs to run this stage inside its own compiled call
         (`ikml.solvers.newton.LeastSquaresRefiner.run_seeded`): the predictor's compiled net and
         the candidate rule, or None where `run` must (a tensor or seeded call, jitter, a
-        predictor without a compiled net for this batch). Raises what `run` raises for a
-        predictor that does not fit the problem."""
+        predictor without a compiled net). Raises what `run` raises for a predictor that does
+        not fit the problem. Up to 64 targets the result is `run`'s bit for bit; above, `run`
+        predicts on torch, whose float32 sums round differently (seeds equal to ~1e-6 rad)."""
         if not call.host or call.seeds is not None:
             return None
         problem = call.problem
@@ -193,7 +194,7 @@ class PredictorSolver(SolverBase):
         if inputs == "position" and problem.kind != "position":
             return None
         kernel_net = getattr(predictor, "kernel_net", None)
-        net = None if kernel_net is None else kernel_net(call.batch_size)
+        net = None if kernel_net is None else kernel_net()
         if net is None:
             return None
         bounds = self._q_bounds

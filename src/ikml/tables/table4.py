@@ -12,6 +12,9 @@
   by `ikml.scoring.pose_errors` (the one error function). Pose predictors (``inputs = pose``) meet
   the poses of the same reachable joint vectors and add the geodesic rotation error
   (``rot_fitness_deg`` mean, ``_p50``, ``_p95`` [deg]); position predictors leave those empty.
+  A net with several heads (``hypotheses`` > 1) is scored on the head with the lowest FK error
+  per target (`best_head`), the one its predictor solver ranks first, not on head 0 alone
+  (winner-takes-all heads each cover some of the targets).
 
 Units: errors are computed in metres and reported in millimetres (the ``*_mm`` keys), as the
 columns of ``table4.csv`` (`TABLE4_COLUMNS`, written by ``ikml.train``).
@@ -27,7 +30,14 @@ from torch import Tensor
 from ikml.robot import Robot
 from ikml.scoring import pose_errors
 
-__all__ = ["TABLE4_COLUMNS", "fitness_mm", "fitness_targets", "regression_metrics", "wrap_to_pi"]
+__all__ = [
+    "TABLE4_COLUMNS",
+    "best_head",
+    "fitness_mm",
+    "fitness_targets",
+    "regression_metrics",
+    "wrap_to_pi",
+]
 
 #: the columns of ``outputs/table4.csv``, one row per (robot, model label)
 TABLE4_COLUMNS = [
@@ -96,6 +106,17 @@ def fitness_targets(robot: Robot, n: int, seed: int, inputs: str = "position") -
     gen = torch.Generator().manual_seed(int(seed))
     q = robot.sample_q(int(n), generator=gen, dtype=torch.float64)
     return robot.fk_pose(q) if inputs == "pose" else robot.fk(q)
+
+
+def best_head(robot: Robot, heads: Tensor, targets: Tensor, rot_weight: float = 0.5) -> Tensor:
+    """Per target, the head of heads (B, M, n) [rad] (clamped into the limits) with the lowest
+    FK error, position [m] + rot_weight x rotation [rad] for poses: (B, n) float64."""
+    b, m, n = heads.shape
+    q = robot.clamp(heads.to(torch.float64).reshape(b * m, n))
+    err_m, rot_rad = pose_errors(robot, q, targets.to(q).repeat_interleave(m, dim=0))
+    score = err_m if rot_rad is None else err_m + rot_weight * rot_rad
+    pick = score.reshape(b, m).argmin(dim=1)
+    return q.reshape(b, m, n)[torch.arange(b), pick]
 
 
 def fitness_mm(robot: Robot, q_pred: Tensor, targets: Tensor) -> dict[str, float]:

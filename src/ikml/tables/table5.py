@@ -9,7 +9,12 @@ Definitions (the paper names the columns but not all formulas; ours are these):
 
 - ``iterations``: mean iterations per target (summed over pipeline stages and restarts).
 - ``best_fitness_mm`` / ``worst_fitness_mm``: min / max final position error over all targets.
-- ``best_time_s`` / ``worst_time_s``: min / max per-target wall time (per-target mode).
+- ``best_time_s`` / ``worst_time_s``: min / max per-target wall time (per-target mode);
+  ``time_s_p50`` / ``time_s_p99`` its median and 99th percentile. Every time is the whole
+  call's, a hybrid's predictor included (batch mode: the call's time / B).
+- ``train_time_s``: the training time of the method's learned predictors (from their
+  checkpoints' ``meta.json``; summed over a hybrid's predictor stages; empty for methods
+  without one).
 - ``avg_fitness_mm``: mean final error over the *successful* targets (the paper's "average
   fitness"; it reports values far below its 1 mm threshold, so failures cannot be included).
 - ``weighted_fitness_mm``: the geometric mean of the error over the successful targets (floored
@@ -65,6 +70,8 @@ TABLE5_COLUMNS = [
     "worst_fitness_mm",
     "best_time_s",
     "worst_time_s",
+    "time_s_p50",
+    "time_s_p99",
     "avg_fitness_mm",
     "weighted_fitness_mm",
     "sd_mm",
@@ -92,6 +99,7 @@ TABLE5_COLUMNS = [
     "silent_flips",
     "max_step_rad",
     "step_rad_max",
+    "train_time_s",
 ]
 
 
@@ -141,6 +149,8 @@ def table5_row(
         "worst_fitness_mm": float(err.max()),
         "best_time_s": float(t.min()),
         "worst_time_s": float(t.max()),
+        "time_s_p50": float(t.median()),
+        "time_s_p99": float(torch.quantile(t, 0.99)),
         "avg_fitness_mm": float(err[ok].mean()) if n_ok else nan,
         "weighted_fitness_mm": float(err[ok].clamp_min(1e-16).log().mean().exp()) if n_ok else nan,
         "sd_mm": float(err.std(unbiased=False)),
