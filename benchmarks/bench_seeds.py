@@ -47,7 +47,7 @@ CASES = {
         "robot": [],
         "kind": "position",
         "models": [
-            ("ffnn_fk", ["model.loss=refined", "model.hidden=[128,128,128]", "model.max_epochs=5"]),
+            ("ffnn_fk", ["model.loss=refined", "model.hidden=[64,64]", "model.max_epochs=5"]),
             ("tree", []),
         ],
         "hybrids": {"nnfknr": {}, "dtnr": {}, "dtlm": {}},

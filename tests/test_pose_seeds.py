@@ -8,6 +8,7 @@ import csv
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -110,6 +111,37 @@ def test_knn_pose_returns_the_rows_of_their_own_poses_and_nearest_first(iiwa7):
     assert bool((dist.diff(dim=1) >= -1e-9).all())
     with pytest.raises(ValueError, match=r"\(B, 4, 4\) poses"):
         model.predict(own[:, :3, 3])
+
+
+@pytest.mark.parametrize("normalize", [False, True])
+def test_knn_pose_host_rows_give_the_tensor_paths_neighbours(iiwa7, normalize):
+    """host_predict_many on pose rows (the predictor solver's host path): the neighbours of
+    predict_many, for every row layout; a tree on poses gives its one prediction."""
+    from sklearn.tree import DecisionTreeRegressor
+
+    data = _uniform_data(iiwa7, 3000, 4)
+    model = SklearnPredictor(KNeighborsRegressor(n_neighbors=3), name="knn_pose",
+                             normalize_inputs=normalize, inputs="pose",
+                             rot_scale_m=0.2)  # fmt: skip
+    model.fit(data, robot=iiwa7)
+    poses = _poses(iiwa7, 40, 5)
+    want = model.predict_many(poses, 6).numpy()
+    for rows in (poses.numpy(), poses[:, :3].numpy(), poses[:, :3].reshape(40, 12).numpy()):
+        np.testing.assert_array_equal(model.host_predict_many(rows, 6), want)
+    assert model.host_predict_many(poses.numpy()).shape == (40, 3, 7)  # n_neighbors
+    with pytest.raises(ValueError, match=r"\(B, 3, 4\) pose rows"):
+        model.host_predict_many(np.zeros((2, 3)))
+    # the solver's host path hands on the same rows, ranked
+    stage = PredictorSolver(model, name="knn_pose", n_samples=6, hand_on=6)
+    cands = stage.solve(IKProblem(iiwa7, poses)).candidates.numpy()
+    lo, hi = iiwa7.limit_bounds(np.float64)
+    np.testing.assert_array_equal(np.sort(cands, axis=1), np.sort(np.clip(want, lo, hi), axis=1))
+    tree = SklearnPredictor(DecisionTreeRegressor(max_depth=6), name="t", inputs="pose")
+    tree.fit(data, robot=iiwa7)
+    np.testing.assert_array_equal(tree.host_predict_many(poses.numpy(), 1)[:, 0],
+                                  tree.predict(poses).numpy())  # fmt: skip
+    with pytest.raises(ValueError, match="one prediction"):
+        tree.host_predict_many(poses.numpy(), 2)
 
 
 def test_approximate_search_stays_within_its_bound(iiwa7):

@@ -123,7 +123,6 @@ def deadline_after(max_time_ms: float | None) -> float:
 
 
 def solve_seeded(
-    x: np.ndarray,
     net,
     n_use: int,
     hand_on: int,
@@ -146,11 +145,11 @@ def solve_seeded(
     group_iters: int = 0,
 ) -> dict[str, np.ndarray]:
     """A net's hypotheses refined in one compiled call: `solve_batch` from the seeds that
-    predicting rows x (B, C) float64 with ``net`` (`ikml.kernels.mlp.MLP`, n_heads * n
-    outputs), clamping its first ``n_use`` heads into ``q_bounds`` (2, n) [lo, hi] and ranking
-    them (`ikml.kernels.chain.rank_candidates` with ``rank_weight``; not for n_use = 1) would give,
-    the best ``hand_on`` per target handed on. float64 throughout; no history. Returns what
-    `solve_batch` returns (history None)."""
+    predicting the target rows (the net's input columns index them) with ``net``
+    (`ikml.kernels.mlp.MLP`, n_heads * n outputs), clamping its first ``n_use`` heads into
+    ``q_bounds`` (2, n) [lo, hi] and ranking them (`ikml.kernels.chain.rank_candidates` with
+    ``rank_weight``; not for n_use = 1) would give, the best ``hand_on`` per target handed on.
+    float64 throughout; no history. Returns what `solve_batch` returns (history None)."""
     b, n = targets.shape[0], post.shape[0]
     q_out = np.empty((b, n))
     f_out = np.empty((2, b))
@@ -158,7 +157,7 @@ def solve_seeded(
     success = np.empty(b, dtype=np.bool_)
     ints = np.array([kind, n_use, hand_on, max_iters, group, group_iters], dtype=np.int64)
     args = (
-        x, net.spec, net.norm, net.params, ints, q_bounds, float(rank_weight), targets,
+        targets, net.spec, net.norm, net.params, ints, q_bounds, float(rank_weight), targets,
         axis_local, pre, post, limits, refine, retries, fparams, np.uint64(rng_seed),
         float(deadline_s), q_out, f_out, i_out, success,
     )  # fmt: skip

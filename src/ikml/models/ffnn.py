@@ -280,13 +280,20 @@ class FFNNPredictor:
             return None
         return self._compiled_net()
 
-    def host_predict_many(self, x: np.ndarray) -> np.ndarray:
+    def host_predict_many(self, x: np.ndarray, k: int | None = None) -> np.ndarray:
         """Every head on numpy arrays, compiled (`ikml.kernels.mlp`): x float64, (B, 3)
         positions [m] for a position net, pose rows [R | p] (B, 3, 4) (or (B, 4, 4), or
-        (B, 12) flattened) for a pose net -> q (B, M, n) float64 [rad], unclamped, unranked.
-        The same features and normalisation as `predict_many` (equal to float32 precision):
-        small batches on the compiled net, larger ones on torch (its own thread count);
-        `predict_many` where numba or the activation's compiled form is missing."""
+        (B, 12) flattened) for a pose net -> q (B, M, n) float64 [rad] (the first k heads
+        (B, k, n) with k), unclamped, unranked. The same features and normalisation as
+        `predict_many` (equal to float32 precision): small batches on the compiled net,
+        larger ones on torch (its own thread count); `predict_many` where numba or the
+        activation's compiled form is missing."""
+        if k is not None:
+            k = option_int("k (hypotheses asked for)", k, 1, self.hypotheses)
+            return self._host_many(x)[:, :k]
+        return self._host_many(x)
+
+    def _host_many(self, x: np.ndarray) -> np.ndarray:
         if type(x) is not np.ndarray or x.ndim not in (2, 3):
             raise ValueError(f"host_predict_many takes a numpy array (B, ...), got {type(x)}")
         rows = x.reshape(x.shape[0], math.prod(x.shape[1:]))

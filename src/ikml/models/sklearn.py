@@ -428,6 +428,12 @@ class _Fast:
         return y * self.out_std + self.out_mean
 
 
+# host rows of each input kind: (B, 3) positions; (B, 12) or (B, 16) flattened pose rows
+_HOST_WIDTHS = {"position": (3,), "pose": (12, 16)}
+# pose rows [R | p] flattened: the position, then R's first two columns (`pose_features`)
+_POSE_COLS = [3, 7, 11, 0, 4, 8, 1, 5, 9]
+
+
 class SklearnPredictor:
     """Any scikit-learn regressor as a `Predictor`, with optional standardisation.
 
@@ -511,6 +517,40 @@ class SklearnPredictor:
         if self._fast is None:
             self._features(torch.from_numpy(x[:1]))  # the fitted check; builds the fast path
         return self._fast(x)
+
+    def host_predict_many(self, x: np.ndarray, k: int | None = None) -> np.ndarray:
+        """The k nearest training rows' joints (B, k, n) float64 [rad], nearest first, on numpy
+        arrays (the host form of `ikml.solvers.predictor.PredictorSolver`; other models give
+        their one prediction, k = 1): x float64 positions (B, 3) [m] for a position model,
+        pose rows [R | p] (B, 3, 4) (or (B, 4, 4), or (B, 12) flattened) for a pose model; k
+        defaults to the model's n_neighbors. The features of `predict_many`, without tensors
+        (those were most of a one-target query)."""
+        if type(x) is not np.ndarray or x.ndim not in (2, 3):
+            raise ValueError(f"host_predict_many takes a numpy array (B, ...), got {type(x)}")
+        rows = x.reshape(x.shape[0], -1)
+        if rows.shape[1] not in _HOST_WIDTHS[self.inputs]:
+            shapes = "(B, 3) positions" if self.inputs == "position" else "(B, 3, 4) pose rows"
+            raise ValueError(f"a {self.inputs} model takes {shapes}, got {x.shape}")
+        if self._fast is None:  # the fitted check; builds the fast path
+            dummy = torch.eye(4, dtype=torch.float64)[None]
+            self._features(dummy[:, :3, 3] if self.inputs == "position" else dummy)
+        if self.inputs == "pose":
+            feats = rows[:, _POSE_COLS]  # a copy: position, then the rotation's first columns
+            if self.rot_scale_m != 1.0:
+                feats[:, 3:] *= self.rot_scale_m
+        else:
+            feats = rows
+        if self._fast.neighbours is None:  # one prediction per target
+            if k not in (None, 1):
+                raise ValueError(
+                    f"predictor {self.name!r} ({type(self.estimator).__name__}) makes one "
+                    f"prediction per target, not k={k}; more candidates come from jitter "
+                    "(n_samples with jitter_rad > 0)"
+                )
+            return self._fast(feats)[:, None]
+        n_rows = self._fast.neighbours[1].shape[0]
+        k = int(self.estimator.n_neighbors) if k is None else option_int("k", k, 1, n_rows)
+        return self._fast.many(feats, k)
 
     def predict_many(self, targets: Tensor, k: int) -> Tensor:
         """targets -> the joints of the k nearest training rows (B, k, n) [rad], nearest first,

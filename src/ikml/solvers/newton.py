@@ -222,7 +222,7 @@ class LeastSquaresRefiner(IterativeSolver):
             self.max_time_ms)
         b = call.batch_size
         out = _compiled_seeded()(
-            stage.x, stage.net, stage.n_use, stage.hand_on, stage.q_bounds, stage.rank_weight,
+            stage.net, stage.n_use, stage.hand_on, stage.q_bounds, stage.rank_weight,
             code, call.np_targets(), axis, pre, post, limits, joints, self.max_iters, retries,
             fparams, call.draw(), 1 if b == 1 else kernels.threads_for(b * stage.hand_on,
                                                                      self.threads),

@@ -26,8 +26,7 @@ __all__ = ["PredictorSolver", "SeedNet"]
 class SeedNet(NamedTuple):
     """A predictor stage in compiled form (`PredictorSolver.kernel_seeds`)."""
 
-    x: np.ndarray  # (B, C) float64 host rows of the targets, the net's input
-    net: Any  # `ikml.kernels.mlp.MLP`, M heads of n joints
+    net: Any  # `ikml.kernels.mlp.MLP`, M heads of n joints, reading the targets' host rows
     n_use: int  # the first n_use heads are the candidates (ranked when > 1)
     hand_on: int  # the best hand_on of them seed the next stage
     q_bounds: np.ndarray  # (2, n) [lo, hi] [rad] the candidates' clamp
@@ -104,6 +103,7 @@ class PredictorSolver(SolverBase):
         self._check_value: tuple = ()
         self._check_problem: IKProblem | None = None
         self._q_bounds: tuple = (None, None)
+        self._seed_last: tuple = (None, None, None)
         self.name = str(name)
 
     @property
@@ -188,6 +188,9 @@ class PredictorSolver(SolverBase):
             return None
         problem = call.problem
         predictor, inputs, host, lo, hi = self._checked(problem)
+        last = self._seed_last  # (predictor, problem, SeedNet) of the last small call
+        if last[1] is problem and last[0] is predictor:
+            return last[2]
         own = self.n_samples > 1 and self.jitter_rad == 0.0
         if host is None or not (own or self.n_samples == 1):
             return None
@@ -200,8 +203,10 @@ class PredictorSolver(SolverBase):
         bounds = self._q_bounds
         if bounds[0] is not lo:  # the robot's cached bounds: stacked once per robot
             bounds = self._q_bounds = (lo, np.stack([lo, hi]))
-        return SeedNet(call.np_targets(), net, self.n_samples, self.hand_on, bounds[1],
-                       self.rot_weight)  # fmt: skip
+        seeds = SeedNet(net, self.n_samples, self.hand_on, bounds[1], self.rot_weight)
+        if problem.batch_size <= 8:  # kept alive by this: only small ones (IK's stand-ins)
+            self._seed_last = (predictor, problem, seeds)
+        return seeds
 
     def _checked(self, problem: IKProblem):
         """(predictor, its input kind, its host prediction or None), the predictor checked
@@ -231,16 +236,17 @@ class PredictorSolver(SolverBase):
     def _host_predict(predictor: Predictor, many: int | None):
         """The predictor's numpy prediction ``x -> q`` ((B, n), or (B, many, n)), or None where
         it has none (then the torch prediction runs). Predictors offer ``host_predict(x)``
-        (positions (B, 3) -> (B, n)) and ``host_predict_many(x)`` (positions (B, 3), or pose
-        rows (B, 3, 4) for a pose predictor -> all its M hypotheses (B, M, n))."""
+        (positions (B, 3) -> (B, n)) and ``host_predict_many(x, k)`` (positions (B, 3), or pose
+        rows (B, 3, 4) for a pose predictor -> its first k hypotheses (B, k, n): a net's heads,
+        a k-NN model's nearest rows)."""
         if many is None and input_kind(predictor) == "position":
             return getattr(predictor, "host_predict", None)
         fast = getattr(predictor, "host_predict_many", None)
         if fast is None:
             return None
         if many is None:
-            return lambda x: fast(x)[:, 0]
-        return lambda x: fast(x)[:, :many]
+            return lambda x: fast(x, 1)[:, 0]
+        return lambda x: fast(x, many)
 
     def _many(self, predictor: Predictor, x: Tensor) -> Tensor:
         """The predictor's n_samples hypotheses per target (B, S, n)."""
