@@ -18,4 +18,4 @@ stages:
     hand_on: 8            # every ranked head may seed LM ...
   "1":
     seeds_per_round: 1    # ... one at a time, best first
-    seed_round_iters: 6   # steps per head before the next one gets its turn
+    seed_round_iters: 4   # steps per head before the next one gets its turn

@@ -14,4 +14,4 @@ stages:
     hand_on: 8            # every candidate may seed LM ...
   "1":
     seeds_per_round: 1    # ... one at a time, best first
-    seed_round_iters: 6
+    seed_round_iters: 4
