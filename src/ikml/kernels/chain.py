@@ -862,6 +862,49 @@ def _affine(h, params, off, n_in, n_out, g):
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _affine4(h, params, off, n_in, n_out, g):
+    """`_affine` of four rows at once: g[r, :n_out] = W h[r, :n_in] + b for r < 4, h and g
+    (4, width).
+
+    A net's weights do not fit in L1 (3 x 128 hidden: 170 kB), so one row at a time streams
+    them from L2 per row; four rows share each load, two outputs per pass (8 sums)."""
+    bias = off + n_in * n_out
+    h0, h1, h2, h3 = h[0], h[1], h[2], h[3]
+    o = 0
+    while o + 2 <= n_out:
+        w0 = params[off + o * n_in : off + (o + 1) * n_in]
+        w1 = params[off + (o + 1) * n_in : off + (o + 2) * n_in]
+        a0 = a1 = a2 = a3 = b0 = b1 = b2 = b3 = np.float32(0.0)
+        for i in range(n_in):
+            u, v = w0[i], w1[i]
+            x0, x1, x2, x3 = h0[i], h1[i], h2[i], h3[i]
+            a0 += u * x0
+            a1 += u * x1
+            a2 += u * x2
+            a3 += u * x3
+            b0 += v * x0
+            b1 += v * x1
+            b2 += v * x2
+            b3 += v * x3
+        c0, c1 = params[bias + o], params[bias + o + 1]
+        g[0, o], g[1, o], g[2, o], g[3, o] = a0 + c0, a1 + c0, a2 + c0, a3 + c0
+        g[0, o + 1], g[1, o + 1], g[2, o + 1], g[3, o + 1] = b0 + c1, b1 + c1, b2 + c1, b3 + c1
+        o += 2
+    while o < n_out:
+        w0 = params[off + o * n_in : off + (o + 1) * n_in]
+        a0 = a1 = a2 = a3 = np.float32(0.0)
+        for i in range(n_in):
+            u = w0[i]
+            a0 += u * h0[i]
+            a1 += u * h1[i]
+            a2 += u * h2[i]
+            a3 += u * h3[i]
+        c0 = params[bias + o]
+        g[0, o], g[1, o], g[2, o], g[3, o] = a0 + c0, a1 + c0, a2 + c0, a3 + c0
+        o += 1
+
+
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _predict(x, spec, norm, params, out):
     """out (B, K) float64 = decode(net(encode(x[:, cols]))).
 
@@ -869,6 +912,8 @@ def _predict(x, spec, norm, params, out):
     then cols (D,), the columns of x that are the net's D = dims[0] inputs; norm (2 D + 2 K,)
     float64: input mean, input std, output mean, output std (K = dims[L]). Few arguments: each
     array argument costs a share of the call's fixed cost, which is much of a one-row call.
+    Rows go four at a time (`_affine4`), the last B mod 4 one at a time; the two sum in other
+    orders, so a row's outputs can differ in the last float32 bits with its place in a batch.
     """
     act, n_layers = spec[0], spec[1]
     dims = spec[2 : 3 + n_layers]
@@ -877,50 +922,60 @@ def _predict(x, spec, norm, params, out):
     width = 0
     for layer in range(n_layers + 1):
         width = max(width, _padded(dims[layer]))
-    h = np.zeros(width, dtype=np.float32)  # the padding stays 0: padded weight columns meet 0
-    g = np.zeros(width, dtype=np.float32)
+    h = np.zeros((4, width), dtype=np.float32)  # the padding stays 0: padded columns meet 0
+    g = np.zeros((4, width), dtype=np.float32)
     e = np.zeros(width, dtype=np.float32)  # SiLU: 2^f, and the bits of 2^k beside it
     k_bits = np.zeros(width, dtype=np.int32)
     k_pow = k_bits.view(np.float32)
     one = np.float32(1.0)
-    for b in range(x.shape[0]):
-        for d in range(d_in):
-            h[d] = np.float32((x[b, cols[d]] - norm[d]) / norm[d_in + d])
+    m0, s0_ = 2 * d_in, 2 * d_in + k_out
+    b = 0
+    while b < x.shape[0]:
+        rows = 4 if x.shape[0] - b >= 4 else 1
+        for r in range(rows):
+            for d in range(d_in):
+                h[r, d] = np.float32((x[b + r, cols[d]] - norm[d]) / norm[d_in + d])
         off = 0
         for layer in range(n_layers):
             n_in, n_out = _padded(dims[layer]), dims[layer + 1]
-            bias = off + n_in * n_out
-            _affine(h, params, off, n_in, n_out, g)
-            off = bias + n_out
+            if rows == 4:
+                _affine4(h, params, off, n_in, n_out, g)
+            else:
+                _affine(h[0], params, off, n_in, n_out, g[0])
+            off += n_in * n_out + n_out
             # the activation writes the next layer's input: one pass, and a branch per layer,
             # not per element
-            if layer == n_layers - 1:
-                for o in range(n_out):
-                    h[o] = g[o]
-            elif act == 0:
-                # s / (1 + exp(-s)) with exp(-s) = 2^k 2^f: numba's exp is a scalar libm call
-                # (without Intel's SVML) and was a third of the forward pass; these two loops
-                # vectorise. 2^f on [-1/2, 1/2] by Cephes' exp2f polynomial (~2e-7 relative)
-                for o in range(n_out):
-                    t = min(max(-g[o] * _LOG2E_F, np.float32(-126.0)), np.float32(126.0))
-                    kf = np.floor(t + np.float32(0.5))
-                    f = t - kf
-                    e[o] = one + f * (_E2_5 + f * (_E2_4 + f * (_E2_3 + f * (_E2_2 + f * (
-                        _E2_1 + f * _E2_0)))))  # fmt: skip
-                    k_bits[o] = (np.int32(kf) + np.int32(127)) << np.int32(23)
-                for o in range(n_out):
-                    h[o] = g[o] / (one + e[o] * k_pow[o])
-            elif act == 1:
-                for o in range(n_out):
-                    h[o] = max(g[o], np.float32(0.0))
-            else:
-                for o in range(n_out):
-                    h[o] = np.tanh(g[o])
-            for o in range(n_out, _padded(n_out)):  # a wider layer's values, met by 0 weights
-                h[o] = 0.0
-        m0, s0_ = 2 * d_in, 2 * d_in + k_out
-        for o in range(k_out):
-            out[b, o] = np.float64(h[o]) * norm[s0_ + o] + norm[m0 + o]
+            for r in range(rows):
+                hr, gr = h[r], g[r]
+                if layer == n_layers - 1:
+                    for o in range(n_out):
+                        hr[o] = gr[o]
+                elif act == 0:
+                    # s / (1 + exp(-s)) with exp(-s) = 2^k 2^f: numba's exp is a scalar libm
+                    # call (without Intel's SVML) and was a third of the forward pass; these
+                    # two loops vectorise. 2^f on [-1/2, 1/2] by Cephes' exp2f polynomial
+                    # (~2e-7 relative)
+                    for o in range(n_out):
+                        t = min(max(-gr[o] * _LOG2E_F, np.float32(-126.0)), np.float32(126.0))
+                        kf = np.floor(t + np.float32(0.5))
+                        f = t - kf
+                        e[o] = one + f * (_E2_5 + f * (_E2_4 + f * (_E2_3 + f * (_E2_2 + f * (
+                            _E2_1 + f * _E2_0)))))  # fmt: skip
+                        k_bits[o] = (np.int32(kf) + np.int32(127)) << np.int32(23)
+                    for o in range(n_out):
+                        hr[o] = gr[o] / (one + e[o] * k_pow[o])
+                elif act == 1:
+                    for o in range(n_out):
+                        hr[o] = max(gr[o], np.float32(0.0))
+                else:
+                    for o in range(n_out):
+                        hr[o] = np.tanh(gr[o])
+                for o in range(n_out, _padded(n_out)):  # a wider layer's values, met by 0s
+                    hr[o] = 0.0
+        for r in range(rows):
+            for o in range(k_out):
+                out[b + r, o] = np.float64(h[r, o]) * norm[s0_ + o] + norm[m0 + o]
+        b += rows
 
 
 @njit(cache=True, nogil=True)
