@@ -142,26 +142,61 @@ def _single_latencies_us(ik, targets: np.ndarray) -> np.ndarray:
     return out * 1e6
 
 
+def _interleaved_latencies_us(iks: dict, targets: np.ndarray, rounds: int) -> dict:
+    """One `ikml.IK` call per target and method, the methods taking turns on each target (and
+    in a rotating order), over ``rounds`` passes: a machine whose speed drifts by tens of
+    percent within minutes then slows every method alike, and the ratios stay true."""
+    for ik in iks.values():
+        ik(targets[:1])  # warm: compiled kernels loaded, checkpoint read
+    names = list(iks)
+    out = {k: np.empty(rounds * targets.shape[0]) for k in names}
+    n = 0
+    for _ in range(rounds):
+        for i in range(targets.shape[0]):
+            one = targets[i : i + 1]
+            shift = n % len(names)
+            for k in names[shift:] + names[:shift]:
+                ik = iks[k]
+                start = time.perf_counter()
+                ik(one, seed=i)
+                out[k][n] = time.perf_counter() - start
+            n += 1
+    return {k: v * 1e6 for k, v in out.items()}
+
+
 def measure_case(name: str, case: dict, args, load: str) -> list[dict]:
     robot = _robot(case)
     methods = {"lm": {}, **case.get("hybrids", POSE_HYBRIDS)}
     batch = _targets(robot, case["kind"], args.batch, args.seed)
     single = batch[: args.n_single]
-    rows = []
+    iks = {}
     for label, options in methods.items():
-        method = label.split()[0]
         try:
-            ik = ikml.IK(method, robot=robot, tol_mm=TOL_MM, rot_tol_deg=ROT_TOL_DEG, **options)
+            ik = ikml.IK(label.split()[0], robot=robot, tol_mm=TOL_MM, rot_tol_deg=ROT_TOL_DEG,
+                         **options)  # fmt: skip
             ik(batch[:64])
         except ValueError as exc:  # no checkpoint for this arm
             print(f"  skip {label} on {name}: {str(exc)[:100]}")
             continue
+        iks[label] = ik
+    # each hybrid takes turns with lm on every target: drift cancels, and a pair's caches hold
+    # little else (interleaving every method at once evicts each one's data, a net's 170 kB
+    # of weights and a k-NN model's 100 MB of rows, between its calls)
+    lats, pair_lm = {}, {}
+    for label in iks:
+        if label != "lm" or len(iks) == 1:
+            pair = _interleaved_latencies_us({"lm": iks["lm"], label: iks[label]}, single,
+                                             args.single_rounds)  # fmt: skip
+            lats[label], pair_lm[label] = pair[label], pair["lm"]
+            lats.setdefault("lm", pair["lm"])
+    rows = []
+    for label, ik in iks.items():
         best_s, out = math.inf, None
         for _ in range(args.repeats):
             start = time.perf_counter()
             out = ik(batch, seed=1)
             best_s = min(best_s, time.perf_counter() - start)
-        lat = _single_latencies_us(ik, single)
+        lat = lats[label]
         row = {
             "case": name, "method": label, "load": load, "n": int(batch.shape[0]),
             "success_rate": float(out.success.mean()),
@@ -170,7 +205,9 @@ def measure_case(name: str, case: dict, args, load: str) -> list[dict]:
             "single_us_p50": float(np.percentile(lat, 50)),
             "single_us_p99": float(np.percentile(lat, 99)),
             "single_us_max": float(lat.max()),
-            "train_time_s": None if method == "lm" else _train_time_s(
+            "lm_in_pair_us_p50": float(np.percentile(pair_lm.get(label, lat), 50)),
+            "lm_in_pair_us_p99": float(np.percentile(pair_lm.get(label, lat), 99)),
+            "train_time_s": None if label == "lm" else _train_time_s(
                 args.ckpt_root, robot.name, label),
         }  # fmt: skip
         rows.append(row)
@@ -304,8 +341,9 @@ def _ratios(rows: list[dict]) -> None:
         if base is None or r["method"] == "lm":
             continue
         r["iterations_x_fewer"] = base["mean_iterations"] / max(r["mean_iterations"], 1e-9)
-        r["p50_vs_lm"] = r["single_us_p50"] / base["single_us_p50"]
-        r["p99_vs_lm"] = r["single_us_p99"] / base["single_us_p99"]
+        # against lm timed in turns with this method, target by target
+        r["p50_vs_lm"] = r["single_us_p50"] / r["lm_in_pair_us_p50"]
+        r["p99_vs_lm"] = r["single_us_p99"] / r["lm_in_pair_us_p99"]
         r["throughput_vs_lm"] = base["batch_us_per_target"] / r["batch_us_per_target"]
 
 
@@ -319,6 +357,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help=quick)
     parser.add_argument("--batch", type=int, default=1000, help="targets per case")
     parser.add_argument("--n-single", type=int, default=300, help="targets timed one by one")
+    parser.add_argument("--single-rounds", type=int, default=3, help="passes over them")
     parser.add_argument("--protocol-max", type=int, default=2000, help="largest protocol batch")
     parser.add_argument("--stop-mm", type=float, default=1e-3, help="protocol: solve to [mm]")
     parser.add_argument("--stop-rad", type=float, default=1e-5, help="protocol: solve to [rad]")
@@ -361,16 +400,17 @@ def main() -> None:
     _ratios(rows)
 
     head = (f"{'case':15s} {'method':24s} {'load':5s} {'success':>8s} {'iters':>6s} "
-            f"{'it x':>5s} {'batch us':>9s} {'thr x':>6s} {'p50 us':>8s} {'p99 us':>8s} "
-            f"{'max us':>9s} {'train s':>8s}")  # fmt: skip
+            f"{'it x':>5s} {'batch us':>9s} {'thr x':>6s} {'p50 us':>8s} {'p50 x':>6s} "
+            f"{'p99 us':>8s} {'p99 x':>6s} {'max us':>9s} {'train s':>8s}")  # fmt: skip
     print("\n" + head + "\n" + "-" * len(head))
     for r in rows:
-        train_s = r["train_time_s"]
+        train_s = math.nan if r["train_time_s"] is None else r["train_time_s"]
         print(f"{r['case']:15s} {r['method']:24s} {r['load']:5s} {r['success_rate']:>8.4f} "
               f"{r['mean_iterations']:>6.2f} {r.get('iterations_x_fewer', math.nan):>5.2f} "
               f"{r['batch_us_per_target']:>9.1f} {r.get('throughput_vs_lm', math.nan):>6.2f} "
-              f"{r['single_us_p50']:>8.1f} {r['single_us_p99']:>8.1f} {r['single_us_max']:>9.1f} "
-              f"{math.nan if train_s is None else train_s:>8.0f}")  # fmt: skip
+              f"{r['single_us_p50']:>8.1f} {r.get('p50_vs_lm', math.nan):>6.2f} "
+              f"{r['single_us_p99']:>8.1f} {r.get('p99_vs_lm', math.nan):>6.2f} "
+              f"{r['single_us_max']:>9.1f} {train_s:>8.0f}")  # fmt: skip
     print(
         "\ncuRobo/PyRoki protocol (Panda, panda_hand_tcp, < 5 mm and < 0.05 rad); published "
         "2000-pose times: " + ", ".join(f"{k} {v} ms" for k, v in PUBLISHED_2000_MS.items())
@@ -391,6 +431,7 @@ def main() -> None:
         f"to {args.stop_mm} mm and {args.stop_rad} rad",
         "published_2000_ms": PUBLISHED_2000_MS,
         "note": "it x: lm iterations over the method's; thr x: batched throughput over lm's; "
+        "p50 x / p99 x: single-target latency over lm's, the two timed in turns per target; "
         "single: one ikml.IK call per target, predictor included",
     }
     out = Path(args.out)
