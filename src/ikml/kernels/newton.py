@@ -99,10 +99,20 @@ def solve_batch(
         fparams, np.uint64(rng_seed), index_offset, float(deadline_s), q_out, f_out, i_out,
         success, hist,
     )  # fmt: skip
+    _run(_solve_range, b, args, n_threads)
+    return _result(q_out, f_out, i_out, success,
+                   hist[: int(i_out[1].max())] if history and b else None)  # fmt: skip
+
+
+def _run(kernel, b: int, args: tuple, n_threads: int) -> None:
+    """``kernel(lo, hi, *args)`` over targets 0..b-1: serial, or in chunks on threads."""
     if n_threads <= 1:
-        _solve_range(0, b, *args)
+        kernel(0, b, *args)
     else:
-        run_chunks(lambda lo, hi: _solve_range(lo, hi, *args), b, n_threads)
+        run_chunks(lambda lo, hi: kernel(lo, hi, *args), b, n_threads)
+
+
+def _result(q_out, f_out, i_out, success, history) -> dict[str, np.ndarray]:
     return {
         "q": q_out,
         "err_m": f_out[0],
@@ -110,7 +120,7 @@ def solve_batch(
         "success": success,
         "iterations": i_out[0],
         "evaluations": i_out[1],
-        "history": hist[: int(i_out[1].max())] if history and b else None,
+        "history": history,
     }
 
 
@@ -161,16 +171,5 @@ def solve_seeded(
         axis_local, pre, post, limits, refine, retries, fparams, np.uint64(rng_seed),
         float(deadline_s), q_out, f_out, i_out, success,
     )  # fmt: skip
-    if n_threads <= 1:
-        _seeded_range(0, b, *args)
-    else:
-        run_chunks(lambda lo, hi: _seeded_range(lo, hi, *args), b, n_threads)
-    return {
-        "q": q_out,
-        "err_m": f_out[0],
-        "rot_rad": f_out[1],
-        "success": success,
-        "iterations": i_out[0],
-        "evaluations": i_out[1],
-        "history": None,
-    }
+    _run(_seeded_range, b, args, n_threads)
+    return _result(q_out, f_out, i_out, success, None)
