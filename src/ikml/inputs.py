@@ -105,31 +105,26 @@ def check_targets(t: Tensor | np.ndarray) -> float:
     else:
         host = t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
         arr = t.detach().numpy() if host else None
-    if host and arr.ndim == 3 and arr.dtype == np.float64 and kernels.available():
+    if host and arr.ndim == 3 and kernels.available():
         from ikml.kernels.chain import pose_rows_check  # numba loads on first use
 
+        # one compiled pass: a one-pose solve spent a third of its time here in Python
         ok, *devs = pose_rows_check(arr, MAX_ABS_POSITION_M)
         if ok and max(devs) <= POSE_TOL:
-            return devs[1]
+            return float(devs[1])
         # else the checks below name what is wrong
-    few = host and b <= 8  # a one-target solve costs microseconds: plain floats for a few rows
+    # a one-target solve costs microseconds: plain floats for a few rows of positions
+    few = host and b <= 8 and t.ndim == 2
     rows = arr.tolist() if few else None
     if few and b == 1 and t.shape[1] == 3:  # one position: the latency-bound case
         ((x, y, z),) = rows
         ok = (-MAX_ABS_POSITION_M <= x <= MAX_ABS_POSITION_M
               and -MAX_ABS_POSITION_M <= y <= MAX_ABS_POSITION_M
               and -MAX_ABS_POSITION_M <= z <= MAX_ABS_POSITION_M)  # fmt: skip
-    elif few and t.ndim == 2:
+    elif few:
         # NaN fails both comparisons, and infinities the bound
         ok = all(-MAX_ABS_POSITION_M <= v <= MAX_ABS_POSITION_M for r in rows for v in r[:3])
         ok = ok and all(math.isfinite(v) for r in rows for v in r[3:])
-    elif few:
-        flat = [v for row in rows for v in row[0] + row[1] + row[2]]
-        pos = [[r[0][3], r[1][3], r[2][3]] for r in rows]
-        ok = all(math.isfinite(v) for v in flat) and all(
-            abs(v) <= MAX_ABS_POSITION_M for p in pos for v in p
-        )
-        ok = ok and all(math.isfinite(v) for r in rows for v in r[3])
     else:
         # one numpy pass on the CPU: NaN fails the bound too
         ok = (
@@ -153,12 +148,7 @@ def check_targets(t: Tensor | np.ndarray) -> float:
             )
     if t.ndim == 2:
         return 0.0
-    if few:
-        per_row = [_rigidity_of(row) for row in rows]
-        if max(max(d) for d in per_row) <= POSE_TOL:
-            return max(d[1] for d in per_row)
-        devs = tuple(np.asarray(d) for d in zip(*per_row))
-    elif host:
+    if host:
         # entries batch last, m[4 i + j] = T[:, i, j] (16, B)
         m = np.ascontiguousarray(arr.astype(np.float64, copy=False).reshape(b, 16).T)
         devs = _rigidity_deviations(m, np.maximum)
@@ -185,22 +175,6 @@ def check_targets(t: Tensor | np.ndarray) -> float:
 def _positions(x):
     """(B, 3) the position columns of targets of any kind (numpy or torch)."""
     return x[:, :3, 3] if x.ndim == 3 else x[:, :3]
-
-
-def _rigidity_of(pose: list) -> tuple[float, float, float]:
-    """`_rigidity_deviations` of one 4x4 pose given as nested lists."""
-    (a, b, c, _), (d, e, f, _), (g, h, i, _), bottom = pose
-    dots = (
-        a * a + d * d + g * g - 1.0,
-        b * b + e * e + h * h - 1.0,
-        c * c + f * f + i * i - 1.0,
-        a * b + d * e + g * h,
-        a * c + d * f + g * i,
-        b * c + e * f + h * i,
-    )
-    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-    worst_bottom = max(abs(bottom[0]), abs(bottom[1]), abs(bottom[2]), abs(bottom[3] - 1.0))
-    return worst_bottom, max(abs(x) for x in dots), abs(det - 1.0)
 
 
 def _rigidity_deviations(m, maximum) -> tuple:

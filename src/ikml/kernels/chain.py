@@ -457,17 +457,16 @@ def _wrap(x, lo, hi):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _solve_range(
-    lo_b, hi_b, kind, targets, axis_local, seeds, n_draw, group, group_iters, pre, post,
-    limits, refine,
-    max_iters, retries, fparams, rng_seed, index_offset, deadline_s,
+    lo_b, hi_b, kind, targets, axis_local, seeds, seeds_row0, n_draw, group, group_iters, pre,
+    post, limits, refine, max_iters, retries, fparams, rng_seed, index_offset, deadline_s,
     q_out, f_out, i_out, success_out, hist,
 ):  # fmt: skip
     """Solve targets lo_b..hi_b-1 into the output arrays (see `solve_batch`): q_out (B, n),
     f_out (2, B) [err_m, rot_rad], i_out (2, B) [steps, evaluations], success_out (B,).
 
-    Given seeds (S > 0) run ``group`` at a time (0: all S at once), in order, one round each
-    of at most ``group_iters`` steps (<= 0: max_iters) while the target is unsolved, before the
-    restart rounds.
+    Given seeds (S > 0; target b's are row b - seeds_row0 of ``seeds``) run ``group`` at a time
+    (0: all S at once), in order, one round each of at most ``group_iters`` steps (<= 0:
+    max_iters) while the target is unsolved, before the restart rounds.
 
     Past ``deadline_s`` (`monotonic_s`; inf: none) a target stops at its best so far, and the
     targets after it only evaluate their first seeds: every target has a true answer."""
@@ -527,7 +526,7 @@ def _solve_range(
             for s in range(n_seeds):
                 for j in range(n):
                     if given:
-                        work[s, j] = seeds[b, s0 + s, j]
+                        work[s, j] = seeds[b - seeds_row0, s0 + s, j]
                     elif rnd == 0 or _moves(refine, j):
                         work[s, j] = limits[j, 0] + _uniform(state) * (limits[j, 1] - limits[j, 0])
                     else:
@@ -724,9 +723,9 @@ def clamp_checked(q, lo_tol, hi_tol, lo, hi):
 @njit(cache=True, nogil=True)
 def pose_rows_check(t, bound):
     """Poses t (B, 4, 4): (ok, worst |bottom row - [0 0 0 1]|, worst |RᵀR - I|, worst
-    |det R - 1|), ok = every entry finite and every position within ±bound [m]. The arithmetic
-    of `ikml.inputs.check_targets` for a few rows, in one compiled pass (a one-pose solve
-    spent a third of its time checking its target in Python)."""
+    |det R - 1|), ok = every entry finite and every position within ±bound [m]: the pose
+    check of `ikml.inputs.check_targets` (which names the bad rows when it fails) in one
+    compiled pass."""
     ok = True
     w_bottom = 0.0
     w_ortho = 0.0
@@ -760,10 +759,11 @@ def pose_rows_check(t, bound):
 
 # ------------------------------------------------------------------ ranking candidates
 @njit(cache=True, nogil=True)
-def _rank_range(lo, hi, kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, weight,
-                out, err_m, rot_rad, ok):  # fmt: skip
+def _rank_range(lo, hi, row0, kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol,
+                weight, out, err_m, rot_rad, ok):  # fmt: skip
     """For targets lo..hi: their K candidates q (B, K, n) clamped into the limits and sorted
-    (stable) by the ranking rule, converged first, then the lower err + weight * rot."""
+    (stable) by the ranking rule, converged first, then the lower err + weight * rot. Target
+    b's rows of q and of the outputs are b - row0 (a chunk's own scratch)."""
     k, n = q.shape[1], q.shape[2]
     t = np.empty((3, 4), dtype=q.dtype)
     cand = np.empty((k, n), dtype=q.dtype)
@@ -775,7 +775,7 @@ def _rank_range(lo, hi, kind, q, targets, axis_local, pre, post, limits, tol_m, 
     for b in range(lo, hi):
         for j in range(k):
             for c in range(n):
-                cand[j, c] = min(max(q[b, j, c], limits[c, 0]), limits[c, 1])
+                cand[j, c] = min(max(q[b - row0, j, c], limits[c, 0]), limits[c, 1])
             chain_pose(cand[j], pre, post, t)
             e[j], r[j] = target_errors(kind, t, targets[b], axis_local)
             good[j] = e[j] < tol_m and (kind == KIND_POS or r[j] < rot_tol)
@@ -791,8 +791,8 @@ def _rank_range(lo, hi, kind, q, targets, axis_local, pre, post, limits, tol_m, 
         for j in range(k):
             s = idx[j]
             for c in range(n):
-                out[b, j, c] = cand[s, c]
-            err_m[b, j], rot_rad[b, j], ok[b, j] = e[s], r[s], good[s]
+                out[b - row0, j, c] = cand[s, c]
+            err_m[b - row0, j], rot_rad[b - row0, j], ok[b - row0, j] = e[s], r[s], good[s]
 
 
 def rank_candidates(kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, weight,
@@ -809,9 +809,9 @@ def rank_candidates(kind, q, targets, axis_local, pre, post, limits, tol_m, rot_
     args = (kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, float(weight), out,
             err_m, rot_rad, ok)  # fmt: skip
     if n_threads <= 1:
-        _rank_range(0, b, *args)
+        _rank_range(0, b, 0, *args)
     else:
-        run_chunks(lambda lo, hi: _rank_range(lo, hi, *args), b, n_threads)
+        run_chunks(lambda lo, hi: _rank_range(lo, hi, 0, *args), b, n_threads)
     return out, err_m, rot_rad, ok
 
 
@@ -1004,28 +1004,29 @@ def _seeded_range(
     group, group_iters = ints[4], ints[5]
     n = post.shape[0]
     nb = hi_b - lo_b
+    # the chunk's own scratch, its row i target lo_b + i
     heads = np.empty((nb, spec[2 + spec[1]]))
-    cands = np.empty((hi_b, n_use, n))  # rows below lo_b unused: `_rank_range` indexes by b
-    ranked = np.empty((hi_b, n_use, n))
-    rank_f = np.empty((2, hi_b, n_use))
-    rank_ok = np.empty((hi_b, n_use), dtype=np.bool_)
-    seeds = np.empty((hi_b, hand_on, n))
+    cands = np.empty((nb, n_use, n))
+    ranked = np.empty((nb, n_use, n))
+    rank_f = np.empty((2, nb, n_use))
+    rank_ok = np.empty((nb, n_use), dtype=np.bool_)
+    seeds = np.empty((nb, hand_on, n))
     _predict(x[lo_b:hi_b], spec, norm, params, heads)
-    for b in range(lo_b, hi_b):
+    for i in range(nb):
         for h in range(n_use):
             for j in range(n):
-                cands[b, h, j] = min(max(heads[b - lo_b, h * n + j], q_bounds[0, j]),
-                                     q_bounds[1, j])  # fmt: skip
+                cands[i, h, j] = min(max(heads[i, h * n + j], q_bounds[0, j]), q_bounds[1, j])
     src = cands
     if n_use > 1:
-        _rank_range(lo_b, hi_b, kind, cands, targets, axis_local, pre, post, limits, fparams[0],
-                    fparams[1], rank_weight, ranked, rank_f[0], rank_f[1], rank_ok)  # fmt: skip
+        _rank_range(lo_b, hi_b, lo_b, kind, cands, targets, axis_local, pre, post, limits,
+                    fparams[0], fparams[1], rank_weight, ranked, rank_f[0], rank_f[1],
+                    rank_ok)  # fmt: skip
         src = ranked
-    for b in range(lo_b, hi_b):
+    for i in range(nb):
         for h in range(hand_on):
             for j in range(n):
-                seeds[b, h, j] = src[b, h, j]
+                seeds[i, h, j] = src[i, h, j]
     hist = np.empty((0, 0), dtype=q_out.dtype)
-    _solve_range(lo_b, hi_b, kind, targets, axis_local, seeds, 0, group, group_iters, pre,
-                 post, limits, refine, max_iters, retries, fparams, rng_seed, 0, deadline_s,
+    _solve_range(lo_b, hi_b, kind, targets, axis_local, seeds, lo_b, 0, group, group_iters,
+                 pre, post, limits, refine, max_iters, retries, fparams, rng_seed, 0, deadline_s,
                  q_out, f_out, i_out, success_out, hist)  # fmt: skip

@@ -94,8 +94,8 @@ def solve_batch(
     else:
         hist = _NO_HISTORY[0] if dt == np.float64 else _NO_HISTORY[1]
     args = (
-        kind, targets, axis_local, seeds, n_draw, int(group), int(group_iters), pre,
-        post, limits, refine, max_iters, retries,
+        kind, targets, axis_local, seeds, 0, n_draw, int(group), int(group_iters),
+        pre, post, limits, refine, max_iters, retries,
         fparams, np.uint64(rng_seed), index_offset, float(deadline_s), q_out, f_out, i_out,
         success, hist,
     )  # fmt: skip

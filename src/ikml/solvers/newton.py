@@ -185,14 +185,7 @@ class LeastSquaresRefiner(IterativeSolver):
         run the restart rounds on the targets still unsolved: on the compiled kernel where
         `backend_for` picks it and the call is on the host, else the torch loop."""
         problem = call.problem
-        if not call.host:
-            plan = None
-        elif problem is self._last[0]:  # the same problem as the last call (`ikml.IK`'s)
-            plan = self._last[1]
-        else:
-            plan = self._kernel_plan(problem)
-            if problem.batch_size <= 8:  # kept alive by this: only small ones (IK's stand-ins)
-                self._last = (problem, plan)
+        plan = self._host_plan(problem) if call.host else None
         if not plan:
             self._joints(problem.robot)
             return super().run(call)
@@ -208,12 +201,7 @@ class LeastSquaresRefiner(IterativeSolver):
         problem = call.problem
         if self.dtype is not torch.float64 or problem.history or self.callback is not None:
             return None
-        if problem is self._last[0]:
-            plan = self._last[1]
-        else:
-            plan = self._kernel_plan(problem)
-            if problem.batch_size <= 8:
-                self._last = (problem, plan)
+        plan = self._host_plan(problem)
         if not plan:
             return None
         start = time.perf_counter()
@@ -233,6 +221,16 @@ class LeastSquaresRefiner(IterativeSolver):
                        {key or self.name: time.perf_counter() - start})  # fmt: skip
 
     # -------------------------------------------------------------- the compiled backend
+    def _host_plan(self, problem: IKProblem) -> tuple:
+        """`_kernel_plan`, kept for the last small problem (`ikml.IK`'s stand-in, the same
+        object every call) without even the key lookup."""
+        if problem is self._last[0]:
+            return self._last[1]
+        plan = self._kernel_plan(problem)
+        if problem.batch_size <= 8:  # kept alive by this: only small ones (IK's stand-ins)
+            self._last = (problem, plan)
+        return plan
+
     def _kernel_plan(self, problem: IKProblem) -> tuple:
         """What a kernel call for problems like ``problem`` needs (its robot, target kind,
         tolerances, tool axis), cached: a one-target solve costs microseconds, and building
