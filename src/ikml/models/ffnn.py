@@ -274,8 +274,9 @@ class FFNNPredictor:
         kind's host rows), or None without numba or the activation's compiled form: a hybrid
         then predicts, ranks and refines in one compiled call (`ikml.solvers.pipeline.Pipeline`)
         at every batch size. (On its own, `host_predict_many` runs large batches on torch; inside
-        the refiner's call the row-by-row forward pass beat that plus a separate ranking pass
-        at 100, 10^3 and 10^4 targets: 9.1 vs 13.5, 8.7 vs 10.3, 4.5 vs 4.9 µs per target.)"""
+        the refiner's call the compiled forward pass beat that plus a separate ranking pass at
+        100 and 10^3 targets and matched it at 10^4: 7.4 vs 8.0, 4.3 vs 5.2, 4.0 vs 4.0 µs per
+        target, Panda poses.)"""
         if self.module is None:
             return None
         return self._compiled_net()
