@@ -24,7 +24,7 @@ batch:
   chunk_size: 65536    # rows per chunk: bounds memory, and the work lost to a kill
   seed: 0              # chunk i's solver generator (and sampler) is seeded from (seed, i)
   tol_mm: 1.0
-  rot_tol_deg: 1.0     # pose targets only
+  rot_tol_deg: 0.5729577951308232  # 0.01 rad (ikml.problem.DEFAULT_ROT_TOL_DEG); pose targets only
   device: auto         # cuda when available, else cpu
   overwrite: false     # true: discard a previous run in DIR instead of resuming it
   keep_chunks: false   # true: keep DIR/chunks/*.npz after assembling

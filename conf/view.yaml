@@ -21,7 +21,7 @@ view:
   full_pose: false       # true: the gizmo rotates too and the solver gets (1, 4, 4) poses
   warm_start: true       # seed each solve with the previous solution (smooth dragging)
   tol_mm: 1.0
-  rot_tol_deg: 1.0
+  rot_tol_deg: 0.5729577951308232  # 0.01 rad (ikml.problem.DEFAULT_ROT_TOL_DEG): full-pose targets
   target: null           # initial target [x, y, z] [m]; null: the flange at a bent home pose
   seed: 0                # solver generator: the same target always gets the same answer
   n_workspace_points: 10000   # FK of uniform joint vectors: the workspace cloud

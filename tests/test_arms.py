@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
+import logging
 import math
 import xml.etree.ElementTree as ET
 
@@ -98,7 +99,7 @@ def _panda_cfg() -> dict:
 
 
 @needs_robots
-def test_joints_past_the_end_link_are_ignored_and_prismatic_ones_before_it_refused():
+def test_joints_past_the_end_link_are_ignored_and_a_finger_in_the_chain_flagged(caplog):
     hand = load_robot({**_panda_cfg(), "end_link": "panda_hand"})
     assert hand.dof == 7  # the two prismatic fingers hang off the hand
     flange = load_robot("panda")
@@ -109,8 +110,18 @@ def test_joints_past_the_end_link_are_ignored_and_prismatic_ones_before_it_refus
          [math.sin(-math.pi / 4), math.cos(-math.pi / 4), 0.0],
          [0.0, 0.0, 1.0]], dtype=torch.float64)  # fmt: skip
     torch.testing.assert_close(hand.fk_pose(q)[:, :3, :3], flange.fk_pose(q)[:, :3, :3] @ rz)
-    with pytest.raises(ValueError, match=r"prismatic.*revolute joints only"):
-        load_robot({**_panda_cfg(), "end_link": "panda_leftfinger"})
+    # a chain to a finger takes its prismatic joint, and says how to leave it out or hold it
+    held = load_robot(
+        {**_panda_cfg(), "end_link": "panda_leftfinger", "name": "panda_finger",
+         "fixed_joints": {"panda_finger_joint1": 0.02}}
+    )  # fmt: skip
+    assert held.dof == 7 and not caplog.text
+    with caplog.at_level(logging.WARNING, logger="ikml.robot.build"):
+        finger = load_robot({**_panda_cfg(), "end_link": "panda_leftfinger", "name": "finger"})
+    assert "'panda_finger_joint1'" in caplog.text and "robot.end_link=panda_hand" in caplog.text
+    assert finger.dof == 8 and bool(finger.is_prismatic[7])  # the finger is a variable [m]
+    q8 = torch.cat([q, torch.full((8, 1), 0.02, dtype=torch.float64)], dim=1)
+    torch.testing.assert_close(finger.fk_pose(q8), held.fk_pose(q), atol=1e-12, rtol=0)
 
 
 @needs_robots

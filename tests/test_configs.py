@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import needs_robots
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
@@ -20,6 +21,8 @@ from ikml.robot import Robot, load_robot
 
 CONF = conf_dir()
 URDF = Path(__file__).parent / "data" / "arm7.urdf"
+#: the arm robot=package_urdf builds in these tests (example-robot-data, the [robots] extra)
+PACKAGE_URDF = "ur_description/urdf/ur5_robot.urdf"
 # groups a primary config does not list in its defaults, added with `+group=option` to this one
 FALLBACK_PRIMARY = "solve"
 # launcher presets extend plugins of the cluster extra; tests/test_distributed.py composes them
@@ -116,6 +119,10 @@ def test_group_option_composes(group, option, tmp_path):
     overrides = [*_base_overrides(primary, tmp_path), f"{prefix}{group}={option}"]
     if group == "robot" and option == "urdf":
         overrides += [f"robot.path={URDF}", "robot.end_link=tool"]
+    if group == "robot" and option == "package_urdf":
+        overrides += [
+            f"robot.urdf={PACKAGE_URDF}", "robot.end_link=tool0", "robot.root_link=base_link"
+        ]
     cfg = _compose(primary, overrides, hydra_cfg=group == "hydra")
     resolved = _resolve(cfg)
     tuning_solver = OmegaConf.select(cfg, "tuning.solver")
@@ -137,7 +144,9 @@ def test_group_option_composes(group, option, tmp_path):
             if "ikml[robots]" not in str(exc):
                 raise
             pytest.skip(f"robot {option}: {exc}")
-        assert robot.name == option and robot.dof in (6, 7)
+        # package_urdf's name is derived: the URDF's robot name, root link and end link
+        expected = "ur5-base_link-tool0" if option == "package_urdf" else option
+        assert robot.name == expected and robot.dof in (6, 7)
 
 
 def test_urdf_robot_config_instantiates(tmp_path):
@@ -146,7 +155,44 @@ def test_urdf_robot_config_instantiates(tmp_path):
         [f"paths.output_dir={tmp_path}", "robot=urdf", f"robot.path={URDF}", "robot.end_link=tool"],
     )
     robot = load_robot(cfg.robot)
-    assert robot.dof == 7
+    assert robot.dof == 7 and robot.name == "arm7-base-tool"  # name null: derived
+    held = _compose(
+        "generate",
+        [f"paths.output_dir={tmp_path}", "robot=urdf", f"robot.path={URDF}", "robot.end_link=tool",
+         "robot.root_link=l1", "robot.fixed_joints={j3: 0.25}", "robot.name=arm7_held"],
+    )  # fmt: skip
+    robot = load_robot(held.robot)
+    assert robot.dof == 5 and robot.name == "arm7_held"
+    assert robot.source["fixed_joints"] == {"j3": 0.25}
+
+
+def test_urdf_config_name_is_derived_before_the_stages_use_it(tmp_path):
+    from ikml.robot import robot_config_name
+
+    base = [f"paths.output_dir={tmp_path}", "robot=urdf"]
+    cfg = _compose("train", [*base, f"robot.path={URDF}", "robot.end_link=l7"])
+    assert cfg.robot.name is None
+    assert robot_config_name(cfg) == "arm7-base-l7"
+    # written into the config: the checkpoint folder interpolates it
+    assert cfg.robot.name == "arm7-base-l7" and "/arm7-base-l7/" in str(cfg.save_dir)
+    assert load_robot(cfg.robot).name == "arm7-base-l7"
+    with pytest.raises(ValueError, match=r"robot\.path .*robot\.end_link"):
+        robot_config_name(_compose("train", base))
+    named = _compose("train", [*base, f"robot.path={URDF}", "robot.end_link=l7", "robot.name=a7"])
+    assert robot_config_name(named) == "a7"
+
+
+@needs_robots
+def test_package_urdf_config_takes_any_file_of_the_package(tmp_path):
+    cfg = _compose(
+        "generate",
+        [f"paths.output_dir={tmp_path}", "robot=package_urdf",
+         "robot.urdf=pr2_description/urdf/pr2.urdf", "robot.root_link=torso_lift_link",
+         "robot.end_link=r_gripper_tool_frame"],
+    )  # fmt: skip
+    robot = load_robot(cfg.robot)
+    assert robot.name == "pr2-torso_lift_link-r_gripper_tool_frame" and robot.dof == 7
+    assert robot.source["urdf"] == "pr2_description/urdf/pr2.urdf"
 
 
 def test_generate_sampler_instantiates(tmp_path):

@@ -21,7 +21,7 @@ LAYERS = [
      "ikml.tables.table5", "ikml.solvers.timing"),
     ("ikml.inputs", "ikml.config", "ikml.cli", "ikml.targets", "ikml.viz", "ikml.objectives"),
     ("ikml.scoring",),  # the one error function
-    ("ikml.problem", "ikml.tables.table4"),
+    ("ikml.problem", "ikml.frames", "ikml.tables.table4"),
     ("ikml.models", "ikml.data"),  # learned predictors and their datasets
     ("ikml.solvers",),
     ("ikml.api",),

@@ -278,7 +278,8 @@ def test_clamp_and_within_limits(iiwa7):
 # ----------------------------------------------------------------------------- URDF
 def test_urdf_robot_matches_its_pk_chain():
     robot = from_urdf(URDF, "tool")
-    assert robot.dof == 7 and robot.name == "arm7"
+    # the default name: the URDF's robot name, root and end link (ikml.robot.urdf)
+    assert robot.dof == 7 and robot.name == "arm7-base-tool"
     np.testing.assert_allclose(robot.limits[:, 1].numpy(), [2.9, 2.0, 2.9, 2.0, 2.9, 2.0, 3.0])
     for n in (20, 900):
         q = _q(robot, n, seed=n)

@@ -16,7 +16,7 @@ sampler_of:          # the sampler class of each target kind
 seed: 0              # the targets: the same for every method
 solve_seed: 1        # random seeds / populations of the solver (per target: solve_seed + i)
 tol_mm: 1.0
-rot_tol_deg: 0.5729  # pose and axis targets: success also needs the rotation error below 0.01 rad
+rot_tol_deg: 0.5729577951308232  # 0.01 rad (ikml.problem.DEFAULT_ROT_TOL_DEG): pose and axis targets need it too
 batch: false         # false: each target solved and timed alone (the paper); true: one batched solve
 warmup: 1            # untimed solves before timing (first-call overheads)
 reference_check: true  # count targets a strong LM cannot reach (unreachable for every method)

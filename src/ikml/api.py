@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -19,13 +20,26 @@ from torch import Tensor
 
 from ikml.cache import KeyedCache
 from ikml.config import build
-from ikml.inputs import as_real_array, check_device, check_seed
-from ikml.problem import IKProblem
+from ikml.frames import (
+    Framing,
+    check_pose_on_low_dof,
+    check_transform,
+    frame,
+    limit_margins,
+    margin_robot,
+    pose_fit,
+    tool_mismatch,
+    tool_tolerances,
+)
+from ikml.inputs import as_real_array, check_device, check_seed, check_seeds, prepare_targets
+from ikml.models.base import RobotMismatchError
+from ikml.options import option_float
+from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
 from ikml.registry import available_methods, available_robots, check_name, conf_dir, method_group
 from ikml.result import IKResult
 from ikml.robot import Robot, load_robot
 from ikml.solvers.objective import with_objective
-from ikml.solvers.protocol import Solver
+from ikml.solvers.protocol import Solver, check_q_current
 
 __all__ = ["available_methods", "clear_cache", "get_solver", "solve"]
 
@@ -126,8 +140,8 @@ def solve(
     robot: str | Robot | Mapping = "iiwa7",
     seeds: Tensor | np.ndarray | None = None,
     seed: int = 0,
-    tol_mm: float = 1.0,
-    rot_tol_deg: float = 1.0,
+    tol_mm: float = DEFAULT_TOL_MM,
+    rot_tol_deg: float = DEFAULT_ROT_TOL_DEG,
     device: torch.device | str | None = None,
     *,
     objective: str | None = None,
@@ -137,6 +151,11 @@ def solve(
     joint_weights: Any = None,
     n_hypotheses: int | None = None,
     min_distance_rad: float | None = None,
+    base_pose: Tensor | np.ndarray | None = None,
+    tool_offset: Tensor | np.ndarray | None = None,
+    limit_margin_rad: float | None = None,
+    limit_margin_m: float | None = None,
+    pose_on_low_dof: str = "warn",
     **overrides: Any,
 ) -> IKResult:
     """Solve IK for a batch of targets.
@@ -148,7 +167,8 @@ def solve(
         robot: a robot config name, a robot config mapping or a `Robot`.
         seeds: optional (B, n) or (B, S, n) initial joint vectors [rad].
         seed: seeds the random generator (random restarts, populations).
-        tol_mm: success threshold on position error [mm]; rot_tol_deg on orientation [deg].
+        tol_mm: success threshold on position error [mm]; rot_tol_deg on orientation [deg]
+            (defaults 1 mm and 0.01 rad: `ikml.problem.DEFAULT_TOL_MM`, ``DEFAULT_ROT_TOL_DEG``).
         device: where to solve: ``"cpu"``, ``"cuda[:i]"``, ``"auto"`` or a ``torch.device``
             (default: where `targets` are).
         objective: ``"speed"`` (the first solution, the default), ``"closest"`` to
@@ -160,6 +180,19 @@ def solve(
         n_solutions: up to this many distinct solutions per target in
             ``IKResult.candidates`` (B, K, n), NaN rows where fewer were found (distinct =
             farther apart than ``min_distance_rad``, max over joints).
+        base_pose: (4, 4) or (B, 4, 4) [m] the pose of the robot's base in the world frame
+            the targets are given in (one for all, or one per target); q is unchanged, and so
+            are the errors (`ikml.frames`).
+        tool_offset: (4, 4) [m] a tool frame in the flange frame: the targets are the tool's.
+            Pose targets are solved as flange poses (any method); position and axis targets on
+            ``robot.with_tool(tool_offset)`` (methods without a learned predictor only).
+        limit_margin_rad: keep every revolute joint this far [rad] inside its limits (>= 0;
+            ``limit_margin_m`` [m] for prismatic joints): the solve runs within the shrunk
+            limits, and the result reports ``limit_margin_rad`` / ``limit_margin_m`` (B,), each
+            solution's distance to the original limits. None (default): neither happens; 0.0:
+            the margins are reported, the limits kept.
+        pose_on_low_dof: a full pose (B, 4, 4) on an arm of fewer than 6 joints: ``"warn"``
+            (once per robot), ``"error"`` (ValueError) or ``"ignore"``.
         **overrides: options of the method's config, e.g. ``max_iters=50``.
 
     Returns:
@@ -167,16 +200,83 @@ def solve(
     """
     robot_obj, name = _robot(robot)
     seed = check_seed(seed)
+    check_pose_on_low_dof(pose_on_low_dof)
     dev = None if device is None else check_device(device)
     targets_t = _as_tensor(targets, "targets", dev)
-    problem = IKProblem(robot_obj, targets_t, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
+    framed = not (base_pose is None and tool_offset is None and limit_margin_rad is None
+                  and limit_margin_m is None)  # fmt: skip
+    if framed:
+        # the world and tool frames and the shrunk limits: nothing of it runs unless asked
+        checked = prepare_targets(targets_t)
+        tool = None if tool_offset is None else check_transform(tool_offset, "tool_offset")
+        framing = frame(
+            margin_robot(robot_obj, limit_margin_rad, limit_margin_m), checked,
+            None if base_pose is None else check_transform(base_pose, "base_pose", len(checked)),
+            tool, margins=limit_margin_rad is not None or limit_margin_m is not None,
+        )  # fmt: skip
+        tols = (tol_mm, rot_tol_deg)
+        if framing.rescore:  # the flange's, tighter: the tool within the caller's
+            tols = tool_tolerances(
+                option_float("tol_mm", tol_mm, 0.0, low_open=True),
+                option_float("rot_tol_deg", rot_tol_deg, 0.0, low_open=True),
+                tool,
+            )  # fmt: skip
+        problem = IKProblem(framing.robot, framing.targets, tol_mm=tols[0], rot_tol_deg=tols[1])
+    else:
+        problem = IKProblem(robot_obj, targets_t, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
+    if problem.kind == "pose" and robot_obj.dof < 6:
+        pose_fit(robot_obj, pose_on_low_dof)
     seeds_t = None if seeds is None else _as_tensor(seeds, "seeds", targets_t.device)
+    q_now = None if q_current is None else _as_tensor(q_current, "q_current", targets_t.device)
     solver = with_objective(
         get_solver(method, robot=name, **overrides), objective, n_solutions, q_ref=q_ref,
         joint_weights=joint_weights, n_hypotheses=n_hypotheses, min_distance_rad=min_distance_rad,
     )  # fmt: skip
     generator = torch.Generator(device=targets_t.device).manual_seed(seed)
-    if q_current is None:
-        return solver.solve(problem, seeds_t, generator=generator)
-    q_now = _as_tensor(q_current, "q_current", targets_t.device)
-    return solver.solve(problem, seeds_t, generator=generator, q_current=q_now)
+    if not framed:
+        if q_now is None:
+            return solver.solve(problem, seeds_t, generator=generator)
+        return solver.solve(problem, seeds_t, generator=generator, q_current=q_now)
+    return _solve_framed(solver, problem, framing, robot_obj, seeds_t, q_now, generator, method,
+                         tol_mm, rot_tol_deg)  # fmt: skip
+
+
+def _solve_framed(
+    solver: Solver,
+    problem: IKProblem,
+    framing: Framing,
+    robot: Robot,
+    seeds: Tensor | None,
+    q_current: Tensor | None,
+    generator: torch.Generator,
+    method: str,
+    tol_mm: float,
+    rot_tol_deg: float,
+) -> IKResult:
+    """`solve` of a `Framing`: seeds and q_current checked against the robot's own limits and
+    clamped into the solve's, the tool's pose errors re-scored (to the caller's tolerances
+    ``tol_mm``, ``rot_tol_deg``), the margins reported."""
+    if framing.robot is not robot:
+        # seeds may lie in the margin (the arm's current joints near a limit): checked against
+        # the limits the caller knows, then clamped into the shrunk ones, never refused there
+        own = IKProblem(robot, problem.targets, problem.tol_mm, problem.rot_tol_deg)
+        if seeds is not None:
+            seeds = framing.robot.clamp(check_seeds(own, seeds))
+        if q_current is not None:
+            q_current = framing.robot.clamp(check_q_current(own, q_current))
+    kw = {} if q_current is None else {"q_current": q_current}
+    try:
+        res = solver.solve(problem, seeds, generator=generator, **kw)
+    except RobotMismatchError as exc:
+        if not framing.tool_solved:
+            raise
+        raise tool_mismatch(exc, framing, f"method {method!r}") from exc
+    if framing.rescore:
+        tool = IKProblem(framing.tool_robot, framing.tool_targets, tol_mm, rot_tol_deg)
+        scored = tool.result(res.q)
+        res = replace(res, err_mm=scored.err_mm, rot_err_deg=scored.rot_err_deg,
+                      success=scored.success)  # fmt: skip
+    if framing.margins:
+        m_rad, m_m = limit_margins(robot, res.q)
+        res = replace(res, limit_margin_rad=m_rad, limit_margin_m=m_m)
+    return res

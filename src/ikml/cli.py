@@ -46,12 +46,13 @@ def stage_options(cfg: Any, stage: str, flags: Iterable[str] = ()) -> Any:
     """The checks a method stage's ``validate`` starts with: exactly one method (``hybrid=``
     or ``solver=``), a valid robot name, the ``<stage>`` node a mapping whose ``flags`` are
     true or false. Returns that node; a ValueError names what is wrong."""
-    from omegaconf import DictConfig, OmegaConf
+    from omegaconf import DictConfig
 
     from ikml.method import pick_method
+    from ikml.robot import robot_config_name
 
     pick_method(cfg, stage)
-    check_name(OmegaConf.select(cfg, "robot.name"), "robot")
+    check_name(robot_config_name(cfg), "robot")  # a URDF config's null name: derived
     node = cfg.get(stage)
     if not isinstance(node, DictConfig):
         raise ValueError(f"{stage} must be a mapping of options, got {node!r}")

@@ -45,9 +45,9 @@ from ikml.files import atomic_path, upsert_csv, write_json_atomic
 from ikml.inputs import check_device
 from ikml.method import pick_method
 from ikml.objectives import OBJECTIVES, manipulability
-from ikml.problem import IKProblem
+from ikml.problem import DEFAULT_ROT_TOL_DEG, IKProblem
 from ikml.registry import available_methods, check_name, conf_dir
-from ikml.robot import Robot
+from ikml.robot import Robot, robot_config_name
 from ikml.solvers import LevenbergMarquardt, Solver
 from ikml.solvers.objective import with_objective
 from ikml.tables.table5 import (
@@ -76,7 +76,7 @@ def _device(name: object) -> torch.device:
 def validate(cfg: DictConfig) -> None:
     """Every eval option this stage reads, checked before anything runs (ValueError names it)."""
     pick_method(cfg, "eval")
-    check_name(OmegaConf.select(cfg, "robot.name"), "robot")
+    check_name(robot_config_name(cfg), "robot")  # a URDF config's null name: derived
     get_int(cfg, "eval.n_targets", 1)
     get_int(cfg, "eval.seed", 0)
     get_int(cfg, "eval.solve_seed", 0)
@@ -210,7 +210,9 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def reference_solve(robot: Robot, targets: torch.Tensor, tol_mm: float, rot_tol_deg: float = 1.0):
+def reference_solve(
+    robot: Robot, targets: torch.Tensor, tol_mm: float, rot_tol_deg: float = DEFAULT_ROT_TOL_DEG
+):
     """A strong LM (50 iterations, 1 + 16 + 64 + 256 seeds) on the targets: its `IKResult`.
     The targets it does not solve are treated as outside the reachable set."""
     strong = LevenbergMarquardt(name="reference", max_iters=50, retries=[16, 64, 256])
@@ -220,7 +222,7 @@ def reference_solve(robot: Robot, targets: torch.Tensor, tol_mm: float, rot_tol_
 
 
 def reference_reachable(
-    robot: Robot, targets: torch.Tensor, tol_mm: float, rot_tol_deg: float = 1.0
+    robot: Robot, targets: torch.Tensor, tol_mm: float, rot_tol_deg: float = DEFAULT_ROT_TOL_DEG
 ) -> torch.Tensor:
     """(B,) bool: the targets `reference_solve` solves."""
     return reference_solve(robot, targets, tol_mm, rot_tol_deg).success
@@ -538,7 +540,7 @@ def _evaluate_paths(cfg, group: str, node: DictConfig, robot: Robot, device):
     q = q.detach().double().cpu()
     problem = IKProblem(robot, flat.to(device), tol_mm=ecfg.tol_mm, rot_tol_deg=ecfg.rot_tol_deg)
     scored = problem.result(q.reshape(-1, n).to(device))
-    step = (q[:, 1:] - q[:, :-1]).abs().amax(dim=2)  # (P, T - 1), measured on the answer
+    step = robot.joint_delta(q[:, 1:], q[:, :-1]).abs().amax(dim=2)  # (P, T - 1), the answer
     success = scored.success.cpu().reshape(n_paths, n_way)
     row = {
         "method": name,

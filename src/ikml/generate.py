@@ -14,12 +14,13 @@ from typing import Any
 
 import hydra
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from ikml import cli
 from ikml.config import build, get_int
 from ikml.files import write_json_atomic
 from ikml.registry import check_name, conf_dir
+from ikml.robot import robot_config_name
 
 __all__ = ["format_summary", "generate", "main", "validate"]
 
@@ -30,7 +31,7 @@ def validate(cfg: DictConfig) -> None:
     """The options this stage reads, checked before anything runs (ValueError names it)."""
     from ikml.data import data_spec
 
-    check_name(OmegaConf.select(cfg, "robot.name"), "robot")
+    check_name(robot_config_name(cfg), "robot")  # a URDF config's null name: derived
     data_spec(cfg.data)
     get_int(cfg, "n_figure_points", 1)
     get_int(cfg, "seed", 0)

@@ -59,6 +59,6 @@ def objective_values(
         return -manipulability(robot, q.reshape(b * s, n)).reshape(b, s)
     if objective not in ("closest", "posture"):
         raise ValueError(f"objective must be one of {list(OBJECTIVES)}, got {objective!r}")
-    diff = q - reference[:, None, :]
+    diff = robot.joint_delta(q, reference[:, None, :])  # continuous joints: the short way
     sq = diff * diff
     return (sq if weights is None else sq * weights).sum(-1)

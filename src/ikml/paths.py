@@ -25,7 +25,7 @@ from torch import Tensor
 from ikml.api import _as_tensor, _robot, get_solver
 from ikml.inputs import check_seed
 from ikml.options import option_float, option_int
-from ikml.problem import IKProblem
+from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
 from ikml.robot import Robot
 from ikml.solvers.objective import ObjectiveSolver
 from ikml.solvers.protocol import Solver, check_q_current
@@ -67,8 +67,8 @@ def solve_path(
     method: str | Solver = "lm",
     robot: str | Robot | Mapping = "iiwa7",
     max_step_rad: float = 0.3,
-    tol_mm: float = 1.0,
-    rot_tol_deg: float = 1.0,
+    tol_mm: float = DEFAULT_TOL_MM,
+    rot_tol_deg: float = DEFAULT_ROT_TOL_DEG,
     seed: int = 0,
     retry_hypotheses: int = 8,
     branches: int = 4,
@@ -142,7 +142,7 @@ def solve_path(
             # a path without a k-th branch starts from q0 again (it ties with the q0 run)
             start_k = torch.where(torch.isnan(cand), q_start[idx], cand)
             runs.append(_walk(problem_at, idx, start_k, n_way, max_step_rad, warm, wide, gen))
-        chosen = _pick(runs, q_start[idx], max_step_rad)
+        chosen = _pick(runs, q_start[idx], max_step_rad, robot_obj)
         for i, part in enumerate(chosen):
             if part is not None:
                 best[i][idx] = part
@@ -166,14 +166,15 @@ def _walk(problem_at, rows: Tensor, q_start: Tensor, n_way: int, max_step_rad: f
         res = warm.solve(problem, generator=gen, q_current=prev)
         q, ok, err = res.q.double(), res.success, res.err_mm.double()
         rot = None if res.rot_err_deg is None else res.rot_err_deg.double()
-        bad = ~ok | ((q - prev).abs().amax(dim=1) > max_step_rad)
+        robot = problem.robot
+        bad = ~ok | (robot.joint_delta(q, prev).abs().amax(dim=1) > max_step_rad)
         if bool(bad.any()):
             idx = bad.nonzero()[:, 0]
             again = wide.solve(problem_at(k, rows[idx]), generator=gen, q_current=prev[idx])
             # the second try replaces the first where it is better: solved, then the smaller step
             q2, ok2 = again.q.double(), again.success
-            step1 = (q[idx] - prev[idx]).abs().amax(dim=1)
-            step2 = (q2 - prev[idx]).abs().amax(dim=1)
+            step1 = robot.joint_delta(q[idx], prev[idx]).abs().amax(dim=1)
+            step2 = robot.joint_delta(q2, prev[idx]).abs().amax(dim=1)
             take = (ok2 & ~ok[idx]) | ((ok2 == ok[idx]) & (step2 < step1))
             pick = idx[take]
             q[pick], ok[pick], err[pick] = q2[take], ok2[take], again.err_mm.double()[take]
@@ -186,19 +187,21 @@ def _walk(problem_at, rows: Tensor, q_start: Tensor, n_way: int, max_step_rad: f
         # a failed waypoint does not move the warm start: the next one starts where the arm is
         prev = torch.where(ok[:, None], q, prev)
     q_all = torch.stack(qs, dim=1)
-    steps = (q_all[:, 1:] - q_all[:, :-1]).abs().amax(dim=2)
+    steps = problem.robot.joint_delta(q_all[:, 1:], q_all[:, :-1]).abs().amax(dim=2)
     rot_all = None if rots[0] is None else torch.stack(rots, dim=1)
     return q_all, torch.stack(oks, dim=1), torch.stack(errs, dim=1), rot_all, steps
 
 
-def _pick(runs: list, q_start: Tensor, max_step_rad: float):
+def _pick(runs: list, q_start: Tensor, max_step_rad: float, robot: Robot):
     """Per path, the run with the fewest failed waypoints and flips; among equals the one whose
     first waypoint is nearest q0 (the first run, q0's own, wins ties)."""
     if len(runs) == 1:
         return runs[0]
     cost = torch.stack([(~ok).sum(1) + (step > max_step_rad).sum(1)
                         for (_, ok, _, _, step) in runs]).double()  # (R, P)  # fmt: skip
-    near = torch.stack([((q[:, 0] - q_start) ** 2).sum(1) for (q, *_) in runs])  # (R, P)
+    near = torch.stack(
+        [(robot.joint_delta(q[:, 0], q_start) ** 2).sum(1) for (q, *_) in runs]
+    )  # (R, P)
     # whole steps of cost first; the distance (below 1e3 rad^2 for any arm) breaks ties
     which = (cost * 1e6 + near).argmin(dim=0)  # (P,)
     rows = torch.arange(q_start.shape[0])

@@ -20,9 +20,16 @@ from ikml.result import IKResult
 from ikml.robot import Robot
 from ikml.scoring import Z_AXIS, pose_errors
 
-__all__ = ["DEFAULT_ROT_WEIGHT", "IKProblem"]
+__all__ = ["DEFAULT_ROT_TOL_DEG", "DEFAULT_ROT_WEIGHT", "DEFAULT_TOL_MM", "IKProblem"]
 
 Array = np.ndarray | Tensor  # the ranking rule takes either
+
+#: the default success thresholds, one for every entry point (`ikml.solve`, `ikml.IK`,
+#: `IKProblem`, `ikml.solve_path`, the viewer) and the stages' configs (``conf/batch.yaml``,
+#: ``conf/view.yaml``, ``conf/eval/default.yaml``, held to these by the tests): 1 mm, the paper's,
+#: and 0.01 rad of orientation (0.5729577951308232 deg)
+DEFAULT_TOL_MM = 1.0
+DEFAULT_ROT_TOL_DEG = math.degrees(0.01)
 
 #: metres of score per radian of orientation error: how every solver ranks pose candidates that
 #: meet the tolerances equally (1 rad ~ 0.5 m, so 1 deg ~ 9 mm)
@@ -44,9 +51,10 @@ class IKProblem:
             scale); a zero one is refused. Poses must be rigid transforms (see `POSE_TOL`);
             float64 ones not rigid to rounding are replaced by their nearest rotation
             (`ikml.inputs.nearest_rotations`). Positions within `MAX_ABS_POSITION_M` per axis.
-        tol_mm: success threshold on position error [mm] (the paper's 1 mm).
+        tol_mm: success threshold on position error [mm] (`DEFAULT_TOL_MM`: the paper's 1 mm).
         rot_tol_deg: success threshold on orientation error [deg] (poses: the geodesic angle;
-            axis targets: the angle between the tool axis and its target direction).
+            axis targets: the angle between the tool axis and its target direction); default
+            `DEFAULT_ROT_TOL_DEG`, 0.01 rad.
         tool_axis: (3,) the flange-frame axis that axis targets direct, default z (0, 0, 1).
         history: ask iterative solvers to record ``IKResult.history_mm`` (off by default: it
             costs memory proportional to iterations x targets).
@@ -54,8 +62,8 @@ class IKProblem:
 
     robot: Robot
     targets: Tensor
-    tol_mm: float = 1.0
-    rot_tol_deg: float = 1.0
+    tol_mm: float = DEFAULT_TOL_MM
+    rot_tol_deg: float = DEFAULT_ROT_TOL_DEG
     tool_axis: tuple[float, float, float] = Z_AXIS
     history: bool = False
 

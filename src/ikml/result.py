@@ -77,6 +77,11 @@ class IKResult:
         candidates: (B, S, n) [rad] the ranked candidates (best first, ``q`` among them) that a
             one-shot stage hands on to the next stage of a `Pipeline` as its seeds, or None
             (then the next stage starts from ``q``).
+        limit_margin_rad: (B,) [rad] float64, only where a limit margin was asked
+            (``limit_margin_rad=`` / ``limit_margin_m=`` of `ikml.solve`; else None): each q's
+            smallest distance to the robot's own limits over its revolute joints (negative
+            outside, +inf on an arm without any; `ikml.frames.limit_margins`).
+        limit_margin_m: (B,) [m] the same over its prismatic joints (+inf on an arm without).
     """
 
     q: Tensor
@@ -88,6 +93,8 @@ class IKResult:
     history_mm: Tensor | None = None
     rot_err_deg: Tensor | None = None
     candidates: Tensor | None = None
+    limit_margin_rad: Tensor | None = None
+    limit_margin_m: Tensor | None = None
 
     @property
     def success_rate(self) -> float:

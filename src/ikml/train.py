@@ -39,7 +39,7 @@ from ikml.models.base import (
     save_checkpoint,
 )
 from ikml.registry import check_name, conf_dir
-from ikml.robot import Robot, load_robot
+from ikml.robot import Robot, load_robot, robot_config_name
 from ikml.tables.table4 import (
     TABLE4_COLUMNS,
     best_head,
@@ -132,7 +132,7 @@ def validate(cfg: DictConfig) -> None:
     from ikml.data import data_spec
 
     check_name(cfg.label, "label")
-    check_name(OmegaConf.select(cfg, "robot.name"), "robot")
+    check_name(robot_config_name(cfg), "robot")  # a URDF config's null name: derived
     data_spec(cfg.data)
     get_int(cfg, "n_fitness_targets", 1)
     get_int(cfg, "fitness_seed", 0)

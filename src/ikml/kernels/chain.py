@@ -1,8 +1,12 @@
-"""Compiled forward kinematics of the robot's chain ``T(q) = P_0 · Π_i Rz(q_i) · P_i`` (numba).
+"""Compiled forward kinematics of the robot's chain ``T(q) = P_0 · Π_i J_i(q_i) · P_i`` (numba).
 
-The chain arrives as two arrays (`ikml.robot.Robot.kernel_chain`): ``pre (3, 4)`` = P_0 and
-``post (n, 3, 4)`` = P_1..P_n, the top three rows of each affine transform. Every function works on
-one joint vector at a time with caller-owned scratch, so the solver loops allocate nothing.
+The chain arrives as arrays (`ikml.robot.Robot.kernel_chain`): ``pre (3, 4)`` = P_0's top rows,
+``post (m, 4, 4)``: per physical joint i, rows 0-2 the top rows of P_i and row 3 the joint's
+descriptor ``[kind, variable, multiplier, offset]`` (J_i is Rz for kind 0, revolute, and Tz for
+kind 1, prismatic, of the value ``multiplier · q[variable] + offset``: mimic joints follow their
+variable), and ``limits (n, 3)`` ``[lower, upper, period]`` per variable (period 2π for angles, 0
+for lengths). Every function works on one joint vector q (n,) at a time with caller-owned
+scratch, so the solver loops allocate nothing.
 
 Target kinds (the ``kind`` argument; `ikml.problem.IKProblem` documents them):
 ``0`` position (3,) [m]; ``1`` pose, (3, 4) [R | p] flattened to (12,); ``2`` position + tool
@@ -37,8 +41,11 @@ __all__ = [
     "chain_pose",
     "check_rows",
     "clamp_checked",
+    "collision_rows",
+    "min_distances",
     "monotonic_s",
     "nearest_rotations",
+    "no_collisions",
     "pose_rows_check",
     "position_error_m",
     "score_rows",
@@ -95,36 +102,102 @@ def _mul_joint(t, p, c, s):
 
 
 @njit(cache=True, nogil=True)
+def _mul_slide(t, p, d):
+    """t <- t · Tz(d) · P for one prismatic joint: the origin moves d along t's z column."""
+    for r in range(3):
+        x = t[r, 0]
+        y = t[r, 1]
+        z = t[r, 2]
+        o = t[r, 3] + d * z
+        t[r, 0] = x * p[0, 0] + y * p[1, 0] + z * p[2, 0]
+        t[r, 1] = x * p[0, 1] + y * p[1, 1] + z * p[2, 1]
+        t[r, 2] = x * p[0, 2] + y * p[1, 2] + z * p[2, 2]
+        t[r, 3] = x * p[0, 3] + y * p[1, 3] + z * p[2, 3] + o
+
+
+@njit(cache=True, nogil=True)
+def _joint_value(q, p):
+    """The physical joint's value (its descriptor row p[3]: kind, variable, multiplier, offset):
+    q[variable] itself for a joint of its own (no rounding), else multiplier · q + offset."""
+    v = q[int(p[3, 1])]
+    if p[3, 2] != 1.0 or p[3, 3] != 0.0:
+        v = p[3, 2] * v + p[3, 3]
+    return v
+
+
+@njit(cache=True, nogil=True)
 def chain_frames(q, pre, post, t, zs, ps):
-    """FK plus the joint frames the geometric Jacobian needs.
+    """FK plus the Jacobian columns of the variables.
 
     Args:
-        q: (n,) [rad].
-        pre, post: the chain, (3, 4) and (n, 3, 4).
+        q: (n,) [rad | m].
+        pre, post: the chain, (3, 4) and (m, 4, 4).
         t: (3, 4) out: the flange pose [R | p] [m].
-        zs, ps: (n, 3) out: joint i's axis and origin in the base frame (its Jacobian column is
-            [z_i x (p - p_i); z_i]).
+        zs, ps: (n, 3) out: the column of variable j is [zs_j x p - ps_j; zs_j] at flange
+            position p: a revolute joint on axis z through o adds (z, z x o), a prismatic one
+            (0, -z), each times its multiplier (mimic joints add into their variable's).
     """
+    chain_frames_all(q, pre, post, t, zs, ps, np.empty((0, 3, 4), dtype=t.dtype))
+
+
+@njit(cache=True, nogil=True)
+def chain_frames_all(q, pre, post, t, zs, ps, fr):
+    """`chain_frames`, keeping every compiled frame when fr is (m + 1, 3, 4) (none when it is
+    (0, 3, 4)): fr[k] the pose after k physical joints (fr[0] = P_0, fr[m] = the flange);
+    physical joint i moves along fr[i]'s z axis through its origin."""
+    keep = fr.shape[0] > 0
+    for j in range(zs.shape[0]):
+        for r in range(3):
+            zs[j, r] = 0.0
+            ps[j, r] = 0.0
     for r in range(3):
         for c in range(4):
             t[r, c] = pre[r, c]
-    for i in range(q.shape[0]):
+    for i in range(post.shape[0]):
+        if keep:
+            for r in range(3):
+                for c in range(4):
+                    fr[i, r, c] = t[r, c]
+        p = post[i]
+        j = int(p[3, 1])
+        m = p[3, 2]
+        v = _joint_value(q, p)
+        z0, z1, z2 = t[0, 2], t[1, 2], t[2, 2]
+        if p[3, 0] == 0.0:
+            o0, o1, o2 = t[0, 3], t[1, 3], t[2, 3]
+            zs[j, 0] += m * z0
+            zs[j, 1] += m * z1
+            zs[j, 2] += m * z2
+            ps[j, 0] += m * (z1 * o2 - z2 * o1)
+            ps[j, 1] += m * (z2 * o0 - z0 * o2)
+            ps[j, 2] += m * (z0 * o1 - z1 * o0)
+            sin_q, cos_q = sincos(v)
+            _mul_joint(t, p, cos_q, sin_q)
+        else:
+            ps[j, 0] -= m * z0
+            ps[j, 1] -= m * z1
+            ps[j, 2] -= m * z2
+            _mul_slide(t, p, v)
+    if keep:
         for r in range(3):
-            zs[i, r] = t[r, 2]
-            ps[i, r] = t[r, 3]
-        sin_q, cos_q = sincos(q[i])
-        _mul_joint(t, post[i], cos_q, sin_q)
+            for c in range(4):
+                fr[post.shape[0], r, c] = t[r, c]
 
 
 @njit(cache=True, nogil=True)
 def chain_pose(q, pre, post, t):
-    """FK only: q (n,) [rad] -> t (3, 4) [R | p] [m] (written in place)."""
+    """FK only: q (n,) [rad | m] -> t (3, 4) [R | p] [m] (written in place)."""
     for r in range(3):
         for c in range(4):
             t[r, c] = pre[r, c]
-    for i in range(q.shape[0]):
-        sin_q, cos_q = sincos(q[i])
-        _mul_joint(t, post[i], cos_q, sin_q)
+    for i in range(post.shape[0]):
+        p = post[i]
+        v = _joint_value(q, p)
+        if p[3, 0] == 0.0:
+            sin_q, cos_q = sincos(v)
+            _mul_joint(t, p, cos_q, sin_q)
+        else:
+            _mul_slide(t, p, v)
 
 
 @njit(cache=True, nogil=True)
@@ -307,10 +380,10 @@ def _residual(kind, t, zs, ps, tgt, axis_local, w, refine, e, jac):
     err = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
     for jj in range(refine.shape[0]):
         j = refine[jj]
-        dx, dy, dz = px - ps[j, 0], py - ps[j, 1], pz - ps[j, 2]
-        jac[0, jj] = zs[j, 1] * dz - zs[j, 2] * dy
-        jac[1, jj] = zs[j, 2] * dx - zs[j, 0] * dz
-        jac[2, jj] = zs[j, 0] * dy - zs[j, 1] * dx
+        # [zs x p - ps] (`chain_frames`): z x (p - o) for one revolute joint
+        jac[0, jj] = zs[j, 1] * pz - zs[j, 2] * py - ps[j, 0]
+        jac[1, jj] = zs[j, 2] * px - zs[j, 0] * pz - ps[j, 1]
+        jac[2, jj] = zs[j, 0] * py - zs[j, 1] * px - ps[j, 2]
     if kind == KIND_POS:
         return 3, err, 0.0
     if kind == KIND_POSE:
@@ -445,24 +518,338 @@ def _push_through(m, k, jac, y, max_step, dq):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _wrap(x, lo, hi):
-    """The 2π-equivalent of x inside [lo, hi] when one exists, else x clamped."""
+def _wrap(x, lo, hi, period):
+    """The equivalent of x modulo ``period`` (2π; 0: none, a length) inside [lo, hi] when one
+    exists, else x clamped."""
     if lo <= x <= hi:
         return x
-    wrapped = lo + (x - lo) - _TWO_PI * math.floor((x - lo) / _TWO_PI)
-    if wrapped <= hi:
-        return wrapped
+    if period > 0.0:
+        wrapped = lo + (x - lo) - period * math.floor((x - lo) / period)
+        if wrapped <= hi:
+            return wrapped
     return min(max(x, lo), hi)
+
+
+# ------------------------------------------------------------------ collisions
+# The scene arrives as one float64 array ``cgeo (R, 20)`` (`ikml.collision.pack`): row 0 the
+# header [S, NB, K, margin_m, activation_m, weight, gate_m] (gate_m: the flange position error
+# below which a candidate's collisions are evaluated; <= 0: always), then S sphere rows
+# [frame, x, y, z, r] (centres in the compiled frame ``frame``: the chain's pose after that
+# many physical joints), NB body rows [frame, bx, by, bz, br, first sphere, end sphere,
+# world_exempt] (bx.. a bounding sphere of the body's spheres, for the broad phase), and K
+# obstacle rows (`ikml.collision.world` documents their layout); ``cpairs (P, 2)`` int64 the
+# body pairs checked against each other. Distances are raw signed distances [m]; a
+# configuration is collision-free when every one is >= margin, and the hinge rows of the LM
+# push each to margin + activation.
+_WORLD_SPHERE, _WORLD_BOX, _WORLD_CAPSULE = 0, 1, 2
+CGEO_ROW = 20
+
+
+def no_collisions() -> tuple[np.ndarray, np.ndarray]:
+    """The (cgeo, cpairs) of a call without collision checks."""
+    return np.zeros((1, CGEO_ROW)), np.zeros((0, 2), dtype=np.int64)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _obstacle_distance(g, o, x, y, z):
+    """Signed distance [m] of point (x, y, z) to the surface of obstacle row o of g (negative
+    inside) and its unit gradient (gx, gy, gz)."""
+    kind = int(g[o, 0])
+    if kind == _WORLD_SPHERE:
+        dx, dy, dz = x - g[o, 5], y - g[o, 6], z - g[o, 7]
+        nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if nrm > 0.0:
+            return nrm - g[o, 8], dx / nrm, dy / nrm, dz / nrm
+        return nrm - g[o, 8], 0.0, 0.0, 1.0
+    if kind == _WORLD_BOX:
+        dx, dy, dz = x - g[o, 5], y - g[o, 6], z - g[o, 7]
+        # local = Rᵀ (p - c): row-major R in columns 11..19
+        lx = g[o, 11] * dx + g[o, 14] * dy + g[o, 17] * dz
+        ly = g[o, 12] * dx + g[o, 15] * dy + g[o, 18] * dz
+        lz = g[o, 13] * dx + g[o, 16] * dy + g[o, 19] * dz
+        qx, qy, qz = abs(lx) - g[o, 8], abs(ly) - g[o, 9], abs(lz) - g[o, 10]
+        sx = 1.0 if lx >= 0.0 else -1.0
+        sy = 1.0 if ly >= 0.0 else -1.0
+        sz = 1.0 if lz >= 0.0 else -1.0
+        ox, oy, oz = max(qx, 0.0), max(qy, 0.0), max(qz, 0.0)
+        out = math.sqrt(ox * ox + oy * oy + oz * oz)
+        if out > 0.0:
+            gx, gy, gz = sx * ox / out, sy * oy / out, sz * oz / out
+            d = out
+        elif qx >= qy and qx >= qz:  # inside: the nearest face's normal
+            gx, gy, gz, d = sx, 0.0, 0.0, qx
+        elif qy >= qz:
+            gx, gy, gz, d = 0.0, sy, 0.0, qy
+        else:
+            gx, gy, gz, d = 0.0, 0.0, sz, qz
+        return (
+            d,
+            g[o, 11] * gx + g[o, 12] * gy + g[o, 13] * gz,
+            g[o, 14] * gx + g[o, 15] * gy + g[o, 16] * gz,
+            g[o, 17] * gx + g[o, 18] * gy + g[o, 19] * gz,
+        )
+    # capsule: the segment a-b
+    ax, ay, az = g[o, 5], g[o, 6], g[o, 7]
+    abx, aby, abz = g[o, 8] - ax, g[o, 9] - ay, g[o, 10] - az
+    apx, apy, apz = x - ax, y - ay, z - az
+    den = abx * abx + aby * aby + abz * abz
+    u = 0.0 if den <= 0.0 else (apx * abx + apy * aby + apz * abz) / den
+    u = min(max(u, 0.0), 1.0)
+    dx, dy, dz = apx - u * abx, apy - u * aby, apz - u * abz
+    nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if nrm > 0.0:
+        return nrm - g[o, 11], dx / nrm, dy / nrm, dz / nrm
+    return nrm - g[o, 11], 0.0, 0.0, 1.0
+
+
+@njit(cache=True, nogil=True)
+def _point_gradient(fr, post, k, cx, cy, cz, nx, ny, nz, sign, gvar):
+    """gvar (n,) += sign · nᵀ ∂c/∂q for the point c riding on frame k: the joints before it
+    move it (revolute: z x (c - o); prismatic: z; mimic ones into their variable)."""
+    for i in range(k):
+        j = int(post[i, 3, 1])
+        z0, z1, z2 = fr[i, 0, 2], fr[i, 1, 2], fr[i, 2, 2]
+        if post[i, 3, 0] == 0.0:
+            d0, d1, d2 = cx - fr[i, 0, 3], cy - fr[i, 1, 3], cz - fr[i, 2, 3]
+            v0 = z1 * d2 - z2 * d1
+            v1 = z2 * d0 - z0 * d2
+            v2 = z0 * d1 - z1 * d0
+        else:
+            v0, v1, v2 = z0, z1, z2
+        gvar[j] += sign * post[i, 3, 2] * (nx * v0 + ny * v1 + nz * v2)
+
+
+@njit(cache=True, nogil=True)
+def _place(fr, g, row, slot, wsph, stamp, tick):
+    """Write into wsph[slot] the base-frame centre of g's sphere or body bound ``row`` (columns
+    [frame, x, y, z]), once per evaluation (stamp[slot] == tick)."""
+    if stamp[slot] != tick:
+        k = int(g[row, 0])
+        x, y, z = g[row, 1], g[row, 2], g[row, 3]
+        for r in range(3):
+            wsph[slot, r] = fr[k, r, 0] * x + fr[k, r, 1] * y + fr[k, r, 2] * z + fr[k, r, 3]
+        stamp[slot] = tick
+
+
+@njit(cache=True, nogil=True)
+def _gap(wsph, slot, x, y, z):
+    """‖wsph[slot] - (x, y, z)‖."""
+    dx, dy, dz = wsph[slot, 0] - x, wsph[slot, 1] - y, wsph[slot, 2] - z
+    return math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _collisions(fr, post, g, cpairs, col_of, hc, rc, gvar, wsph, stamp, tick, rows):
+    """The collision scene g (cgeo) at the frames fr: returns (min raw distance [m] over the
+    pairs within reach, Σ e² of the hinge rows, rows used). With ``rows`` True, every pair
+    within the activation distance adds its hinge row e = w (margin + act - d), g = w ∂d/∂q to
+    the normal equations of the refined joints: hc (k, k) += g gᵀ, rc (k,) += g e (col_of (n,)
+    maps a variable to its refined column, -1 if fixed). wsph (S + NB, 3) is scratch for the
+    spheres and body bounds placed this evaluation, stamp (S + NB,) marks which (== tick).
+
+    The broad phase: a body's bounding sphere against an obstacle's (or the other body's),
+    then each sphere against it; only what comes within reach is measured exactly."""
+    n_s = int(g[0, 0])
+    n_b = int(g[0, 1])
+    n_w = int(g[0, 2])
+    margin, act, w = g[0, 3], g[0, 4], g[0, 5]
+    reach = margin + act
+    b0 = 1 + n_s
+    w0 = 1 + n_s + n_b
+    dmin = np.inf
+    e2 = 0.0
+    used = 0
+    for b in range(n_b if n_w > 0 else 0):
+        rb = b0 + b
+        if g[rb, 7] != 0.0:
+            continue
+        kf = int(g[rb, 0])
+        _place(fr, g, rb, n_s + b, wsph, stamp, tick)
+        for o in range(w0, w0 + n_w):
+            if _gap(wsph, n_s + b, g[o, 1], g[o, 2], g[o, 3]) - g[rb, 4] - g[o, 4] > reach:
+                continue  # no sphere of the body comes near the obstacle
+            for s in range(int(g[rb, 5]), int(g[rb, 6])):
+                _place(fr, g, 1 + s, s, wsph, stamp, tick)
+                if _gap(wsph, s, g[o, 1], g[o, 2], g[o, 3]) - g[1 + s, 4] - g[o, 4] > reach:
+                    continue
+                cx, cy, cz = wsph[s, 0], wsph[s, 1], wsph[s, 2]
+                d, nx, ny, nz = _obstacle_distance(g, o, cx, cy, cz)
+                d -= g[1 + s, 4]
+                dmin = min(dmin, d)
+                if rows and d < reach:
+                    e = w * (reach - d)
+                    gvar[:] = 0.0
+                    _point_gradient(fr, post, kf, cx, cy, cz, nx, ny, nz, w, gvar)
+                    _add_row(col_of, gvar, e, hc, rc)
+                    e2 += e * e
+                    used += 1
+    for pi in range(cpairs.shape[0]):
+        ia, ib = cpairs[pi, 0], cpairs[pi, 1]
+        ra, rb = b0 + ia, b0 + ib
+        _place(fr, g, ra, n_s + ia, wsph, stamp, tick)
+        _place(fr, g, rb, n_s + ib, wsph, stamp, tick)
+        bx, by, bz = wsph[n_s + ib, 0], wsph[n_s + ib, 1], wsph[n_s + ib, 2]
+        if _gap(wsph, n_s + ia, bx, by, bz) - g[ra, 4] - g[rb, 4] > reach:
+            continue
+        ka, kb = int(g[ra, 0]), int(g[rb, 0])
+        for s in range(int(g[ra, 5]), int(g[ra, 6])):
+            _place(fr, g, 1 + s, s, wsph, stamp, tick)
+            if _gap(wsph, s, bx, by, bz) - g[1 + s, 4] - g[rb, 4] > reach:
+                continue
+            ax, ay, az = wsph[s, 0], wsph[s, 1], wsph[s, 2]
+            for u in range(int(g[rb, 5]), int(g[rb, 6])):
+                _place(fr, g, 1 + u, u, wsph, stamp, tick)
+                dx, dy, dz = ax - wsph[u, 0], ay - wsph[u, 1], az - wsph[u, 2]
+                nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
+                d = nrm - g[1 + s, 4] - g[1 + u, 4]
+                dmin = min(dmin, d)
+                if rows and d < reach:
+                    nx, ny, nz = (dx / nrm, dy / nrm, dz / nrm) if nrm > 0.0 else (0.0, 0.0, 1.0)
+                    e = w * (reach - d)
+                    gvar[:] = 0.0
+                    _point_gradient(fr, post, ka, ax, ay, az, nx, ny, nz, w, gvar)
+                    _point_gradient(fr, post, kb, wsph[u, 0], wsph[u, 1], wsph[u, 2], nx, ny, nz,
+                                    -w, gvar)  # fmt: skip
+                    _add_row(col_of, gvar, e, hc, rc)
+                    e2 += e * e
+                    used += 1
+    return dmin, e2, used
+
+
+@njit(cache=True, nogil=True)
+def _add_row(col_of, gvar, e, hc, rc):
+    """hc += g gᵀ, rc += g e for the row g = gvar restricted to the refined joints."""
+    for a in range(gvar.shape[0]):
+        ca = col_of[a]
+        if ca < 0 or gvar[a] == 0.0:
+            continue
+        rc[ca] += gvar[a] * e
+        for b in range(gvar.shape[0]):
+            cb = col_of[b]
+            if cb >= 0:
+                hc[ca, cb] += gvar[a] * gvar[b]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _step_normal(m, k, e, jac, hc, rc, lam, eps_floor, max_step, a, dq):
+    """dq (k,) = (Jᵀ J + H_c + λ' I)⁻¹ (Jᵀ e + r_c): the damped step with the collision rows'
+    normal equations (hc, rc) added; the same step as `_step` when they are zero (the
+    push-through identity), in joint space because their number varies. False if the system
+    breaks down. a: (k, k) scratch."""
+    tr = 0.0
+    for i in range(k):
+        for j in range(i + 1):
+            s = hc[i, j]
+            for r in range(m):
+                s += jac[r, i] * jac[r, j]
+            a[i, j] = s
+        tr += a[i, i]
+        s = rc[i]
+        for r in range(m):
+            s += jac[r, i] * e[r]
+        dq[i] = s
+    damp = lam + eps_floor * tr
+    for i in range(k):
+        a[i, i] += damp
+    for j in range(k):  # Cholesky, lower triangle in place
+        s = a[j, j]
+        for c in range(j):
+            s -= a[j, c] * a[j, c]
+        if not s > 0.0:
+            return False
+        dj = math.sqrt(s)
+        a[j, j] = dj
+        for i in range(j + 1, k):
+            s = a[i, j]
+            for c in range(j):
+                s -= a[i, c] * a[j, c]
+            a[i, j] = s / dj
+    for i in range(k):
+        s = dq[i]
+        for c in range(i):
+            s -= a[i, c] * dq[c]
+        dq[i] = s / a[i, i]
+    norm2 = 0.0
+    for i in range(k - 1, -1, -1):
+        s = dq[i]
+        for c in range(i + 1, k):
+            s -= a[c, i] * dq[c]
+        dq[i] = s / a[i, i]
+        norm2 += dq[i] * dq[i]
+    if max_step > 0.0 and norm2 > max_step * max_step:
+        f = max_step / math.sqrt(norm2)
+        for c in range(k):
+            dq[c] *= f
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _min_distance_range(lo, hi, q, pre, post, cgeo, cpairs, out):
+    """out[i] = the raw minimum distance [m] of configuration q[i] over the whole scene (no
+    hinge rows): the check of an answer."""
+    n = q.shape[1]
+    m = post.shape[0]
+    t = np.empty((3, 4))
+    zs = np.empty((n, 3))
+    ps = np.empty((n, 3))
+    fr = np.empty((m + 1, 3, 4))
+    n_s = max(int(cgeo[0, 0] + cgeo[0, 1]), 1)
+    wsph = np.empty((n_s, 3))
+    stamp = np.zeros(n_s, dtype=np.int64)
+    hc = np.empty((1, 1))
+    rc = np.empty(1)
+    gvar = np.empty(n)
+    col_of = np.full(n, -1, dtype=np.int64)
+    # the broad phase must not skip anything here: an infinite activation distance
+    geo = cgeo.copy()
+    geo[0, 4] = np.inf
+    for i in range(lo, hi):
+        chain_frames_all(q[i], pre, post, t, zs, ps, fr)
+        out[i] = _collisions(fr, post, geo, cpairs, col_of, hc, rc, gvar, wsph, stamp, i + 1,
+                             False)[0]  # fmt: skip
+
+
+def collision_rows(q, pre, post, cgeo, cpairs):
+    """The hinge rows of one configuration q (n,), every variable refined: (raw minimum
+    distance over the pairs within reach [m], rows used, H (n, n) = Σ g gᵀ, r (n,) = Σ g e)
+    as the LM loop adds them (for tests and diagnostics)."""
+    n = q.shape[0]
+    t, zs, ps = np.empty((3, 4)), np.empty((n, 3)), np.empty((n, 3))
+    fr = np.empty((post.shape[0] + 1, 3, 4))
+    chain_frames_all(q, pre, post, t, zs, ps, fr)
+    n_s = max(int(cgeo[0, 0] + cgeo[0, 1]), 1)
+    hc, rc = np.zeros((n, n)), np.zeros(n)
+    scratch = (np.empty(n), np.empty((n_s, 3)), np.zeros(n_s, dtype=np.int64))
+    dmin, _, used = _collisions(fr, post, cgeo, cpairs, np.arange(n), hc, rc, *scratch, 1, True)
+    return dmin, used, hc, rc
+
+
+def min_distances(q, pre, post, cgeo, cpairs, n_threads: int = 1) -> np.ndarray:
+    """(B,) raw minimum distance [m] over the scene of each configuration q (B, n) (float64),
+    inf where the scene is empty; negative where something penetrates."""
+    out = np.empty(q.shape[0])
+    if n_threads <= 1:
+        _min_distance_range(0, q.shape[0], q, pre, post, cgeo, cpairs, out)
+    else:
+        run_chunks(lambda lo, hi: _min_distance_range(lo, hi, q, pre, post, cgeo, cpairs, out),
+                   q.shape[0], n_threads)  # fmt: skip
+    return out
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _solve_range(
     lo_b, hi_b, kind, targets, axis_local, seeds, seeds_row0, n_draw, group, group_iters, pre,
     post, limits, refine, max_iters, retries, fparams, rng_seed, index_offset, deadline_s,
-    q_out, f_out, i_out, success_out, hist,
+    cgeo, cpairs, q_out, f_out, i_out, success_out, hist,
 ):  # fmt: skip
     """Solve targets lo_b..hi_b-1 into the output arrays (see `solve_batch`): q_out (B, n),
-    f_out (2, B) [err_m, rot_rad], i_out (2, B) [steps, evaluations], success_out (B,).
+    f_out (3, B) [err_m, rot_rad, min_distance_m], i_out (2, B) [steps, evaluations],
+    success_out (B,).
+
+    With a collision scene (cgeo, cpairs: `_collisions`), a candidate converges only when it
+    also keeps every distance >= the margin; the pairs within the activation distance add
+    hinge rows to its step, and candidates are ranked collision-free first. Without one the
+    arithmetic is the collision-free loop's, bit for bit (min_distance_m inf).
 
     Given seeds (S > 0; target b's are row b - seeds_row0 of ``seeds``) run ``group`` at a time
     (0: all S at once), in order, one round each of at most ``group_iters`` steps (<= 0:
@@ -470,7 +857,7 @@ def _solve_range(
 
     Past ``deadline_s`` (`monotonic_s`; inf: none) a target stops at its best so far, and the
     targets after it only evaluate their first seeds: every target has a true answer."""
-    n = post.shape[0]
+    n = limits.shape[0]
     k = refine.shape[0]
     n_given = seeds.shape[1]
     if group <= 0 or group >= n_given:
@@ -493,6 +880,23 @@ def _solve_range(
     lam0, lam_k, max_step, eps_floor = fparams[3], fparams[4], fparams[5], fparams[6]
     first, best_q, dq, e, y = vecs[0], vecs[1], vecs[2], vecs[3], vecs[4]
     record = hist.shape[0] > 0
+    collide = cgeo[0, 1] > 0
+    n_sph = max(int(cgeo[0, 0] + cgeo[0, 1]), 1)
+    fr = np.empty((post.shape[0] + 1 if collide else 0, 3, 4), dtype=dt)
+    wsph = np.empty((n_sph, 3))
+    stamp = np.zeros(n_sph, dtype=np.int64)
+    tick_c = 0
+    hc = np.empty((k, k))
+    rc = np.empty(k)
+    gvar = np.empty(n)
+    col_of = np.full(n, -1, dtype=np.int64)
+    for jj in range(k):
+        col_of[refine[jj]] = jj
+    margin = cgeo[0, 3]
+    gate = cgeo[0, 6] if cgeo[0, 6] > 0.0 else np.inf
+    # the answer's distance is measured without the broad phase (an infinite activation)
+    exact = cgeo.copy()
+    exact[0, 4] = np.inf
     timed = deadline_s < np.inf
     late = False  # past the deadline, which stays past
     tick = 0
@@ -504,6 +908,7 @@ def _solve_range(
         best_score = np.inf
         best_err = np.inf
         best_rot = 0.0
+        best_dmin = np.inf
         steps = 0
         evals = 0
         if timed and not late:
@@ -539,10 +944,28 @@ def _solve_range(
                 any_conv = False
                 for s in range(n_seeds):
                     q = work[s]
-                    chain_frames(q, pre, post, t, zs, ps)
+                    chain_frames_all(q, pre, post, t, zs, ps, fr)
                     m, err, rot = _residual(kind, t, zs, ps, tgt, axis_local, w, refine, e, jac)
                     conv = err < tol_m and (kind == KIND_POS or rot < rot_tol)
                     score = err + w * rot
+                    dmin = np.inf
+                    used = 0
+                    ce2 = 0.0
+                    if collide and (err < gate or conv):
+                        # (far from the target the pose rows dominate the step: the scene
+                        # enters once the flange is within the gate, and always at the end)
+                        for a0 in range(k):
+                            rc[a0] = 0.0
+                            for a1 in range(k):
+                                hc[a0, a1] = 0.0
+                        tick_c += 1
+                        dmin, ce2, used = _collisions(fr, post, cgeo, cpairs, col_of, hc, rc,
+                                                      gvar, wsph, stamp, tick_c,
+                                                      it < cap)  # fmt: skip
+                        if dmin < margin:
+                            # colliding candidates rank after every free one, deeper ones last
+                            conv = False
+                            score += 1.0 + (margin - dmin)
                     # (the first candidate is taken whatever its score: an infinite rotation
                     # error, a degenerate axis target, is never lower than the initial inf)
                     if (
@@ -551,20 +974,27 @@ def _solve_range(
                         or best_err == np.inf
                     ):
                         best_conv, best_score, best_err, best_rot = conv, score, err, rot
+                        best_dmin = dmin
                         for j in range(n):
                             best_q[j] = q[j]
                     if conv:
                         any_conv = True
                     elif it < cap:
                         # a step from seed s is never evaluated if another seed converged now
-                        e2 = 0.0
+                        e2 = ce2
                         for i in range(m):
                             e2 += e[i] * e[i]
                         lam = lam0 + lam_k * 0.5 * e2
-                        if _step(m, k, e, jac, lam, eps_floor, max_step, a, y, dq):
+                        # (hc doubles as the Cholesky scratch: it is rebuilt every evaluation)
+                        if (
+                            _step_normal(m, k, e, jac, hc, rc, lam, eps_floor, max_step, hc, dq)
+                            if used > 0
+                            else _step(m, k, e, jac, lam, eps_floor, max_step, a, y, dq)
+                        ):
                             for jj in range(k):
                                 j = refine[jj]
-                                q[j] = _wrap(q[j] + dq[jj], limits[j, 0], limits[j, 1])
+                                q[j] = _wrap(q[j] + dq[jj], limits[j, 0], limits[j, 1],
+                                             limits[j, 2])
                     if timed:
                         tick += 1
                         if tick >= _CLOCK_EVERY:
@@ -584,6 +1014,12 @@ def _solve_range(
             inside = inside and limits[j, 0] - 1e-9 <= best_q[j] <= limits[j, 1] + 1e-9
         f_out[0, b] = best_err
         f_out[1, b] = best_rot
+        f_out[2, b] = best_dmin
+        if collide:
+            chain_frames_all(best_q, pre, post, t, zs, ps, fr)
+            tick_c += 1
+            f_out[2, b] = _collisions(fr, post, exact, cpairs, col_of, hc, rc, gvar, wsph,
+                                      stamp, tick_c, False)[0]  # fmt: skip
         i_out[0, b] = steps
         i_out[1, b] = evals
         success_out[b] = best_conv and inside
@@ -988,8 +1424,8 @@ def _padded(n):
 @njit(cache=True, nogil=True)
 def _seeded_range(
     lo_b, hi_b, x, spec, norm, params, ints, q_bounds, rank_weight, targets, axis_local, pre,
-    post, limits, refine, retries, fparams, rng_seed, deadline_s, q_out, f_out, i_out,
-    success_out,
+    post, limits, refine, retries, fparams, rng_seed, deadline_s, cgeo, cpairs, q_out, f_out,
+    i_out, success_out,
 ):  # fmt: skip
     """Targets lo_b..hi_b-1: a net's heads as seeds of the Newton loop, in one compiled call.
 
@@ -1002,7 +1438,7 @@ def _seeded_range(
     each one costs a share of a one-target call."""
     kind, n_use, hand_on, max_iters = ints[0], ints[1], ints[2], ints[3]
     group, group_iters = ints[4], ints[5]
-    n = post.shape[0]
+    n = limits.shape[0]
     nb = hi_b - lo_b
     # the chunk's own scratch, its row i target lo_b + i
     heads = np.empty((nb, spec[2 + spec[1]]))
@@ -1029,4 +1465,4 @@ def _seeded_range(
     hist = np.empty((0, 0), dtype=q_out.dtype)
     _solve_range(lo_b, hi_b, kind, targets, axis_local, seeds, lo_b, 0, group, group_iters,
                  pre, post, limits, refine, max_iters, retries, fparams, rng_seed, 0, deadline_s,
-                 q_out, f_out, i_out, success_out, hist)  # fmt: skip
+                 cgeo, cpairs, q_out, f_out, i_out, success_out, hist)  # fmt: skip

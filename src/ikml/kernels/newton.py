@@ -26,12 +26,19 @@ import math
 import numpy as np
 
 from ikml.kernels import run_chunks
-from ikml.kernels.chain import HAS_CLOCK, _seeded_range, _solve_range, monotonic_s
+from ikml.kernels.chain import (
+    HAS_CLOCK,
+    _seeded_range,
+    _solve_range,
+    monotonic_s,
+    no_collisions,
+)
 
 __all__ = ["deadline_after", "solve_batch", "solve_seeded"]
 
 # (0, 0): nothing is recorded into them, so one pair serves every call
 _NO_HISTORY = (np.empty((0, 0), dtype=np.float64), np.empty((0, 0), dtype=np.float32))
+_NONE = no_collisions()  # the empty scene of a call without collision checks
 
 
 def solve_batch(
@@ -54,6 +61,7 @@ def solve_batch(
     deadline_s: float = math.inf,
     group: int = 0,
     group_iters: int = 0,
+    collisions: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
     """Refine a batch of B targets in compiled code.
 
@@ -62,7 +70,8 @@ def solve_batch(
         targets: (B, 3), (B, 12) or (B, 6) as ``kind`` says, in the working dtype.
         axis_local: (3,) the flange axis of axis targets.
         seeds: (B, S, n) [rad] starting points, or (B, 0, n) to draw ``n_draw`` uniform seeds.
-        pre, post, limits: the chain (3, 4), (n, 3, 4) and the joint limits (n, 2) [rad].
+        pre, post, limits: the chain (3, 4), (m, 4, 4) and the joint limits (n, 3)
+            (`ikml.robot.Robot.kernel_chain`).
         refine: (k,) int64 indices of the joints that move.
         max_iters: steps per round; retries: (R,) int64 seeds per restart round.
         fparams: [tol_m, rot_tol_rad, rot_weight, λ₀, k, max_step_rad (<= 0: none), ε floor].
@@ -72,16 +81,18 @@ def solve_batch(
         deadline_s: `deadline_after`'s time bound of the whole call (inf: none). Past it each
             target returns its best so far (success still means converged and within the
             limits), and the targets not reached yet evaluate their first seeds only.
+        collisions: the scene (cgeo, cpairs) of `ikml.collision.pack` (None: no checks).
 
     Returns:
-        q (B, n), err_m (B,), rot_rad (B,), success (B,) (converged and within the limits),
-        iterations (B,) steps taken, evaluations (B,), and history (T, B) [m] (T = the most
+        q (B, n), err_m (B,), rot_rad (B,), success (B,) (converged and within the limits,
+        and collision-free with a scene), iterations (B,) steps taken, evaluations (B,),
+        min_distance_m (B,) (inf without a scene), and history (T, B) [m] (T = the most
         evaluations of any target) or None.
     """
     b = targets.shape[0]
     dt = targets.dtype
-    q_out = np.empty((b, post.shape[0]), dtype=dt)
-    f_out = np.empty((2, b), dtype=dt)
+    q_out = np.empty((b, limits.shape[0]), dtype=dt)
+    f_out = np.empty((3, b), dtype=dt)
     i_out = np.empty((2, b), dtype=np.int64)
     success = np.empty(b, dtype=np.bool_)
     if history:
@@ -96,8 +107,8 @@ def solve_batch(
     args = (
         kind, targets, axis_local, seeds, 0, n_draw, int(group), int(group_iters),
         pre, post, limits, refine, max_iters, retries,
-        fparams, np.uint64(rng_seed), index_offset, float(deadline_s), q_out, f_out, i_out,
-        success, hist,
+        fparams, np.uint64(rng_seed), index_offset, float(deadline_s), *(collisions or _NONE),
+        q_out, f_out, i_out, success, hist,
     )  # fmt: skip
     _run(_solve_range, b, args, n_threads)
     return _result(q_out, f_out, i_out, success,
@@ -117,6 +128,7 @@ def _result(q_out, f_out, i_out, success, history) -> dict[str, np.ndarray]:
         "q": q_out,
         "err_m": f_out[0],
         "rot_rad": f_out[1],
+        "min_distance_m": f_out[2],
         "success": success,
         "iterations": i_out[0],
         "evaluations": i_out[1],
@@ -153,6 +165,7 @@ def solve_seeded(
     deadline_s: float = math.inf,
     group: int = 0,
     group_iters: int = 0,
+    collisions: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
     """A net's hypotheses refined in one compiled call: `solve_batch` from the seeds that
     predicting the target rows (the net's input columns index them) with ``net``
@@ -160,16 +173,16 @@ def solve_seeded(
     ``q_bounds`` (2, n) [lo, hi] and ranking them (`ikml.kernels.chain.rank_candidates` with
     ``rank_weight``; not for n_use = 1) would give, the best ``hand_on`` per target handed on.
     float64 throughout; no history. Returns what `solve_batch` returns (history None)."""
-    b, n = targets.shape[0], post.shape[0]
+    b, n = targets.shape[0], limits.shape[0]
     q_out = np.empty((b, n))
-    f_out = np.empty((2, b))
+    f_out = np.empty((3, b))
     i_out = np.empty((2, b), dtype=np.int64)
     success = np.empty(b, dtype=np.bool_)
     ints = np.array([kind, n_use, hand_on, max_iters, group, group_iters], dtype=np.int64)
     args = (
         targets, net.spec, net.norm, net.params, ints, q_bounds, float(rank_weight), targets,
         axis_local, pre, post, limits, refine, retries, fparams, np.uint64(rng_seed),
-        float(deadline_s), q_out, f_out, i_out, success,
+        float(deadline_s), *(collisions or _NONE), q_out, f_out, i_out, success,
     )  # fmt: skip
     _run(_seeded_range, b, args, n_threads)
     return _result(q_out, f_out, i_out, success, None)

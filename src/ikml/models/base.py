@@ -29,6 +29,7 @@ import torch
 from torch import Tensor
 
 from ikml.files import file_lock, file_sha256, write_json_atomic
+from ikml.frames import parent_hash
 from ikml.robot import Robot
 
 __all__ = [
@@ -37,6 +38,7 @@ __all__ = [
     "PREDICTOR_CLASSES",
     "Normalizer",
     "Predictor",
+    "RobotMismatchError",
     "TrainData",
     "check_input_kind",
     "check_resume_checkpoint",
@@ -342,11 +344,19 @@ def _check_integrity(folder: Path, meta: dict[str, Any]) -> Path:
     return path
 
 
+class RobotMismatchError(ValueError):
+    """A checkpoint asked to predict for a robot it was not trained on (`check_robot`)."""
+
+
 def check_robot(meta: dict[str, Any], robot: Robot, where: str) -> None:
-    """ValueError unless the checkpoint was trained on ``robot`` (same kinematic hash and, when
-    recorded, the same number of joints)."""
-    if meta.get("robot_hash") != robot.hash or meta.get("dof", robot.dof) != robot.dof:
-        raise ValueError(
+    """`RobotMismatchError` (a ValueError) unless the checkpoint was trained on ``robot`` (same
+    kinematic hash and, when recorded, the same number of joints). A robot whose limits a
+    margin shrank (`ikml.frames.margin_robot`) has the chain of the one it came from, whose
+    checkpoints it takes."""
+    have = meta.get("robot_hash")
+    same = have == robot.hash or (have is not None and have == parent_hash(robot))
+    if not same or meta.get("dof", robot.dof) != robot.dof:
+        raise RobotMismatchError(
             f"checkpoint {where} was trained on robot {meta.get('robot')!r} "
             f"(hash {meta.get('robot_hash')}, dof {meta.get('dof')}), not on {robot.name!r} "
             f"(hash {robot.hash}, dof {robot.dof}); "

@@ -4,10 +4,14 @@ pytorch-kinematics (pk) is the source of truth for the kinematic structure: ever
 float64 ``pk.SerialChain``. Its generic tree FK is slow for the hot loops of IK (many small ops per
 frame), so the chain is compiled once into a product of fixed transforms and z-axis rotations,
 
-    T(q) = P_0 · Rz(q_1) · P_1 · Rz(q_2) · ... · Rz(q_n) · P_n,
+    T(q) = P_0 · J_1(q_1) · P_1 · J_2(q_2) · ... · J_n(q_n) · P_n,
 
-where every joint axis is rotated onto z by folding a constant rotation into its neighbours. Each
-factor ``Rz(q_i) · P_i`` is linear in (cos q_i, sin q_i). Small batches take the product as n
+where every joint axis is rotated onto z by folding a constant rotation into its neighbours, and
+J_i is Rz(q_i) for a revolute (or continuous) joint and Tz(q_i) for a prismatic one. Each factor
+``J_i(q_i) · P_i`` is linear in a pair (c_i, s_i): (cos q_i, sin q_i) for a revolute joint, (1,
+q_i) for a prismatic one (``Tz(q) · P = P + q · Dz · P``), so one product serves both kinds. A
+mimic joint is not a variable: its value is ``multiplier · q_source + offset``, and its Jacobian
+column adds into its source's. Small batches take the product as n
 batched 4x4 matrix products (few ops: per-op overhead dominates); large ones on the transform's
 columns laid out (4, 3, N), one GEMM per joint, in cache-sized chunks (memory traffic dominates).
 The tests hold both paths to pk to 1e-12 m.
@@ -20,9 +24,11 @@ Units: metres and radians throughout; millimetres and degrees only in the builde
 
 from __future__ import annotations
 
+import copy
 import hashlib
+import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -32,39 +38,53 @@ from torch import Tensor
 
 from ikml.robot.transforms import axis_to_z_frame, homogeneous
 
-__all__ = ["Robot"]
+__all__ = ["PRISMATIC", "REVOLUTE", "Robot"]
 
 _F64 = torch.float64
 _TORCH_OF = {np.dtype(np.float32): torch.float32, np.dtype(np.float64): torch.float64}
 
 
+#: joint kinds of the compiled chain (``Robot.kernel_chain``'s descriptor row)
+REVOLUTE, PRISMATIC = 0, 1
+
+
 class _Consts(NamedTuple):
-    """The compiled chain in one dtype and on one device (cached per (dtype, device))."""
+    """The compiled chain in one dtype and on one device (cached per (dtype, device)); m is the
+    number of physical joints (mimic ones included), n the number of variables."""
 
     pre: Tensor  # (4, 4) P_0
-    mc: Tensor  # (n, 4, 4) Cz · P_i: the cos q_i part of Rz(q_i) · P_i
-    ms: Tensor  # (n, 4, 4) Sz · P_i: the sin q_i part
-    m0: Tensor  # (n, 4, 4) Ez · P_i: the constant part
-    post_t: Tensor  # (n, 4, 4) P_i^T, for the column layout
+    mc: Tensor  # (m, 4, 4) the c_i part of J_i(q_i) · P_i (Cz · P_i; P_i for prismatic)
+    ms: Tensor  # (m, 4, 4) the s_i part (Sz · P_i; Dz · P_i for prismatic)
+    m0: Tensor  # (m, 4, 4) the constant part (Ez · P_i; 0 for prismatic)
+    post_t: Tensor  # (m, 4, 4) P_i^T, for the column layout
     pre_cols: Tensor  # (4, 3, 1) the columns of P_0's top rows
     sign: Tensor  # (2, 1, 1) [1, -1]: the column layout's xy rotation
-    limits: Tensor  # (n, 2) [rad]
+    limits: Tensor  # (n, 2) [rad | m]
+    mult: Tensor  # (m,) mimic multipliers (1 for a variable's own joint)
+    off: Tensor  # (m,) mimic offsets [rad | m] (0 for a variable's own joint)
 
 
 class Robot:
-    """A serial arm of revolute joints: FK, poses and geometric Jacobians, batched.
+    """A serial arm of revolute, continuous and prismatic joints: FK, poses and geometric
+    Jacobians, batched.
 
     Build one with `ikml.robot.load_robot`, `ikml.robot.from_dh` or `ikml.robot.from_urdf`.
-    All methods take joint vectors ``q (..., n) [rad]`` of any float dtype and device and return
-    results in the same dtype and on the same device. The public methods validate their input;
-    the ``*_unchecked`` kernels skip validation (no host sync) and are what solvers call inside
-    their loops.
+    All methods take joint vectors ``q (..., n)`` of any float dtype and device ([rad] for
+    revolute joints, [m] for prismatic ones: `is_prismatic`) and return results in the same dtype
+    and on the same device. ``n`` = `dof` counts the variables: a mimic joint follows its source
+    and is not one. The public methods validate their input; the ``*_unchecked`` kernels skip
+    validation (no host sync) and are what solvers call inside their loops.
 
     Args:
         chain: the pytorch-kinematics serial chain (float64), the source of truth.
         name: short identifier used in artefact paths (``datasets/<name>/...``).
-        limits_rad: (n, 2) joint limits [rad]; infinite limits become [-pi, pi].
+        limits_rad: (n, 2) limits of the variables [rad | m]; infinite limits of a revolute
+            joint become [-pi, pi] (a prismatic joint needs finite ones).
         source: a JSON-able description of where the robot came from (hashed into ``hash``).
+        mimic: ``{joint: (source_joint, multiplier, offset)}``: chain joints driven by another
+            chain joint, ``q_joint = multiplier · q_source + offset`` (offset [rad | m]).
+        continuous: names of continuous joints: angles that wrap (their distances in
+            `joint_delta` take the short way round); their limits are usually [-pi, pi].
     """
 
     def __init__(
@@ -73,45 +93,87 @@ class Robot:
         name: str,
         limits_rad: Tensor | np.ndarray | Sequence[Sequence[float]],
         source: dict | None = None,
+        *,
+        mimic: Mapping[str, tuple[str, float, float]] | None = None,
+        continuous: Sequence[str] = (),
     ) -> None:
         self.chain = chain
         self.name = str(name)
         self.source = dict(source or {})
-        pre, post = self._compile(chain)
-        self.dof = len(post)
+        pre, post, kinds, names = self._compile(chain)
+        self._link_mimic(names, kinds, dict(mimic or {}))
+        unknown = sorted(set(continuous) - set(self.joint_names))
+        if unknown:
+            raise ValueError(
+                f"robot {name!r}: continuous joints {unknown} are not variables of the chain "
+                f"{self.joint_names}"
+            )
+        self.is_prismatic = np.array(
+            [kinds[i] == PRISMATIC for i in self._active], dtype=bool
+        )
+        self.is_prismatic.setflags(write=False)
+        self.is_continuous = np.array([j in set(continuous) for j in self.joint_names], bool)
+        self.is_continuous.setflags(write=False)
         limits = torch.as_tensor(np.asarray(limits_rad, dtype=np.float64), dtype=_F64)
         if limits.shape != (self.dof, 2):
             raise ValueError(
-                f"robot {name!r}: limits must be ({self.dof}, 2) for {self.dof} joints, "
-                f"got {tuple(limits.shape)}"
+                f"robot {name!r}: limits must be ({self.dof}, 2) for {self.dof} joints "
+                f"{self.joint_names}, got {tuple(limits.shape)}"
             )
-        if torch.isnan(limits).any() or (limits[:, 0] >= limits[:, 1]).any():
+        bad = [
+            f"{j}: {lim}"
+            for j, lim, pris in zip(self.joint_names, limits.tolist(), self.is_prismatic)
+            if math.isnan(lim[0]) or math.isnan(lim[1]) or lim[0] >= lim[1]
+            or (pris and not (math.isfinite(lim[0]) and math.isfinite(lim[1])))
+        ]  # fmt: skip
+        if bad:
             raise ValueError(
-                f"robot {name!r}: every joint needs lower < upper, got {limits.tolist()}"
+                f"robot {name!r}: every joint needs finite-or-infinite lower < upper (prismatic "
+                f"joints finite ones, in m), got {'; '.join(bad)}"
             )
         self.limits = torch.where(
             torch.isfinite(limits), limits, torch.tensor([-math.pi, math.pi], dtype=_F64)
         )
         self._pre = torch.as_tensor(pre, dtype=_F64)  # (4, 4) P_0
-        post_t = torch.as_tensor(np.stack(post), dtype=_F64)  # (n, 4, 4) P_1..P_n
-        # Rz(q) · P = cos q · (Cz P) + sin q · (Sz P) + (Ez P): linear in (cos q, sin q)
+        post_t = torch.as_tensor(np.stack(post), dtype=_F64)  # (m, 4, 4) P_1..P_m
+        self._kinds = np.asarray(kinds, dtype=np.int64)
+        # Rz(q) · P = cos q · (Cz P) + sin q · (Sz P) + (Ez P): linear in (cos q, sin q);
+        # Tz(q) · P = 1 · P + q · (Dz P): linear in (1, q)
         cz = torch.diag(torch.tensor([1.0, 1.0, 0.0, 0.0], dtype=_F64))
         ez = torch.diag(torch.tensor([0.0, 0.0, 1.0, 1.0], dtype=_F64))
         sz = torch.zeros(4, 4, dtype=_F64)
         sz[0, 1], sz[1, 0] = -1.0, 1.0
-        self._mc, self._ms, self._m0 = cz @ post_t, sz @ post_t, ez @ post_t
+        dz = torch.zeros(4, 4, dtype=_F64)
+        dz[2, 3] = 1.0
+        # the masks as tensors once: the hot paths move them to a device, nothing more
+        self._slides_t = torch.from_numpy(self._kinds == PRISMATIC)  # (m,) physical joints
+        self._pris_t = torch.from_numpy(self.is_prismatic.copy())  # (n,) variables
+        self._cont_t = torch.from_numpy(self.is_continuous.copy())  # (n,)
+        pris = self._slides_t[:, None, None]
+        self._mc = torch.where(pris, post_t, cz @ post_t)
+        self._ms = torch.where(pris, dz @ post_t, sz @ post_t)
+        self._m0 = torch.where(pris, torch.zeros_like(post_t), ez @ post_t)
         self._cache: dict[tuple[torch.dtype, torch.device], _Consts] = {}
         self._kernel_cache: dict[np.dtype, tuple[np.ndarray, ...]] = {}
         self._bounds_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._derived: dict[tuple, Robot] = {}
         self._hash: str | None = None
+        #: the hash of the robot this one is a limits-only copy of (`with_limits`), else None:
+        #: the same chain, so a learned model of that robot predicts for this one too
+        self.limits_of: str | None = None
 
     # ------------------------------------------------------------------ construction
     @staticmethod
-    def _compile(chain: pk.SerialChain) -> tuple[np.ndarray, list[np.ndarray]]:
-        """Fold pk's frames into P_0 and [P_1..P_n] around z-axis joint rotations."""
+    def _compile(
+        chain: pk.SerialChain,
+    ) -> tuple[np.ndarray, list[np.ndarray], list[int], list[str]]:
+        """Fold pk's frames into P_0 and [P_1..P_m] around z-axis joint motions; the kinds and
+        names of the m movable joints."""
         acc = np.eye(4)
         pre: np.ndarray | None = None
         post: list[np.ndarray] = []
+        kinds: list[int] = []
+        names: list[str] = []
         for frame in chain._serial_frames:
             for offset in (frame.link.offset, frame.joint.offset):
                 if offset is not None:
@@ -119,9 +181,11 @@ class Robot:
             jtype = frame.joint.joint_type
             if jtype == "fixed":
                 continue
-            if jtype != "revolute":
+            if jtype not in ("revolute", "prismatic"):
                 raise ValueError(
-                    f"joint {frame.joint.name!r} is {jtype}; ikml supports revolute joints only"
+                    f"joint {frame.joint.name!r} is {jtype}; ikml supports revolute, continuous "
+                    f"and prismatic joints (a planar or floating joint can be fixed with "
+                    f"robot.fixed_joints or left out with robot.root_link)"
                 )
             a = homogeneous(axis_to_z_frame(frame.joint.axis.detach().cpu().numpy()))
             acc = acc @ a
@@ -130,56 +194,217 @@ class Robot:
             else:
                 post.append(acc)
             acc = a.T.copy()
+            kinds.append(PRISMATIC if jtype == "prismatic" else REVOLUTE)
+            names.append(frame.joint.name)
         if pre is None:
-            raise ValueError("the chain has no revolute joint")
+            raise ValueError("the chain has no movable joint")
         post.append(acc)
-        return pre, post
+        return pre, post, kinds, names
+
+    def _link_mimic(
+        self, names: list[str], kinds: list[int], mimic: dict[str, tuple[str, float, float]]
+    ) -> None:
+        """The variables (the chain's joints that mimic none) and, per physical joint, the
+        variable it follows, with multiplier and offset."""
+        for joint, spec in mimic.items():
+            if joint not in names:
+                raise ValueError(
+                    f"robot {self.name!r}: mimic joint {joint!r} is not a movable joint of the "
+                    f"chain {names}"
+                )
+            src = spec[0]
+            if src not in names or src in mimic:
+                raise ValueError(
+                    f"robot {self.name!r}: joint {joint!r} mimics {src!r}, which is not a "
+                    f"variable of the chain (a joint of the chain that mimics no other); fix it "
+                    f"with robot.fixed_joints={{{joint}: value}} or end the chain before it"
+                )
+            if kinds[names.index(src)] != kinds[names.index(joint)]:
+                raise ValueError(
+                    f"robot {self.name!r}: mimic joint {joint!r} and its source {src!r} are of "
+                    f"different kinds (revolute / prismatic)"
+                )
+        self._active = [i for i, j in enumerate(names) if j not in mimic]
+        self.dof = len(self._active)
+        self.joint_names = [names[i] for i in self._active]
+        self.physical_joint_names = list(names)
+        col = {names[i]: c for c, i in enumerate(self._active)}
+        src = np.empty(len(names), dtype=np.int64)
+        mult = np.ones(len(names), dtype=np.float64)
+        off = np.zeros(len(names), dtype=np.float64)
+        for i, j in enumerate(names):
+            if j in mimic:
+                s, m, o = mimic[j]
+                src[i], mult[i], off[i] = col[s], float(m), float(o)
+                if not (math.isfinite(mult[i]) and math.isfinite(off[i])):
+                    raise ValueError(
+                        f"robot {self.name!r}: mimic joint {j!r} has a non-finite multiplier "
+                        f"or offset: {m}, {o}"
+                    )
+            else:
+                src[i] = col[j]
+        self._src, self._mult, self._off = src, mult, off
+        self.mimic = {j: (mimic[j][0], float(mimic[j][1]), float(mimic[j][2])) for j in mimic}
+        self._identity = not mimic
+        self._src_t = torch.as_tensor(src)
 
     # ------------------------------------------------------------------ properties
     @property
     def hash(self) -> str:
-        """Short digest of the kinematic parameters and limits: changes iff the robot does."""
+        """Short digest of the kinematic parameters, joint kinds, couplings and limits: changes
+        iff the robot does."""
         if self._hash is None:
             h = hashlib.sha256()
             for t in (self._pre, self._mc, self._ms, self._m0, self.limits):
                 h.update(np.round(t.numpy(), 12).tobytes())
+            if not self._identity or self.is_continuous.any():
+                # revolute-only arms without couplings keep the digest they always had
+                # (their datasets and checkpoints stay valid)
+                for arr in (self._src, np.round(self._mult, 12), np.round(self._off, 12),
+                            self.is_continuous):  # fmt: skip
+                    h.update(np.ascontiguousarray(arr).tobytes())
             self._hash = h.hexdigest()[:16]
         return self._hash
+
+    @property
+    def joint_kinds(self) -> list[str]:
+        """Per variable: ``"revolute"``, ``"continuous"`` or ``"prismatic"``."""
+        return [
+            "prismatic" if p else ("continuous" if c else "revolute")
+            for p, c in zip(self.is_prismatic, self.is_continuous)
+        ]
 
     @property
     def shoulder_m(self) -> Tensor:
         """(3,) [m] origin of the second joint's frame at q = 0: the workspace sphere's centre."""
         q0 = torch.zeros(1, self.dof, dtype=_F64)
         frames = self._frames_mat(q0)
-        return frames[1][0, :3, 3] if self.dof > 1 else self._pre[:3, 3]
+        return frames[1][0, :3, 3] if len(frames) > 2 else self._pre[:3, 3]
 
     @property
     def reach_m(self) -> float:
-        """Upper bound on the shoulder-to-flange distance [m] (d3 + d5 + d7 for the iiwa)."""
-        post = self._m0 + self._mc  # P_i at q = 0
-        return float(torch.linalg.norm(post[1:, :3, 3], dim=-1).sum())
+        """Upper bound on the shoulder-to-flange distance [m] (d3 + d5 + d7 for the iiwa): the
+        links' lengths plus the longest travel of every prismatic joint after the first."""
+        post = torch.where(
+            self._slides_t[:, None, None], self._mc, self._m0 + self._mc
+        )  # P_i
+        links = float(torch.linalg.norm(post[1:, :3, 3], dim=-1).sum())
+        travel = 0.0
+        for i in range(1, len(self._kinds)):
+            if self._kinds[i] == PRISMATIC:
+                lo, hi = self.limits[self._src[i]].tolist()
+                m, o = self._mult[i], self._off[i]
+                travel += max(abs(m * lo + o), abs(m * hi + o))
+        return links + travel
 
     def fk_factors(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """The compiled chain, float64: P_0 (4, 4) and Mc, Ms, M0 (n, 4, 4) with
-        ``T(q) = P_0 · Π_i (cos q_i · Mc_i + sin q_i · Ms_i + M0_i)``. For FK outside torch."""
+        """The compiled chain, float64: P_0 (4, 4) and Mc, Ms, M0 (m, 4, 4) with
+        ``T(q) = P_0 · Π_i (c_i · Mc_i + s_i · Ms_i + M0_i)`` over the physical joints, where
+        (c_i, s_i) = (cos q_i, sin q_i) for revolute joints and (1, q_i) for prismatic ones.
+        For FK outside torch."""
         return self._pre.clone(), self._mc.clone(), self._ms.clone(), self._m0.clone()
 
     def kernel_chain(self, dtype: np.dtype | type = np.float64) -> tuple[np.ndarray, ...]:
-        """The chain for the compiled kernels (`ikml.kernels`): C-contiguous numpy arrays
-        ``pre (3, 4)`` = P_0, ``post (n, 3, 4)`` = P_1..P_n (top rows of the affine transforms)
-        and ``limits (n, 2)`` [rad], in ``dtype``. Cached; treat as read-only."""
+        """The chain for the compiled kernels (`ikml.kernels`): C-contiguous numpy arrays in
+        ``dtype``, cached, read-only:
+
+        - ``pre (3, 4)``: P_0's top rows;
+        - ``post (m, 4, 4)``: per physical joint i, rows 0-2 the top rows of P_i, row 3 the
+          joint's descriptor ``[kind, variable, multiplier, offset]`` (kind `REVOLUTE` or
+          `PRISMATIC`; the joint's value is ``multiplier · q[variable] + offset``);
+        - ``limits (n, 3)``: per variable ``[lower, upper, period]`` [rad | m], period 2π for
+          angles (a step past a limit lands on the 2π twin inside when there is one) and 0 for
+          prismatic joints (clamped).
+        """
         key = np.dtype(dtype)
         hit = self._kernel_cache.get(key)
         if hit is None:
-            post = (self._mc + self._m0)[:, :3, :]  # Cz + Ez = I: P_i itself
+            p_i = torch.where(
+                self._slides_t[:, None, None],
+                self._mc,
+                self._mc + self._m0,
+            )  # Cz + Ez = I: P_i itself
+            post = p_i.clone()
+            post[:, 3, 0] = torch.as_tensor(self._kinds, dtype=_F64)
+            post[:, 3, 1] = torch.as_tensor(self._src, dtype=_F64)
+            post[:, 3, 2] = torch.as_tensor(self._mult)
+            post[:, 3, 3] = torch.as_tensor(self._off)
+            lim = self.limits_in(_TORCH_OF.get(key, _F64)).to(_F64)
+            period = torch.as_tensor(np.where(self.is_prismatic, 0.0, 2 * math.pi))
             hit = tuple(
                 np.ascontiguousarray(t.numpy(), dtype=key)
-                for t in (self._pre[:3], post, self.limits_in(_TORCH_OF.get(key, _F64)))
+                for t in (self._pre[:3], post, torch.cat([lim, period[:, None]], dim=1))
             )
             for arr in hit:
                 arr.setflags(write=False)
             self._kernel_cache[key] = hit
         return hit
+
+    # ------------------------------------------------------------------ derived robots
+    def with_limits(self, limits_rad: Tensor | np.ndarray | Sequence[Sequence[float]]) -> Robot:
+        """This robot with other limits (n, 2) [rad | m] (e.g. shrunk by a margin): same chain,
+        its own hash. Cached per limits."""
+        lim = np.asarray(limits_rad, dtype=np.float64)
+        key = ("limits", lim.tobytes(), lim.shape)
+        hit = self._derived.get(key)
+        if hit is None:
+            hit = self._derive(self.chain, lim, self.name, {"limits_rad": lim.tolist()})
+            hit.limits_of = self.limits_of or self.hash
+            self._derived[key] = hit
+        return hit
+
+    def with_tool(self, tool_offset: Tensor | np.ndarray) -> Robot:
+        """This robot whose flange is a tool frame ``tool_offset`` (4, 4) [m] after the end link
+        (a fixed frame appended to the chain). Cached per matrix; named ``<name>+tool<digest>``
+        so its artefacts never mix with the bare arm's."""
+        t = np.asarray(tool_offset.detach().cpu() if isinstance(tool_offset, Tensor)
+                       else tool_offset, dtype=np.float64)  # fmt: skip
+        if t.shape != (4, 4) or not np.isfinite(t).all():
+            raise ValueError(f"tool_offset must be a finite (4, 4) transform, got {t.shape}")
+        key = ("tool", t.tobytes())
+        hit = self._derived.get(key)
+        if hit is None:
+            digest = hashlib.sha256(np.round(t, 12).tobytes()).hexdigest()[:8]
+            end = self.chain._serial_frames[-1]
+            tool = pk.Frame(
+                f"{end.name}_tool", joint=pk.Joint(f"{end.name}_tool_fixed", offset=_t3d(t))
+            )
+            frames = [*self.chain._serial_frames, tool]
+            chain = _serial_copy(self.chain, frames)
+            hit = self._derive(
+                chain, self.limits.numpy(), f"{self.name}+tool{digest}",
+                {"tool_offset": t.tolist()},
+            )  # fmt: skip
+            self._derived[key] = hit
+        return hit
+
+    def _derive(self, chain, limits: np.ndarray, name: str, change: dict) -> Robot:
+        src = {**self.source, "derived_from": self.name, **change}
+        return Robot(
+            chain, name, limits, src, mimic=self.mimic,
+            continuous=[j for j, c in zip(self.joint_names, self.is_continuous) if c],
+        )  # fmt: skip
+
+    def full_q(self, q: Tensor) -> Tensor:
+        """The variables q (..., n) -> every physical joint's value (..., m) (mimic joints
+        follow their sources): what pytorch-kinematics' chain takes."""
+        if self._identity:
+            return q
+        mult = torch.as_tensor(self._mult, dtype=q.dtype, device=q.device)
+        off = torch.as_tensor(self._off, dtype=q.dtype, device=q.device)
+        return q[..., self._src_t.to(q.device)] * mult + off
+
+    def joint_delta(self, q: Tensor | np.ndarray, q_ref: Tensor | np.ndarray):
+        """q - q_ref (..., n), the short way round on continuous joints (in [-π, π)): the
+        joint-space difference every distance (closest, paths, distinct solutions) is taken
+        on. Numpy in, numpy out; tensors in, a tensor out."""
+        d = q - q_ref
+        if not self.is_continuous.any():
+            return d
+        if isinstance(d, Tensor):
+            mask = self._cont_t.to(d.device)
+            return torch.where(mask, torch.remainder(d + math.pi, 2 * math.pi) - math.pi, d)
+        return np.where(self.is_continuous, np.remainder(d + math.pi, 2 * math.pi) - math.pi, d)
 
     def limits_in(self, dtype: torch.dtype, device: torch.device | str | None = None) -> Tensor:
         """The limits (n, 2) [rad] in ``dtype``, rounded inward where the cast rounds: a joint
@@ -253,7 +478,7 @@ class Robot:
 
         q (..., n) [rad] -> (..., n) [rad] (joints along ``dim``; ``dim=0`` for (n, N) columns). A
         Newton step that carries a joint past +π lands on the same physical pose at -π instead of
-        sticking at the limit.
+        sticking at the limit. Prismatic joints [m] are clamped.
         """
         lim = self._consts(q.dtype, q.device).limits
         shape = [1] * q.ndim
@@ -261,7 +486,10 @@ class Robot:
         lo, hi = lim[:, 0].reshape(shape), lim[:, 1].reshape(shape)
         wrapped = lo + torch.remainder(q - lo, 2 * math.pi)
         inside = (q >= lo) & (q <= hi)
-        q = torch.where(inside | (wrapped > hi), q, wrapped)
+        keep = inside | (wrapped > hi)
+        if self.is_prismatic.any():  # lengths have no 2π twin
+            keep = keep | self._pris_t.to(q.device).reshape(shape)
+        q = torch.where(keep, q, wrapped)
         return torch.maximum(torch.minimum(q, hi), lo)
 
     # ------------------------------------------------------------------ sampling
@@ -272,7 +500,7 @@ class Robot:
         dtype: torch.dtype = _F64,
         device: torch.device | str | None = None,
     ) -> Tensor:
-        """n joint vectors uniform within the limits: (n, dof) [rad]."""
+        """n joint vectors uniform within the limits: (n, dof) [rad | m]."""
         if int(n) < 0:
             raise ValueError(f"n must be >= 0, got {n}")
         device = (
@@ -300,22 +528,66 @@ class Robot:
             pre, mc, ms, m0 = (
                 t.to(device=device, dtype=dtype) for t in (self._pre, self._mc, self._ms, self._m0)
             )
-            post_t = (mc + m0).transpose(1, 2).contiguous()  # (n, 4, 4) P_i^T
             pre_cols = pre[:3].T.reshape(4, 3, 1).contiguous()  # (4, 3, 1) columns of P_0
             sign = torch.tensor([1.0, -1.0], dtype=dtype, device=device)[:, None, None]
             limits = self.limits_in(dtype, device)
-            hit = _Consts(pre, mc, ms, m0, post_t, pre_cols, sign, limits)
+            p_i = torch.where(
+                self._slides_t.to(device)[:, None, None], mc, mc + m0
+            )
+            post_t = p_i.transpose(1, 2).contiguous()  # (m, 4, 4) P_i^T
+            mult = torch.as_tensor(self._mult, dtype=dtype, device=device)
+            off = torch.as_tensor(self._off, dtype=dtype, device=device)
+            hit = _Consts(pre, mc, ms, m0, post_t, pre_cols, sign, limits, mult, off)
             self._cache[key] = hit
         return hit
 
+    def _motion(self, q: Tensor, k: _Consts) -> tuple[Tensor, Tensor]:
+        """Variables q (..., n) -> the factors' (c, s) pairs (..., m) of the physical joints:
+        (cos, sin) of revolute joints, (1, value) of prismatic ones; mimic joints follow."""
+        if not self._identity:
+            q = q[..., self._src_t.to(q.device)] * k.mult + k.off
+        c, s = _cos_sin(q)
+        if self.is_prismatic.any():
+            pris = self._slides_t.to(q.device)
+            c = torch.where(pris, torch.ones_like(c), c)
+            s = torch.where(pris, q, s)
+        return c, s
+
+    def _to_variables(self, jac: Tensor, dim: int) -> Tensor:
+        """Jacobian columns of the m physical joints (along ``dim``) -> of the n variables: a
+        mimic joint's column, times its multiplier, adds into its source's."""
+        if self._identity:
+            return jac
+        shape = [1] * jac.ndim
+        shape[dim] = -1
+        mult = torch.as_tensor(self._mult, dtype=jac.dtype, device=jac.device).reshape(shape)
+        out_shape = list(jac.shape)
+        out_shape[dim] = self.dof
+        out = torch.zeros(out_shape, dtype=jac.dtype, device=jac.device)
+        return out.index_add(dim, self._src_t.to(jac.device), jac * mult)
+
+    def _columns(self, z: Tensor, p: Tensor, p_ee: Tensor, dim: int, joint_dim: int) -> Tensor:
+        """Geometric-Jacobian columns (stacked along ``dim``) from the joint axes z, origins p and
+        the flange position p_ee (3-vectors along ``dim``, joints along ``joint_dim``):
+        [z x (p_ee - p); z] revolute, [z; 0] prismatic."""
+        v = _cross(z, p_ee - p, dim=dim)
+        w = z
+        if self.is_prismatic.any():
+            shape = [1] * z.ndim
+            shape[joint_dim] = -1
+            pris = self._slides_t.to(z.device).reshape(shape)
+            v = torch.where(pris, z, v)
+            w = torch.where(pris, torch.zeros_like(z), z)
+        return torch.cat([v, w], dim=dim)
+
     def _frames_mat(self, q: Tensor) -> list[Tensor]:
-        """q (N, n) -> n + 1 transforms (N, 4, 4): frame k is the pose just before joint k+1's
-        rotation (its z column is that joint's axis); frame n is the flange."""
+        """q (N, n) -> m + 1 transforms (N, 4, 4): frame k is the pose just before physical
+        joint k+1's motion (its z column is that joint's axis); frame m is the flange."""
         k = self._consts(q.dtype, q.device)
         pre, mc, ms, m0 = k.pre, k.mc, k.ms, k.m0
-        c, s = _cos_sin(q)
+        c, s = self._motion(q, k)
         c, s = c[..., None, None], s[..., None, None]
-        a = (c * mc + s * ms + m0).unbind(1)  # n x (N, 4, 4): Rz(q_i) · P_i
+        a = (c * mc + s * ms + m0).unbind(1)  # m x (N, 4, 4): J_i(q_i) · P_i
         t = pre.expand(q.shape[0], 4, 4)
         frames = [t]
         for a_i in a:
@@ -325,20 +597,26 @@ class Robot:
 
     def _chain_cols(self, qt: Tensor, keep_frames: bool) -> tuple[Tensor, list[Tensor]]:
         """qt (n, N) -> flange columns (4, 3, N), and the pre-joint columns (4, 3, N) of every
-        joint when keep_frames (column 2 = joint axis, column 3 = joint origin)."""
+        physical joint when keep_frames (column 2 = joint axis, column 3 = joint origin)."""
         n_rows = qt.shape[1]
         k = self._consts(qt.dtype, qt.device)
         post_t, cols, sign = k.post_t, k.pre_cols, k.sign
-        c, s = _cos_sin(qt)
-        c, s = c[:, None, None], s[:, None, None]  # (n, 1, 1, N)
+        c, s = self._motion(qt.T, k)
+        c, s = c.T[:, None, None], s.T[:, None, None]  # (m, 1, 1, N)
         t = cols.expand(4, 3, n_rows)
         frames = []
-        for i in range(self.dof):
+        for i in range(len(self._kinds)):
             if keep_frames:
                 frames.append(t)
-            xy = t[:2]
-            # columns of T · Rz(q): [x', y'] = c [x, y] + s [y, -x]; z and p unchanged
-            u = torch.cat([c[i] * xy + s[i] * (xy.flip(0) * sign), t[2:].expand(2, 3, n_rows)])
+            if self._kinds[i] == PRISMATIC:
+                # columns of T · Tz(d): x, y, z unchanged, p' = p + d z
+                u = torch.cat([t[:3], t[3:] + s[i] * t[2:3]])
+            else:
+                xy = t[:2]
+                # columns of T · Rz(q): [x', y'] = c [x, y] + s [y, -x]; z and p unchanged
+                u = torch.cat(
+                    [c[i] * xy + s[i] * (xy.flip(0) * sign), t[2:].expand(2, 3, n_rows)]
+                )
             t = (post_t[i] @ u.reshape(4, 3 * n_rows)).reshape(4, 3, n_rows)
         return t, frames
 
@@ -357,9 +635,9 @@ class Robot:
             pose, jac = self.fk_jacobian_unchecked(qt.T)
             return pose[:, :3, :].permute(2, 1, 0), jac.permute(1, 2, 0)
         t, frames = self._chain_cols(qt, True)
-        z = torch.stack([f[2] for f in frames], dim=1)  # (3, n, N) joint axes
-        d = t[3][:, None] - torch.stack([f[3] for f in frames], dim=1)  # (3, n, N) joint->flange
-        return t, torch.cat([_cross(z, d, dim=0), z])
+        z = torch.stack([f[2] for f in frames], dim=1)  # (3, m, N) joint axes
+        p = torch.stack([f[3] for f in frames], dim=1)  # (3, m, N) joint origins
+        return t, self._to_variables(self._columns(z, p, t[3][:, None], dim=0, joint_dim=1), dim=1)
 
     def _chunked(self, fn, q: Tensor):
         if q.shape[0] <= self.CHUNK_N:
@@ -391,14 +669,15 @@ class Robot:
 
     def fk_jacobian_unchecked(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """q (N, n) [rad] -> pose (N, 4, 4), geometric Jacobian (N, 6, n) [v; ω] in the base
-        frame, no validation. Column i is [z_i x (p_ee - p_i); z_i]."""
+        frame, no validation. Column i is [z_i x (p_ee - p_i); z_i] (revolute) or [z_i; 0]
+        (prismatic), a mimic joint's column (times its multiplier) added to its source's."""
         if q.shape[0] <= self.SMALL_N:
             frames = self._frames_mat(q)
             stacked = torch.stack(frames[:-1], dim=1)  # (N, n, 4, 4)
-            z, p = stacked[:, :, :3, 2], stacked[:, :, :3, 3]  # (N, n, 3) axes, origins
+            z, p = stacked[:, :, :3, 2], stacked[:, :, :3, 3]  # (N, m, 3) axes, origins
             pose = frames[-1]
-            jv = torch.linalg.cross(z, pose[:, None, :3, 3] - p, dim=-1)
-            return pose, torch.cat([jv, z], dim=-1).transpose(1, 2)
+            cols = self._columns(z, p, pose[:, None, :3, 3], dim=-1, joint_dim=1)  # (N, m, 6)
+            return pose, self._to_variables(cols.transpose(1, 2), dim=2)
         return self._chunked(self._fk_jacobian_batch_first, q)
 
     def _fk_jacobian_batch_first(self, q: Tensor) -> tuple[Tensor, Tensor]:
@@ -421,13 +700,15 @@ class Robot:
         return self.fk_pose_unchecked(flat).reshape(*batch, 4, 4)
 
     def frames(self, q: Tensor) -> Tensor:
-        """Every joint frame and the flange: q (..., n) [rad] -> (..., n + 1, 4, 4).
+        """Every joint frame and the flange: q (..., n) -> (..., m + 1, 4, 4), m physical joints
+        (m = n unless some joints mimic others).
 
-        Frame k < n is the pose just before joint k+1's rotation (its z column is that joint's
-        axis, its origin a point on it); frame n is the flange. For drawing the arm.
+        Frame k < m is the pose just before physical joint k+1's motion (its z column is that
+        joint's axis, its origin a point on it); frame m is the flange. For drawing the arm.
         """
         flat, batch = self._flat(q)
-        return torch.stack(self._frames_mat(flat), dim=1).reshape(*batch, self.dof + 1, 4, 4)
+        m = len(self._kinds)
+        return torch.stack(self._frames_mat(flat), dim=1).reshape(*batch, m + 1, 4, 4)
 
     def jacobian(self, q: Tensor, part: str = "full") -> Tensor:
         """Geometric Jacobian of the flange in the base frame.
@@ -445,12 +726,13 @@ class Robot:
         return jac.reshape(*batch, jac.shape[1], self.dof)
 
     def fk_pk(self, q: Tensor) -> Tensor:
-        """Flange poses through pytorch-kinematics (slow: the oracle). q (N, n) -> (N, 4, 4)."""
+        """Flange poses through pytorch-kinematics (slow: the oracle). q (N, n) -> (N, 4, 4);
+        mimic joints get their values from `full_q`."""
         self.check_q(q)
         chain = self.chain
         if chain.dtype != q.dtype or torch.device(chain.device) != q.device:
             chain = self.chain.to(dtype=q.dtype, device=q.device)
-        return chain.forward_kinematics(q.reshape(-1, self.dof)).get_matrix()
+        return chain.forward_kinematics(self.full_q(q.reshape(-1, self.dof))).get_matrix()
 
 
 def _small_host_array(t: Tensor, max_numel: int = 65536) -> np.ndarray | None:
@@ -486,3 +768,17 @@ def _cos_sin(x: Tensor) -> tuple[Tensor, Tensor]:
         a = x.numpy()
         return torch.from_numpy(np.cos(a)), torch.from_numpy(np.sin(a))
     return torch.cos(x), torch.sin(x)
+
+
+def _t3d(m: np.ndarray) -> pk.Transform3d:
+    return pk.Transform3d(matrix=torch.as_tensor(m, dtype=_F64), dtype=_F64)
+
+
+def _serial_copy(chain: pk.SerialChain, frames: list[pk.Frame]) -> pk.SerialChain:
+    """A new float64 serial chain through copies of ``frames`` (a serial path from the root),
+    ending at the last one."""
+    copies = [copy.copy(f) for f in frames]
+    for parent, child in itertools.pairwise(copies):
+        parent.children = [child]
+    copies[-1].children = []
+    return pk.SerialChain(pk.Chain(copies[0], dtype=_F64), copies[-1].name, dtype=_F64)

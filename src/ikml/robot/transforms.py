@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["axis_to_z_frame", "homogeneous", "rot_x", "rot_y", "rot_z"]
+__all__ = ["axis_to_z_frame", "homogeneous", "rot_axis", "rot_x", "rot_y", "rot_z"]
 
 
 def rot_x(a: float) -> np.ndarray:
@@ -26,6 +26,13 @@ def rot_z(a: float) -> np.ndarray:
     """(3, 3) rotation about z by ``a`` [rad]."""
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float64)
+
+
+def rot_axis(axis: Sequence[float] | np.ndarray, a: float) -> np.ndarray:
+    """(3, 3) rotation about the unit vector ``axis`` by ``a`` [rad] (Rodrigues)."""
+    k = np.asarray(axis, dtype=np.float64)
+    cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(a) * cross + (1.0 - math.cos(a)) * (cross @ cross)
 
 
 def homogeneous(rot: np.ndarray | None = None, pos: Sequence[float] | None = None) -> np.ndarray:

@@ -73,8 +73,9 @@ class CCD(IterativeSolver):
     """Geometric cyclic coordinate descent for position targets, on the search core.
 
     One iteration is a sweep over all joints (last to first by default, the classic order), each
-    set to its best angle in closed form; every start of a target descends at once. The recorded
-    curve is the paper's clipped one: the best error so far after each sweep.
+    set to its best angle (a prismatic joint: its best length) in closed form; every start of a
+    target descends at once. The recorded curve is the paper's clipped one: the best error so far
+    after each sweep.
 
     Args:
         name: shown in tables.
@@ -111,6 +112,12 @@ class CCD(IterativeSolver):
         return _State(q, pose.reshape(b, s, 4, 4), jac.reshape(b, s, 6, n))
 
     def init(self, problem: IKProblem, targets: Tensor, x0: Tensor, gen):
+        if problem.robot.mimic:
+            raise ValueError(
+                f"ccd sets one joint at a time in closed form, which a mimic coupling breaks "
+                f"(robot {problem.robot.name!r} couples {sorted(problem.robot.mimic)}); use "
+                f"method='lm' or 'nr'"
+            )
         return self._state(problem.robot, x0), self.evaluate(problem, targets, x0)
 
     def step(self, problem: IKProblem, targets: Tensor, state: _State, it: int, gen):
@@ -124,7 +131,13 @@ class CCD(IterativeSolver):
         seen = []
         for i in joints:
             lo, hi = limits[i]
-            new_i = ccd_joint_angle(jac[:, :, i], pose[:, :3, 3], rep, q[:, i], lo, hi)
+            if robot.is_prismatic[i]:
+                # a slide along z moves the flange by d z: the best d is z · (t - e), clamped
+                z = jac[:, :3, i]
+                want = q[:, i] + (z * (rep - pose[:, :3, 3])).sum(-1)
+                new_i = want.clamp(lo, hi)
+            else:
+                new_i = ccd_joint_angle(jac[:, :, i], pose[:, :3, 3], rep, q[:, i], lo, hi)
             q = torch.cat([q[:, :i], new_i[:, None], q[:, i + 1 :]], dim=1)
             pose, jac = robot.fk_jacobian_unchecked(q)
             # every joint update is a candidate: the best of a sweep may come before its end

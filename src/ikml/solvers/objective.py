@@ -115,15 +115,20 @@ class ObjectiveSolver(SolverBase):
                 None if rot is None else rot[rows, pick], value[rows, pick]]  # fmt: skip
         candidates = None
         if self.n_solutions is not None:
-            candidates = _distinct(q, ok, order, self.n_solutions, self.min_distance_rad)
+            candidates = _distinct(
+                q, ok, order, self.n_solutions, self.min_distance_rad, robot
+            )
         for _ in range(self.pull_rounds if reference is not None else 0):
             # the chord toward the reference: the ranking's best lies on the branch nearest
             # it, but where Newton landed on the self-motion manifold, not its nearest point.
             # Starts part way along the chord converge nearer, on the same branch.
             q_best = best[0]
             alphas = _ALPHAS if call.host else torch.as_tensor(_ALPHAS, device=hyps.device)
-            starts = q_best[:, None] + alphas[None, :, None] * (reference - q_best)[:, None]
+            chord = robot.joint_delta(reference, q_best)  # continuous joints: the short way
+            starts = q_best[:, None] + alphas[None, :, None] * chord[:, None]
             starts_t = torch.from_numpy(starts) if call.host else starts
+            if robot.is_continuous.any():  # the short way may cross ±π: back into the limits
+                starts_t = robot.wrap(starts_t)
             q2, ok2, err2, rot2, it2, t2 = self._solve_from(call, starts_t)
             iterations, time_s = iterations + it2, time_s + t2
             v2 = objective_values(self.objective, robot, q2, reference, weights)
@@ -220,9 +225,10 @@ def _order(ok, value, score):
     return torch.where((~ok.any(1))[:, None], fallback, by_key)
 
 
-def _distinct(q, ok, order, k: int, min_distance_rad: float):
+def _distinct(q, ok, order, k: int, min_distance_rad: float, robot):
     """(B, k, n) up to k solutions per target in ``order``, each farther than min_distance_rad
-    (max over joints) from those kept before it; NaN rows where fewer exist."""
+    (max over joints; continuous joints the short way round) from those kept before it; NaN
+    rows where fewer exist."""
     qn = q.detach().cpu().numpy() if isinstance(q, Tensor) else q
     okn = ok.cpu().numpy() if isinstance(ok, Tensor) else ok
     on = order.cpu().numpy() if isinstance(order, Tensor) else order
@@ -234,7 +240,8 @@ def _distinct(q, ok, order, k: int, min_distance_rad: float):
         idx = on[:, j]
         cand = qn[np.arange(b), idx]  # (B, n)
         good = okn[np.arange(b), idx] & (count < k)
-        dist = np.abs(out - cand[:, None, :]).max(axis=2)  # (B, k); NaN rows compare False
+        # (B, k); NaN rows compare False
+        dist = np.abs(robot.joint_delta(out, cand[:, None, :])).max(axis=2)
         far = ~(dist <= min_distance_rad).any(axis=1)
         take = good & far
         out[take, count[take]] = cand[take]

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from ikml.extras import require
-from ikml.problem import IKProblem
+from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
 from ikml.robot import Robot
 from ikml.solvers import Solver
 from ikml.view.scene import ArmDrawing, add_cloud, height_shaded
@@ -200,8 +200,8 @@ class IKViewer:
         port: int = 8080,
         full_pose: bool = False,
         warm_start: bool = True,
-        tol_mm: float = 1.0,
-        rot_tol_deg: float = 1.0,
+        tol_mm: float = DEFAULT_TOL_MM,
+        rot_tol_deg: float = DEFAULT_ROT_TOL_DEG,
         target_m: np.ndarray | None = None,
         workspace_m: np.ndarray | None = None,
         dataset_m: np.ndarray | None = None,
@@ -261,6 +261,11 @@ class IKViewer:
             raise
 
     # ------------------------------------------------------------------ construction
+    @property
+    def _slider_scale(self) -> np.ndarray:
+        """(n,) slider units per joint unit: degrees per radian, millimetres per metre."""
+        return np.where(self.robot.is_prismatic, 1000.0, 180.0 / math.pi)
+
     def _home_q(self) -> np.ndarray:
         """A bent configuration inside the limits: a readable first picture."""
         lim = self.robot.limits.numpy()
@@ -344,17 +349,19 @@ class IKViewer:
             self.target_gui = gui.add_vector3("position [m]", (0.0, 0.0, 0.0), step=0.001)
             self.full_pose_gui = gui.add_checkbox("full pose (orientation too)", self.full_pose)
             reset = gui.add_button("home")
-        with gui.add_folder("Joints [deg] within limits"):
+        # sliders in degrees, prismatic ones in millimetres: the units of configs
+        scale = self._slider_scale
+        with gui.add_folder("Joints [deg | mm] within limits"):
             self.joint_sliders = [
                 gui.add_slider(
-                    f"q{i + 1} [{math.degrees(lo):.0f}, {math.degrees(hi):.0f}]",
-                    min=round(math.degrees(lo), 1),
-                    max=round(math.degrees(hi), 1),
+                    f"q{i + 1} [{lo * f:.0f}, {hi * f:.0f}] {'mm' if f == 1000.0 else 'deg'}",
+                    min=round(lo * f, 1),
+                    max=round(hi * f, 1),
                     step=0.1,
-                    initial_value=0.0,
-                    marks=(round(math.degrees(lo)), 0, round(math.degrees(hi))),
+                    initial_value=float(np.clip(0.0, lo * f, hi * f)),
+                    marks=(round(lo * f), round(0.5 * (lo + hi) * f), round(hi * f)),
                 )
-                for i, (lo, hi) in enumerate(lim)
+                for i, ((lo, hi), f) in enumerate(zip(lim, scale))
             ]
         with gui.add_folder("Path through the target"):
             disabled = self.path_method is None
@@ -429,7 +436,7 @@ class IKViewer:
             def _(event) -> None:
                 if event.client_id is None:
                     return
-                q = np.radians([s.value for s in self.joint_sliders])
+                q = np.array([s.value for s in self.joint_sliders]) / self._slider_scale
                 self.set_joints(q)
 
         @self.show_seed_gui.on_update
@@ -701,7 +708,7 @@ class IKViewer:
         self.gap.visible = not sol.success
         if not sol.success:
             self.gap.points = np.stack([flange, sol.target_m])[None]
-        for slider, value in zip(self.joint_sliders, np.degrees(sol.q)):
+        for slider, value in zip(self.joint_sliders, sol.q * self._slider_scale):
             slider.value = round(float(value), 1)
         self.target_gui.value = tuple(round(float(v), 4) for v in sol.target_m)
         rot = "" if sol.rot_err_deg is None else f", {sol.rot_err_deg:.3g}°"

@@ -35,8 +35,9 @@ def z_to(direction: np.ndarray) -> np.ndarray:
 
 
 def link_poses(robot: Robot, q: np.ndarray) -> list[tuple[str, np.ndarray]]:
-    """(name, 4x4 pose) of every frame of the serial chain at q (n,), base to flange."""
-    qt = torch.as_tensor(q, dtype=torch.float64).reshape(1, -1)
+    """(name, 4x4 pose) of every frame of the serial chain at q (n,), base to flange (mimic
+    joints follow their sources)."""
+    qt = robot.full_q(torch.as_tensor(q, dtype=torch.float64).reshape(1, -1))
     chain = robot.chain
     poses = chain.forward_kinematics(qt, end_only=False)
     names = chain.get_frame_names(exclude_fixed=False)
