@@ -19,7 +19,8 @@ LAYERS = [
     ("ikml.options", "ikml.cache", "ikml.files", "ikml.extras", "ikml.registry", "ikml.method",
      "ikml.kernels", "ikml.lsq", "ikml.result", "ikml.robot", "ikml.tables.paper",
      "ikml.tables.table5", "ikml.solvers.timing"),
-    ("ikml.inputs", "ikml.config", "ikml.cli", "ikml.targets", "ikml.viz", "ikml.objectives"),
+    ("ikml.inputs", "ikml.config", "ikml.cli", "ikml.targets", "ikml.viz", "ikml.objectives",
+     "ikml.collision"),
     ("ikml.scoring",),  # the one error function
     ("ikml.problem", "ikml.frames", "ikml.tables.table4"),
     ("ikml.models", "ikml.data"),  # learned predictors and their datasets

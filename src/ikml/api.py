@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from ikml.cache import KeyedCache
+from ikml.collision.pack import collision_scene
 from ikml.config import build
 from ikml.frames import (
     Framing,
@@ -156,6 +157,9 @@ def solve(
     limit_margin_rad: float | None = None,
     limit_margin_m: float | None = None,
     pose_on_low_dof: str = "warn",
+    world: Any = None,
+    self_collision: bool = False,
+    collision_margin_m: float = 0.0,
     **overrides: Any,
 ) -> IKResult:
     """Solve IK for a batch of targets.
@@ -193,6 +197,13 @@ def solve(
             the margins are reported, the limits kept.
         pose_on_low_dof: a full pose (B, 4, 4) on an arm of fewer than 6 joints: ``"warn"``
             (once per robot), ``"error"`` (ValueError) or ``"ignore"``.
+        world: obstacles in the robot's base frame [m, rad]: an `ikml.World`, a mapping of its
+            keyword arguments, a YAML file or a scene name of ``conf/world/``
+            (``"table_shelf"``); the chain's root link is never checked against it.
+        self_collision: also keep the arm's links apart (its collision model's pairs).
+        collision_margin_m: with either, success needs every distance >= this [m]; the
+            result reports ``min_distance_m`` and ``collision_free`` (B,). lm and nr step away
+            from contacts inside the compiled loop; every method's answers are judged.
         **overrides: options of the method's config, e.g. ``max_iters=50``.
 
     Returns:
@@ -224,6 +235,9 @@ def solve(
         problem = IKProblem(framing.robot, framing.targets, tol_mm=tols[0], rot_tol_deg=tols[1])
     else:
         problem = IKProblem(robot_obj, targets_t, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
+    if world is not None or self_collision:
+        problem = replace(problem, scene=collision_scene(
+            robot_obj, problem.robot, world, self_collision, collision_margin_m))  # fmt: skip
     if problem.kind == "pose" and robot_obj.dof < 6:
         pose_fit(robot_obj, pose_on_low_dof)
     seeds_t = None if seeds is None else _as_tensor(seeds, "seeds", targets_t.device)

@@ -60,6 +60,10 @@ class IKArrays(NamedTuple):
     # (+inf without any), only where a limit margin was asked (`ikml.frames.limit_margins`)
     limit_margin_rad: np.ndarray | None = None
     limit_margin_m: np.ndarray | None = None
+    # (B,) [m] the smallest signed distance to the world and between the arm's links, and
+    # whether it keeps collision_margin_m, only with a world or self_collision
+    min_distance_m: np.ndarray | None = None
+    collision_free: np.ndarray | None = None
 
 
 _STAND_IN = {  # a target of each kind: the call's problem carries robot, kind and tolerances
@@ -89,6 +93,8 @@ class IK:
             original ones (``out.limit_margin_rad``, ``out.limit_margin_m``); None: neither.
         pose_on_low_dof: full poses (B, 4, 4) on an arm of fewer than 6 joints: ``"warn"``
             (once per robot), ``"error"`` (ValueError) or ``"ignore"``.
+        world, self_collision, collision_margin_m: the collision scene, as in `ikml.solve`
+            (built once here); ``out.min_distance_m`` and ``out.collision_free`` report it.
         **overrides: options of the method's config (``max_iters=50``), names only.
 
     Call with targets (B, 3) positions [m], (B, 4, 4) poses or (B, 6) positions + directions
@@ -118,9 +124,13 @@ class IK:
         limit_margin_rad: float | None = None,
         limit_margin_m: float | None = None,
         pose_on_low_dof: str = "warn",
+        world: Any = None,
+        self_collision: bool = False,
+        collision_margin_m: float = 0.0,
         **overrides: Any,
     ) -> None:
         from ikml.api import _robot, get_solver
+        from ikml.collision.pack import collision_scene
 
         self.robot, name = _robot(robot)
         self._pose_mode = check_pose_on_low_dof(pose_on_low_dof)
@@ -153,6 +163,10 @@ class IK:
         )  # fmt: skip
         self._axis = tuple(float(a) for a in tool_axis)
         self._tols = (tol_mm, rot_tol_deg)
+        # the scene of the robot solved on (its own, a margin's or a tool's copy), per robot
+        self._scene = lambda solved: collision_scene(
+            self.robot, solved, world, self_collision, collision_margin_m)  # fmt: skip
+        self._collides = self._scene(self.robot) is not None
         self._many = n_solutions is not None
         self._method = as_method(self.solver)
         self._problems = self._stand_ins(self.robot)
@@ -163,6 +177,7 @@ class IK:
         """A stand-in problem per target kind on ``robot``: robot, kind, tolerances (the
         instance's, or ``tols`` (tol_mm, rot_tol_deg)), axis."""
         tol_mm, rot_tol_deg = self._tols if tols is None else tols
+        scene = self._scene(robot) if self._collides else None
         return {
             kind: IKProblem(
                 robot,
@@ -170,6 +185,7 @@ class IK:
                 tol_mm=tol_mm,
                 rot_tol_deg=rot_tol_deg,
                 tool_axis=self._axis,
+                scene=scene,
             )
             for kind, t in _STAND_IN.items()
         }
@@ -215,7 +231,7 @@ class IK:
             call.q_current = check_q_current(spec, torch.as_tensor(q_now), batch_size=b)
         out = self._method.run(call).host()
         rot = out.rot_rad
-        return IKArrays(
+        res = IKArrays(
             out.q,
             out.success,
             out.err_m * 1000.0,
@@ -223,6 +239,15 @@ class IK:
             out.iterations,
             out.candidates if self._many else None,
         )
+        return res if spec.scene is None else self._with_distances(res, out, spec)
+
+    @staticmethod
+    def _with_distances(res: IKArrays, out, spec: IKProblem) -> IKArrays:
+        """The result with its collision fields: the compiled loop's distances, or measured."""
+        dist = out.min_distance_m
+        if dist is None:
+            dist = spec.distances(np.ascontiguousarray(out.q, dtype=np.float64))
+        return res._replace(min_distance_m=dist, collision_free=dist >= spec.scene.margin_m)
 
     def _call_framed(self, targets, seeds, seed, q_current, base_pose, tool_offset) -> IKArrays:
         """`__call__` with a base pose, a tool or limit margins (`ikml.frames`): the same
@@ -280,7 +305,7 @@ class IK:
         m_rad = m_m = None
         if framing.margins:
             m_rad, m_m = self._meter(out.q)
-        return IKArrays(
+        res = IKArrays(
             out.q,
             success,
             err * 1000.0,
@@ -290,6 +315,10 @@ class IK:
             m_rad,
             m_m,
         )
+        if spec.scene is None:
+            return res
+        res = self._with_distances(res, out, spec)
+        return res._replace(success=res.success & res.collision_free)
 
 
 def _float64(targets: Any) -> np.ndarray:

@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from ikml.api import _as_tensor, _robot, get_solver
+from ikml.collision.pack import collision_scene
 from ikml.inputs import check_seed
 from ikml.options import option_float, option_int
 from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
@@ -73,6 +74,9 @@ def solve_path(
     retry_hypotheses: int = 8,
     branches: int = 4,
     joint_weights: Any = None,
+    world: Any = None,
+    self_collision: bool = False,
+    collision_margin_m: float = 0.0,
     **overrides: Any,
 ) -> PathResult:
     """Solve IK along paths of targets, each waypoint warm-started from the previous one.
@@ -89,6 +93,9 @@ def solve_path(
             this many distinct solutions of its first waypoint, and its best branch is kept
             (0: only from q0).
         joint_weights: (n,) weights of the joint distance that ranks the solutions.
+        world, self_collision, collision_margin_m: the collision scene, as in `ikml.solve`:
+            a waypoint is solved only where it is also collision-free (else it is flagged in
+            ``success``, and the path is not ``ok``).
         **overrides: options of the method's config (``max_iters=50``).
     """
     start = time.perf_counter()
@@ -122,9 +129,11 @@ def solve_path(
     wide = ObjectiveSolver(inner, "closest", n_hypotheses=retry_hypotheses,
                            joint_weights=joint_weights)  # fmt: skip
     gen = torch.Generator().manual_seed(seed)
+    scene = collision_scene(robot_obj, robot_obj, world, self_collision, collision_margin_m)
 
     def problem_at(k: int, rows: Tensor | slice) -> IKProblem:
-        return IKProblem(robot_obj, paths[rows, k], tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
+        return IKProblem(robot_obj, paths[rows, k], tol_mm=tol_mm, rot_tol_deg=rot_tol_deg,
+                         scene=scene)  # fmt: skip
 
     check_q_current(problem_at(0, slice(None)), q_start)
     best = list(_walk(problem_at, torch.arange(p), q_start, n_way, max_step_rad, warm, wide, gen))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -18,6 +19,9 @@ from ikml.inputs import prepare_targets, target_kind
 from ikml.options import option_float
 from ikml.result import IKResult
 from ikml.robot import Robot
+
+if TYPE_CHECKING:
+    from ikml.collision.pack import Scene
 from ikml.scoring import Z_AXIS, pose_errors
 
 __all__ = ["DEFAULT_ROT_TOL_DEG", "DEFAULT_ROT_WEIGHT", "DEFAULT_TOL_MM", "IKProblem"]
@@ -58,6 +62,9 @@ class IKProblem:
         tool_axis: (3,) the flange-frame axis that axis targets direct, default z (0, 0, 1).
         history: ask iterative solvers to record ``IKResult.history_mm`` (off by default: it
             costs memory proportional to iterations x targets).
+        scene: the collision scene (`ikml.collision.Scene`: the robot's spheres, its
+            self-collision pairs, the world, the margin), or None. With one, success also
+            needs every distance >= the margin; lm and nr keep to it while they iterate.
     """
 
     robot: Robot
@@ -66,6 +73,7 @@ class IKProblem:
     rot_tol_deg: float = DEFAULT_ROT_TOL_DEG
     tool_axis: tuple[float, float, float] = Z_AXIS
     history: bool = False
+    scene: Scene | None = None
 
     def __post_init__(self) -> None:
         t = prepare_targets(self.targets)
@@ -117,8 +125,32 @@ class IKProblem:
 
     def rows(self, index: slice | Tensor) -> IKProblem:
         """The same problem on some of its targets (a chunk, the unsolved ones)."""
-        return IKProblem(self.robot, self.targets[index], self.tol_mm, self.rot_tol_deg,
-                         self.tool_axis, self.history)  # fmt: skip
+        return self.with_targets(self.targets[index])
+
+    def with_targets(self, targets: Tensor, robot: Robot | None = None) -> IKProblem:
+        """The same problem (tolerances, tool axis, history, scene) on other targets of its
+        kind, and optionally another robot of the same chain (a margin's, a tool's)."""
+        return IKProblem(robot or self.robot, targets, self.tol_mm, self.rot_tol_deg,
+                         self.tool_axis, self.history, self.scene)  # fmt: skip
+
+    # ------------------------------------------------------------------ collisions
+    def distances(self, q: Array) -> Array | None:
+        """(B,) the raw minimum distance [m] over the scene of q (B, n), in q's form (the
+        compiled pass on host arrays, the torch twin on tensors), or None without a scene."""
+        if self.scene is None:
+            return None
+        if isinstance(q, np.ndarray):
+            return self.scene.host_distances(q)
+        q64 = q.detach()
+        if q64.device.type == "cpu":
+            d = self.scene.host_distances(q64.to(torch.float64).numpy())
+            return torch.from_numpy(d)
+        return self.scene.min_distances(q64.to(torch.float64))
+
+    def collision_free(self, q: Array) -> Array | None:
+        """(B,) bool: every distance of q (B, n) >= the scene's margin; None without a scene."""
+        d = self.distances(q)
+        return None if d is None else d >= self.scene.margin_m
 
     def axis_array(self) -> np.ndarray:
         """(3,) `tool_axis` as a float64 numpy array (the compiled kernels' argument), kept."""
@@ -213,6 +245,10 @@ class IKProblem:
         q64 = q64 if q64.dtype == torch.float64 else q64.to(torch.float64)
         err_m, rot = self.errors(q64)
         success = self.converged(err_m, rot) & self.robot.within_limits(q64)
+        dist = self.distances(q64)
+        if dist is not None:
+            dist = dist.to(q.device)
+            success = success & (dist >= self.scene.margin_m)
         if not isinstance(iterations, Tensor):
             iterations = torch.full((self.batch_size,), int(iterations), dtype=torch.long)
         dt = self.targets.dtype
@@ -223,4 +259,6 @@ class IKProblem:
             iterations=iterations.to(device=q.device, dtype=torch.long),
             time_s=float(time_s),
             rot_err_deg=None if rot is None else torch.rad2deg(rot).to(dt),
+            min_distance_m=dist,
+            collision_free=None if dist is None else dist >= self.scene.margin_m,
         )

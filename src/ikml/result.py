@@ -28,13 +28,16 @@ class Outcome(NamedTuple):
     times_s: dict[str, float]
     candidates: Any | None = None  # (B, S, n) [rad] ranked, best first, for a next stage
     history_m: Any | None = None  # (T, B) [m] best position error after each iteration
+    # (B,) [m] the raw minimum distance over the collision scene of q (the compiled loop
+    # measures it), or None (no scene, or not measured: `to_result` measures it)
+    min_distance_m: Any | None = None
 
     def host(self) -> Outcome:
         """The same outcome as numpy arrays (zero-copy from CPU tensors)."""
         if isinstance(self.q, np.ndarray):
             return self
         return Outcome(*(_np(v) for v in self[:5]), self.times_s, _np(self.candidates),
-                       _np(self.history_m))  # fmt: skip
+                       _np(self.history_m), _np(self.min_distance_m))  # fmt: skip
 
     def torch(self, device: torch.device | str = "cpu") -> Outcome:
         """The same outcome as tensors on ``device`` (zero-copy from numpy on the CPU)."""
@@ -43,7 +46,8 @@ class Outcome(NamedTuple):
             return self
         cpu = dev.type == "cpu"
         return Outcome(*(_t(v, dev, cpu) for v in self[:5]), self.times_s,
-                       _t(self.candidates, dev, cpu), _t(self.history_m, dev, cpu))  # fmt: skip
+                       _t(self.candidates, dev, cpu), _t(self.history_m, dev, cpu),
+                       _t(self.min_distance_m, dev, cpu))  # fmt: skip
 
 
 def _np(x: Any) -> Any:
@@ -66,7 +70,8 @@ class IKResult:
     Attributes:
         q: (B, n) [rad] best joint vector per target.
         err_mm: (B,) position error of q [mm].
-        success: (B,) bool: error below tolerance AND q within the joint limits.
+        success: (B,) bool: error below tolerance AND q within the joint limits (AND
+            collision-free with the margin, where the problem has a collision scene).
         iterations: (B,) iterations used (0 for one-shot predictors; summed over stages).
         time_s: wall time of the whole solve [s].
         stage_times_s: wall time per stage of a pipeline [s] (``"0:tree"``); a compiled
@@ -82,6 +87,10 @@ class IKResult:
             smallest distance to the robot's own limits over its revolute joints (negative
             outside, +inf on an arm without any; `ikml.frames.limit_margins`).
         limit_margin_m: (B,) [m] the same over its prismatic joints (+inf on an arm without).
+        min_distance_m: (B,) [m] float64, only with a collision scene (``world=`` /
+            ``self_collision=``; else None): each q's smallest signed distance between the
+            robot's spheres and the world or each other (negative: penetration).
+        collision_free: (B,) bool, with ``min_distance_m``: it is >= ``collision_margin_m``.
     """
 
     q: Tensor
@@ -95,6 +104,8 @@ class IKResult:
     candidates: Tensor | None = None
     limit_margin_rad: Tensor | None = None
     limit_margin_m: Tensor | None = None
+    min_distance_m: Tensor | None = None
+    collision_free: Tensor | None = None
 
     @property
     def success_rate(self) -> float:

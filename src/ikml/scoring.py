@@ -110,6 +110,8 @@ def score_host(
         qt = torch.from_numpy(q)
         err, rot = pose_errors(robot, qt, tensor_targets(targets, kind), problem.tool_axis)
         ok = problem.converged(err, rot) & robot.within_limits(qt)
+        free = problem.collision_free(qt)
+        ok = ok if free is None else ok & free
         return err.numpy(), None if rot is None else rot.numpy(), ok.numpy()
     from ikml.kernels.chain import check_rows  # numba loads on first use
 
@@ -118,7 +120,8 @@ def score_host(
     threads = kernels.threads_for(q.shape[0])
     err, rot, ok = check_rows(KIND_CODES[kind], q, targets, axis, pre, post, limits,
                               problem.tol_m, problem.rot_tol_rad, threads)  # fmt: skip
-    return err, None if kind == "position" else rot, ok
+    free = problem.collision_free(q)
+    return err, None if kind == "position" else rot, ok if free is None else ok & free
 
 
 def host_targets(targets: Tensor) -> np.ndarray:

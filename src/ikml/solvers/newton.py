@@ -205,7 +205,7 @@ class LeastSquaresRefiner(IterativeSolver):
         if not plan:
             return None
         start = time.perf_counter()
-        code, pre, post, limits, axis, joints, retries, fparams, _ = plan
+        code, pre, post, limits, axis, joints, retries, fparams, _, scene = plan
         deadline_s = math.inf if self.max_time_ms is None else _compiled_solve()[1](
             self.max_time_ms)
         b = call.batch_size
@@ -214,11 +214,12 @@ class LeastSquaresRefiner(IterativeSolver):
             code, call.np_targets(), axis, pre, post, limits, joints, self.max_iters, retries,
             fparams, call.draw(), 1 if b == 1 else kernels.threads_for(b * stage.hand_on,
                                                                      self.threads),
-            deadline_s, self.seeds_per_round or 0, self.seed_round_iters or 0,
+            deadline_s, self.seeds_per_round or 0, self.seed_round_iters or 0, scene,
         )  # fmt: skip
         rot = None if code == 0 else out["rot_rad"]  # KIND_CODES["position"]
         return Outcome(out["q"], out["err_m"], rot, out["success"], out["iterations"],
-                       {key or self.name: time.perf_counter() - start})  # fmt: skip
+                       {key or self.name: time.perf_counter() - start}, None, None,
+                       None if scene is None else out["min_distance_m"])  # fmt: skip
 
     # -------------------------------------------------------------- the compiled backend
     def _host_plan(self, problem: IKProblem) -> tuple:
@@ -237,12 +238,14 @@ class LeastSquaresRefiner(IterativeSolver):
         these would be a good share of that. ``()`` where the torch loop solves them."""
         robot = problem.robot
         key = (id(robot), robot.hash, problem.tol_mm, problem.rot_tol_deg, problem.tool_axis,
-               problem.kind)  # fmt: skip
+               problem.kind, id(problem.scene))  # fmt: skip
         return self._plans.get(key, self._make_plan, problem)
 
     def _make_plan(self, problem: IKProblem) -> tuple:
         if self.backend_for(problem) != "kernel":
             return ()
+        if problem.scene is not None and self.dtype is not torch.float64:
+            return ()  # the compiled collision rows are float64: the torch loop solves these
         robot = problem.robot
         np_dtype = np.float64 if self.dtype == torch.float64 else np.float32
         lam0, k, cap = self.damping()
@@ -259,6 +262,7 @@ class LeastSquaresRefiner(IterativeSolver):
             np.asarray(self.retries, dtype=np.int64),
             fparams,
             np.empty((0, 0, robot.dof), dtype=np_dtype),  # "no seeds"
+            None if problem.scene is None or problem.scene.empty else problem.scene.kernel(),
         )
 
     def _run_kernel(self, call: Call, plan: tuple) -> Outcome:
@@ -267,7 +271,7 @@ class LeastSquaresRefiner(IterativeSolver):
         exact = self.dtype is torch.float64
         np_dtype = np.float64 if exact else np.float32
         record = problem.history or self.callback is not None
-        code, pre, post, limits, axis, joints, retries, fparams, no_seeds = plan
+        code, pre, post, limits, axis, joints, retries, fparams, no_seeds, scene = plan
         targets = call.np_targets()
         if not exact:
             targets = targets.astype(np.float32)
@@ -281,6 +285,7 @@ class LeastSquaresRefiner(IterativeSolver):
             pre, post, limits, joints, self.max_iters, retries, fparams, call.draw(), record,
             kernels.threads_for(rows, self.threads), deadline_s=deadline_s,
             group=self.seeds_per_round or 0, group_iters=self.seed_round_iters or 0,
+            collisions=scene,
         )  # fmt: skip
         times = {self.name: time.perf_counter() - start}
         history = out["history"] if record else None
@@ -288,8 +293,9 @@ class LeastSquaresRefiner(IterativeSolver):
             # the kernel's errors are the float64 FK of this very q, and its success flag is
             # converged AND within the limits: nothing to recompute
             rot = None if code == 0 else out["rot_rad"]  # KIND_CODES["position"]
+            dist = None if scene is None else out["min_distance_m"]
             res = Outcome(out["q"], out["err_m"], rot, out["success"], out["iterations"], times,
-                          None, history)  # fmt: skip
+                          None, history, dist)  # fmt: skip
         else:  # float32 iterations: scored in float64 like every other result
             res = call.outcome(out["q"], out["iterations"], times, history_m=history)
         if self.callback is not None:

@@ -19,6 +19,7 @@ its outcome in that form; `Outcome.host` and `Outcome.torch` convert where forms
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -148,8 +149,7 @@ class Call:
             return Call(self.problem, True, self.batch_size * k, rows, seeds, None, self._seed,
                         True, None, self._stream)  # fmt: skip
         p = self.torch_problem()
-        rep = IKProblem(p.robot, p.targets.repeat_interleave(k, dim=0), p.tol_mm, p.rot_tol_deg,
-                        p.tool_axis, p.history)  # fmt: skip
+        rep = p.with_targets(p.targets.repeat_interleave(k, dim=0))
         return Call(rep, False, self.batch_size * k, None, seeds, None, self._seed, True, rep,
                     self._stream)  # fmt: skip
 
@@ -187,8 +187,7 @@ class Call:
         """The problem with this call's targets as tensors."""
         if self._torch is None:
             p = self.problem
-            self._torch = IKProblem(p.robot, tensor_targets(self._np, p.kind), p.tol_mm,
-                                    p.rot_tol_deg, p.tool_axis, p.history)  # fmt: skip
+            self._torch = p.with_targets(tensor_targets(self._np, p.kind))
         return self._torch
 
     def torch_seeds(self, dtype: torch.dtype = torch.float64) -> Tensor | None:
@@ -256,6 +255,9 @@ class Call:
             err, rot = errors
             if success is None:
                 success = self.torch_problem().converged(err, rot) & self._within(q)
+                free = self.problem.collision_free(q)
+                if free is not None:
+                    success = success & (free if isinstance(q, np.ndarray) else free.to(q.device))
         return Outcome(q, err, rot, success, iterations, times_s, candidates, history_m)
 
     def score(self, q: np.ndarray | Tensor) -> tuple[Any, Any, Any]:
@@ -267,7 +269,9 @@ class Call:
         q64 = q.detach()
         q64 = q64 if q64.dtype == torch.float64 else q64.to(torch.float64)
         err, rot = problem.errors(q64)
-        return err, rot, problem.converged(err, rot) & problem.robot.within_limits(q64)
+        ok = problem.converged(err, rot) & problem.robot.within_limits(q64)
+        free = problem.collision_free(q64)
+        return err, rot, ok if free is None else ok & free.to(ok.device)
 
     def _within(self, q: np.ndarray | Tensor):
         robot = self.problem.robot
@@ -302,11 +306,21 @@ class SolverBase:
         *,
         generator: torch.Generator | None = None,
         q_current: Tensor | None = None,
+        world: Any = None,
+        self_collision: bool = False,
+        collision_margin_m: float = 0.0,
     ) -> IKResult:
         """Solve every target of ``problem`` from seeds (B, S, n) or (B, n) [rad] or the
         method's own start points; returns the best q (B, n) per target. ``q_current``
         (B, n) [rad] is the arm's current configuration, for objectives that measure against
-        it (`ikml.solvers.objective`)."""
+        it (`ikml.solvers.objective`). ``world``, ``self_collision``, ``collision_margin_m``:
+        the collision scene, as in `ikml.solve` (or give the problem its ``scene``)."""
+        if world is not None or self_collision:
+            from ikml.collision.pack import collision_scene
+
+            scene = collision_scene(problem.robot, problem.robot, world, self_collision,
+                                    collision_margin_m)  # fmt: skip
+            problem = replace(problem, scene=scene)
         check_generator(problem, generator)
         seeds = check_seeds(problem, seeds)
         call = Call.of_tensors(problem, seeds, generator)
@@ -367,6 +381,15 @@ def to_result(problem: IKProblem, out: Outcome) -> IKResult:
         out = out._replace(err_m=err, rot_rad=rot, success=ok)
     # errors in the targets' precision, but never coarser than float32 (bf16 would round 1 mm)
     dt = t.dtype if t.dtype in (torch.float32, torch.float64) else torch.float64
+    if problem.scene is not None:
+        dist = out.min_distance_m
+        if dist is None:
+            dist = problem.distances(out.q if isinstance(out.q, np.ndarray) else out.q.detach())
+        out = out._replace(min_distance_m=dist)
+        res = to_result(replace(problem, scene=None), out)
+        dist_t = torch.as_tensor(dist, device=res.q.device)
+        return replace(res, min_distance_m=dist_t,
+                       collision_free=dist_t >= problem.scene.margin_m)  # fmt: skip
     if isinstance(out.q, np.ndarray) and t.device.type == "cpu":
         # the host form: one conversion per field, no intermediate Outcome
         rot = out.rot_rad

@@ -261,13 +261,17 @@ class IterativeSolver(SolverBase):
         hist_m = torch.cat(history)[:, 2].double() if record else None
         q = best.q
         q64 = q.detach().double()
-        if self.dtype == torch.float64:
+        if self.dtype == torch.float64 and problem.scene is None:
             err = best.err_m.detach()
             rot = None if best.rot_rad is None else best.rot_rad.detach()
-        else:  # score float32 searches in float64, like every other result
+        else:  # float32 searches, and the penalised errors of a scene: scored in float64
             err, rot = problem.errors(q64)
         success = problem.converged(err, rot) & problem.robot.within_limits(q64)
-        return Outcome(q, err, rot, success, iters, watch.times_s, None, hist_m)
+        dist = problem.distances(q64)
+        if dist is not None:
+            dist = dist.to(success.device)
+            success = success & (dist >= problem.scene.margin_m)
+        return Outcome(q, err, rot, success, iters, watch.times_s, None, hist_m, dist)
 
     def _round(
         self, problem: IKProblem, targets: Tensor, x0: Tensor, gen, record: bool,
@@ -313,9 +317,10 @@ class IterativeSolver(SolverBase):
 
     def _fold(self, problem: IKProblem, best: _Best, cand: Candidates, active: Tensor) -> _Best:
         """Each active target's best candidate of this iteration, if it beats the best so far."""
-        pick = problem.best_of(cand.err_m, cand.rot_rad, self.rot_weight)
+        errs = cand.err_m if problem.scene is None else _collision_penalised(problem, cand)
+        pick = problem.best_of(errs, cand.rot_rad, self.rot_weight)
         ar = torch.arange(pick.shape[0], device=pick.device)
-        q, err = cand.q[ar, pick], cand.err_m[ar, pick]
+        q, err = cand.q[ar, pick], errs[ar, pick]
         rot = None if cand.rot_rad is None else cand.rot_rad[ar, pick]
         take = active & problem.better(err, rot, best.err_m, best.rot_rad, self.rot_weight)
         return _Best(
@@ -324,6 +329,17 @@ class IterativeSolver(SolverBase):
             None if rot is None else torch.where(take, rot, best.rot_rad),
             best.converged | (take & problem.converged(err, rot)),
         )
+
+
+def _collision_penalised(problem: IKProblem, cand: Candidates) -> Tensor:
+    """The candidates' position errors (B, S) [m], plus 1 m and the depth for each one that is
+    not collision-free with the margin: the ranking rule then takes a free candidate first, and
+    a colliding one never counts as converged, so its target restarts (the torch loop's
+    collision awareness; the compiled loop steps away from contacts as well)."""
+    b, s, n = cand.q.shape
+    d = problem.distances(cand.q.detach().reshape(b * s, n)).reshape(b, s).to(cand.err_m)
+    gap = problem.scene.margin_m - d
+    return cand.err_m + torch.where(gap > 0, 1.0 + gap, torch.zeros_like(gap))
 
 
 def _past(deadline_s: float | None) -> bool:

@@ -1,0 +1,2 @@
+# No obstacles: collision checks only where self_collision asks for them.
+name: none
