@@ -129,3 +129,29 @@ def test_bad_collision_options_are_named(robot, free_targets):
         ikml.solve(poses[:2], robot=robot, world="kitchen")
     with pytest.raises(ValueError, match="world"):
         ikml.solve(poses[:2], robot=robot, world="../robot/panda")
+
+
+def test_learned_hypotheses_are_ranked_collision_free_first(robot, scene):
+    from ikml.kernels.chain import rank_candidates
+
+    # per target four hypotheses: its colliding witness, exact (converged, colliding), and
+    # three far ones of which some are free; the exact one must never rank first
+    q = robot.sample_q(3000, torch.Generator().manual_seed(8))
+    d = scene.min_distances(q)
+    hit = q[d < -0.01][:50]
+    cands = torch.stack([hit, *robot.sample_q(150, torch.Generator().manual_seed(9))
+                        .reshape(3, 50, 7)], dim=1)  # fmt: skip
+    targets = robot.fk(hit).numpy()
+    pre, post, limits = robot.kernel_chain()
+    args = (0, np.ascontiguousarray(cands.numpy()), targets, np.array([0.0, 0.0, 1.0]), pre,
+            post, limits, 1e-3, 0.01, 0.5)  # fmt: skip
+    plain, _, _, ok_plain = rank_candidates(*args)
+    aware, _, _, ok = rank_candidates(*args, collisions=scene.kernel())
+    np.testing.assert_array_equal(plain[:, 0], hit.numpy())  # without: the witness first
+    assert ok_plain[:, 0].all() and not ok.any()  # with: the witness collides, nothing solves
+    free = scene.min_distances(torch.from_numpy(aware.reshape(-1, 7))).numpy().reshape(50, 4)
+    # colliding candidates rank after every free one of their target, whatever its error
+    first_hit = np.argmax(free < MARGIN, axis=1)
+    for i in range(50):
+        if (free[i] < MARGIN).any():
+            assert (free[i, first_hit[i] :] < MARGIN).all()

@@ -72,9 +72,9 @@ class Scene:
     pairs: np.ndarray
     world: World | None = None
     margin_m: float = 0.0
-    activation_m: float = 0.02
+    activation_m: float = 0.01
     weight: float = 1.0
-    gate_m: float = 0.05
+    gate_m: float = 0.002
     _packed: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:

@@ -1196,11 +1196,26 @@ def pose_rows_check(t, bound):
 # ------------------------------------------------------------------ ranking candidates
 @njit(cache=True, nogil=True)
 def _rank_range(lo, hi, row0, kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol,
-                weight, out, err_m, rot_rad, ok):  # fmt: skip
+                weight, cgeo, cpairs, out, err_m, rot_rad, ok):  # fmt: skip
     """For targets lo..hi: their K candidates q (B, K, n) clamped into the limits and sorted
     (stable) by the ranking rule, converged first, then the lower err + weight * rot. Target
-    b's rows of q and of the outputs are b - row0 (a chunk's own scratch)."""
+    b's rows of q and of the outputs are b - row0 (a chunk's own scratch). With a collision
+    scene (cgeo, cpairs: `_collisions`) a candidate converges only when collision-free, and a
+    colliding one ranks after every free one (then by depth): seeds free of contact first."""
     k, n = q.shape[1], q.shape[2]
+    collide = cgeo[0, 1] > 0
+    margin = cgeo[0, 3]
+    fr = np.empty((post.shape[0] + 1 if collide else 0, 3, 4), dtype=q.dtype)
+    zs = np.empty((n, 3), dtype=q.dtype)
+    ps = np.empty((n, 3), dtype=q.dtype)
+    n_sph = max(int(cgeo[0, 0] + cgeo[0, 1]), 1)
+    wsph = np.empty((n_sph, 3))
+    stamp = np.zeros(n_sph, dtype=np.int64)
+    tick = 0
+    hc = np.empty((1, 1))
+    rc = np.empty(1)
+    gvar = np.empty(n)
+    col_of = np.full(n, -1, dtype=np.int64)
     t = np.empty((3, 4), dtype=q.dtype)
     cand = np.empty((k, n), dtype=q.dtype)
     key = np.empty(k)
@@ -1212,10 +1227,20 @@ def _rank_range(lo, hi, row0, kind, q, targets, axis_local, pre, post, limits, t
         for j in range(k):
             for c in range(n):
                 cand[j, c] = min(max(q[b - row0, j, c], limits[c, 0]), limits[c, 1])
-            chain_pose(cand[j], pre, post, t)
+            pen = 0.0
+            if collide:
+                chain_frames_all(cand[j], pre, post, t, zs, ps, fr)
+                tick += 1
+                d = _collisions(fr, post, cgeo, cpairs, col_of, hc, rc, gvar, wsph, stamp,
+                                tick, False)[0]  # fmt: skip
+                if d < margin:
+                    # after every free candidate whatever its error (pose scores are < 1e6)
+                    pen = 1e6 + (margin - d)
+            else:
+                chain_pose(cand[j], pre, post, t)
             e[j], r[j] = target_errors(kind, t, targets[b], axis_local)
-            good[j] = e[j] < tol_m and (kind == KIND_POS or r[j] < rot_tol)
-            key[j] = e[j] + weight * r[j] + (0.0 if good[j] else 1e12)
+            good[j] = e[j] < tol_m and (kind == KIND_POS or r[j] < rot_tol) and pen == 0.0
+            key[j] = e[j] + weight * r[j] + pen + (0.0 if good[j] else 1e12)
             idx[j] = j
         for j in range(1, k):  # insertion sort: K is a handful, and it keeps ties in order
             x = idx[j]
@@ -1232,18 +1257,20 @@ def _rank_range(lo, hi, row0, kind, q, targets, axis_local, pre, post, limits, t
 
 
 def rank_candidates(kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, weight,
-                    n_threads: int = 1):  # fmt: skip
+                    n_threads: int = 1, collisions=None):  # fmt: skip
     """K candidates per target q (B, K, n) clamped into the limits and sorted per target by
     the ranking rule (converged first, then the lower err_m + weight * rot_rad; stable), with
     their err_m, rot_rad and converged flags (B, K): a predictor's hypotheses ranked in one
-    call. The limits are those of `check_rows` (candidates are clamped into them)."""
+    call. The limits are those of `check_rows` (candidates are clamped into them). With a
+    collision scene (cgeo, cpairs), collision-free candidates first (`_rank_range`)."""
     b, k = q.shape[0], q.shape[1]
     out = np.empty_like(q)
     err_m = np.empty((b, k), dtype=q.dtype)
     rot_rad = np.zeros((b, k), dtype=q.dtype)
     ok = np.empty((b, k), dtype=np.bool_)
-    args = (kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, float(weight), out,
-            err_m, rot_rad, ok)  # fmt: skip
+    cgeo, cpairs = collisions if collisions is not None else no_collisions()
+    args = (kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol, float(weight), cgeo,
+            cpairs, out, err_m, rot_rad, ok)  # fmt: skip
     if n_threads <= 1:
         _rank_range(0, b, 0, *args)
     else:
@@ -1455,8 +1482,8 @@ def _seeded_range(
     src = cands
     if n_use > 1:
         _rank_range(lo_b, hi_b, lo_b, kind, cands, targets, axis_local, pre, post, limits,
-                    fparams[0], fparams[1], rank_weight, ranked, rank_f[0], rank_f[1],
-                    rank_ok)  # fmt: skip
+                    fparams[0], fparams[1], rank_weight, cgeo, cpairs, ranked, rank_f[0],
+                    rank_f[1], rank_ok)  # fmt: skip
         src = ranked
     for i in range(nb):
         for h in range(hand_on):

@@ -279,10 +279,12 @@ class PredictorSolver(SolverBase):
             from ikml.kernels.chain import rank_candidates  # numba loads on first use
 
             pre, post, limits = robot.kernel_chain(np.float64)
+            scene = problem.scene
             ranked = rank_candidates(
                 KIND_CODES[problem.kind], np.ascontiguousarray(cands), call.np_targets(),
                 problem.axis_array(), pre, post, limits, problem.tol_m, problem.rot_tol_rad,
                 self.rot_weight, kernels.threads_for(cands.shape[0]),
+                None if scene is None or scene.empty else scene.kernel(),
             )[0]  # fmt: skip
             return ranked
         if isinstance(cands, np.ndarray):
@@ -291,6 +293,11 @@ class PredictorSolver(SolverBase):
         else:
             cands = robot.clamp(cands)
         err_m, rot = call.errors(cands)
+        if problem.scene is not None:  # colliding hypotheses after every free one (the kernel's)
+            b, k, n = cands.shape
+            d = problem.distances(cands.reshape(b * k, n)).reshape(b, k)
+            gap = problem.scene.margin_m - d
+            err_m = err_m + ((gap > 0) * (1e6 + gap))
         order = problem.order(err_m, rot, self.rot_weight)
         if isinstance(cands, np.ndarray):
             return cands[np.arange(cands.shape[0])[:, None], order]

@@ -16,11 +16,20 @@ from ikml.extras import require
 from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
 from ikml.robot import Robot
 from ikml.solvers import Solver
-from ikml.view.scene import ArmDrawing, add_cloud, height_shaded
+from ikml.view.scene import (
+    COLLISION_RGB,
+    ArmDrawing,
+    SphereDrawing,
+    WorldDrawing,
+    add_cloud,
+    body_clearances,
+    height_shaded,
+)
 
 __all__ = [
     "ARM_RGB",
     "BEST_EFFORT_RGB",
+    "COLLISION_RGB",
     "PATH_SHAPES",
     "SEED_RGB",
     "IKViewer",
@@ -35,6 +44,7 @@ ARM_RGB = (232, 126, 34)  # the refined solution
 BEST_EFFORT_RGB = (200, 30, 60)  # the best effort on an unreachable target
 SEED_RGB = (70, 110, 170)  # the learned seed, drawn faded
 TARGET_RGB = (40, 170, 70)
+BASE_RGB = (110, 110, 120)  # the base disc (red when the root body collides)
 WORKSPACE_RGB = (120, 150, 200)
 DATASET_RGB = (150, 80, 190)
 PATH_RGB = (40, 170, 70)  # a path step solved within the bound
@@ -59,6 +69,11 @@ class ViewSolution:
         success: error within tolerance and q within the limits.
         iterations / time_s: of the solve (0 for joints set by hand).
         serial: increases with every update (a drag that has been solved has a higher serial).
+        min_distance_m: with a collision scene (``world=`` / ``self_collision=``), the smallest
+            signed distance of q [m] to the world and between its checked links; else None.
+        collision_free: with a scene, whether that is >= the margin (success needs it).
+        colliding: with a scene, the bodies (URDF link names) closer than the margin to the
+            world or to a body they are checked against, drawn red; else ().
     """
 
     target_m: np.ndarray
@@ -72,6 +87,9 @@ class ViewSolution:
     iterations: int
     time_s: float
     serial: int
+    min_distance_m: float | None = None
+    collision_free: bool | None = None
+    colliding: tuple[str, ...] = ()
 
 
 def path_targets(
@@ -184,6 +202,17 @@ class IKViewer:
         path_method: the method `ikml.solve_path` solves paths with, by name (it takes names);
             None: the solver's name when that names a method (`ikml.available_methods`), else
             the path controls are disabled.
+        world: obstacles (`ikml.collision.pack.as_world`: a `World`, a scene name of
+            ``conf/world/``, a YAML path or a mapping), or None; drawn, and every solve and
+            path keeps the arm clear of them.
+        self_collision: also keep the arm's links apart.
+        collision_margin_m: a solution is collision-free when every distance is >= this [m].
+
+    With a world or self-collision, solves and paths get the collision scene
+    (`ikml.collision.pack.collision_scene`); the status shows the solution's min distance and
+    whether it is collision-free, links in collision are drawn red, and the "collision spheres"
+    toggle (`show_collision_spheres`) shows the robot's spheres following the arm. Without
+    either, nothing of it is built or computed.
 
     A path (`plan_path`: a circle or a line through the target, `PATH_SHAPES`) is solved
     waypoint to waypoint from the shown solution, drawn through the target (green where every
@@ -211,9 +240,26 @@ class IKViewer:
         show_workspace: bool = False,
         show_dataset: bool = False,
         path_method: str | None = None,
+        world=None,
+        self_collision: bool = False,
+        collision_margin_m: float = 0.0,
     ) -> None:
         viser = require("viser", "view", "ikml.view")
         from ikml.registry import available_methods
+
+        # the collision scene first: a bad world must not leave a server running
+        self.world = self.scene = None
+        self.self_collision = bool(self_collision)
+        self.collision_margin_m = float(collision_margin_m)
+        if world is not None or self_collision:
+            from ikml.collision.pack import as_world, collision_scene
+
+            self.world = as_world(world)
+            self.scene = collision_scene(
+                robot, robot, self.world, self_collision, collision_margin_m
+            )
+        self.world_drawing: WorldDrawing | None = None
+        self.collision_spheres: SphereDrawing | None = None  # built when first shown
 
         name = getattr(solver, "name", None)
         self.path_method = path_method or (name if name in available_methods() else None)
@@ -252,7 +298,9 @@ class IKViewer:
             )
             # first calls load checkpoints and warm caches: keep that out of the time on screen
             self.solver.solve(
-                IKProblem(robot, self._targets(start, np.array([1.0, 0, 0, 0]))),
+                IKProblem(
+                    robot, self._targets(start, np.array([1.0, 0, 0, 0])), scene=self.scene
+                ),
                 generator=torch.Generator().manual_seed(self.seed),
             )
             self.set_target(start)
@@ -289,9 +337,11 @@ class IKViewer:
             cell_color=(215, 215, 215),
             section_color=(170, 170, 170),
         )
-        scene.add_cylinder(
-            "/base", radius=0.09, height=0.03, color=(110, 110, 120), position=(0.0, 0.0, 0.015)
+        self.base_disc = scene.add_cylinder(
+            "/base", radius=0.09, height=0.03, color=BASE_RGB, position=(0.0, 0.0, 0.015)
         )
+        if self.world is not None and len(self.world):
+            self.world_drawing = WorldDrawing(self.server, "/world", self.world)
         self.seed_arm = ArmDrawing(
             self.server, "/seed", self.robot, q, SEED_RGB, opacity=0.3, radius_m=0.03
         )
@@ -389,6 +439,14 @@ class IKViewer:
             )
             if not has_dataset and dataset_note:
                 gui.add_markdown(f"<small>{dataset_note}</small>")
+            self.show_spheres_gui = gui.add_checkbox(
+                "collision spheres",
+                False,
+                disabled=self.scene is None,
+                hint=None
+                if self.scene is not None
+                else "no collision scene: view.world=<scene> or view.self_collision=true",
+            )
 
         @self.target_gui.on_update
         def _(event) -> None:
@@ -457,6 +515,12 @@ class IKViewer:
         def _(event) -> None:
             self.show_dataset(bool(self.show_dataset_gui.value))
 
+        @self.show_spheres_gui.on_update
+        def _(event) -> None:
+            if event.client_id is None:
+                return
+            self.show_collision_spheres(bool(self.show_spheres_gui.value))
+
     # ------------------------------------------------------------------ public API
     @property
     def port(self) -> int:
@@ -477,6 +541,26 @@ class IKViewer:
         if self.dataset_cloud is not None:
             self.dataset_cloud.visible = bool(show)
             self.show_dataset_gui.value = bool(show)
+
+    def show_collision_spheres(self, show: bool) -> None:
+        """Show or hide the robot's collision spheres at the shown solution (as the "collision
+        spheres" checkbox does; built the first time they are shown). Without a collision
+        scene there are none: ValueError."""
+        if self.scene is None:
+            raise ValueError(
+                "no collision scene: collision spheres need world= or self_collision=True"
+            )
+        with self._lock:
+            if show and self.collision_spheres is None:
+                _, radii, _ = self.scene.sphere_centers(
+                    torch.zeros(1, self.robot.dof, dtype=torch.float64)
+                )
+                self.collision_spheres = SphereDrawing(self.server, "/collision", radii.numpy())
+            if self.collision_spheres is not None:
+                if show and self.solution is not None:
+                    self._draw_spheres(self.solution.q)
+                self.collision_spheres.set_visible(bool(show))
+            self.show_spheres_gui.value = bool(show)
 
     def show_arm(self, show: bool) -> None:
         """Show or hide the solution and the seed drawings."""
@@ -505,6 +589,7 @@ class IKViewer:
             self.gizmo.position = tuple(pose[:3, 3])
             if self.full_pose:
                 self.gizmo.wxyz = tuple(SO3.from_matrix(pose[:3, :3]).wxyz)
+            clear = self._clearance(q.numpy())
             sol = ViewSolution(
                 target_m=pose[:3, 3],
                 target_wxyz=np.array(self.gizmo.wxyz) if self.full_pose else None,
@@ -513,10 +598,11 @@ class IKViewer:
                 err_mm=0.0,
                 rot_err_deg=0.0 if self.full_pose else None,
                 seed_err_mm=None,
-                success=True,
+                success=clear.get("collision_free") is not False,
                 iterations=0,
                 time_s=0.0,
                 serial=self._next_serial(),
+                **clear,
             )
             self._show(sol, note="joints set by hand")
             return sol
@@ -542,6 +628,13 @@ class IKViewer:
             wxyz = np.array(self.gizmo.wxyz, dtype=np.float64) if self.full_pose else None
             targets = path_targets(position, wxyz, shape, size_m, n_waypoints)
             q0 = self.solution.q if self.solution is not None else self._home_q()
+            collision = {}
+            if self.scene is not None:
+                collision = {
+                    "world": self.world,
+                    "self_collision": self.self_collision,
+                    "collision_margin_m": self.collision_margin_m,
+                }
             res = solve_path(
                 targets,
                 q0,
@@ -551,6 +644,7 @@ class IKViewer:
                 tol_mm=self.tol_mm,
                 rot_tol_deg=self.rot_tol_deg,
                 seed=self.seed,
+                **collision,
             )
             points = targets[:, :3, 3] if targets.ndim == 3 else targets
             good = res.success[1:] & res.success[:-1] & ~res.flips  # (T - 1,) per step
@@ -582,10 +676,11 @@ class IKViewer:
             if self._closed:
                 break
             with self._lock:
+                q = res.q[k].detach().double().numpy()
                 sol = ViewSolution(
                     target_m=points[k].copy(),
                     target_wxyz=np.array(self.gizmo.wxyz) if self.full_pose else None,
-                    q=res.q[k].detach().double().numpy(),
+                    q=q,
                     seed_q=None,
                     err_mm=float(res.err_mm[k]),
                     rot_err_deg=None if res.rot_err_deg is None else float(res.rot_err_deg[k]),
@@ -594,6 +689,7 @@ class IKViewer:
                     iterations=0,
                     time_s=0.0,
                     serial=self._next_serial(),
+                    **self._clearance(q),
                 )
                 flip = k > 0 and bool(res.flips[k - 1])
                 self._show(sol, note=f"path waypoint {k + 1}/{res.q.shape[0]}"
@@ -669,6 +765,7 @@ class IKViewer:
                 self._targets(position, wxyz),
                 tol_mm=self.tol_mm,
                 rot_tol_deg=self.rot_tol_deg,
+                scene=self.scene,
             )
             seeds = None
             if self.warm_start and self.solution is not None:
@@ -684,10 +781,15 @@ class IKViewer:
                 )
                 seed_q = first.q[0].detach().double().numpy()
                 seed_err = float(first.err_mm[0])
+            q = res.q[0].detach().double().numpy()
+            clear = self._clearance(q)
+            if clear and res.min_distance_m is not None:  # the solver's own judgement
+                clear["min_distance_m"] = float(res.min_distance_m[0])
+                clear["collision_free"] = bool(res.collision_free[0])
             sol = ViewSolution(
                 target_m=position.copy(),
                 target_wxyz=np.asarray(wxyz, dtype=np.float64) if self.full_pose else None,
-                q=res.q[0].detach().double().numpy(),
+                q=q,
                 seed_q=seed_q,
                 err_mm=float(res.err_mm[0]),
                 rot_err_deg=None if res.rot_err_deg is None else float(res.rot_err_deg[0]),
@@ -696,17 +798,50 @@ class IKViewer:
                 iterations=int(res.iterations[0]),
                 time_s=float(res.time_s),
                 serial=self._next_serial(),
+                **clear,
             )
             self._show(sol)
             return sol
 
+    def _clearance(self, q: np.ndarray) -> dict:
+        """The collision fields of a `ViewSolution` at q (n,): {} without a scene."""
+        if self.scene is None:
+            return {}
+        per_body, _, _ = body_clearances(self.scene, q)
+        margin = self.scene.margin_m
+        low = float(per_body.min()) if len(per_body) else math.inf
+        colliding = tuple(b.name for b, d in zip(self.scene.bodies, per_body) if d < margin)
+        return {"min_distance_m": low, "collision_free": low >= margin, "colliding": colliding}
+
+    def _draw_spheres(self, q: np.ndarray) -> None:
+        _, centers, body = body_clearances(self.scene, q)
+        names = np.array([b.name for b in self.scene.bodies])
+        red = set(self.solution.colliding) if self.solution is not None else set()
+        self.collision_spheres.update(centers, np.isin(names[body], list(red)))
+
+    def _reached(self, sol: ViewSolution) -> bool:
+        """The target is met (error within the tolerances), collision-free or not."""
+        if sol.success:
+            return True
+        if sol.collision_free is not False:
+            return False  # no scene, or free: failed on the error or the limits
+        q = torch.as_tensor(sol.q)[None]
+        rot_ok = sol.rot_err_deg is None or sol.rot_err_deg <= self.rot_tol_deg
+        return sol.err_mm <= self.tol_mm and rot_ok and bool(self.robot.within_limits(q)[0])
+
     def _show(self, sol: ViewSolution, note: str | None = None) -> None:
         flange = self.arm.update(sol.q)
-        self.arm.set_color(ARM_RGB if sol.success else BEST_EFFORT_RGB)
+        reached = sol.success if self.scene is None else self._reached(sol)
+        self.arm.set_color(ARM_RGB if reached else BEST_EFFORT_RGB)
+        if self.scene is not None:
+            rest = self.arm.mark(sol.colliding)
+            root = self.arm._names[0]
+            base_red = root in rest
+            self.base_disc.color = COLLISION_RGB if base_red else BASE_RGB
         if sol.seed_q is not None:
             self.seed_arm.update(sol.seed_q)
-        self.gap.visible = not sol.success
-        if not sol.success:
+        self.gap.visible = not reached
+        if not reached:
             self.gap.points = np.stack([flange, sol.target_m])[None]
         for slider, value in zip(self.joint_sliders, sol.q * self._slider_scale):
             slider.value = round(float(value), 1)
@@ -714,12 +849,22 @@ class IKViewer:
         rot = "" if sol.rot_err_deg is None else f", {sol.rot_err_deg:.3g}°"
         if sol.success:
             head = f"**reached**: error {sol.err_mm:.3g} mm{rot}"
+        elif reached:
+            head = f"**reached, colliding**: error {sol.err_mm:.3g} mm{rot}, links in red"
         else:
             head = (
                 f"**unreachable**: the best effort (red) is {sol.err_mm:.1f} mm{rot} "
                 "from the target"
             )
         detail = note or f"{sol.iterations} iterations · {1000 * sol.time_s:.1f} ms"
+        if sol.min_distance_m is not None:
+            state = "collision-free" if sol.collision_free else "colliding"
+            distance = (
+                f"{1000 * sol.min_distance_m:.1f} mm"
+                if math.isfinite(sol.min_distance_m)
+                else "none checked"
+            )
+            detail = f"{detail}  \nmin distance {distance} · {state}"
         self.status_md.content = f"{head}  \n{detail}"
         if sol.seed_err_mm is not None:
             self.seed_md.content = (
@@ -727,4 +872,6 @@ class IKViewer:
                 f"{sol.seed_err_mm:.1f} mm before refinement"
             )
         self.solution = sol
+        if self.collision_spheres is not None and bool(self.show_spheres_gui.value):
+            self._draw_spheres(sol.q)
         self.last_error = None
