@@ -6,6 +6,7 @@ defaults:
   - paths: default
   - hydra: default
   - eval: default
+  - world: null          # world=table_shelf: obstacles of conf/world/ (collision-aware success)
   - optional hybrid: null
   - optional solver: null
 

@@ -28,6 +28,11 @@ view:
   n_dataset_points: 10000     # a random subset of the dataset's positions
   show_workspace: false
   show_dataset: false
+  # collision-aware solving (ikml.solve's world / self_collision / collision_margin_m): the
+  # viewer draws the obstacles and its solves and paths keep clear of them
+  world: null            # a scene of conf/world (table_shelf, bins, cage), a YAML path; null: none
+  self_collision: false  # also keep the arm's links apart
+  collision_margin_m: 0.0  # collision-free: every distance >= this [m]
   screenshot: null       # PATH: save a headless-Chromium PNG of the page and exit
   screenshot_size: [1200, 800]
   screenshot_settle_s: 5.0

@@ -339,3 +339,21 @@ def test_path_protocol_hands_the_command_line_options_to_solve_path(tmp_path):
     assert _method_overrides("hybrid", "dtnr", dtnr.hybrid, "iiwa7") == {
         "stages.0.predictor": f"{tmp_path}/checkpoints/iiwa7/tree"
     }
+
+
+def test_eval_with_a_world_judges_collisions_and_keeps_its_own_row(tmp_path):
+    common = ("solver=lm", "robot=iiwa7_std", "eval.n_targets=20", "eval.batch=true",
+              "eval.targets=pose")  # fmt: skip
+    plain = evaluate(_cfg(tmp_path, *common))
+    aware = evaluate(_cfg(tmp_path, *common, "world=table_shelf", "eval.self_collision=true"))
+    saved = _saved(tmp_path)
+    assert saved["row"]["world"] == "table_shelf"
+    # random reachable poses often have only colliding solutions: success counts free ones
+    assert aware["eval/success_rate"] <= plain["eval/success_rate"]
+    assert aware["eval/collision_free"] >= aware["eval/success_rate"]
+    assert aware["eval/success_rate_reachable"] >= 0.9  # of the targets a free solution exists
+    with (tmp_path / "outputs" / "table5.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert sorted(r["world"] for r in rows) == ["-", "table_shelf"]
+    with pytest.raises(Exception, match="kitchen"):
+        evaluate(_cfg(tmp_path, *common, "eval.world=kitchen"))

@@ -104,3 +104,11 @@ def test_all_solutions(tmp_path):
     out = run_example("all_solutions.py", "--n", "20", tmp_path=tmp_path)
     assert number(r"solutions per target: mean ([\d.]+) of 8", out) > 1
     assert number(r"worst error over all found: ([\d.e+-]+) mm", out) < 1.0
+
+
+def test_collision(tmp_path):
+    out = run_example("collision.py", "--n", "60", tmp_path=tmp_path)
+    assert number(r"aware lm: success ([\d.]+)", out) >= 0.9
+    assert number(r"aware lm: success [\d.]+, colliding ([\d.]+) of its successes", out) == 0
+    assert number(r"plain lm: success ([\d.]+)", out) >= 0.9
+    assert "ikml.IK aware: success True, collision_free True" in out

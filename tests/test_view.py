@@ -367,6 +367,231 @@ def test_urdf_visuals_are_drawn_and_outside_names_refused(tmp_path, caplog):
         viewer.close()
 
 
+# ---------------------------------------------------------------------- collision-aware viewing
+# iiwa7 configurations in the table_shelf world (checked below, not assumed): link5 in the shelf
+# or the table, link4's elbow housing (a joint sphere: link4 has no length of its own), the base
+# hit by the folded arm (self-collision: the base is never checked against the world), and one
+# clear of everything
+Q_LINK5 = [-2.9, -1.1, -2.4, -0.4, -0.5, -1.2, 1.1]
+Q_LINK4 = [-0.1, 1.6, 1.9, -1.9, -0.7, 1.6, -1.8]
+Q_FOLDED = [0.0, 0.0, 0.0, -2.0, 0.0, -2.0, 0.0]
+Q_FREE = [0.8, -1.6, 1.9, 1.8, 0.8, 1.0, 2.4]
+
+
+@pytest.fixture(scope="module")
+def shelf_viewer(tmp_path_factory):
+    """A viewer solving with lm in the table_shelf world, self-collision on."""
+    root = tmp_path_factory.mktemp("view_shelf")
+    viewer = build_viewer(
+        cfg_for(root, "solver=lm", "view.world=table_shelf", "view.self_collision=true")
+    )
+    yield viewer
+    viewer.close()
+
+
+def expected_colliding(viewer, q) -> set[str]:
+    """The bodies closer than 0 to the world (per sphere, not world-exempt) or to a body paired
+    with them (the collision model's pair distances): computed without the viewer's code."""
+    from ikml.collision.pack import collision_model
+
+    scene, robot = viewer.scene, viewer.robot
+    qt = torch.tensor([q], dtype=torch.float64)
+    centers, radii, body = scene.sphere_centers(qt)
+    exempt = np.array([b.world_exempt for b in scene.bodies])[body]
+    d = scene.world.distances(centers[0], radii).amin(dim=-1).numpy()
+    out = {scene.bodies[b].name for b, x, ex in zip(body, d, exempt) if x < 0 and not ex}
+    model = collision_model(robot)
+    for (a, b), x in zip(model.pairs, model.pair_distances(robot, qt)[0].tolist()):
+        if x < 0:
+            out |= {model.body_names[a], model.body_names[b]}
+    return out
+
+
+def test_the_world_is_drawn_and_the_solver_avoids_it(shelf_viewer, iiwa7):
+    from viser.transforms import SO3
+
+    from ikml.collision.pack import as_world
+
+    viewer = shelf_viewer
+    world = as_world("table_shelf")
+    drawing = viewer.world_drawing
+    assert len(drawing.boxes) == len(world.boxes) == 9
+    assert not drawing.spheres and not drawing.capsules and drawing.cloud is None
+    assert len(drawing.handles) == 9 and all(h.visible for h in drawing.handles)
+    for handle, box, row in zip(drawing.boxes, world.boxes, world.packed):
+        assert np.allclose(handle.position, box["center"])
+        assert np.allclose(handle.dimensions, box["size"])
+        rot = SO3(np.asarray(handle.wxyz)).as_matrix()
+        assert np.allclose(rot, row[11:20].reshape(3, 3), atol=1e-9)
+    # the rotated box on the table: 0.4 rad about z
+    box = drawing.boxes[7]
+    assert np.allclose(box.position, [0.40, -0.42, 0.05]) and np.allclose(box.dimensions, 0.1)
+    assert np.allclose(np.asarray(box.wxyz), [np.cos(0.2), 0.0, 0.0, np.sin(0.2)])
+    # the viewer's solver keeps to the world and the links: a reachable target in front,
+    # between the table and the shelf, is solved collision-free and says so
+    target = iiwa7.fk(torch.tensor([Q_FREE], dtype=torch.float64))[0].numpy()
+    sol = viewer.set_target(target)
+    assert sol.success and sol.collision_free and sol.colliding == ()
+    q = torch.as_tensor(sol.q)[None]
+    assert float(viewer.scene.min_distances(q)[0]) >= 0.0
+    assert sol.min_distance_m == pytest.approx(float(viewer.scene.min_distances(q)[0]), abs=1e-9)
+    assert "reached" in viewer.status_md.content
+    assert f"min distance {1000 * sol.min_distance_m:.1f} mm · collision-free" in (
+        viewer.status_md.content
+    )
+    assert all(tuple(c.color) == ARM_RGB for c in viewer.arm.cylinders)
+    # a path through it is solved against the same scene: every waypoint clear
+    res = viewer.plan_path("line", 0.04, 6)
+    assert bool(res.success.all())
+    assert float(viewer.scene.min_distances(res.q.double()).min()) >= 0.0
+
+
+def test_colliding_links_are_red_and_free_ones_are_not(shelf_viewer):
+    from ikml.view import COLLISION_RGB
+    from ikml.view.app import BASE_RGB
+    from ikml.view.scene import JOINT_RGB
+
+    viewer = shelf_viewer
+    arm = viewer.arm
+    starts = {arm.names[a]: i for i, (a, _) in enumerate(arm._segments)}
+    joints = {arm.names[k]: i for i, k in enumerate(arm._joint_ids)}
+    for q, link in ((Q_LINK5, "link5"), (Q_LINK4, "link4")):
+        assert float(viewer.scene.min_distances(torch.tensor([q], dtype=torch.float64))[0]) < 0
+        assert expected_colliding(viewer, q) == {link}
+        sol = viewer.set_joints(q)
+        assert sol.colliding == (link,) and not sol.collision_free and not sol.success
+        assert sol.min_distance_m < 0
+        assert "colliding" in viewer.status_md.content
+        assert f"min distance {1000 * sol.min_distance_m:.1f} mm · colliding" in (
+            viewer.status_md.content
+        )
+        red = [i for i, c in enumerate(arm.cylinders) if tuple(c.color) == COLLISION_RGB]
+        red_joints = [i for i, j in enumerate(arm.joints) if tuple(j.color) == COLLISION_RGB]
+        if link in starts:  # a link with a length: its capsule
+            assert red == [starts[link]] and red_joints == []
+        else:  # a housing at a joint: that joint's sphere
+            assert red == [] and red_joints == [joints[link]]
+        # the rest of the arm in its usual colours (the target is met: q was set by hand)
+        assert all(tuple(arm.cylinders[i].color) == ARM_RGB
+                   for i in range(len(arm.cylinders)) if i not in red)  # fmt: skip
+        assert tuple(viewer.base_disc.color) == BASE_RGB
+    # folded onto its base: self-collision, the base disc (the root body) red too
+    assert expected_colliding(viewer, Q_FOLDED) >= {"base", "link5"}
+    sol = viewer.set_joints(Q_FOLDED)
+    assert set(sol.colliding) == expected_colliding(viewer, Q_FOLDED)
+    assert tuple(viewer.base_disc.color) == COLLISION_RGB
+    assert tuple(arm.cylinders[starts["link5"]].color) == COLLISION_RGB
+    # a free configuration: nothing red
+    assert expected_colliding(viewer, Q_FREE) == set()
+    sol = viewer.set_joints(Q_FREE)
+    assert sol.colliding == () and sol.collision_free and sol.success and sol.min_distance_m > 0
+    assert all(tuple(c.color) == ARM_RGB for c in arm.cylinders)
+    assert all(tuple(j.color) == JOINT_RGB for j in arm.joints)
+    assert tuple(viewer.base_disc.color) == BASE_RGB
+    assert "collision-free" in viewer.status_md.content
+
+
+def test_the_collision_spheres_toggle_shows_spheres_that_follow_the_arm(shelf_viewer):
+    from viser import _messages as vm
+
+    from ikml.view import COLLISION_RGB
+    from ikml.view.scene import SPHERE_RGB
+
+    viewer = shelf_viewer
+    viewer.set_joints(Q_FREE)
+    viewer.show_collision_spheres(False)
+    assert not viewer.show_spheres_gui.disabled
+    if viewer.collision_spheres is None:  # nothing built before the first time they are shown
+        assert not viewer.show_spheres_gui.value
+    # the checkbox, ticked in a client, builds and shows them at the shown q
+    client_send(viewer.port, [vm.GuiUpdateMessage(viewer.show_spheres_gui._impl.uuid,
+                                                  {"value": True})])  # fmt: skip
+    for _ in range(200):
+        if viewer.collision_spheres is not None and viewer.collision_spheres.spheres[0].visible:
+            break
+        import time
+
+        time.sleep(0.05)
+    spheres = viewer.collision_spheres.spheres
+    centers, radii, body = viewer.scene.sphere_centers(torch.tensor([Q_FREE], dtype=torch.float64))
+    assert len(spheres) == centers.shape[1] == 34
+    assert all(s.visible for s in spheres)
+    assert np.allclose([s.position for s in spheres], centers[0].numpy(), atol=1e-9)
+    assert np.allclose([s.radius for s in spheres], radii.numpy())
+    assert all(tuple(s.color) == SPHERE_RGB for s in spheres)
+    # they follow the arm; the colliding link's spheres turn red
+    sol = viewer.set_joints(Q_LINK5)
+    centers, _, body = viewer.scene.sphere_centers(torch.tensor([Q_LINK5], dtype=torch.float64))
+    assert np.allclose([s.position for s in spheres], centers[0].numpy(), atol=1e-9)
+    names = [viewer.scene.bodies[b].name for b in body]
+    assert [tuple(s.color) == COLLISION_RGB for s in spheres] == [n == "link5" for n in names]
+    assert sol.colliding == ("link5",)
+    viewer.show_collision_spheres(False)
+    assert not any(s.visible for s in spheres) and not viewer.show_spheres_gui.value
+    viewer.set_joints(Q_FREE)  # hidden spheres stay where they were
+    assert np.allclose([s.position for s in spheres], centers[0].numpy(), atol=1e-9)
+
+
+def test_every_kind_of_obstacle_from_a_yaml_file_is_drawn(tmp_path):
+    from viser.transforms import SO3
+
+    (tmp_path / "w.yaml").write_text(
+        "boxes: [{center: [0.5, 0.3, 0.1], size: [0.1, 0.2, 0.3], rpy: [0.3, -0.2, 0.5]}]\n"
+        "spheres: [{center: [0.6, -0.3, 0.7], radius: 0.05}]\n"
+        "capsules: [{a: [0.7, 0.5, 0.0], b: [0.7, 0.5, 0.6], radius: 0.03}]\n"
+        "points: [[-0.4, 0.4, 0.4], [-0.4, 0.41, 0.4], [-0.4, -0.4, 0.4]]\n"
+        "point_radius_m: 0.02\n"
+    )
+    viewer = build_viewer(
+        cfg_for(tmp_path, "solver=lm", f"view.world={tmp_path / 'w.yaml'}",
+                "view.n_workspace_points=0")  # fmt: skip
+    )
+    try:
+        world, drawing = viewer.world, viewer.world_drawing
+        (box,), (sphere,) = drawing.boxes, drawing.spheres
+        rot = SO3(np.asarray(box.wxyz)).as_matrix()
+        assert np.allclose(rot, world.packed[0, 11:20].reshape(3, 3), atol=1e-9)
+        assert np.allclose(sphere.position, [0.6, -0.3, 0.7]) and sphere.radius == 0.05
+        ((cylinder, end_a, end_b),) = drawing.capsules
+        assert np.allclose(cylinder.position, [0.7, 0.5, 0.3]) and cylinder.height == 0.6
+        assert cylinder.radius == end_a.radius == end_b.radius == 0.03
+        axis = SO3(np.asarray(cylinder.wxyz)).as_matrix()[:, 2]
+        assert np.allclose(axis, [0, 0, 1])
+        assert np.allclose(end_a.position, [0.7, 0.5, 0.0])
+        assert np.allclose(end_b.position, [0.7, 0.5, 0.6])
+        cloud = np.asarray(drawing.cloud.points, dtype=np.float64)
+        assert cloud.shape == world.cloud_spheres[:, :3].shape  # one point per sphere
+        assert np.allclose(cloud, world.cloud_spheres[:, :3], atol=1e-3)
+        assert drawing.cloud.point_size == pytest.approx(0.04)
+        assert len(drawing.handles) == 1 + 1 + 3 + 1
+        assert viewer.solution.min_distance_m is not None  # world only: no self-collision
+        assert len(viewer.scene.pairs) == 0
+    finally:
+        viewer.close()
+
+
+def test_no_world_builds_and_computes_nothing_of_it(lm_viewer):
+    assert lm_viewer.world is None and lm_viewer.scene is None
+    assert lm_viewer.world_drawing is None and lm_viewer.collision_spheres is None
+    assert lm_viewer.show_spheres_gui.disabled and not lm_viewer.show_spheres_gui.value
+    sol = lm_viewer.solution
+    assert sol.min_distance_m is None and sol.collision_free is None and sol.colliding == ()
+    assert "min distance" not in lm_viewer.status_md.content
+    with pytest.raises(ValueError, match="no collision scene"):
+        lm_viewer.show_collision_spheres(True)
+
+
+def test_a_bad_world_is_a_clear_error_and_leaves_no_server(tmp_path):
+    import threading
+
+    before = set(threading.enumerate())
+    with pytest.raises(ValueError, match=r"view\.world: unknown world 'nope'; conf/world has \["):
+        build_viewer(cfg_for(tmp_path, "solver=lm", "view.world=nope"))
+    with pytest.raises(ValueError, match="view.world: world file not found"):
+        build_viewer(cfg_for(tmp_path, "solver=lm", f"view.world={tmp_path / 'no.yaml'}"))
+    assert not [t for t in threading.enumerate() if t not in before and t.is_alive()]
+
+
 def test_missing_checkpoint_is_a_clear_error_and_leaves_no_server(tmp_path):
     import threading
     import time
@@ -387,6 +612,10 @@ def test_missing_checkpoint_is_a_clear_error_and_leaves_no_server(tmp_path):
         (["hybrid=nope"], "unknown hybrid option 'nope'"),
         (["solver=lm", "view.host=not..a..host"], "view.host 'not..a..host' does not resolve"),
         (["solver=lm", "view.host=192.0.2.1"], "is not an address of this machine"),
+        (["solver=lm", "view.world=nope"], "view.world: unknown world 'nope'; conf/world has"),
+        (["solver=lm", "view.world=[1,2]"], "view.world must be a scene name of conf/world"),
+        (["solver=lm", "view.self_collision=maybe"], "view.self_collision must be true or false"),
+        (["solver=lm", "view.collision_margin_m=2"], "view.collision_margin_m must be a finite"),
     ],
 )
 def test_a_bad_command_line_is_one_line_before_anything_runs(args, fragment, capsys):

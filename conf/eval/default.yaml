@@ -37,3 +37,9 @@ path:                # eval.targets=path: q(t) = q_a + (q_b - q_a) smoothstep(t)
   max_step_rad: 0.3  # success: every step between waypoints within this [rad], none flagged
   span_rad: 1.0      # q_b - q_a uniform in +-span_rad per joint [rad]
   wiggle_rad: 0.05   # the sinusoid's amplitude [rad]
+# Collision-aware success (ikml.solve's world / self_collision / collision_margin_m): world=NAME
+# on the command line picks a scene of conf/world/; eval.world takes a name, a YAML path or a
+# mapping instead. Table 5 then gains world, self_collision, collision_free, min_distance_mm_p50.
+world: null
+self_collision: false
+collision_margin_m: 0.0

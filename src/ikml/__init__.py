@@ -2,6 +2,7 @@
 
 from ikml import objectives
 from ikml.api import available_methods, get_solver, solve
+from ikml.collision.world import World
 from ikml.data import IKDataset, ensure_dataset, load_dataset
 from ikml.ik import IK, IKArrays
 from ikml.models.base import load_predictor
@@ -19,6 +20,7 @@ __all__ = [
     "IKResult",
     "PathResult",
     "Robot",
+    "World",
     "available_methods",
     "ensure_dataset",
     "get_solver",

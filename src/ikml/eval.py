@@ -211,14 +211,51 @@ def _sync(device: torch.device) -> None:
 
 
 def reference_solve(
-    robot: Robot, targets: torch.Tensor, tol_mm: float, rot_tol_deg: float = DEFAULT_ROT_TOL_DEG
+    robot: Robot,
+    targets: torch.Tensor,
+    tol_mm: float,
+    rot_tol_deg: float = DEFAULT_ROT_TOL_DEG,
+    scene=None,
 ):
     """A strong LM (50 iterations, 1 + 16 + 64 + 256 seeds) on the targets: its `IKResult`.
-    The targets it does not solve are treated as outside the reachable set."""
+    The targets it does not solve are treated as outside the reachable set (with a collision
+    ``scene``: those it finds no collision-free solution of)."""
     strong = LevenbergMarquardt(name="reference", max_iters=50, retries=[16, 64, 256])
     gen = torch.Generator(targets.device).manual_seed(0)
-    problem = IKProblem(robot, targets, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg)
+    problem = IKProblem(robot, targets, tol_mm=tol_mm, rot_tol_deg=rot_tol_deg, scene=scene)
     return strong.solve(problem, generator=gen)
+
+
+def eval_scene(cfg: DictConfig, robot: Robot):
+    """The collision scene of an eval run: the ``world`` group (``world=table_shelf``, a scene of
+    conf/world/) or ``eval.world`` (a name, a YAML path or a mapping), ``eval.self_collision``
+    and ``eval.collision_margin_m``; None when nothing is checked."""
+    from ikml.collision.pack import collision_scene
+    from ikml.collision.world import World
+
+    ecfg = cfg.eval
+    world = World.from_config(cfg.get("world")) if cfg.get("world") is not None else None
+    if world is None and ecfg.get("world") is not None:
+        node = ecfg.world
+        world = node if isinstance(node, str) else World.from_config(node)
+    return collision_scene(robot, robot, world, bool(ecfg.get("self_collision", False)),
+                           ecfg.get("collision_margin_m", 0.0))  # fmt: skip
+
+
+def _collision_columns(scored, cfg: DictConfig) -> dict:
+    """Table 5's collision columns: the scene, the share of collision-free answers and their
+    median smallest distance [mm]; only ``world`` = "-" without a scene (part of the row key,
+    so a method's rows with and without a world sit side by side)."""
+    if scored.min_distance_m is None:
+        return {"world": "-"}
+    world = cfg.get("world")
+    name = (world.get("name") if world is not None else None) or cfg.eval.get("world") or "-"
+    return {
+        "world": str(name) if isinstance(name, str) else "mapping",
+        "self_collision": bool(cfg.eval.get("self_collision", False)),
+        "collision_free": float(scored.collision_free.double().mean()),
+        "min_distance_mm_p50": float(scored.min_distance_m.double().median() * 1000.0),
+    }
 
 
 def reference_reachable(
@@ -244,11 +281,12 @@ def _train_time_s(solver: Solver) -> float:
     return float(sum(found)) if found else math.nan
 
 
-def _solve_per_target(solver: Solver, robot: Robot, targets, cfg, q_current=None) -> dict:
+def _solve_per_target(solver: Solver, robot: Robot, targets, cfg, q_current=None,
+                      scene=None) -> dict:  # fmt: skip
     device = targets.device
     extra = (lambda i: {}) if q_current is None else (lambda i: {"q_current": q_current[i : i + 1]})
     problems = [
-        IKProblem(robot, targets[i : i + 1], cfg.tol_mm, cfg.rot_tol_deg, history=True)
+        IKProblem(robot, targets[i : i + 1], cfg.tol_mm, cfg.rot_tol_deg, True, scene=scene)
         for i in range(targets.shape[0])
     ]
     for _ in range(int(cfg.warmup)):
@@ -275,9 +313,10 @@ def _solve_per_target(solver: Solver, robot: Robot, targets, cfg, q_current=None
     }
 
 
-def _solve_batch(solver: Solver, robot: Robot, targets, cfg, q_current=None) -> dict:
+def _solve_batch(solver: Solver, robot: Robot, targets, cfg, q_current=None,
+                 scene=None) -> dict:  # fmt: skip
     device = targets.device
-    problem = IKProblem(robot, targets, cfg.tol_mm, cfg.rot_tol_deg, history=True)
+    problem = IKProblem(robot, targets, cfg.tol_mm, cfg.rot_tol_deg, history=True, scene=scene)
     extra = {} if q_current is None else {"q_current": q_current}
     for _ in range(int(cfg.warmup)):
         solver.solve(problem, generator=torch.Generator(device).manual_seed(0), **extra)
@@ -330,9 +369,10 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     upsert_csv(
         Path(cfg.paths.log_dir) / "table5.csv",
         row,
-        key=("robot", "method", "mode", "targets"),
+        key=("robot", "method", "mode", "targets", "world"),
         columns=TABLE5_COLUMNS,
-        key_defaults={"targets": "position"},  # rows from before pose targets
+        # rows from before pose targets, and from before worlds (or without one)
+        key_defaults={"targets": "position", "world": "-"},
     )
     _tensorboard(out_dir / "tensorboard", row, curve)
     metrics = {f"eval/{k}": v for k, v in row.items() if isinstance(v, int | float)}
@@ -377,9 +417,10 @@ def _evaluate_targets(cfg, robot: Robot, solver: Solver, device, out_dir: Path):
         robot, int(ecfg.n_targets), generator=torch.Generator().manual_seed(int(ecfg.seed))
     )
     targets = targets.to(device=device, dtype=torch.float64)
+    scene = eval_scene(cfg, robot)
     reference = None
     if ecfg.reference_check or objective == "closest":
-        reference = reference_solve(robot, targets, ecfg.tol_mm, ecfg.rot_tol_deg)
+        reference = reference_solve(robot, targets, ecfg.tol_mm, ecfg.rot_tol_deg, scene)
     reachable = (
         reference.success
         if ecfg.reference_check
@@ -395,9 +436,10 @@ def _evaluate_targets(cfg, robot: Robot, solver: Solver, device, out_dir: Path):
         q_current = robot.clamp(anchor + noise).to(device)
 
     run = (_solve_batch if ecfg.batch else _solve_per_target)(
-        solver, robot, targets, ecfg, q_current
+        solver, robot, targets, ecfg, q_current, scene
     )
-    problem = IKProblem(robot, targets, tol_mm=ecfg.tol_mm, rot_tol_deg=ecfg.rot_tol_deg)
+    problem = IKProblem(robot, targets, tol_mm=ecfg.tol_mm, rot_tol_deg=ecfg.rot_tol_deg,
+                        scene=scene)  # fmt: skip
     q = run["q"].to(device)
     scored = problem.result(q)
     limit_ok = robot.within_limits(run["q"])
@@ -432,6 +474,7 @@ def _evaluate_targets(cfg, robot: Robot, solver: Solver, device, out_dir: Path):
         "train_time_s": _train_time_s(solver),
         "objective": objective,
         **objective_columns(scored.success, manipulability(robot, q_cpu), dist, found),
+        **_collision_columns(scored, cfg),
     }
     curve = None
     if run["history_mm"] is not None:

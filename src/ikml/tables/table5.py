@@ -100,6 +100,10 @@ TABLE5_COLUMNS = [
     "max_step_rad",
     "step_rad_max",
     "train_time_s",
+    "world",
+    "self_collision",
+    "collision_free",
+    "min_distance_mm_p50",
 ]
 
 

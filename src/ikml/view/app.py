@@ -835,9 +835,7 @@ class IKViewer:
         self.arm.set_color(ARM_RGB if reached else BEST_EFFORT_RGB)
         if self.scene is not None:
             rest = self.arm.mark(sol.colliding)
-            root = self.arm._names[0]
-            base_red = root in rest
-            self.base_disc.color = COLLISION_RGB if base_red else BASE_RGB
+            self.base_disc.color = COLLISION_RGB if self.arm.names[0] in rest else BASE_RGB
         if sol.seed_q is not None:
             self.seed_arm.update(sol.seed_q)
         self.gap.visible = not reached

@@ -103,7 +103,7 @@ class ArmDrawing:
             )
             for k in joint_ids
         ]
-        self._names = [link for link, _ in poses]
+        self.names = [link for link, _ in poses]  # the chain's frames, base to flange
         self.frames = []
         self.meshes = []
         # (link, mesh handle, trimesh, frame name, index, offset): what `mark` paints red
@@ -183,7 +183,7 @@ class ArmDrawing:
         meshes are drawn as usual. Call after `set_color`. Returns the names it has nothing
         to draw for (the root frame's, which the viewer's base disc stands for)."""
         wanted = set(links)
-        frame_of = {name: k for k, name in enumerate(self._names)}
+        frame_of = {name: k for k, name in enumerate(self.names)}
         ks = {frame_of[link] for link in wanted if link in frame_of}
         drawn: set[int] = set()
         for cyl, (a, _) in zip(self.cylinders, self._segments):

@@ -8,18 +8,19 @@ import time
 import hydra
 import numpy as np
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from ikml.cli import failures, stage_options
 from ikml.config import build, get_float, get_int
 from ikml.extras import MissingExtra, require
 from ikml.method import pick_method
+from ikml.options import option_float
 from ikml.registry import conf_dir
 from ikml.robot import Robot
 from ikml.solvers import Solver
 from ikml.view.app import IKViewer, check_host
 
-__all__ = ["build_viewer", "main", "validate"]
+__all__ = ["build_viewer", "main", "validate", "view_world"]
 
 
 def _dataset_points(cfg: DictConfig, robot: Robot, n: int, gen: torch.Generator):
@@ -39,7 +40,9 @@ def _dataset_points(cfg: DictConfig, robot: Robot, n: int, gen: torch.Generator)
 def validate(cfg: DictConfig) -> None:
     """Every view option this stage reads, checked before anything runs (ValueError names it)."""
     vcfg = stage_options(
-        cfg, "view", flags=("full_pose", "warm_start", "show_workspace", "show_dataset")
+        cfg,
+        "view",
+        flags=("full_pose", "warm_start", "show_workspace", "show_dataset", "self_collision"),
     )
     check_host(vcfg.get("host"))
     port = get_int(cfg, "view.port", 0)
@@ -62,10 +65,34 @@ def validate(cfg: DictConfig) -> None:
     size = list(vcfg.get("screenshot_size") or [])
     if len(size) != 2 or not all(isinstance(v, int) and v > 0 for v in size):
         raise ValueError(f"view.screenshot_size must be [width, height] in pixels, got {size}")
+    option_float("view.collision_margin_m", vcfg.get("collision_margin_m"), -0.05, 1.0)
+    view_world(cfg)
+
+
+def view_world(cfg: DictConfig):
+    """The `World` of ``view.world`` (a scene name of ``conf/world/``, a YAML path or a
+    mapping of obstacles), or None for null; a ValueError naming the option otherwise."""
+    from ikml.collision.pack import as_world
+
+    world = cfg.view.get("world")
+    if world is None:
+        return None
+    if isinstance(world, DictConfig):
+        world = OmegaConf.to_container(world, resolve=True)
+    elif not isinstance(world, str):
+        raise ValueError(
+            f"view.world must be a scene name of conf/world, a YAML path or null, got {world!r}"
+        )
+    try:
+        return as_world(world)
+    except ValueError as exc:
+        raise ValueError(f"view.world: {exc}") from None
 
 
 def build_viewer(cfg: DictConfig) -> IKViewer:
-    """The viewer of a ``view`` config: robot, method, server options, point clouds."""
+    """The viewer of a ``view`` config: robot, method, server options, point clouds, and the
+    collision scene its solves keep to (``view.world``, ``view.self_collision``,
+    ``view.collision_margin_m``)."""
     from ikml.targets import sample_reachable
 
     require("viser", "view", "ikml.view")
@@ -98,6 +125,9 @@ def build_viewer(cfg: DictConfig) -> IKViewer:
         method_name=str(getattr(solver, "name", group)),
         show_workspace=bool(vcfg.show_workspace),
         show_dataset=bool(vcfg.show_dataset),
+        world=view_world(cfg),
+        self_collision=bool(vcfg.self_collision),
+        collision_margin_m=float(vcfg.collision_margin_m),
     )
 
 
