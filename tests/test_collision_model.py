@@ -536,14 +536,20 @@ def test_panda_pairs_exclude_adjacent_and_srdf_disabled(panda_model):
     _, model = panda_model
     srdf = Path(model.info["srdf"])
     assert srdf.name == "panda.srdf" and model.info["srdf_entries"] == 35
-    disabled = {frozenset(entry[:2]) for entry in cm._parse_srdf(srdf)}
+    entries = cm._parse_srdf(srdf)
+    disabled = {frozenset(e[:2]) for e in entries if e[2] != "Default"}
     pairs = {frozenset(p) for p in model.pair_names()}
     assert not pairs & disabled
+    # "Default" (in contact at the default pose) is left to the sampling pass: the wrist's
+    # link5 / link7 and link5 / hand do meet when it folds, so they stay checked
+    default = {frozenset(e[:2]) for e in entries if e[2] == "Default"}
+    assert frozenset(("panda_link5", "panda_link7")) in default & pairs
+    assert 1 <= model.info["pair_sampling"]["pairs"] <= len(default)
     for i in range(7):
         assert frozenset((f"panda_link{i}", f"panda_link{i + 1}")) not in pairs
     assert frozenset(("panda_link7", "panda_hand")) not in pairs  # across the fixed link8
     assert frozenset(("panda_link0", "panda_hand")) in pairs  # the hand can reach the base
-    assert model.info["pairs"]["srdf"] > 0 and model.info["pair_sampling"] is None
+    assert model.info["pairs"]["srdf"] > 0
     c = model.info["pairs"]
     assert c["candidates"] == 55 and c["checked"] == len(model.pairs)
     # the world check skips the base alone

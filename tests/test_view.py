@@ -543,8 +543,9 @@ def test_every_kind_of_obstacle_from_a_yaml_file_is_drawn(tmp_path):
         "point_radius_m: 0.02\n"
     )
     viewer = build_viewer(
-        cfg_for(tmp_path, "solver=lm", f"view.world={tmp_path / 'w.yaml'}",
-                "view.n_workspace_points=0")  # fmt: skip
+        cfg_for(
+            tmp_path, "solver=lm", f"view.world={tmp_path / 'w.yaml'}", "view.n_workspace_points=0"
+        )
     )
     try:
         world, drawing = viewer.world, viewer.world_drawing
@@ -587,7 +588,7 @@ def test_a_bad_world_is_a_clear_error_and_leaves_no_server(tmp_path):
     before = set(threading.enumerate())
     with pytest.raises(ValueError, match=r"view\.world: unknown world 'nope'; conf/world has \["):
         build_viewer(cfg_for(tmp_path, "solver=lm", "view.world=nope"))
-    with pytest.raises(ValueError, match="view.world: world file not found"):
+    with pytest.raises(ValueError, match=r"view\.world: world file not found"):
         build_viewer(cfg_for(tmp_path, "solver=lm", f"view.world={tmp_path / 'no.yaml'}"))
     assert not [t for t in threading.enumerate() if t not in before and t.is_alive()]
 

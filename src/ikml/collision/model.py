@@ -60,7 +60,7 @@ __all__ = ["FORMAT", "Body", "CollisionModel", "build_collision_model", "collisi
 log = logging.getLogger(__name__)
 
 #: the version of the cache file's layout and of the build rules (part of every key)
-FORMAT = 2
+FORMAT = 3
 #: a pair that every sample of the sampling pass keeps closer than this [m] is "always in
 #: collision" (disabled): the model's spheres overlap there by construction, not the links
 CONTACT_M = 0.01
@@ -812,7 +812,11 @@ def _build(robot, spec: _Spec, tol_m, seed, use_srdf, pair_samples, key, key_doc
     groups = [b["group"] for b in spec.bodies]
     candidates, disabled = [], []
     counts = dict.fromkeys(("same_rigid_body", "adjacent", "srdf", "always", "never"), 0)
-    srdf = {frozenset((a, b)) for a, b, _ in (spec.srdf or ())}
+    # MoveIt's "Default" entries are pairs in contact at the default pose, not pairs that can
+    # never meet (the Panda's link5 / link7 and link5 / hand do meet, wrist folded): those are
+    # left to the sampling pass, like every pair of a robot without an SRDF
+    srdf = {frozenset((a, b)) for a, b, why in (spec.srdf or ()) if why != "Default"}
+    default = {frozenset((a, b)) for a, b, why in (spec.srdf or ()) if why == "Default"}
     for i in range(len(names)):
         for j in range(i + 1, len(names)):
             pair = frozenset((names[i], names[j]))
@@ -840,17 +844,20 @@ def _build(robot, spec: _Spec, tol_m, seed, use_srdf, pair_samples, key, key_doc
     }  # fmt: skip
     pairs = np.array(candidates, dtype=np.int64).reshape(-1, 2)
     sampling = None
-    if spec.srdf is None and len(pairs):
-        partial = CollisionModel(**common, pairs=pairs)
+    sampled = np.array([spec.srdf is None or frozenset((names[i], names[j])) in default
+                        for i, j in pairs], dtype=bool)  # fmt: skip
+    if sampled.any():
+        partial = CollisionModel(**common, pairs=pairs[sampled])
         ever, always = _sample_pairs(partial, robot, pair_samples, seed)
-        keep = ever & ~always
-        for (i, j), e, a in zip(pairs, ever, always):
+        keep = np.ones(len(pairs), dtype=bool)
+        for k, (i, j), e, a in zip(np.flatnonzero(sampled), pairs[sampled], ever, always):
             if not (e and not a):
                 rule = "always" if a else "never"
                 counts[rule] += 1
                 disabled.append([names[i], names[j], rule])
+                keep[k] = False
         pairs = pairs[keep]
-        sampling = {"samples": pair_samples, "seed": seed}
+        sampling = {"samples": pair_samples, "seed": seed, "pairs": int(sampled.sum())}
     counts = {"candidates": n_all, **counts, "checked": len(pairs)}
     info = {
         "key": key, "format": FORMAT, "kind": key_doc["kind"], "options": {

@@ -83,8 +83,7 @@ class Geometry:
 def resolve_mesh(filename: str, urdf_path: Path) -> Path | None:
     """A URDF mesh reference (``package://pkg/meshes/a.stl``, ``file://…``, relative) as a file
     inside the URDF's package folder (the URDF's folder or its parent), else None: a name from a
-    file must not reach outside its folder. (The rule of `ikml.view.meshes.resolve_mesh`, which
-    sits in a layer above this package.)"""
+    file must not reach outside its folder (the viewer's meshes use this rule too)."""
     root = urdf_path.parent.parent.resolve()
     rest = filename
     if rest.startswith("package://"):

@@ -474,7 +474,16 @@ def _step(m, k, e, jac, lam, eps_floor, max_step, a, y, dq):
         y[1] = (c01 * e[0] + c11 * e[1] + c12 * e[2]) * inv
         y[2] = (c02 * e[0] + c12 * e[1] + c22 * e[2]) * inv
         return _push_through(m, k, jac, y, max_step, dq)
-    for j in range(m):  # Cholesky, lower triangle in place
+    if not _cholesky_solve(a, m, e, y):
+        return False
+    return _push_through(m, k, jac, y, max_step, dq)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _cholesky_solve(a, m, b, x):
+    """x (m,) = A⁻¹ b for the symmetric positive definite A whose lower triangle is a's first
+    m rows, factored in place (x may be b itself); False if A is not positive definite."""
+    for j in range(m):
         s = a[j, j]
         for c in range(j):
             s -= a[j, c] * a[j, c]
@@ -488,16 +497,16 @@ def _step(m, k, e, jac, lam, eps_floor, max_step, a, y, dq):
                 s -= a[i, c] * a[j, c]
             a[i, j] = s / d
     for i in range(m):
-        s = e[i]
+        s = b[i]
         for c in range(i):
-            s -= a[i, c] * y[c]
-        y[i] = s / a[i, i]
+            s -= a[i, c] * x[c]
+        x[i] = s / a[i, i]
     for i in range(m - 1, -1, -1):
-        s = y[i]
+        s = x[i]
         for c in range(i + 1, m):
-            s -= a[c, i] * y[c]
-        y[i] = s / a[i, i]
-    return _push_through(m, k, jac, y, max_step, dq)
+            s -= a[c, i] * x[c]
+        x[i] = s / a[i, i]
+    return True
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -648,7 +657,9 @@ def _collisions(fr, post, g, cpairs, col_of, hc, rc, gvar, wsph, stamp, tick, ro
     spheres and body bounds placed this evaluation, stamp (S + NB,) marks which (== tick).
 
     The broad phase: a body's bounding sphere against an obstacle's (or the other body's),
-    then each sphere against it; only what comes within reach is measured exactly."""
+    then each sphere against it; only what comes within reach is measured exactly. Without
+    rows only the minimum matters, so the reach shrinks to the smallest distance found so far
+    (branch and bound: the exact minimum, from few exact distances)."""
     n_s = int(g[0, 0])
     n_b = int(g[0, 1])
     n_w = int(g[0, 2])
@@ -659,6 +670,7 @@ def _collisions(fr, post, g, cpairs, col_of, hc, rc, gvar, wsph, stamp, tick, ro
     dmin = np.inf
     e2 = 0.0
     used = 0
+    lim = reach  # the bound past which nothing is measured (rows: every pair within reach)
     for b in range(n_b if n_w > 0 else 0):
         rb = b0 + b
         if g[rb, 7] != 0.0:
@@ -666,16 +678,19 @@ def _collisions(fr, post, g, cpairs, col_of, hc, rc, gvar, wsph, stamp, tick, ro
         kf = int(g[rb, 0])
         _place(fr, g, rb, n_s + b, wsph, stamp, tick)
         for o in range(w0, w0 + n_w):
-            if _gap(wsph, n_s + b, g[o, 1], g[o, 2], g[o, 3]) - g[rb, 4] - g[o, 4] > reach:
+            if _gap(wsph, n_s + b, g[o, 1], g[o, 2], g[o, 3]) - g[rb, 4] - g[o, 4] > lim:
                 continue  # no sphere of the body comes near the obstacle
             for s in range(int(g[rb, 5]), int(g[rb, 6])):
                 _place(fr, g, 1 + s, s, wsph, stamp, tick)
-                if _gap(wsph, s, g[o, 1], g[o, 2], g[o, 3]) - g[1 + s, 4] - g[o, 4] > reach:
+                if _gap(wsph, s, g[o, 1], g[o, 2], g[o, 3]) - g[1 + s, 4] - g[o, 4] > lim:
                     continue
                 cx, cy, cz = wsph[s, 0], wsph[s, 1], wsph[s, 2]
                 d, nx, ny, nz = _obstacle_distance(g, o, cx, cy, cz)
                 d -= g[1 + s, 4]
-                dmin = min(dmin, d)
+                if d < dmin:
+                    dmin = d
+                    if not rows:
+                        lim = min(reach, dmin)
                 if rows and d < reach:
                     e = w * (reach - d)
                     gvar[:] = 0.0
@@ -689,12 +704,12 @@ def _collisions(fr, post, g, cpairs, col_of, hc, rc, gvar, wsph, stamp, tick, ro
         _place(fr, g, ra, n_s + ia, wsph, stamp, tick)
         _place(fr, g, rb, n_s + ib, wsph, stamp, tick)
         bx, by, bz = wsph[n_s + ib, 0], wsph[n_s + ib, 1], wsph[n_s + ib, 2]
-        if _gap(wsph, n_s + ia, bx, by, bz) - g[ra, 4] - g[rb, 4] > reach:
+        if _gap(wsph, n_s + ia, bx, by, bz) - g[ra, 4] - g[rb, 4] > lim:
             continue
         ka, kb = int(g[ra, 0]), int(g[rb, 0])
         for s in range(int(g[ra, 5]), int(g[ra, 6])):
             _place(fr, g, 1 + s, s, wsph, stamp, tick)
-            if _gap(wsph, s, bx, by, bz) - g[1 + s, 4] - g[rb, 4] > reach:
+            if _gap(wsph, s, bx, by, bz) - g[1 + s, 4] - g[rb, 4] > lim:
                 continue
             ax, ay, az = wsph[s, 0], wsph[s, 1], wsph[s, 2]
             for u in range(int(g[rb, 5]), int(g[rb, 6])):
@@ -702,7 +717,10 @@ def _collisions(fr, post, g, cpairs, col_of, hc, rc, gvar, wsph, stamp, tick, ro
                 dx, dy, dz = ax - wsph[u, 0], ay - wsph[u, 1], az - wsph[u, 2]
                 nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
                 d = nrm - g[1 + s, 4] - g[1 + u, 4]
-                dmin = min(dmin, d)
+                if d < dmin:
+                    dmin = d
+                    if not rows:
+                        lim = min(reach, dmin)
                 if rows and d < reach:
                     nx, ny, nz = (dx / nrm, dy / nrm, dz / nrm) if nrm > 0.0 else (0.0, 0.0, 1.0)
                     e = w * (reach - d)
@@ -751,30 +769,10 @@ def _step_normal(m, k, e, jac, hc, rc, lam, eps_floor, max_step, a, dq):
     damp = lam + eps_floor * tr
     for i in range(k):
         a[i, i] += damp
-    for j in range(k):  # Cholesky, lower triangle in place
-        s = a[j, j]
-        for c in range(j):
-            s -= a[j, c] * a[j, c]
-        if not s > 0.0:
-            return False
-        dj = math.sqrt(s)
-        a[j, j] = dj
-        for i in range(j + 1, k):
-            s = a[i, j]
-            for c in range(j):
-                s -= a[i, c] * a[j, c]
-            a[i, j] = s / dj
-    for i in range(k):
-        s = dq[i]
-        for c in range(i):
-            s -= a[i, c] * dq[c]
-        dq[i] = s / a[i, i]
+    if not _cholesky_solve(a, k, dq, dq):
+        return False
     norm2 = 0.0
-    for i in range(k - 1, -1, -1):
-        s = dq[i]
-        for c in range(i + 1, k):
-            s -= a[c, i] * dq[c]
-        dq[i] = s / a[i, i]
+    for i in range(k):
         norm2 += dq[i] * dq[i]
     if max_step > 0.0 and norm2 > max_step * max_step:
         f = max_step / math.sqrt(norm2)
@@ -886,6 +884,7 @@ def _solve_range(
     wsph = np.empty((n_sph, 3))
     stamp = np.zeros(n_sph, dtype=np.int64)
     tick_c = 0
+    engaged = np.zeros(s_max, dtype=np.bool_)
     hc = np.empty((k, k))
     rc = np.empty(k)
     gvar = np.empty(n)
@@ -940,6 +939,8 @@ def _solve_range(
             if rnd == 0:
                 for j in range(n):
                     first[j] = work[0, j]
+            for s in range(n_seeds):
+                engaged[s] = False
             for it in range(cap + 1):
                 any_conv = False
                 for s in range(n_seeds):
@@ -951,9 +952,12 @@ def _solve_range(
                     dmin = np.inf
                     used = 0
                     ce2 = 0.0
-                    if collide and (err < gate or conv):
-                        # (far from the target the pose rows dominate the step: the scene
-                        # enters once the flange is within the gate, and always at the end)
+                    if collide and (engaged[s] or err < gate or conv):
+                        # far from the target the pose rows dominate the step: the scene
+                        # enters once the flange is within the gate (and always at the end),
+                        # and stays for the seed (a gate that let go would chatter: rows push
+                        # it out, the pose pulls it back in)
+                        engaged[s] = True
                         for a0 in range(k):
                             rc[a0] = 0.0
                             for a1 in range(k):

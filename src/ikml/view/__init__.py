@@ -6,6 +6,7 @@ Examples:
     python -m ikml.view hybrid=dtnr data=small             # learned seed shown faded
     python -m ikml.view solver=lm view.full_pose=true view.port=8081
     python -m ikml.view solver=lm view.screenshot=docs/viewer.png   # headless PNG, then exit
+    python -m ikml.view solver=lm view.world=table_shelf view.self_collision=true
 
 The arm is drawn from its pytorch-kinematics chain: a capsule between consecutive link origins,
 a small frame per link, and the URDF's mesh visuals when it has them and they load. The target is
@@ -18,14 +19,20 @@ arm directly (the target follows the flange). "Path through the target" solves a
 line through the target with `ikml.solve_path` from the shown solution, draws it (red where a
 waypoint failed or a step was flagged a flip) and replays the arm along it.
 
+Collision-aware (``view.world=table_shelf``, a scene of ``conf/world``, or a YAML path;
+``view.self_collision=true``; ``view.collision_margin_m``): the obstacles are drawn, every solve
+and path keeps the arm clear of them, links in collision are drawn red, the status shows the
+solution's min distance, and "collision spheres" shows the robot's spheres following the arm.
+
 Modules: `app` (`IKViewer`: the server, the scene, the GUI, the solver thread), `scene` (the
-palette, the arm drawing, point clouds), `meshes` (URDF visuals), `stage` (options,
-`build_viewer`, the entry point; ``__main__`` runs it).
+palette, the arm drawing, point clouds, obstacles, collision spheres), `meshes` (URDF visuals),
+`stage` (options, `build_viewer`, the entry point; ``__main__`` runs it).
 """
 
 from ikml.view.app import (
     ARM_RGB,
     BEST_EFFORT_RGB,
+    COLLISION_RGB,
     PATH_SHAPES,
     SEED_RGB,
     IKViewer,
@@ -33,11 +40,12 @@ from ikml.view.app import (
     check_host,
     path_targets,
 )
-from ikml.view.stage import build_viewer, main, validate
+from ikml.view.stage import build_viewer, main, validate, view_world
 
 __all__ = [
     "ARM_RGB",
     "BEST_EFFORT_RGB",
+    "COLLISION_RGB",
     "PATH_SHAPES",
     "SEED_RGB",
     "IKViewer",
@@ -47,4 +55,5 @@ __all__ = [
     "main",
     "path_targets",
     "validate",
+    "view_world",
 ]

@@ -298,9 +298,7 @@ class IKViewer:
             )
             # first calls load checkpoints and warm caches: keep that out of the time on screen
             self.solver.solve(
-                IKProblem(
-                    robot, self._targets(start, np.array([1.0, 0, 0, 0])), scene=self.scene
-                ),
+                IKProblem(robot, self._targets(start, np.array([1.0, 0, 0, 0])), scene=self.scene),
                 generator=torch.Generator().manual_seed(self.seed),
             )
             self.set_target(start)

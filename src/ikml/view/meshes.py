@@ -8,31 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ikml.collision.spheres import resolve_mesh  # the one rule for URDF mesh names
+
 __all__ = ["resolve_mesh", "visual_mesh"]
 
 log = logging.getLogger(__name__)
-
-
-def resolve_mesh(filename: str, urdf_path: Path) -> Path | None:
-    """A URDF mesh reference (``package://pkg/meshes/a.stl``, ``file://…``, relative) as a file
-    inside the URDF's package folder (the URDF's folder or its parent), else None: a name from a
-    file must not reach outside its folder."""
-    root = urdf_path.parent.parent.resolve()
-    rest = filename
-    if rest.startswith("package://"):
-        rest = rest[len("package://") :].split("/", 1)[-1]
-    elif rest.startswith("file://"):
-        rest = rest[len("file://") :]
-    candidates = (
-        [Path(rest)]
-        if Path(rest).is_absolute()
-        else [urdf_path.parent / rest, urdf_path.parent.parent / rest]
-    )
-    for cand in candidates:
-        resolved = cand.resolve()
-        if resolved.is_file() and resolved.is_relative_to(root):
-            return resolved
-    return None
 
 
 def visual_mesh(vis, urdf: Path, link: str):
