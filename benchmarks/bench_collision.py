@@ -43,8 +43,8 @@ answer's sphere-model and exact distances and its pose error), and every false c
 with its configuration, the link pair (or obstacle) and the exact penetration depth.
 
     pip install -e '.[robots,dev]'                             # python-fcl is in [dev]
-    python benchmarks/bench_collision.py                       # 10^4 targets: ~15 min on 2 cores
-    python benchmarks/bench_collision.py --n 300 --n-random 2  # a development run: ~1 min
+    python benchmarks/bench_collision.py                       # 10^4 targets: ~5-10 min, 2 cores
+    python benchmarks/bench_collision.py --n 500 --n-random 2  # a development run: ~30 s
     python benchmarks/bench_collision.py --quick               # seconds: a smoke run
 
 Writes ``outputs/benchmarks/bench_collision.json``.
@@ -98,8 +98,8 @@ ANCHORS = [
     },
     {
         "name": "PyRoki",
-        "what": "collision-aware IK, one target per solve",
-        "ms_per_target": [27.0, 38.0],
+        "what": "collision IK, 27-38 ms a solve",
+        "ms_per_solve": [27.0, 38.0],
         "hardware": "as published",
     },
     {
@@ -113,21 +113,32 @@ ANCHORS = [
 
 def panda_tcp():
     return ikml.robot.from_package_urdf(
-        PANDA["package"], PANDA["urdf"], PANDA["end_link"], name=PANDA["name"],
+        PANDA["package"],
+        PANDA["urdf"],
+        PANDA["end_link"],
+        name=PANDA["name"],
         root_link=PANDA["root_link"],
-    )  # fmt: skip
+    )
 
 
 # --------------------------------------------------------------------------- the exact judge
 def _rpy(r: float, p: float, y: float) -> np.ndarray:
     """URDF's rotation: Rz(y) Ry(p) Rx(r)."""
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), \
-        math.sin(y)  # fmt: skip
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])  # fmt: skip
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(p),
+        math.sin(p),
+        math.cos(y),
+        math.sin(y),
+    )
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
 
 
 def _floats(text: str | None, default: str) -> np.ndarray:
@@ -187,14 +198,16 @@ class ExactJudge:
                 if kind in ("prismatic", "revolute", "continuous"):
                     v = held(j)
                     held_joints[j.get("name")] = v
-                    axis = _floats(j.find("axis").get("xyz") if j.find("axis") is not None
-                                   else None, "1 0 0")  # fmt: skip
+                    axis = _floats(
+                        j.find("axis").get("xyz") if j.find("axis") is not None else None, "1 0 0"
+                    )
                     axis = axis / np.linalg.norm(axis)
                     if kind == "prismatic":
                         motion[:3, 3] = v * axis
                     else:
-                        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]],
-                                      [-axis[1], axis[0], 0]])  # fmt: skip
+                        k = np.array(
+                            [[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]]
+                        )
                         motion[:3, :3] = np.eye(3) + math.sin(v) * k + (1 - math.cos(v)) * k @ k
                 elif kind != "fixed":
                     return None
@@ -215,7 +228,7 @@ class ExactJudge:
             frame, t_link, held_joints = place
             self.held_joints.update(held_joints)
             for col in cols:
-                shape = list(col.find("geometry"))[0]
+                shape = next(iter(col.find("geometry")))
                 t_el = t_link @ _origin(col.find("origin"))
                 if shape.tag == "mesh":
                     path = resolve_mesh(shape.get("filename"), urdf)
@@ -251,8 +264,15 @@ class ExactJudge:
                 else:
                     raise ValueError(f"link {name}: unsupported <{shape.tag}>")
                 obj = fcl.CollisionObject(geom, fcl.Transform())
-                self.elements.append({"link": name, "frame": frame, "T": t_el, "obj": obj,
-                                      "pts": np.asarray(pts, float)})  # fmt: skip
+                self.elements.append(
+                    {
+                        "link": name,
+                        "frame": frame,
+                        "T": t_el,
+                        "obj": obj,
+                        "pts": np.asarray(pts, float),
+                    }
+                )
         self.links = list(dict.fromkeys(e["link"] for e in self.elements))
         missing = set(model.body_names) - set(self.links)
         if missing:
@@ -287,8 +307,9 @@ class ExactJudge:
         self.world_hi = np.array(self.world_hi).reshape(-1, 3)
 
         # element pairs: (i, j, kind) with kind 0 world (j: obstacle), 1 model pair, 2 srdf-only
-        link_elems = {lk: [i for i, e in enumerate(self.elements) if e["link"] == lk]
-                      for lk in self.links}  # fmt: skip
+        link_elems = {
+            lk: [i for i, e in enumerate(self.elements) if e["link"] == lk] for lk in self.links
+        }
         # the root's rigid body (frames before the first movable joint) never moves: checked
         # against the world once (`static_contacts`), not per configuration
         rigid_root = []
@@ -364,14 +385,15 @@ class ExactJudge:
         return np.stack([mats[e["frame"]] @ e["T"] for e in self.elements], axis=1)
 
     def check(self, q: np.ndarray) -> list[tuple]:
-        """Per row of q (B, n): (distance_m, colliding, worst, srdf_only_colliding) with worst
-        (label, depth_m) of the deepest contact or None (memoised by q)."""
+        """Per row of q (B, n): (distance_m, colliding, worst, srdf_only) with worst (label,
+        depth_m) of the deepest contact or None, srdf_only the label of the deepest colliding
+        SRDF-disabled pair or None (memoised by q)."""
         q = np.ascontiguousarray(q, dtype=np.float64)
         out: list = [None] * len(q)
         todo = []
         for i, row in enumerate(q):
             if not np.isfinite(row).all():
-                out[i] = (-math.inf, True, ("not a configuration (NaN)", math.inf), False)
+                out[i] = (-math.inf, True, ("not a configuration (NaN)", math.inf), None)
                 continue
             hit = self._memo.get(row.tobytes())
             if hit is None:
@@ -390,7 +412,9 @@ class ExactJudge:
     def _aabbs(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         los, his = [], []
         for e, el in enumerate(self.elements):
-            pts = np.einsum("bij,kj->bki", poses[:, e, :3, :3], el["pts"]) + poses[:, e, None, :3, 3]
+            pts = (
+                np.einsum("bij,kj->bki", poses[:, e, :3, :3], el["pts"]) + poses[:, e, None, :3, 3]
+            )
             los.append(pts.min(axis=1))
             his.append(pts.max(axis=1))
         return np.stack(los, axis=1), np.stack(his, axis=1)  # (B, E, 3)
@@ -400,8 +424,10 @@ class ExactJudge:
         self.calls += 1
         cut = self.cutoff_m
         wi, wj = self.world_pairs[:, 0], self.world_pairs[:, 1]
-        gap_w = np.linalg.norm(np.maximum(0, np.maximum(self.world_lo[wj] - hi[wi],
-                                                        lo[wi] - self.world_hi[wj])), axis=1)  # fmt: skip
+        gap_w = np.linalg.norm(
+            np.maximum(0, np.maximum(self.world_lo[wj] - hi[wi], lo[wi] - self.world_hi[wj])),
+            axis=1,
+        )
         si, sj = self.self_pairs[:, 0], self.self_pairs[:, 1]
         gap_s = np.linalg.norm(np.maximum(0, np.maximum(lo[sj] - hi[si], lo[si] - hi[sj])), axis=1)
         posed = set()
@@ -414,7 +440,7 @@ class ExactJudge:
             return o
 
         req = fcl.DistanceRequest(enable_signed_distance=True)
-        best, worst, srdf_hit = cut, None, False
+        best, worst, srdf_hit, srdf_d = cut, None, None, 0.0
         for p in np.flatnonzero(gap_w < cut):
             i, j = wi[p], wj[p]
             d = fcl.distance(obj(i), self.world_objs[j], req, fcl.DistanceResult())
@@ -425,13 +451,15 @@ class ExactJudge:
             i, j, kind = self.self_pairs[p]
             d = fcl.distance(obj(i), obj(j), req, fcl.DistanceResult())
             if kind == 2:
-                srdf_hit |= d < 0
+                if d < srdf_d:
+                    srdf_d = d
+                    srdf_hit = f"{self.elements[i]['link']} / {self.elements[j]['link']}"
                 continue
             if d < best:
                 best = d
                 worst = (f"{self.elements[i]['link']} / {self.elements[j]['link']}", -d)
         colliding = best < 0
-        return (float(best), bool(colliding), worst if colliding else None, bool(srdf_hit))
+        return (float(best), bool(colliding), worst if colliding else None, srdf_hit)
 
 
 # --------------------------------------------------------------------------- scenes and targets
@@ -448,8 +476,13 @@ def random_world(rng: np.random.Generator) -> dict:
             center = [r * math.cos(phi), r * math.sin(phi), z]
             if r - float(np.linalg.norm(size[:2])) / 2 >= 0.2:
                 break
-        boxes.append({"center": [float(c) for c in center], "size": [float(s) for s in size],
-                      "rpy": [0.0, 0.0, float(rng.uniform(-math.pi, math.pi))]})  # fmt: skip
+        boxes.append(
+            {
+                "center": [float(c) for c in center],
+                "size": [float(s) for s in size],
+                "rpy": [0.0, 0.0, float(rng.uniform(-math.pi, math.pi))],
+            }
+        )
     return {"boxes": boxes}
 
 
@@ -483,8 +516,10 @@ def solved(robot, q: np.ndarray, poses: torch.Tensor):
 
 def batched(robot, poses, seed: int, **kw):
     """One ``ikml.solve`` call on every target: (IKResult, seconds, the best of REPEATS)."""
-    call = lambda: ikml.solve(poses, method="lm", robot=robot, rot_tol_deg=ROT_TOL_DEG,  # noqa: E731
-                              seed=seed, **kw)  # fmt: skip
+
+    def call():
+        return ikml.solve(poses, method="lm", robot=robot, rot_tol_deg=ROT_TOL_DEG, seed=seed, **kw)
+
     call()  # warm: compile, caches, the scene
     best, res = math.inf, None
     for _ in range(REPEATS):
@@ -531,6 +566,15 @@ def run_scene(args, robot, scene: dict, load: str) -> tuple[dict, dict]:
     col_p = np.array([c for _, c, _, _ in ex_p])
     col_a = np.array([c for _, c, _, _ in ex_a])
     false_a = claim_a & col_a
+    # the same two timings on the targets aware lm solves: what the misses (every restart
+    # spent) add to its time
+    if claim_a.all() or not claim_a.any():
+        t_p_ok, t_a_ok, n_ok = t_p, t_a, n
+    else:
+        sub = poses[torch.as_tensor(claim_a)]
+        _, t_p_ok = batched(robot, sub, args.seed)
+        _, t_a_ok = batched(robot, sub, args.seed, **aware_kw)
+        n_ok = len(sub)
 
     m = min(args.n_single, n) if args.n_single else n
     mats = poses[:m].numpy()
@@ -558,7 +602,8 @@ def run_scene(args, robot, scene: dict, load: str) -> tuple[dict, dict]:
         "aware_success": float(claim_a.mean()),
         "aware_success_exact_free": float((ok_a_fk & ~col_a).mean()),
         "aware_false_claims": int(false_a.sum()),
-        "aware_srdf_only_collisions": int(sum(s for _, _, _, s in ex_a) ),
+        "aware_srdf_only_collisions": int(sum(s is not None for _, _, _, s in ex_a)),
+        "witness_srdf_only_collisions": scene["witness_srdf_only"],
         "single_plain_success": float(ok_sp.mean()),
         "single_plain_colliding_share": share(ok_sp & col_sp, ok_sp),
         "single_aware_success": float(claim_s.mean()),
@@ -566,18 +611,36 @@ def run_scene(args, robot, scene: dict, load: str) -> tuple[dict, dict]:
         "us_batch_plain": t_p / n * 1e6,
         "us_batch_aware": t_a / n * 1e6,
         "x_batch": t_a / t_p,
+        "n_solved": int(n_ok),
+        "us_batch_plain_solved": t_p_ok / n_ok * 1e6,
+        "us_batch_aware_solved": t_a_ok / n_ok * 1e6,
+        "x_batch_solved": t_a_ok / t_p_ok,
         "us_single_plain_p50": p50(tp),
         "us_single_plain_p99": p99(tp),
         "us_single_aware_p50": p50(ta),
         "us_single_aware_p99": p99(ta),
         "x_single_p50": p50(ta) / p50(tp),
         "x_single_p99": p99(ta) / p99(tp),
-        "_t_batch": (t_p, t_a),
+        "_t_batch": (t_p, t_a, t_p_ok, t_a_ok),
         "_t_single": (tp, ta),
     }
     miss = ~claim_a
     ex_dist = np.array([d for d, _, _, _ in ex_a])
+    edge = claim_a & (dist_a < 0.002)  # claimed at the sphere model's boundary (within 2 mm)
+    missed_s = ~claim_s
     details = {
+        "claims": {
+            # how close the claimed successes come: the sphere model's and the judge's distance
+            "dist_sphere_mm_min": float(dist_a[claim_a].min() * 1e3) if claim_a.any() else None,
+            "dist_exact_mm_min": float(ex_dist[claim_a].min() * 1e3) if claim_a.any() else None,
+            "within_2mm_of_spheres": int(edge.sum()),
+            "their_dist_exact_mm_min": float(ex_dist[edge].min() * 1e3) if edge.any() else None,
+        },
+        "single_time_us": {
+            "aware_solved_mean": float(ta[~missed_s].mean() * 1e6) if (~missed_s).any() else None,
+            "aware_missed_mean": float(ta[missed_s].mean() * 1e6) if missed_s.any() else None,
+            "aware_missed": int(missed_s.sum()),
+        },
         "misses": {
             "count": int(miss.sum()),
             "pose_not_reached": int((miss & ~ok_a_fk).sum()),
@@ -587,24 +650,40 @@ def run_scene(args, robot, scene: dict, load: str) -> tuple[dict, dict]:
             "err_mm_p50": _p50(err_a[miss]),
             "rot_deg_p50": _p50(np.degrees(rot_a[miss])),
             "worst": [
-                {"index": int(i), "dist_sphere_m": float(dist_a[i]), "dist_exact_m":
-                 float(ex_dist[i]), "err_mm": float(err_a[i]),
-                 "rot_deg": float(np.degrees(rot_a[i]))}
+                {
+                    "index": int(i),
+                    "dist_sphere_m": float(dist_a[i]),
+                    "dist_exact_m": float(ex_dist[i]),
+                    "err_mm": float(err_a[i]),
+                    "rot_deg": float(np.degrees(rot_a[i])),
+                }
                 for i in np.flatnonzero(miss)[np.argsort(-err_a[miss])][: args.show]
-            ],  # fmt: skip
+            ],
         },
         "false_claims": [
-            {"index": int(i), "q": q_a[i].tolist(), "pair": ex_a[i][2][0],
-             "depth_mm": ex_a[i][2][1] * 1e3, "dist_sphere_m": float(dist_a[i]),
-             "err_mm": float(err_a[i])}
+            {
+                "index": int(i),
+                "q": q_a[i].tolist(),
+                "pair": ex_a[i][2][0],
+                "depth_mm": ex_a[i][2][1] * 1e3,
+                "dist_sphere_m": float(dist_a[i]),
+                "err_mm": float(err_a[i]),
+            }
             for i in np.flatnonzero(false_a)
-        ] + [
-            {"index": int(i), "single": True, "q": qs_a[i].tolist(),
-             "pair": judge.check(qs_a[i : i + 1])[0][2][0],
-             "depth_mm": judge.check(qs_a[i : i + 1])[0][2][1] * 1e3}
+        ]
+        + [
+            {
+                "index": int(i),
+                "single": True,
+                "q": qs_a[i].tolist(),
+                "pair": judge.check(qs_a[i : i + 1])[0][2][0],
+                "depth_mm": judge.check(qs_a[i : i + 1])[0][2][1] * 1e3,
+            }
             for i in np.flatnonzero(false_s)
-        ],  # fmt: skip
+        ],
         "plain_colliding_pairs": _count([ex_p[i][2][0] for i in np.flatnonzero(ok_p & col_p)]),
+        "aware_srdf_only_pairs": _count([x[3] for x in ex_a if x[3] is not None]),
+        "witness_srdf_only_pairs": scene["witness_srdf_only_pairs"],
     }
     return row, details
 
@@ -618,10 +697,28 @@ def _p50(x: np.ndarray) -> float:
 def _count(labels: list[str]) -> dict[str, int]:
     out: dict[str, int] = {}
     for lab in labels:
-        key = lab.split(" / ")[0] + " / " + ("world" if any(
-            w in lab for w in ("box", "sphere", "capsule")) else lab.split(" / ")[1])  # fmt: skip
+        key = (
+            lab.split(" / ")[0]
+            + " / "
+            + (
+                "world"
+                if any(w in lab for w in ("box", "sphere", "capsule"))
+                else lab.split(" / ")[1]
+            )
+        )
         out[key] = out.get(key, 0) + 1
     return dict(sorted(out.items(), key=lambda kv: -kv[1]))
+
+
+def _pooled_share(rows: list[dict]) -> float:
+    """single plain lm: colliding successes over successes, pooled over the scenes."""
+    ok = sum(r["single_plain_success"] * r["n_single"] for r in rows)
+    col = sum(
+        r["single_plain_colliding_share"] * r["single_plain_success"] * r["n_single"]
+        for r in rows
+        if r["single_plain_success"] > 0
+    )
+    return col / ok if ok else math.nan
 
 
 def overall(rows: list[dict], load: str) -> dict:
@@ -633,14 +730,23 @@ def overall(rows: list[dict], load: str) -> dict:
     w = lambda k: sum(r[k] * r["n"] for r in mine) / n  # noqa: E731
     ws = lambda k: sum(r[k] * r["n_single"] for r in mine) / m  # noqa: E731
     plain_ok = sum(r["plain_success"] * r["n"] for r in mine)
-    plain_col = sum(r["plain_colliding_share"] * r["plain_success"] * r["n"] for r in mine
-                    if r["plain_success"] > 0)  # fmt: skip
+    plain_col = sum(
+        r["plain_colliding_share"] * r["plain_success"] * r["n"]
+        for r in mine
+        if r["plain_success"] > 0
+    )
     t_p = sum(r["_t_batch"][0] for r in mine)
     t_a = sum(r["_t_batch"][1] for r in mine)
+    t_p_ok = sum(r["_t_batch"][2] for r in mine)
+    t_a_ok = sum(r["_t_batch"][3] for r in mine)
+    n_ok = sum(r["n_solved"] for r in mine)
     tp = np.concatenate([r["_t_single"][0] for r in mine])
     ta = np.concatenate([r["_t_single"][1] for r in mine])
     return {
-        "scene": "overall", "load": load, "n": n, "n_single": m,
+        "scene": "overall",
+        "load": load,
+        "n": n,
+        "n_single": m,
         "free_share_of_draws": w("free_share_of_draws"),
         "witness_sphere_colliding": w("witness_sphere_colliding"),
         "plain_success": plain_ok / n,
@@ -650,17 +756,23 @@ def overall(rows: list[dict], load: str) -> dict:
         "aware_false_claims": sum(r["aware_false_claims"] for r in mine),
         "aware_srdf_only_collisions": sum(r["aware_srdf_only_collisions"] for r in mine),
         "single_plain_success": ws("single_plain_success"),
-        "single_plain_colliding_share": math.nan,
+        "single_plain_colliding_share": _pooled_share(mine),
         "single_aware_success": ws("single_aware_success"),
         "single_aware_false_claims": sum(r["single_aware_false_claims"] for r in mine),
-        "us_batch_plain": t_p / n * 1e6, "us_batch_aware": t_a / n * 1e6, "x_batch": t_a / t_p,
+        "us_batch_plain": t_p / n * 1e6,
+        "us_batch_aware": t_a / n * 1e6,
+        "x_batch": t_a / t_p,
+        "n_solved": n_ok,
+        "us_batch_plain_solved": t_p_ok / n_ok * 1e6,
+        "us_batch_aware_solved": t_a_ok / n_ok * 1e6,
+        "x_batch_solved": t_a_ok / t_p_ok,
         "us_single_plain_p50": float(np.percentile(tp, 50) * 1e6),
         "us_single_plain_p99": float(np.percentile(tp, 99) * 1e6),
         "us_single_aware_p50": float(np.percentile(ta, 50) * 1e6),
         "us_single_aware_p99": float(np.percentile(ta, 99) * 1e6),
         "x_single_p50": float(np.percentile(ta, 50) / np.percentile(tp, 50)),
         "x_single_p99": float(np.percentile(ta, 99) / np.percentile(tp, 99)),
-    }  # fmt: skip
+    }
 
 
 # --------------------------------------------------------------------------- printing
@@ -668,7 +780,7 @@ def print_table(rows: list[dict]) -> None:
     head = (
         f"{'scene':12s} {'load':5s} {'n':>5s} {'plain ok':>8s} {'plain col':>9s} "
         f"{'aware ok':>8s} {'false':>5s} {'sgl ok':>6s} {'sgl fls':>7s} {'us plain':>8s} "
-        f"{'us aware':>8s} {'x batch':>7s} {'p50 plain':>9s} {'p50 aware':>9s} "
+        f"{'us aware':>8s} {'x batch':>7s} {'x solved':>8s} {'p50 plain':>9s} {'p50 aware':>9s} "
         f"{'p99 plain':>9s} {'p99 aware':>9s} {'x p50':>6s} {'x p99':>6s}"
     )
     print("\n" + head + "\n" + "-" * len(head))
@@ -678,7 +790,8 @@ def print_table(rows: list[dict]) -> None:
             f"{r['plain_colliding_share']:>9.3f} {r['aware_success']:>8.3f} "
             f"{r['aware_false_claims']:>5d} {r['single_aware_success']:>6.3f} "
             f"{r['single_aware_false_claims']:>7d} {r['us_batch_plain']:>8.1f} "
-            f"{r['us_batch_aware']:>8.1f} {r['x_batch']:>7.2f} {r['us_single_plain_p50']:>9.1f} "
+            f"{r['us_batch_aware']:>8.1f} {r['x_batch']:>7.2f} {r['x_batch_solved']:>8.2f} "
+            f"{r['us_single_plain_p50']:>9.1f} "
             f"{r['us_single_aware_p50']:>9.1f} {r['us_single_plain_p99']:>9.1f} "
             f"{r['us_single_aware_p99']:>9.1f} {r['x_single_p50']:>6.2f} {r['x_single_p99']:>6.2f}"
         )
@@ -686,17 +799,21 @@ def print_table(rows: list[dict]) -> None:
         f"goals: false claims {GOAL_FALSE_CLAIMS}, x batch <= {GOAL_X_BATCH:g}, "
         f"x p50 (single) <= {GOAL_X_SINGLE_P50:g}. plain col: share of plain lm's successes the "
         "exact judge finds colliding; aware ok: ikml's own success (reached and sphere-model "
-        "free); false: aware successes the judge finds colliding; sgl: ikml.IK one target a call"
+        "free); false: aware successes the judge finds colliding; x solved: x batch on the "
+        "targets aware lm solves; sgl: ikml.IK one target a call"
     )
 
 
 def print_anchors(rows: list[dict]) -> None:
     print("\nanchors (published, their hardware; not measured here) beside ours (this CPU):")
     for a in ANCHORS:
-        fig = (f"{a['us_per_target']:.1f} us/target ({a['ms_per_batch']} ms per 100)"
-               if "us_per_target" in a else
-               f"{a['ms_per_target'][0]:g}-{a['ms_per_target'][1]:g} ms/target"
-               if "ms_per_target" in a else "-")  # fmt: skip
+        fig = (
+            f"{a['us_per_target']:.1f} us/target ({a['ms_per_batch']} ms per 100)"
+            if "us_per_target" in a
+            else f"{a['ms_per_solve'][0]:g}-{a['ms_per_solve'][1]:g} ms a solve"
+            if "ms_per_solve" in a
+            else "-"
+        )
         print(f"  {a['name']:10s} {fig:34s} {a['what']} [{a['hardware']}]")
     for r in rows:
         if r["scene"] == "overall":
@@ -713,10 +830,18 @@ def print_notes(rows: list[dict], details: dict, args) -> None:
     for r in rows:
         tag = f"{r['scene']} [{r['load']}]"
         if r["scene"] == "overall":
-            for key, goal, what in (("x_batch", GOAL_X_BATCH, "batched"),
-                                    ("x_single_p50", GOAL_X_SINGLE_P50, "single p50")):  # fmt: skip
+            for key, goal, what in (
+                ("x_batch", GOAL_X_BATCH, "batched"),
+                ("x_single_p50", GOAL_X_SINGLE_P50, "single p50"),
+            ):
                 if r[key] > goal:
                     print(f"{tag}: {what} aware / plain {r[key]:.2f}x > {goal:g}x")
+            print(
+                f"{tag}: on the {r['n_solved']} targets aware lm solves, batched "
+                f"{r['us_batch_aware_solved']:.1f} vs {r['us_batch_plain_solved']:.1f} us/target: "
+                f"{r['x_batch_solved']:.2f}x (the {r['n'] - r['n_solved']} misses spend every "
+                "restart)"
+            )
             continue
         if r["load"] != "quiet":
             continue  # the answers are the same under load: one note per scene
@@ -736,6 +861,33 @@ def print_notes(rows: list[dict], details: dict, args) -> None:
                     f"{w['dist_exact_m'] * 1e3:+.1f} mm, error {w['err_mm']:.3g} mm "
                     f"{w['rot_deg']:.3g} deg"
                 )
+        c, st = details[r["scene"]]["claims"], details[r["scene"]]["single_time_us"]
+        if c["dist_exact_mm_min"] is not None:
+            print(
+                f"{tag}: aware claims come to {c['dist_sphere_mm_min']:.2f} mm by the spheres, "
+                f"{c['dist_exact_mm_min']:.2f} mm exactly; {c['within_2mm_of_spheres']} within "
+                "2 mm of the spheres"
+                + (
+                    f" (exactly >= {c['their_dist_exact_mm_min']:.2f} mm)"
+                    if c["within_2mm_of_spheres"]
+                    else ""
+                )
+            )
+        if st["aware_missed"]:
+            print(
+                f"{tag}: ikml.IK aware: {st['aware_missed']} missed, {st['aware_missed_mean']:.0f} "
+                f"us a call on them vs {st['aware_solved_mean']:.0f} us on the solved (the p99)"
+            )
+        if r["aware_srdf_only_collisions"] or r["witness_srdf_only_collisions"]:
+            top = ", ".join(
+                f"{k} {v}"
+                for k, v in list(details[r["scene"]]["aware_srdf_only_pairs"].items())[:3]
+            )
+            print(
+                f"{tag}: {r['aware_srdf_only_collisions']} aware answers ({top}) and "
+                f"{r['witness_srdf_only_collisions']} witnesses collide on a pair the SRDF "
+                "disables (not counted)"
+            )
         pairs = details[r["scene"]]["plain_colliding_pairs"]
         if pairs:
             top = ", ".join(f"{k} {v}" for k, v in list(pairs.items())[:4])
@@ -767,15 +919,24 @@ def build_scenes(args, robot, model) -> list[dict]:
         if touching:
             raise RuntimeError(f"scene {name}: the robot's base touches {touching}")
         qs, share = scene_targets(robot, judge, per, args.seed + 17 * i)
+        srdf = [x[3] for x in judge.check(qs) if x[3] is not None]
         sc = collision_scene(robot, robot, world, **sphere_scene_kw)
         witness_d = sc.host_distances(qs)
-        scenes.append({
-            "name": name, "world": world, "judge": judge, "q_witness": qs,
-            "poses": robot.fk_pose(torch.as_tensor(qs)), "free_share": share,
-            "witness_sphere_colliding": float((witness_d < 0).mean()),
-            "witness_sphere_dist_m_min": float(witness_d.min()),
-            "obstacles": len(world),
-        })  # fmt: skip
+        scenes.append(
+            {
+                "name": name,
+                "world": world,
+                "judge": judge,
+                "q_witness": qs,
+                "poses": robot.fk_pose(torch.as_tensor(qs)),
+                "free_share": share,
+                "witness_sphere_colliding": float((witness_d < 0).mean()),
+                "witness_sphere_dist_m_min": float(witness_d.min()),
+                "obstacles": len(world),
+                "witness_srdf_only": len(srdf),
+                "witness_srdf_only_pairs": _count(srdf),
+            }
+        )
         print(
             f"  scene {name}: {len(world)} obstacles, {per} targets ({share:.2f} of uniform draws "
             f"exactly free, {scenes[-1]['witness_sphere_colliding']:.3f} of the witnesses "
@@ -790,11 +951,16 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=10_000, help="targets over all scenes")
     parser.add_argument("--n-random", type=int, default=3, help="random-box scenes")
     parser.add_argument("--scenes", default=",".join(CONF_SCENES), help="conf/world scenes")
-    parser.add_argument("--n-single", type=int, default=0,
-                        help="targets per scene for ikml.IK one a call (0: all)")  # fmt: skip
+    parser.add_argument(
+        "--n-single", type=int, default=0, help="targets per scene for ikml.IK one a call (0: all)"
+    )
     parser.add_argument("--margin-m", type=float, default=0.0, help="aware: collision_margin_m")
-    parser.add_argument("--cutoff-m", type=float, default=0.05,
-                        help="the judge's distances are exact below this [m]")  # fmt: skip
+    parser.add_argument(
+        "--cutoff-m",
+        type=float,
+        default=0.05,
+        help="the judge's distances are exact below this [m]",
+    )
     parser.add_argument("--show", type=int, default=3, help="worst misses listed per scene")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-hog", action="store_true", help="skip the run with a core hog")
@@ -806,8 +972,11 @@ def main() -> None:
 
     robot = panda_tcp()
     model = collision_model(robot)
-    print(f"{robot.name}: {model.n_bodies} bodies, {model.n_spheres} spheres, "
-          f"{len(model.pairs)} self pairs; building scenes", flush=True)  # fmt: skip
+    print(
+        f"{robot.name}: {model.n_bodies} bodies, {model.n_spheres} spheres, "
+        f"{len(model.pairs)} self pairs; building scenes",
+        flush=True,
+    )
     scenes = build_scenes(args, robot, model)
 
     rows, details = [], {}
@@ -832,35 +1001,57 @@ def main() -> None:
         "torch": torch.__version__,
         "ikml": getattr(ikml, "__version__", None),
         "args": vars(args),
-        "robot": {**PANDA, "dof": robot.dof, "hash": robot.hash,
-                  "package_version": robot.source.get("package_version")},  # fmt: skip
-        "model": {"bodies": list(model.body_names), "spheres": model.n_spheres,
-                  "pairs": model.info.get("pairs"), "tol_m": model.info["options"]["tol_m"],
-                  "held_joints": model.info.get("held_joints")},  # fmt: skip
+        "robot": {
+            **PANDA,
+            "dof": robot.dof,
+            "hash": robot.hash,
+            "package_version": robot.source.get("package_version"),
+        },
+        "model": {
+            "bodies": list(model.body_names),
+            "spheres": model.n_spheres,
+            "pairs": model.info.get("pairs"),
+            "tol_m": model.info["options"]["tol_m"],
+            "held_joints": model.info.get("held_joints"),
+        },
         "judge": judge0.describe(),
         "success": f"< {POS_TOL_MM} mm and < {ROT_TOL_RAD} rad by ikml's FK, within the limits; "
         "aware: ikml's own flag (also sphere-model collision-free at margin_m)",
         "timing": f"batched: one ikml.solve per scene, best of {REPEATS} after a warm call; "
         "single: ikml.IK one target a call, plain and aware in turns",
     }
-    scene_meta = [{k: v for k, v in s.items() if k in ("name", "free_share", "obstacles",
-                   "witness_sphere_colliding", "witness_sphere_dist_m_min")}
-                  | {"world": _world_doc(s["world"])} for s in scenes]  # fmt: skip
+    skip = ("world", "judge", "q_witness", "poses")
+    scene_meta = [
+        {k: v for k, v in s.items() if k not in skip} | {"world": _world_doc(s["world"])}
+        for s in scenes
+    ]
     clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
     out = Path(args.out)
-    write_json_atomic(out, {
-        "meta": meta, "scenes": scene_meta, "rows": clean, "details": details,
-        "anchors": ANCHORS, "goals": {"false_claims": GOAL_FALSE_CLAIMS,
-                                      "x_batch_max": GOAL_X_BATCH,
-                                      "x_single_p50_max": GOAL_X_SINGLE_P50},
-    })  # fmt: skip
+    write_json_atomic(
+        out,
+        {
+            "meta": meta,
+            "scenes": scene_meta,
+            "rows": clean,
+            "details": details,
+            "anchors": ANCHORS,
+            "goals": {
+                "false_claims": GOAL_FALSE_CLAIMS,
+                "x_batch_max": GOAL_X_BATCH,
+                "x_single_p50_max": GOAL_X_SINGLE_P50,
+            },
+        },
+    )
     print(f"\nwrote {out}")
 
 
 def _world_doc(world: World) -> dict:
     lst = lambda items: [{k: np.asarray(v).tolist() for k, v in it.items()} for it in items]  # noqa: E731
-    return {"boxes": lst(world.boxes), "spheres": lst(world.spheres),
-            "capsules": lst(world.capsules)}  # fmt: skip
+    return {
+        "boxes": lst(world.boxes),
+        "spheres": lst(world.spheres),
+        "capsules": lst(world.capsules),
+    }
 
 
 if __name__ == "__main__":

@@ -83,24 +83,28 @@ def test_hinge_rows_are_the_gradient_of_the_distance(iiwa):
                 np.eye(4))  # fmt: skip
     q = torch.tensor([[0.3, 0.5, -0.2, -1.2, 0.4, 0.9, 0.1]], dtype=F64)
     c = Scene(iiwa, [body], np.zeros((0, 2))).sphere_centers(q)[0][0, 0].numpy()
-    world = World(spheres=[{"center": tuple(c + np.array([0.06, 0.0, 0.0])), "radius": 0.02}])
-    sc = Scene(iiwa, [body], np.zeros((0, 2)), world, margin_m=0.0, activation_m=0.05,
-               weight=2.0)  # fmt: skip
     pre, post, _ = iiwa.kernel_chain()
-    cgeo, cpairs = sc.kernel()
-    dmin, used, hc, rc = collision_rows(q[0].numpy(), pre, post, cgeo, cpairs)
-    assert used == 1
-    assert math.isclose(dmin, 0.01, abs_tol=1e-12)
-    e = 2.0 * (0.05 - dmin)
-    g = rc / e
-    h = 1e-7
-    fd = np.empty(7)
-    for j in range(7):
-        dq = torch.zeros(1, 7, dtype=F64)
-        dq[0, j] = h
-        fd[j] = float(sc.min_distances(q + dq) - sc.min_distances(q - dq)) / (2 * h)
-    np.testing.assert_allclose(g, 2.0 * fd, atol=1e-6)
-    np.testing.assert_allclose(hc, np.outer(g, g), atol=1e-9)
+    for gap, pushes in ((0.045, True), (0.06, False)):  # 5 mm deep; 10 mm clear
+        world = World(spheres=[{"center": tuple(c + np.array([gap, 0.0, 0.0])), "radius": 0.02}])
+        sc = Scene(iiwa, [body], np.zeros((0, 2)), world, margin_m=0.0, activation_m=0.05,
+                   weight=2.0)  # fmt: skip
+        cgeo, cpairs = sc.kernel()
+        dmin, used, hc, rc = collision_rows(q[0].numpy(), pre, post, cgeo, cpairs)
+        assert used == 1
+        assert math.isclose(dmin, gap - 0.05, abs_tol=1e-12)
+        h = 1e-7
+        fd = np.empty(7)
+        for j in range(7):
+            dq = torch.zeros(1, 7, dtype=F64)
+            dq[0, j] = h
+            fd[j] = float(sc.min_distances(q + dq) - sc.min_distances(q - dq)) / (2 * h)
+        g = 2.0 * fd
+        np.testing.assert_allclose(hc, np.outer(g, g), atol=1e-9)
+        # below the margin (+1 mm) the row pushes out, e = w (1 mm - d); clear of it, it only
+        # holds the distance (e = 0): it never pulls the pose away from its target
+        e = 2.0 * max(0.001 - dmin, 0.0)
+        np.testing.assert_allclose(rc, g * e, atol=1e-9)
+        assert (np.abs(rc).max() > 0) == pushes
 
 
 def _free_targets(iiwa, scene, n, seed):

@@ -537,14 +537,10 @@ def test_panda_pairs_exclude_adjacent_and_srdf_disabled(panda_model):
     srdf = Path(model.info["srdf"])
     assert srdf.name == "panda.srdf" and model.info["srdf_entries"] == 35
     entries = cm._parse_srdf(srdf)
-    disabled = {frozenset(e[:2]) for e in entries if e[2] != "Default"}
+    disabled = {frozenset(e[:2]) for e in entries}
     pairs = {frozenset(p) for p in model.pair_names()}
     assert not pairs & disabled
-    # "Default" (in contact at the default pose) is left to the sampling pass: the wrist's
-    # link5 / link7 and link5 / hand do meet when it folds, so they stay checked
-    default = {frozenset(e[:2]) for e in entries if e[2] == "Default"}
-    assert frozenset(("panda_link5", "panda_link7")) in default & pairs
-    assert 1 <= model.info["pair_sampling"]["pairs"] <= len(default)
+    assert model.info["pair_sampling"] is None
     for i in range(7):
         assert frozenset((f"panda_link{i}", f"panda_link{i + 1}")) not in pairs
     assert frozenset(("panda_link7", "panda_hand")) not in pairs  # across the fixed link8
@@ -629,3 +625,18 @@ def test_dh_config_for_another_table_is_refused(tmp_path):
     }
     model = build_collision_model(other, root=tmp_path, config=block, pair_samples=100)
     assert model.body_names == ("link3",) and model.info["config"] == "mapping"
+
+
+@needs_robots
+@needs_trimesh
+def test_srdf_default_pairs_can_be_judged_by_sampling(panda_model):
+    robot, _ = panda_model
+    model = build_collision_model(robot, cache=False, pair_samples=2000,
+                                  sample_srdf_defaults=True)  # fmt: skip
+    entries = cm._parse_srdf(Path(model.info["srdf"]))
+    default = {frozenset(e[:2]) for e in entries if e[2] == "Default"}
+    pairs = {frozenset(p) for p in model.pair_names()}
+    # the wrist's link5 / link7 meet when it folds: the sampling pass keeps it checked
+    assert frozenset(("panda_link5", "panda_link7")) in default & pairs
+    assert 1 <= model.info["pair_sampling"]["pairs"] <= len(default)
+    assert not pairs & {frozenset(e[:2]) for e in entries if e[2] != "Default"}

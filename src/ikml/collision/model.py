@@ -717,6 +717,7 @@ def build_collision_model(
     root: str | os.PathLike | None = None,
     *,
     use_srdf: bool = True,
+    sample_srdf_defaults: bool = False,
     pair_samples: int = 10_000,
     seed: int = 0,
     config: str | os.PathLike | Mapping | None = None,
@@ -735,6 +736,12 @@ def build_collision_model(
             joints following their sources.
         srdf_path: the SRDF whose ``<disable_collisions>`` apply; None: looked up next to the
             URDF's folder (``use_srdf=False``: none, the sampling pass instead).
+        sample_srdf_defaults: judge the SRDF's ``reason="Default"`` entries (pairs in contact
+            at the default pose, not pairs that can never meet) by the sampling pass instead
+            of disabling them. The Panda's link5 / link7 and link5 / hand are such pairs and
+            do meet with the wrist folded (exact meshes: in 5-9 % of answers); with the
+            default fit their spheres overlap in about a third of random configurations, so
+            the default keeps MoveIt's rule until the wrist's fit is tighter.
         tol_m: every surface point of the collision geometry lies within ``tol_m`` of the
             spheres (`ikml.collision.spheres.fit_link`); a capsule's spheres overshoot it by at
             most ``tol_m``.
@@ -773,6 +780,7 @@ def build_collision_model(
         "format": FORMAT, "kind": kind, "robot": robot.name, "robot_hash": robot.hash,
         "source": {k: robot.source.get(k) for k in ("end_link", "root_link", "fixed_joints")},
         "tol_m": float(tol_m), "use_srdf": bool(use_srdf), "pair_samples": int(pair_samples),
+        "sample_srdf_defaults": bool(sample_srdf_defaults),
         "seed": int(seed), **spec.key,
     }  # fmt: skip
     key = _sha(json.dumps(key_doc, sort_keys=True, default=str))
@@ -787,14 +795,16 @@ def build_collision_model(
             log.warning("collision model %s does not match its key: rebuilt", path)
         except ValueError as exc:
             log.warning("collision model %s unreadable (%s): rebuilt", path, exc)
-    model = _build(robot, spec, tol_m, seed, use_srdf, int(pair_samples), key, key_doc)
+    model = _build(robot, spec, tol_m, seed, use_srdf, int(pair_samples), key, key_doc,
+                   bool(sample_srdf_defaults))  # fmt: skip
     if cache:
         model.save(path)
         model.info["path"] = str(path)
     return model
 
 
-def _build(robot, spec: _Spec, tol_m, seed, use_srdf, pair_samples, key, key_doc) -> CollisionModel:
+def _build(robot, spec: _Spec, tol_m, seed, use_srdf, pair_samples, key, key_doc,
+           sample_defaults: bool = False) -> CollisionModel:  # fmt: skip
     t0 = time.perf_counter()
     carriers = [c for c in _rigid_groups(robot) if c in {b["carrier"] for b in spec.bodies}]
     centres, radii, owner, bounds_c, bounds_r, fits = [], [], [], [], [], {}
@@ -813,10 +823,11 @@ def _build(robot, spec: _Spec, tol_m, seed, use_srdf, pair_samples, key, key_doc
     candidates, disabled = [], []
     counts = dict.fromkeys(("same_rigid_body", "adjacent", "srdf", "always", "never"), 0)
     # MoveIt's "Default" entries are pairs in contact at the default pose, not pairs that can
-    # never meet (the Panda's link5 / link7 and link5 / hand do meet, wrist folded): those are
-    # left to the sampling pass, like every pair of a robot without an SRDF
-    srdf = {frozenset((a, b)) for a, b, why in (spec.srdf or ()) if why != "Default"}
-    default = {frozenset((a, b)) for a, b, why in (spec.srdf or ()) if why == "Default"}
+    # never meet (the Panda's link5 / link7 and link5 / hand do meet, wrist folded): with
+    # sample_defaults they are left to the sampling pass, like every pair without an SRDF
+    sampled_why = ("Default",) if sample_defaults else ()
+    srdf = {frozenset((a, b)) for a, b, why in (spec.srdf or ()) if why not in sampled_why}
+    default = {frozenset((a, b)) for a, b, why in (spec.srdf or ()) if why in sampled_why}
     for i in range(len(names)):
         for j in range(i + 1, len(names)):
             pair = frozenset((names[i], names[j]))

@@ -551,6 +551,7 @@ def _wrap(x, lo, hi, period):
 # configuration is collision-free when every one is >= margin, and the hinge rows of the LM
 # push each to margin + activation.
 _WORLD_SPHERE, _WORLD_BOX, _WORLD_CAPSULE = 0, 1, 2
+_PUSH_M = 1e-3  # how far past the margin a hinge row pushes [m]
 CGEO_ROW = 20
 
 
@@ -651,7 +652,8 @@ def _gap(wsph, slot, x, y, z):
 def _collisions(fr, post, g, cpairs, col_of, hc, rc, gvar, wsph, stamp, tick, rows):
     """The collision scene g (cgeo) at the frames fr: returns (min raw distance [m] over the
     pairs within reach, Σ e² of the hinge rows, rows used). With ``rows`` True, every pair
-    within the activation distance adds its hinge row e = w (margin + act - d), g = w ∂d/∂q to
+    within the activation distance adds its hinge row e = w max(margin + 1 mm - d, 0),
+    g = w ∂d/∂q to
     the normal equations of the refined joints: hc (k, k) += g gᵀ, rc (k,) += g e (col_of (n,)
     maps a variable to its refined column, -1 if fixed). wsph (S + NB, 3) is scratch for the
     spheres and body bounds placed this evaluation, stamp (S + NB,) marks which (== tick).
@@ -665,6 +667,10 @@ def _collisions(fr, post, g, cpairs, col_of, hc, rc, gvar, wsph, stamp, tick, ro
     n_w = int(g[0, 2])
     margin, act, w = g[0, 3], g[0, 4], g[0, 5]
     reach = margin + act
+    # a row pushes out only below the margin (plus a hair, so an answer does not sit on it);
+    # between that and the reach it holds the distance (e = 0: "do not come closer") without
+    # pulling the pose away from its target
+    push = margin + min(act, _PUSH_M)
     b0 = 1 + n_s
     w0 = 1 + n_s + n_b
     dmin = np.inf
@@ -692,7 +698,7 @@ def _collisions(fr, post, g, cpairs, col_of, hc, rc, gvar, wsph, stamp, tick, ro
                     if not rows:
                         lim = min(reach, dmin)
                 if rows and d < reach:
-                    e = w * (reach - d)
+                    e = w * max(push - d, 0.0)
                     gvar[:] = 0.0
                     _point_gradient(fr, post, kf, cx, cy, cz, nx, ny, nz, w, gvar)
                     _add_row(col_of, gvar, e, hc, rc)
@@ -723,7 +729,7 @@ def _collisions(fr, post, g, cpairs, col_of, hc, rc, gvar, wsph, stamp, tick, ro
                         lim = min(reach, dmin)
                 if rows and d < reach:
                     nx, ny, nz = (dx / nrm, dy / nrm, dz / nrm) if nrm > 0.0 else (0.0, 0.0, 1.0)
-                    e = w * (reach - d)
+                    e = w * max(push - d, 0.0)
                     gvar[:] = 0.0
                     _point_gradient(fr, post, ka, ax, ay, az, nx, ny, nz, w, gvar)
                     _point_gradient(fr, post, kb, wsph[u, 0], wsph[u, 1], wsph[u, 2], nx, ny, nz,
