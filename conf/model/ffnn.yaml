@@ -14,6 +14,8 @@ seed_weight: 0.1            # refined: weight of the winning seed's own error
 mean_weight: 0.05           # refined, M > 1: weight of the mean error over all heads
 refine_k: 0.1               # refined: the unrolled LM's damping, as conf/solver/lm.yaml
 refine_lambda_min: 1.0e-9
+self_collision_weight: 0.0  # refined: weight of mean relu(margin - d_self(head)) [m]; 0: off
+self_collision_margin_m: 0.01  # refined: the clearance it asks of every head [m]
 batch_size: 1024
 max_epochs: 10              # ~15 min on a 2-core CPU (the paper: 100, model=ffnn_paper)
 normalize_inputs: true

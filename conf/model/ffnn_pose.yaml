@@ -17,6 +17,8 @@ refine_steps: 2
 hidden: [128, 128, 128]     # small: one target's 8 seeds in a few µs on the compiled forward pass
 rot_weight: 0.5             # loss (and unrolled LM residual) metres per radian, as the refiners'
 rot_warmup_epochs: 0        # fk loss: the weight grows from 0 over these epochs (positions first)
+self_collision_weight: 0.0  # > 0: + weight x mean over heads of relu(margin - d_self) [m]
+self_collision_margin_m: 0.01  # the self-collision clearance asked of every head [m]
 batch_size: 512
 max_epochs: 5               # data=small: ~1 min on a 2-core CPU; data=paper: ~30 min
 optimizer:

@@ -31,7 +31,7 @@ from ikml.models.base import (
     input_features,
     model_file,
 )
-from ikml.models.losses import LOSSES
+from ikml.models.losses import LOSSES, self_collision_hinge
 from ikml.models.net import ACTIVATIONS, activation_class, check_layout
 from ikml.models.training import FFNNModule, RowsDataModule
 from ikml.options import option_float, option_int
@@ -68,10 +68,13 @@ _HPARAM_OPTIONAL = frozenset(
         "mean_weight",
         "refine_k",
         "refine_lambda_min",
+        "self_collision_weight",
+        "self_collision_margin_m",
     }
 )
 _MAX_HYPOTHESES = 256
 _MAX_REFINE_STEPS = 64
+_SELF_MARGIN_RANGE_M = (-0.05, 1.0)  # self_collision_margin_m, as ikml.solve's collision_margin_m
 # the columns of the host rows that are the net's features: positions (B, 3); pose rows
 # [R | p] (B, 3, 4) or (B, 4, 4) flattened row-major: p, then R's first two columns
 _HOST_COLS = {"position": (0, 1, 2), "pose": (3, 7, 11, 0, 4, 8, 1, 5, 9)}
@@ -108,6 +111,13 @@ class FFNNPredictor:
         mean_weight: ``refined`` with M > 1: weight of the mean error over all heads.
         refine_k, refine_lambda_min: ``refined``: the unrolled LM's damping, as the refiner's
             (``conf/solver/lm.yaml``).
+        self_collision_weight: ``refined``: weight of the self-collision term, the mean over
+            every head of relu(``self_collision_margin_m`` - d_self(seed)) [m], d_self the
+            robot's sphere-model self distance (`ikml.models.losses.self_collision_penalty`);
+            0 (the default): off, the loss without it bit for bit. > 0 needs the ``refined``
+            loss and a robot with a collision model (`ikml.collision`).
+        self_collision_margin_m: the clearance [m] the term asks of every head, in
+            [-0.05, 1] (as ``collision_margin_m`` of `ikml.solve`).
     """
 
     def __init__(
@@ -134,6 +144,8 @@ class FFNNPredictor:
         mean_weight: float = 0.05,
         refine_k: float = 0.1,
         refine_lambda_min: float = 1e-9,
+        self_collision_weight: float = 0.0,
+        self_collision_margin_m: float = 0.01,
     ) -> None:
         if loss not in LOSSES:
             raise ValueError(f"unknown loss {loss!r}; choose one of {sorted(LOSSES)}")
@@ -148,6 +160,14 @@ class FFNNPredictor:
         self.mean_weight = _nonnegative(mean_weight, "mean_weight")
         self.refine_k = _nonnegative(refine_k, "refine_k")
         self.refine_lambda_min = _nonnegative(refine_lambda_min, "refine_lambda_min")
+        self.self_collision_weight = _nonnegative(self_collision_weight, "self_collision_weight")
+        self.self_collision_margin_m = option_float(
+            "self_collision_margin_m", self_collision_margin_m, *_SELF_MARGIN_RANGE_M
+        )
+        if self.self_collision_weight > 0 and loss != "refined":
+            raise ValueError(
+                f"self_collision_weight={self_collision_weight} needs loss='refined', got {loss!r}"
+            )
         self.inputs = check_input_kind(inputs)
         self.rot_weight = option_float("rot_weight", rot_weight)
         if self.rot_weight < 0:
@@ -182,6 +202,12 @@ class FFNNPredictor:
 
     def build(self, data: TrainData, robot: Robot) -> FFNNModule:
         """The untrained LightningModule, its normalisation fitted on the train split."""
+        if self.self_collision_weight > 0:  # no collision model: refused before training
+            hinge = self_collision_hinge(robot)
+            if hinge.n_pairs == 0:
+                log.warning("self_collision_weight=%g: robot %r's collision model has no "
+                            "self-collision pairs; the term is 0", self.self_collision_weight,
+                            robot.name)  # fmt: skip
         features = input_features(self.inputs, data.targets("train", self.inputs, robot))
         in_norm = Normalizer.fit(features, self.normalize_inputs)
         out_norm = Normalizer.fit(data.q_train, self.normalize_outputs)
@@ -207,6 +233,8 @@ class FFNNPredictor:
             mean_weight=self.mean_weight,
             refine_k=self.refine_k,
             refine_lambda_min=self.refine_lambda_min,
+            self_collision_weight=self.self_collision_weight,
+            self_collision_margin_m=self.self_collision_margin_m,
         )
 
     def fit(
@@ -436,6 +464,8 @@ class FFNNPredictor:
                 "mean_weight": self.mean_weight,
                 "refine_k": self.refine_k,
                 "refine_lambda_min": self.refine_lambda_min,
+                "self_collision_weight": self.self_collision_weight,
+                "self_collision_margin_m": self.self_collision_margin_m,
             },
             "hypotheses": self.hypotheses,
             "refine_steps": self.refine_steps,
@@ -519,6 +549,13 @@ def _checked_hparams(hp: Any, predictor: FFNNPredictor, dof: Any) -> dict[str, A
     for key in ("seed_weight", "mean_weight", "refine_k", "refine_lambda_min"):
         if key in hp:
             option_float(f"checkpoint {key}", hp[key])
+    weight = option_float(
+        "checkpoint self_collision_weight", hp.get("self_collision_weight", 0.0), 0.0
+    )
+    option_float("checkpoint self_collision_margin_m", hp.get("self_collision_margin_m", 0.01),
+                 *_SELF_MARGIN_RANGE_M)  # fmt: skip
+    if weight > 0 and hp["loss"] != "refined":
+        raise ValueError(f"checkpoint has self_collision_weight={weight} with loss {hp['loss']!r}")
     return dict(hp)
 
 

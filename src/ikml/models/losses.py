@@ -13,7 +13,11 @@
   attraction of the refiner, not on a solution. With ``hypotheses = M > 1`` heads, the loss is
   the minimum over the heads (winner takes all), so the heads spread over the arm's branches;
   ``mean_weight`` x the mean over all heads keeps every head trained. Plus ``seed_weight`` x the
-  winning seed's own error and the limit penalty of every head.
+  winning seed's own error and the limit penalty of every head. Optionally (issue 24)
+  ``self_collision_weight`` x the mean over the heads of relu(``self_collision_margin_m`` -
+  d_self(q_head)) [m], d_self the minimum signed distance over the robot's self-collision pairs
+  of its sphere model (`SelfCollisionHinge`): heads that land in collision-free basins. Off
+  (weight 0) the loss is the one without it, bit for bit: the term is not computed.
 
 Each loss is ``loss(host, z_pred, q_true, x) -> scalar``: ``host`` is what a loss reads of the
 module that trains (`LossHost`; `ikml.models.training.FFNNModule` is one), z_pred (B, M n) the
@@ -23,12 +27,15 @@ that `ikml.models.base.pose_from_features` turns back into the target poses).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, Protocol
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from ikml.cache import KeyedCache
 from ikml.lsq import unrolled_lm
 from ikml.models.base import pose_from_features
 from ikml.robot import Robot
@@ -37,12 +44,15 @@ from ikml.scoring import pose_errors
 __all__ = [
     "LOSSES",
     "LossHost",
+    "SelfCollisionHinge",
     "fk_loss",
     "geodesic_rad",
     "limit_penalty",
     "mse_loss",
     "pose_error_m",
     "refined_loss",
+    "self_collision_hinge",
+    "self_collision_penalty",
 ]
 
 _NORM_EPS_M2 = 1e-14  # (0.1 µm)^2: the position error's square root stays differentiable at 0
@@ -55,7 +65,7 @@ class LossHost(Protocol):
     inputs: str  # "position" or "pose"
     rot_weight: float  # the loss's current metres per radian (warm-up included)
     limits: Tensor  # (n, 2) [rad]
-    hparams: Any  # limit_weight, hypotheses, refine_steps, seed_weight, mean_weight, ...
+    hparams: Any  # limit_weight, hypotheses, refine_steps, seed_weight, self_collision_weight, ...
 
     def encode_q(self, q: Tensor) -> Tensor: ...
 
@@ -151,7 +161,8 @@ def refined_errors(host: LossHost, z_pred: Tensor, x: Tensor) -> tuple[Tensor, T
 def refined_loss(host: LossHost, z_pred: Tensor, q_true: Tensor, x: Tensor) -> Tensor:
     """Mean over targets of the winning head's error after K LM steps [m] (+ mean_weight x the
     mean over all heads, + seed_weight x the winner's seed error) + limit_weight x the limit
-    excursion of every head [rad^2]."""
+    excursion of every head [rad^2] (+ self_collision_weight x `self_collision_penalty` of every
+    head [m], where that weight is > 0)."""
     hp = host.hparams
     err_0, err_k, q_seed = refined_errors(host, z_pred, x)
     win = err_k.detach().argmin(dim=1, keepdim=True)  # (B, 1)
@@ -159,7 +170,158 @@ def refined_loss(host: LossHost, z_pred: Tensor, q_true: Tensor, x: Tensor) -> T
     if err_k.shape[1] > 1 and hp.mean_weight > 0:
         loss = loss + hp.mean_weight * err_k.mean()
     n = q_seed.shape[-1]
-    return loss + hp.limit_weight * limit_penalty(q_seed.reshape(-1, n), host.limits)
+    loss = loss + hp.limit_weight * limit_penalty(q_seed.reshape(-1, n), host.limits)
+    weight = float(getattr(hp, "self_collision_weight", 0.0))
+    if weight > 0:  # off: not computed at all, so the loss is the one without it bit for bit
+        margin = float(getattr(hp, "self_collision_margin_m", 0.01))
+        loss = loss + weight * self_collision_penalty(host, q_seed, margin)
+    return loss
+
+
+# ----------------------------------------------------------------------------- self-collision
+class SelfCollisionHinge:
+    """relu(margin - d_self(q)) [m] of a robot's sphere model (`ikml.collision`), fast enough to
+    sit in a training loss, exact wherever it is nonzero.
+
+    d_self(q) is the minimum signed distance over the model's self-collision pairs, what
+    `ikml.collision.model.CollisionModel.self_distances` and the self-collision `Scene`'s
+    ``min_distances`` report (negative: penetration). Both measure every sphere pair of every
+    robot pair on the autograd graph; the hinge is zero (and so is its gradient) wherever d >=
+    margin, and within it the hinge depends on the nearest sphere pair only. So everything is
+    found off the graph: a broad phase (each body's bounding sphere covers its spheres, so a
+    pair's bound gap is <= each of its sphere distances) picks the (row, pair)s that can come
+    within the margin, their sphere pairs are measured, and for each row whose minimum is below
+    the margin its nearest sphere pair is measured again on the graph: the same value and the
+    same gradient (at an exact tie between sphere pairs the oracle's amin splits the gradient,
+    this takes the first), at a fraction of the cost (Panda, 4096 configurations, forward and
+    backward on one core: ~4x faster than the self-collision `Scene`'s ``min_distances``,
+    itself ~2.5x faster than `CollisionModel.self_distances`). The frames are the compiled
+    chain's torch FK (`Robot.frames`), in float64; q of any float dtype, the result in q's.
+    """
+
+    def __init__(self, robot: Robot) -> None:
+        from ikml.collision.pack import collision_scene
+
+        scene = collision_scene(robot, robot, None, True, 0.0)  # raises without a model
+        cgeo, pairs = scene.kernel()
+        n_s, n_b = int(cgeo[0, 0]), int(cgeo[0, 1])
+        sph = cgeo[1 : 1 + n_s]
+        bodies = cgeo[1 + n_s : 1 + n_s + n_b]
+        f64 = torch.float64
+        self.robot = robot
+        self.n_pairs = len(pairs)
+        self._s_frame = torch.as_tensor(sph[:, 0].astype(np.int64))
+        self._s_local = torch.tensor(sph[:, 1:4], dtype=f64)
+        self._s_radius = torch.tensor(sph[:, 4], dtype=f64)
+        self._b_frame = torch.as_tensor(bodies[:, 0].astype(np.int64))
+        self._b_mid = torch.tensor(bodies[:, 1:4], dtype=f64)
+        self._b_reach = torch.tensor(bodies[:, 4], dtype=f64)
+        self._pa = torch.as_tensor(pairs[:, 0].astype(np.int64))
+        self._pb = torch.as_tensor(pairs[:, 1].astype(np.int64))
+        # per pair, its sphere pairs (a's sphere, b's sphere), flattened
+        span = [(int(b[5]), int(b[6])) for b in bodies]
+        self._sphere_pairs = []
+        for a, b in pairs.tolist():
+            sa, sb = torch.arange(*span[a]), torch.arange(*span[b])
+            self._sphere_pairs.append((sa.repeat_interleave(sb.numel()), sb.repeat(sa.numel())))
+
+    @staticmethod
+    def _place(frames: Tensor, frame: Tensor, local: Tensor) -> Tensor:
+        """Points ``local`` (K, 3) riding on compiled frames ``frame`` (K,) -> (N, K, 3)."""
+        f = frames[:, frame]  # (N, K, 4, 4)
+        return (f[..., :3, :3] @ local[:, :, None])[..., 0] + f[..., :3, 3]
+
+    def __call__(self, q: Tensor, margin_m: float) -> Tensor:
+        """q (N, n) [rad] -> (N,) relu(margin_m - d_self(q)) [m], differentiable in q."""
+        if q.ndim != 2:
+            raise ValueError(f"q must be (N, n), got {tuple(q.shape)}")
+        n = q.shape[0]
+        q64 = q.to(torch.float64)
+        out = q64.new_zeros(n)
+        if self.n_pairs == 0 or n == 0:
+            return out.to(q.dtype)
+        dev = q.device
+        s_frame, s_local = self._s_frame.to(dev), self._s_local.to(dev)
+        radius = self._s_radius.to(dev)
+        with torch.no_grad():  # which sphere pair is each row's nearest, off the graph
+            frames = self.robot.frames(q64)
+            # the broad phase: the bodies' bounding spheres
+            bc = self._place(frames, self._b_frame.to(dev), self._b_mid.to(dev))
+            reach = self._b_reach.to(dev)
+            pa, pb = self._pa.to(dev), self._pb.to(dev)
+            gap = (bc[:, pa] - bc[:, pb]).norm(dim=-1) - reach[pa] - reach[pb]  # (N, P)
+            near = gap < margin_m
+            rows = near.any(dim=1).nonzero()[:, 0]
+            if rows.numel() == 0:
+                return out.to(q.dtype)
+            near = near[rows]
+            # every (row, sphere a, sphere b) of the near pairs, in one gather
+            r_idx, a_idx, b_idx = [], [], []
+            for p, (sa, sb) in enumerate(self._sphere_pairs):
+                sel = near[:, p].nonzero()[:, 0]
+                if sel.numel() == 0 or sa.numel() == 0:
+                    continue
+                r_idx.append(sel.repeat_interleave(sa.numel()))
+                a_idx.append(sa.to(dev).repeat(sel.numel()))
+                b_idx.append(sb.to(dev).repeat(sel.numel()))
+            if not r_idx:
+                return out.to(q.dtype)
+            r_idx, a_idx, b_idx = torch.cat(r_idx), torch.cat(a_idx), torch.cat(b_idx)
+            centres = self._place(frames[rows], s_frame, s_local)  # (R, S, 3)
+            dist = self._distances(centres, r_idx, a_idx, b_idx, radius)
+            d_min = torch.full((rows.numel(),), math.inf, dtype=dist.dtype, device=dev)
+            d_min = d_min.scatter_reduce(0, r_idx, dist, reduce="amin", include_self=True)
+            # each row's first entry at its minimum: the one sphere pair its hinge depends on
+            at_min = (dist == d_min[r_idx]).nonzero()[:, 0]
+            first = torch.full((rows.numel(),), dist.numel(), dtype=torch.long, device=dev)
+            first = first.scatter_reduce(0, r_idx[at_min], at_min, reduce="amin")
+            hit = (d_min < margin_m).nonzero()[:, 0]
+            if hit.numel() == 0:
+                return out.to(q.dtype)
+            entry = first[hit]
+            rows, sa, sb = rows[hit], a_idx[entry], b_idx[entry]
+        # on the graph: those rows' frames and their one sphere pair each
+        frames = self.robot.frames(q64[rows])  # (K, m + 1, 4, 4)
+        k = torch.arange(rows.numel(), device=dev)
+        ca = self._place_one(frames, k, s_frame[sa], s_local[sa])
+        cb = self._place_one(frames, k, s_frame[sb], s_local[sb])
+        diff = ca - cb
+        d = (diff * diff).sum(-1).clamp_min(1e-300).sqrt() - radius[sa] - radius[sb]
+        return out.scatter(0, rows, torch.relu(margin_m - d)).to(q.dtype)
+
+    @staticmethod
+    def _place_one(frames: Tensor, k: Tensor, frame: Tensor, local: Tensor) -> Tensor:
+        """One point per row: ``local`` (K, 3) on frame ``frame`` (K,) of row k -> (K, 3)."""
+        f = frames[k, frame]  # (K, 4, 4)
+        return (f[:, :3, :3] @ local[:, :, None])[..., 0] + f[:, :3, 3]
+
+    @staticmethod
+    def _distances(centres: Tensor, r: Tensor, a: Tensor, b: Tensor, radius: Tensor) -> Tensor:
+        """Signed distances of sphere pairs (a, b) of rows r of centres (R, S, 3) [m], (E,)."""
+        diff = centres[r, a] - centres[r, b]
+        return (diff * diff).sum(-1).clamp_min(1e-300).sqrt() - radius[a] - radius[b]
+
+
+# hinges per robot (the packing and the index arrays are built once per robot in a process)
+_HINGES: KeyedCache = KeyedCache(16)
+
+
+def self_collision_hinge(robot: Robot) -> SelfCollisionHinge:
+    """The robot's `SelfCollisionHinge` (cached per robot); ValueError where the robot has no
+    collision model (a DH robot without ``conf/collision/<name>.yaml``)."""
+    key = (id(robot), robot.hash, robot.source.get("urdf_sha256"))
+    return _HINGES.get(key, SelfCollisionHinge, robot)
+
+
+def self_collision_penalty(host: LossHost, q_seed: Tensor, margin_m: float) -> Tensor:
+    """The mean over every head of every target of relu(margin_m - d_self(q)) [m], q the
+    head's seed clamped into the limits (what the refiner starts from), q_seed (B, M, n)
+    [rad]; a scalar in q_seed's dtype (float64 distances, cast back)."""
+    robot = _robot(host, "refined")
+    lim = host.limits
+    n = q_seed.shape[-1]
+    q0 = torch.maximum(torch.minimum(q_seed, lim[:, 1]), lim[:, 0]).reshape(-1, n)
+    return self_collision_hinge(robot)(q0, margin_m).mean()
 
 
 LOSSES: dict[str, Callable[..., Tensor]] = {

@@ -24,8 +24,9 @@ from ikml.models.base import (
     input_features,
     pose_from_features,
 )
-from ikml.models.losses import LOSSES
+from ikml.models.losses import LOSSES, self_collision_hinge
 from ikml.models.net import FFNN
+from ikml.options import option_float
 from ikml.robot import Robot
 from ikml.scoring import pose_errors
 
@@ -58,6 +59,11 @@ class FFNNModule(L.LightningModule):
         seed_weight: ``refined``: weight of the winning seed's own error.
         mean_weight: ``refined``, M > 1: weight of the mean error over all heads.
         refine_k, refine_lambda_min: ``refined``: the unrolled LM's damping (`ikml.lsq`).
+        self_collision_weight: ``refined``: weight of the self-collision term (the mean over
+            every head of relu(margin - d_self(seed)) [m], `ikml.models.losses`); 0: off. With
+            a weight > 0 and the robot, validation also logs ``val/self_collision_pct``, the
+            share of the heads (clamped) whose sphere models penetrate themselves.
+        self_collision_margin_m: that term's margin [m].
     """
 
     def __init__(
@@ -83,6 +89,8 @@ class FFNNModule(L.LightningModule):
         mean_weight: float = 0.05,
         refine_k: float = 0.1,
         refine_lambda_min: float = 1e-9,
+        self_collision_weight: float = 0.0,
+        self_collision_margin_m: float = 0.01,
     ) -> None:
         super().__init__()
         if loss not in LOSSES:
@@ -99,6 +107,14 @@ class FFNNModule(L.LightningModule):
             raise ValueError(
                 f"a {self.inputs} net takes {INPUT_KINDS[self.inputs]} inputs, got "
                 f"{len(in_mean)} normalisation means"
+            )
+        self_collision_weight = option_float("self_collision_weight", self_collision_weight, 0.0)
+        self_collision_margin_m = option_float(
+            "self_collision_margin_m", self_collision_margin_m, -0.05, 1.0
+        )
+        if self_collision_weight > 0 and loss != "refined":
+            raise ValueError(
+                f"self_collision_weight={self_collision_weight} needs loss='refined', got {loss!r}"
             )
         self.rot_weight = float(rot_weight)  # the loss's current weight (see the warm-up)
         self.rot_warmup_epochs = int(rot_warmup_epochs)
@@ -123,6 +139,8 @@ class FFNNModule(L.LightningModule):
                 "mean_weight": float(mean_weight),
                 "refine_k": float(refine_k),
                 "refine_lambda_min": float(refine_lambda_min),
+                "self_collision_weight": self_collision_weight,
+                "self_collision_margin_m": self_collision_margin_m,
             }
         )
         n = len(out_mean)
@@ -204,6 +222,15 @@ class FFNNModule(L.LightningModule):
                         "val/rot_err_deg",
                         torch.rad2deg(rot_rad).mean(),
                         prog_bar=True,
+                        batch_size=pos.shape[0],
+                        sync_dist=True,
+                    )
+                if self.hparams.self_collision_weight > 0:
+                    q_all = self.robot.clamp(self.heads(z).reshape(-1, q.shape[-1]).double())
+                    hit = self_collision_hinge(self.robot)(q_all, 0.0) > 0  # d_self < 0
+                    self.log(
+                        "val/self_collision_pct",
+                        hit.float().mean() * 100.0,
                         batch_size=pos.shape[0],
                         sync_dist=True,
                     )
