@@ -286,7 +286,8 @@ def _solve_per_target(solver: Solver, robot: Robot, targets, cfg, q_current=None
     device = targets.device
     extra = (lambda i: {}) if q_current is None else (lambda i: {"q_current": q_current[i : i + 1]})
     problems = [
-        IKProblem(robot, targets[i : i + 1], cfg.tol_mm, cfg.rot_tol_deg, True, scene=scene)
+        IKProblem(robot, targets[i : i + 1], cfg.tol_mm, cfg.rot_tol_deg, history=True,
+                  scene=scene)
         for i in range(targets.shape[0])
     ]
     for _ in range(int(cfg.warmup)):
