@@ -70,6 +70,7 @@ from ikml.collision.spheres import resolve_mesh
 from ikml.collision.world import World
 from ikml.files import write_json_atomic
 from ikml.problem import IKProblem
+from ikml.robot.transforms import rot_x, rot_y, rot_z
 
 POS_TOL_MM = 1.0
 ROT_TOL_RAD = 0.01
@@ -124,21 +125,7 @@ def panda_tcp():
 # --------------------------------------------------------------------------- the exact judge
 def _rpy(r: float, p: float, y: float) -> np.ndarray:
     """URDF's rotation: Rz(y) Ry(p) Rx(r)."""
-    cr, sr, cp, sp, cy, sy = (
-        math.cos(r),
-        math.sin(r),
-        math.cos(p),
-        math.sin(p),
-        math.cos(y),
-        math.sin(y),
-    )
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
+    return rot_z(y) @ rot_y(p) @ rot_x(r)
 
 
 def _floats(text: str | None, default: str) -> np.ndarray:

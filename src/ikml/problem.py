@@ -147,6 +147,19 @@ class IKProblem:
             return torch.from_numpy(d)
         return self.scene.min_distances(q64.to(torch.float64))
 
+    def collision_penalty(self, q: Array, step_m: float) -> Array:
+        """(...,) [m] added to the position errors of candidates q (..., n) that are not
+        collision-free with the margin: ``step_m`` plus their depth, 0 for free ones, in q's
+        form. A ranking on the penalised errors takes free candidates first (all of them
+        first when ``step_m`` exceeds every pose score) and never counts a colliding one as
+        converged."""
+        shape = q.shape[:-1]
+        d = self.distances(q.reshape(-1, q.shape[-1])).reshape(shape)
+        gap = self.scene.margin_m - d
+        if isinstance(gap, Tensor):
+            gap = gap.to(q.device)
+        return (gap > 0) * (step_m + gap)
+
     def collision_free(self, q: Array) -> Array | None:
         """(B,) bool: every distance of q (B, n) >= the scene's margin; None without a scene."""
         d = self.distances(q)

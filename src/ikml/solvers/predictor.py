@@ -294,10 +294,7 @@ class PredictorSolver(SolverBase):
             cands = robot.clamp(cands)
         err_m, rot = call.errors(cands)
         if problem.scene is not None:  # colliding hypotheses after every free one (the kernel's)
-            b, k, n = cands.shape
-            d = problem.distances(cands.reshape(b * k, n)).reshape(b, k)
-            gap = problem.scene.margin_m - d
-            err_m = err_m + ((gap > 0) * (1e6 + gap))
+            err_m = err_m + problem.collision_penalty(cands, 1e6)
         order = problem.order(err_m, rot, self.rot_weight)
         if isinstance(cands, np.ndarray):
             return cands[np.arange(cands.shape[0])[:, None], order]

@@ -317,7 +317,11 @@ class IterativeSolver(SolverBase):
 
     def _fold(self, problem: IKProblem, best: _Best, cand: Candidates, active: Tensor) -> _Best:
         """Each active target's best candidate of this iteration, if it beats the best so far."""
-        errs = cand.err_m if problem.scene is None else _collision_penalised(problem, cand)
+        # colliding candidates rank after free ones and never converge: their targets restart
+        # (the torch loop's collision awareness; the compiled loop steps away from contacts)
+        errs = cand.err_m
+        if problem.scene is not None:
+            errs = errs + problem.collision_penalty(cand.q.detach(), 1.0).to(errs)
         pick = problem.best_of(errs, cand.rot_rad, self.rot_weight)
         ar = torch.arange(pick.shape[0], device=pick.device)
         q, err = cand.q[ar, pick], errs[ar, pick]
@@ -329,17 +333,6 @@ class IterativeSolver(SolverBase):
             None if rot is None else torch.where(take, rot, best.rot_rad),
             best.converged | (take & problem.converged(err, rot)),
         )
-
-
-def _collision_penalised(problem: IKProblem, cand: Candidates) -> Tensor:
-    """The candidates' position errors (B, S) [m], plus 1 m and the depth for each one that is
-    not collision-free with the margin: the ranking rule then takes a free candidate first, and
-    a colliding one never counts as converged, so its target restarts (the torch loop's
-    collision awareness; the compiled loop steps away from contacts as well)."""
-    b, s, n = cand.q.shape
-    d = problem.distances(cand.q.detach().reshape(b * s, n)).reshape(b, s).to(cand.err_m)
-    gap = problem.scene.margin_m - d
-    return cand.err_m + torch.where(gap > 0, 1.0 + gap, torch.zeros_like(gap))
 
 
 def _past(deadline_s: float | None) -> bool:
