@@ -26,7 +26,7 @@ LAYERS = [
     ("ikml.models", "ikml.data"),  # learned predictors and their datasets
     ("ikml.solvers",),
     ("ikml.api",),
-    ("ikml.ik", "ikml.paths"),
+    ("ikml.ik", "ikml.trajectory"),
     # the stages: what the command line runs
     ("ikml.generate", "ikml.train", "ikml.eval", "ikml.report", "ikml.view", "ikml.batch",
      "ikml.warmup"),

@@ -11,7 +11,7 @@ import ikml
 from ikml.objectives import manipulability, objective_values
 from ikml.problem import IKProblem
 from ikml.solvers import LevenbergMarquardt
-from ikml.solvers.objective import ObjectiveSolver
+from ikml.solvers.ranked import ObjectiveSolver
 
 
 def _poses(robot, n: int, seed: int):

@@ -22,7 +22,7 @@ warmup: 1            # untimed solves before timing (first-call overheads)
 reference_check: true  # count targets a strong LM cannot reach (unreachable for every method)
 device: auto         # cuda when available, else cpu
 label: null          # the method's name in table5.csv (default: the solver's name), e.g. dtnr-single
-# What ranks several refined hypotheses per target (TRAC-IK's solve types, ikml.solvers.objective):
+# What ranks several refined hypotheses per target (TRAC-IK's solve types, ikml.solvers.ranked):
 # speed (the first solution) | closest (to q_current) | posture (to q_ref) | manipulability.
 objective: speed
 n_hypotheses: null   # start points per target of an objective (null: 8)

@@ -6,7 +6,7 @@ from ikml.collision.world import World
 from ikml.data import IKDataset, ensure_dataset, load_dataset
 from ikml.ik import IK, IKArrays
 from ikml.models.base import load_predictor
-from ikml.paths import PathResult, solve_path
+from ikml.trajectory import PathResult, solve_path
 from ikml.problem import IKProblem
 from ikml.result import IKResult
 from ikml.robot import Robot, load_robot

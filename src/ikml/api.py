@@ -39,7 +39,7 @@ from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
 from ikml.registry import available_methods, available_robots, check_name, conf_dir, method_group
 from ikml.result import IKResult
 from ikml.robot import Robot, load_robot
-from ikml.solvers.objective import with_objective
+from ikml.solvers.ranked import with_objective
 from ikml.solvers.protocol import Solver, check_q_current
 
 __all__ = ["available_methods", "clear_cache", "get_solver", "solve"]
@@ -178,7 +178,7 @@ def solve(
         objective: ``"speed"`` (the first solution, the default), ``"closest"`` to
             ``q_current``, ``"posture"`` (nearest ``q_ref``) or ``"manipulability"``: TRAC-IK's
             solve types, as a ranking over ``n_hypotheses`` refined start points per target
-            (`ikml.solvers.objective`); ``joint_weights`` (n,) weigh the joint distances.
+            (`ikml.solvers.ranked`); ``joint_weights`` (n,) weigh the joint distances.
         q_current: (B, n) [rad] the arm's current joints: the warm start, and what
             ``closest`` measures against.
         n_solutions: up to this many distinct solutions per target in

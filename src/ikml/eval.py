@@ -11,7 +11,7 @@ position + tool-axis direction, (B, 6)) of joint vectors uniform within the limi
 also needs the rotation error below ``eval.rot_tol_deg``, and the rows carry rotation columns.
 
 ``eval.objective=closest|posture|manipulability`` ranks several refined hypotheses per target by
-that objective (`ikml.solvers.objective`); ``closest`` measures against ``q_current``, a strong
+that objective (`ikml.solvers.ranked`); ``closest`` measures against ``q_current``, a strong
 reference solve's answer plus Gaussian noise of ``eval.noise_rad`` (clamped into the limits): a
 configuration near the target's solution set, as an arm's current joints are. ``eval.n_solutions
 =K`` asks for K distinct solutions per target. The rows gain the columns that apply
@@ -49,7 +49,7 @@ from ikml.problem import DEFAULT_ROT_TOL_DEG, IKProblem
 from ikml.registry import available_methods, check_name, conf_dir
 from ikml.robot import Robot, robot_config_name
 from ikml.solvers import LevenbergMarquardt, Solver
-from ikml.solvers.objective import with_objective
+from ikml.solvers.ranked import with_objective
 from ikml.tables.table5 import (
     TABLE5_COLUMNS,
     convergence_curve,
@@ -542,7 +542,7 @@ def _method_overrides(group: str, name: str, node: DictConfig, robot_name: str) 
 
 def _evaluate_paths(cfg, group: str, node: DictConfig, robot: Robot, device):
     """The path protocol: (row, what metrics.json keeps, None)."""
-    from ikml.paths import solve_path
+    from ikml.trajectory import solve_path
 
     ecfg, pcfg = cfg.eval, cfg.eval.path
     n_paths, n_way, n = int(ecfg.n_targets), int(pcfg.n_waypoints), robot.dof

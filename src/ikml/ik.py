@@ -41,7 +41,7 @@ from ikml.inputs import (
 from ikml.models.base import RobotMismatchError
 from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
 from ikml.robot import Robot
-from ikml.solvers.objective import with_objective
+from ikml.solvers.ranked import with_objective
 from ikml.solvers.protocol import Call, Solver, as_method, check_q_current
 
 __all__ = ["IK", "IKArrays"]

@@ -85,7 +85,7 @@ class Call:
         scored: whether the caller needs the errors and success of the outcome (a predictor
             followed by a refiner that keeps its best seed does not).
         q_current: (B, n) [rad] the arm's current joints, validated, or None: what an objective
-            such as ``closest`` measures against (`ikml.solvers.objective`).
+            such as ``closest`` measures against (`ikml.solvers.ranked`).
     """
 
     __slots__ = ("_np", "_seed", "_stream", "_torch", "batch_size", "host", "problem",
@@ -313,7 +313,7 @@ class SolverBase:
         """Solve every target of ``problem`` from seeds (B, S, n) or (B, n) [rad] or the
         method's own start points; returns the best q (B, n) per target. ``q_current``
         (B, n) [rad] is the arm's current configuration, for objectives that measure against
-        it (`ikml.solvers.objective`). ``world``, ``self_collision``, ``collision_margin_m``:
+        it (`ikml.solvers.ranked`). ``world``, ``self_collision``, ``collision_margin_m``:
         the collision scene, as in `ikml.solve` (or give the problem its ``scene``)."""
         if world is not None or self_collision:
             from ikml.collision.pack import collision_scene

@@ -263,7 +263,7 @@ class IKViewer:
 
         name = getattr(solver, "name", None)
         self.path_method = path_method or (name if name in available_methods() else None)
-        self.path = None  # the last planned ikml.paths.PathResult
+        self.path = None  # the last planned ikml.trajectory.PathResult
         self._path_targets: np.ndarray | None = None  # (T, 3) its waypoints' positions [m]
         self._path_serial = 0
         self.robot, self.solver = robot, solver
@@ -613,9 +613,9 @@ class IKViewer:
         max_step_rad: float = 0.3,
     ):
         """Solve a path through the current target (`path_targets`), from the shown solution,
-        and draw it; returns the `ikml.paths.PathResult` (q (T, n) [rad], success (T,),
+        and draw it; returns the `ikml.trajectory.PathResult` (q (T, n) [rad], success (T,),
         flips (T - 1,), step_rad (T - 1,)), also kept as ``path``."""
-        from ikml.paths import solve_path
+        from ikml.trajectory import solve_path
 
         if self.path_method is None:
             raise ValueError(

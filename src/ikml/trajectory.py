@@ -2,7 +2,7 @@
 step that breaks the bound (a branch flip, a jump) reported, never silently taken.
 
 Each waypoint is one batched solve over all paths (P targets), started from the previous
-waypoint's joints and ranked by closeness to them (`ikml.solvers.objective`, ``closest``): Newton
+waypoint's joints and ranked by closeness to them (`ikml.solvers.ranked`, ``closest``): Newton
 from the current joints stays on their branch when one exists within reach. A path whose step
 still exceeds ``max_step_rad``, or whose waypoint fails, is solved again at that waypoint from
 more start points (``retry_hypotheses``), still ranked by closeness. What then remains over the
@@ -28,7 +28,7 @@ from ikml.inputs import check_seed
 from ikml.options import option_float, option_int
 from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
 from ikml.robot import Robot
-from ikml.solvers.objective import ObjectiveSolver
+from ikml.solvers.ranked import ObjectiveSolver
 from ikml.solvers.protocol import Solver, check_q_current
 
 __all__ = ["PathResult", "solve_path"]
