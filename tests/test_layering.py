@@ -17,6 +17,7 @@ import ikml
 LAYERS = [
     # foundations: no solver concepts
     ("ikml.options", "ikml.cache", "ikml.files", "ikml.extras", "ikml.registry", "ikml.method",
+     "ikml.rows",
      "ikml.kernels", "ikml.lsq", "ikml.result", "ikml.robot", "ikml.tables.paper",
      "ikml.tables.table5", "ikml.solvers.timing"),
     ("ikml.inputs", "ikml.config", "ikml.cli", "ikml.targets", "ikml.viz", "ikml.objectives",

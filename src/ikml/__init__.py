@@ -6,11 +6,11 @@ from ikml.collision.world import World
 from ikml.data import IKDataset, ensure_dataset, load_dataset
 from ikml.ik import IK, IKArrays
 from ikml.models.base import load_predictor
-from ikml.trajectory import PathResult, solve_path
 from ikml.problem import IKProblem
 from ikml.result import IKResult
 from ikml.robot import Robot, load_robot
 from ikml.targets import sample_reachable, sample_sphere
+from ikml.trajectory import PathResult, solve_path
 
 __all__ = [
     "IK",

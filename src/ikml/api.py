@@ -32,17 +32,32 @@ from ikml.frames import (
     tool_mismatch,
     tool_tolerances,
 )
-from ikml.inputs import as_real_array, check_device, check_seed, check_seeds, prepare_targets
+from ikml.inputs import (
+    as_real_array,
+    check_device,
+    check_q_current,
+    check_seed,
+    check_seeds,
+    prepare_targets,
+)
 from ikml.models.base import RobotMismatchError
 from ikml.options import option_float
 from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
 from ikml.registry import available_methods, available_robots, check_name, conf_dir, method_group
 from ikml.result import IKResult
 from ikml.robot import Robot, load_robot
+from ikml.solvers.protocol import Solver
 from ikml.solvers.ranked import with_objective
-from ikml.solvers.protocol import Solver, check_q_current
 
-__all__ = ["available_methods", "clear_cache", "get_solver", "solve"]
+__all__ = [
+    "as_robot",
+    "as_tensor",
+    "available_methods",
+    "clear_cache",
+    "get_solver",
+    "resolve_method",
+    "solve",
+]
 
 _SOLVERS: KeyedCache[Solver] = KeyedCache(256)
 _ABSENT = object()  # OmegaConf.select's default: the key is not in the config
@@ -86,6 +101,18 @@ def get_solver(method: str = "lm", robot: str = "iiwa7", **overrides: Any) -> So
     return _SOLVERS.get(key, _build_solver, method, robot, overrides)
 
 
+def resolve_method(method: str | Solver, robot: str = "iiwa7", **overrides: Any) -> Solver:
+    """The solver a caller means: a method name built by `get_solver` with ``overrides``, or a
+    built `Solver` as it is (then ``overrides`` must be empty: they are config keys)."""
+    if isinstance(method, str):
+        return get_solver(method, robot=robot, **overrides)
+    if isinstance(method, Solver):
+        if overrides:
+            raise ValueError(f"overrides {sorted(overrides)} need a method name, not a Solver")
+        return method
+    raise TypeError(f"method must be a method name or a Solver, got {type(method).__name__}")
+
+
 def _build_solver(method: str, robot: str, overrides: Mapping[str, Any]) -> Solver:
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -117,8 +144,10 @@ def _build_solver(method: str, robot: str, overrides: Mapping[str, Any]) -> Solv
     return solver
 
 
-def _as_tensor(x: Any, name: str, device: torch.device | None) -> Tensor:
-    """A caller's array (`ikml.inputs.as_real_array`) as a float tensor on ``device``."""
+def as_tensor(x: Any, name: str, device: torch.device | None = None) -> Tensor:
+    """A caller's array (lists, numpy, tensors: `ikml.inputs.as_real_array`, refused by a
+    ValueError naming ``name`` where not real numbers) as a float tensor on ``device`` (None:
+    where it is)."""
     arr = as_real_array(x, name)
     t = arr if isinstance(arr, Tensor) else torch.from_numpy(arr)
     if not t.is_floating_point():
@@ -126,8 +155,9 @@ def _as_tensor(x: Any, name: str, device: torch.device | None) -> Tensor:
     return t if device is None else t.to(device)
 
 
-def _robot(robot: str | Robot | Mapping) -> tuple[Robot, str]:
-    """The robot and the config name its method configs see (checkpoint paths)."""
+def as_robot(robot: str | Robot | Mapping) -> tuple[Robot, str]:
+    """The robot of a config name, config mapping or `Robot`, and the config name its method
+    configs see (checkpoint paths). Robots built from names are cached."""
     if isinstance(robot, str):
         key = (robot, os.environ.get("IKML_CONF"))
         return _ROBOTS.get(key, load_robot, robot), robot
@@ -179,8 +209,8 @@ def solve(
             ``q_current``, ``"posture"`` (nearest ``q_ref``) or ``"manipulability"``: TRAC-IK's
             solve types, as a ranking over ``n_hypotheses`` refined start points per target
             (`ikml.solvers.ranked`); ``joint_weights`` (n,) weigh the joint distances.
-        q_current: (B, n) [rad] the arm's current joints: the warm start, and what
-            ``closest`` measures against.
+        q_current: (B, n) [rad] the arm's current joints: the first seed (a warm start)
+            under every objective, and what ``closest`` measures against.
         n_solutions: up to this many distinct solutions per target in
             ``IKResult.candidates`` (B, K, n), NaN rows where fewer were found (distinct =
             farther apart than ``min_distance_rad``, max over joints).
@@ -209,11 +239,11 @@ def solve(
     Returns:
         An `IKResult` with the best q (B, n) per target.
     """
-    robot_obj, name = _robot(robot)
+    robot_obj, name = as_robot(robot)
     seed = check_seed(seed)
     check_pose_on_low_dof(pose_on_low_dof)
     dev = None if device is None else check_device(device)
-    targets_t = _as_tensor(targets, "targets", dev)
+    targets_t = as_tensor(targets, "targets", dev)
     framed = not (base_pose is None and tool_offset is None and limit_margin_rad is None
                   and limit_margin_m is None)  # fmt: skip
     if framed:
@@ -240,8 +270,8 @@ def solve(
             robot_obj, problem.robot, world, self_collision, collision_margin_m))  # fmt: skip
     if problem.kind == "pose" and robot_obj.dof < 6:
         pose_fit(robot_obj, pose_on_low_dof)
-    seeds_t = None if seeds is None else _as_tensor(seeds, "seeds", targets_t.device)
-    q_now = None if q_current is None else _as_tensor(q_current, "q_current", targets_t.device)
+    seeds_t = None if seeds is None else as_tensor(seeds, "seeds", targets_t.device)
+    q_now = None if q_current is None else as_tensor(q_current, "q_current", targets_t.device)
     solver = with_objective(
         get_solver(method, robot=name, **overrides), objective, n_solutions, q_ref=q_ref,
         joint_weights=joint_weights, n_hypotheses=n_hypotheses, min_distance_rad=min_distance_rad,
@@ -273,11 +303,11 @@ def _solve_framed(
     if framing.robot is not robot:
         # seeds may lie in the margin (the arm's current joints near a limit): checked against
         # the limits the caller knows, then clamped into the shrunk ones, never refused there
-        own = IKProblem(robot, problem.targets, problem.tol_mm, problem.rot_tol_deg)
+        b, dev = problem.batch_size, problem.targets.device
         if seeds is not None:
-            seeds = framing.robot.clamp(check_seeds(own, seeds))
+            seeds = framing.robot.clamp(check_seeds(robot, seeds, b, dev))
         if q_current is not None:
-            q_current = framing.robot.clamp(check_q_current(own, q_current))
+            q_current = framing.robot.clamp(check_q_current(robot, q_current, b, dev))
     kw = {} if q_current is None else {"q_current": q_current}
     try:
         res = solver.solve(problem, seeds, generator=generator, **kw)

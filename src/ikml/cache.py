@@ -1,13 +1,14 @@
-"""`KeyedCache`: the one cache of things built per key (solvers per config, kernel constants per
-robot and tolerances). Bounded: emptied whole when full, since its keys are few and cheap to
-rebuild, and an unbounded cache keyed by user input would grow without end."""
+"""The caches of things built per key: `KeyedCache` (solvers per config, kernel constants per
+robot and tolerances), bounded and emptied whole when full, since its keys are few and cheap to
+rebuild, and an unbounded cache keyed by user input would grow without end; and `LastProblem`,
+the identity cache of the last small problem (`ikml.IK`'s repeated one-target calls)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Hashable
 from typing import Any, Generic, TypeVar
 
-__all__ = ["KeyedCache"]
+__all__ = ["KeyedCache", "LastProblem"]
 
 T = TypeVar("T")
 
@@ -36,3 +37,34 @@ class KeyedCache(Generic[T]):
 
     def __len__(self) -> int:
         return len(self._items)
+
+
+class LastProblem(Generic[T]):
+    """The value built for the last small problem, found by identity: ``get(problem, *deps)``
+    returns it while the same objects come back, ``put(problem, value, *deps)`` replaces it.
+
+    `ikml.IK` hands its solver the same stand-in problem on every call, so an identity check
+    is all a repeated one-target call pays (a key lookup costs a good share of a solve). Only
+    problems of at most ``max_targets`` targets are kept: this holds them alive, and a big
+    batch's targets would stay in memory.
+    """
+
+    __slots__ = ("_deps", "_max", "_problem", "_value")
+
+    def __init__(self, max_targets: int = 8) -> None:
+        self._max = max_targets
+        self._problem: Any = None
+        self._deps: tuple = ()
+        self._value: T | None = None
+
+    def get(self, problem: Any, *deps: Any) -> T | None:
+        if problem is not self._problem or len(deps) != len(self._deps):
+            return None
+        for a, b in zip(deps, self._deps):
+            if a is not b:
+                return None
+        return self._value
+
+    def put(self, problem: Any, value: T, *deps: Any) -> None:
+        if problem.batch_size <= self._max:
+            self._problem, self._value, self._deps = problem, value, deps

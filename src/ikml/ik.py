@@ -34,6 +34,7 @@ from ikml.frames import (
 from ikml.inputs import (
     as_real_array,
     check_generator,
+    check_q_current,
     check_seed,
     check_seeds,
     prepare_targets,
@@ -41,8 +42,8 @@ from ikml.inputs import (
 from ikml.models.base import RobotMismatchError
 from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
 from ikml.robot import Robot
+from ikml.solvers.protocol import Call, Solver, as_method
 from ikml.solvers.ranked import with_objective
-from ikml.solvers.protocol import Call, Solver, as_method, check_q_current
 
 __all__ = ["IK", "IKArrays"]
 
@@ -65,6 +66,8 @@ class IKArrays(NamedTuple):
     min_distance_m: np.ndarray | None = None
     collision_free: np.ndarray | None = None
 
+
+_CPU = torch.device("cpu")  # where IK's arrays live
 
 _STAND_IN = {  # a target of each kind: the call's problem carries robot, kind and tolerances
     "position": np.zeros((1, 3)),
@@ -129,10 +132,10 @@ class IK:
         collision_margin_m: float = 0.0,
         **overrides: Any,
     ) -> None:
-        from ikml.api import _robot, get_solver
+        from ikml.api import as_robot, resolve_method
         from ikml.collision.pack import collision_scene
 
-        self.robot, name = _robot(robot)
+        self.robot, name = as_robot(robot)
         self._pose_mode = check_pose_on_low_dof(pose_on_low_dof)
         self._low_dof = self.robot.dof < 6 and pose_on_low_dof != "ignore"
         # the limits solved within (the robot's, or shrunk by the margins): checked here
@@ -147,19 +150,10 @@ class IK:
         # any of these takes every call through `_call_framed`; without them the one-target
         # path stays as it was (three tests more)
         self._framed = self._margins or self._base is not None or self._tool is not None
-        if isinstance(method, str):
-            self.solver = get_solver(method, robot=name, **overrides)
-        elif isinstance(method, Solver):
-            if overrides:
-                raise ValueError(f"overrides {sorted(overrides)} need a method name, not a Solver")
-            self.solver = method
-        else:
-            raise TypeError(
-                f"method must be a method name or a Solver, got {type(method).__name__}"
-            )
         self.solver = with_objective(
-            self.solver, objective, n_solutions, q_ref=q_ref, joint_weights=joint_weights,
-            n_hypotheses=n_hypotheses, min_distance_rad=min_distance_rad,
+            resolve_method(method, name, **overrides), objective, n_solutions, q_ref=q_ref,
+            joint_weights=joint_weights, n_hypotheses=n_hypotheses,
+            min_distance_rad=min_distance_rad,
         )  # fmt: skip
         self._axis = tuple(float(a) for a in tool_axis)
         self._tols = (tol_mm, rot_tol_deg)
@@ -218,9 +212,9 @@ class IK:
         b = arr.shape[0]
         if seeds is not None:
             s = as_real_array(seeds, "seeds")
-            seeds = check_seeds(spec, torch.as_tensor(s), batch_size=b)
-        if type(seed) is not int and isinstance(seed, torch.Generator):  # (isinstance: ~1 µs)
-            check_generator(spec, seed)
+            seeds = check_seeds(self.robot, torch.as_tensor(s), b, _CPU)
+        if type(seed) is not int and isinstance(seed, torch.Generator):  # (type() first: cheaper)
+            check_generator(_CPU, seed)
             gen = seed
         else:
             seed, gen = check_seed(seed), None
@@ -228,7 +222,8 @@ class IK:
         call = Call(spec, True, b, rows, seeds, gen, None if gen else seed)
         if q_current is not None:
             q_now = as_real_array(q_current, "q_current")
-            call.q_current = check_q_current(spec, torch.as_tensor(q_now), batch_size=b)
+            self._method.take_q_current(
+                call, check_q_current(self.robot, torch.as_tensor(q_now), b, _CPU))  # fmt: skip
         out = self._method.run(call).host()
         rot = out.rot_rad
         res = IKArrays(
@@ -275,10 +270,10 @@ class IK:
         spec = self._framed_problems.get(
             (framing.robot, tols), self._stand_ins, framing.robot, tols)[kind]  # fmt: skip
         if seeds is not None:
-            s = check_seeds(own, torch.as_tensor(as_real_array(seeds, "seeds")), batch_size=b)
+            s = check_seeds(own.robot, torch.as_tensor(as_real_array(seeds, "seeds")), b, _CPU)
             seeds = s if framing.robot is self.robot else framing.robot.clamp(s)
         if type(seed) is not int and isinstance(seed, torch.Generator):
-            check_generator(spec, seed)
+            check_generator(_CPU, seed)
             gen = seed
         else:
             seed, gen = check_seed(seed), None
@@ -287,8 +282,10 @@ class IK:
         call = Call(spec, True, b, rows, seeds, gen, None if gen else seed)
         if q_current is not None:
             q_now = as_real_array(q_current, "q_current")
-            q_now = check_q_current(own, torch.as_tensor(q_now), batch_size=b)
-            call.q_current = q_now if framing.robot is self.robot else framing.robot.clamp(q_now)
+            q_now = check_q_current(own.robot, torch.as_tensor(q_now), b, _CPU)
+            if framing.robot is not self.robot:
+                q_now = framing.robot.clamp(q_now)
+            self._method.take_q_current(call, q_now)
         try:
             out = self._method.run(call).host()
         except RobotMismatchError as exc:

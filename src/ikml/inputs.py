@@ -12,9 +12,10 @@ import torch
 from torch import Tensor
 
 from ikml import kernels
+from ikml.kernels.codes import RIGID_TO_ROUNDING
 
 if TYPE_CHECKING:
-    from ikml.problem import IKProblem
+    from ikml.robot import Robot
 
 __all__ = [
     "MAX_ABS_POSITION_M",
@@ -23,6 +24,7 @@ __all__ = [
     "check_device",
     "check_generator",
     "check_kind",
+    "check_q_current",
     "check_seed",
     "check_seeds",
     "check_targets",
@@ -80,7 +82,7 @@ def prepare_targets(t: Tensor | np.ndarray) -> Tensor | np.ndarray:
             d = d / scale[:, None]
             unit = d / ((d * d).sum(1) ** 0.5)[:, None]
             t = np.concatenate([t[:, :3], unit], 1) if host else torch.cat([t[:, :3], unit], 1)
-    elif t.ndim == 3 and t.dtype in (np.float64, torch.float64) and ortho > _RIGID_TO_ROUNDING:
+    elif t.ndim == 3 and t.dtype in (np.float64, torch.float64) and ortho > RIGID_TO_ROUNDING:
         # a pose rigid only to float32 precision (RᵀR - I ~ 1e-7, as another library's FK gives
         # it) is asked for as its nearest rotation: the solvers converge to that one, and the
         # errors are measured against it. A float32 tensor cannot hold a rotation better than
@@ -91,9 +93,6 @@ def prepare_targets(t: Tensor | np.ndarray) -> Tensor | np.ndarray:
     return t
 
 
-# |RᵀR - I| of a float64 rotation computed by a float64 FK chain: ~1e-16. Above this a pose is
-# projected (`nearest_rotations`); below it the projection changes nothing
-_RIGID_TO_ROUNDING = 1e-13
 
 
 def check_targets(t: Tensor | np.ndarray) -> float:
@@ -218,16 +217,16 @@ def target_kind(targets: Tensor) -> str:
 _SHAPES = {"position": "(B, 3)", "pose": "(B, 4, 4)", "axis": "(B, 6)"}
 
 
-def check_kind(problem: IKProblem, kinds: Sequence[str], who: str) -> None:
-    """ValueError unless the problem's target kind (`IKProblem.kind`) is one of ``kinds``."""
-    if problem.kind not in kinds:
+def check_kind(kind: str, kinds: Sequence[str], who: str) -> None:
+    """ValueError unless the target kind (`IKProblem.kind`) is one of ``kinds``."""
+    if kind not in kinds:
         allowed = " or ".join(f"{k} targets {_SHAPES[k]}" for k in kinds)
-        raise ValueError(f"{who} solves {allowed} only, got {problem.kind} targets")
+        raise ValueError(f"{who} solves {allowed} only, got {kind} targets")
 
 
-def check_generator(problem: IKProblem, generator: torch.Generator | None) -> None:
-    """Refuse anything but a ``torch.Generator`` (or None) on the targets' device (torch would
-    fail deep inside)."""
+def check_generator(device: torch.device, generator: torch.Generator | None) -> None:
+    """Refuse anything but a ``torch.Generator`` (or None) on the targets' ``device`` (torch
+    would fail deep inside)."""
     if generator is None:
         return
     if not isinstance(generator, torch.Generator):
@@ -235,38 +234,40 @@ def check_generator(problem: IKProblem, generator: torch.Generator | None) -> No
             f"generator must be a torch.Generator or None, got {type(generator).__name__}; "
             "e.g. torch.Generator().manual_seed(0)"
         )
-    dev = problem.targets.device
-    if generator.device != dev:
-        raise ValueError(f"generator is on {generator.device}, targets on {dev}")
+    if generator.device != device:
+        raise ValueError(f"generator is on {generator.device}, targets on {device}")
 
 
 def check_seeds(
-    problem: IKProblem,
+    robot: Robot,
     seeds: Tensor | None,
+    batch_size: int,
+    device: torch.device,
     dtype: torch.dtype = torch.float64,
-    batch_size: int | None = None,
+    name: str = "seeds",
 ) -> Tensor | None:
-    """Validate seeds and bring them to (B, S, n) in ``dtype`` on the targets' device, clamped
-    into the limits (seeds within 1e-6 rad outside them pass).
+    """Validate seeds and bring them to (B, S, n) in ``dtype`` on ``device`` (the targets'),
+    clamped into the limits (seeds within 1e-6 rad outside them pass).
 
-    Raises ValueError naming the problem: wrong shape, non-finite values, outside the limits.
+    Raises ValueError naming ``name``: wrong shape, non-finite values, outside the limits.
     """
     if seeds is None:
         return None
-    robot = problem.robot
-    b = problem.batch_size if batch_size is None else batch_size
+    b = batch_size
     if not isinstance(seeds, Tensor):
-        raise TypeError(f"seeds must be a torch.Tensor, got {type(seeds).__name__}")
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(seeds).__name__}")
     if seeds.ndim == 2:
         seeds = seeds[:, None, :]
     if seeds.ndim != 3 or seeds.shape[0] != b or seeds.shape[2] != robot.dof or seeds.shape[1] < 1:
         raise ValueError(
-            f"seeds must be (B, {robot.dof}) or (B, S, {robot.dof}) with B = {b}, "
+            f"{name} must be (B, {robot.dof}) or (B, S, {robot.dof}) with B = {b}, "
             f"got {tuple(seeds.shape)}"
         )
     if not seeds.is_floating_point():
-        raise ValueError(f"seeds must be a float tensor, got dtype {seeds.dtype}")
-    dev = problem.targets.device
+        raise ValueError(f"{name} must be a float tensor, got dtype {seeds.dtype}")
+    if seeds.device.type == "meta":
+        raise ValueError(f"{name} is on the meta device (no values); give real numbers")
+    dev = device
     if (
         seeds.device.type == "cpu" == dev.type
         and seeds.dtype in (torch.float32, torch.float64)
@@ -281,22 +282,30 @@ def check_seeds(
                                      *robot.limit_bounds(arr.dtype))  # fmt: skip
         if bad >= 0:
             if not np.isfinite(arr).all():
-                raise ValueError("seeds has non-finite values")
-            _outside(robot, seeds, robot.within_limits(seeds, tol_rad=1e-6))
+                raise ValueError(f"{name} has non-finite values")
+            _outside(robot, seeds, robot.within_limits(seeds, tol_rad=1e-6), name)
         out = torch.from_numpy(clamped.reshape(seeds.shape))
         return out if out.dtype == dtype else out.to(dtype)
     if not bool(torch.isfinite(seeds).all()):
-        raise ValueError("seeds has non-finite values")
+        raise ValueError(f"{name} has non-finite values")
     inside = robot.within_limits(seeds, tol_rad=1e-6)
     if not bool(inside.all()):
-        _outside(robot, seeds, inside)
+        _outside(robot, seeds, inside, name)
     return robot.clamp(seeds.to(device=dev, dtype=dtype))
 
 
-def _outside(robot, seeds: Tensor, inside: Tensor) -> None:
+def check_q_current(robot: Robot, q: Tensor, batch_size: int, device: torch.device) -> Tensor:
+    """q_current (B, n) [rad], the arm's current joints, validated like seeds (finite, within
+    1e-6 rad of the limits, then clamped), float64 on ``device``."""
+    if isinstance(q, Tensor) and q.ndim != 2:
+        raise ValueError(f"q_current must be (B, {robot.dof}), got {tuple(q.shape)}")
+    return check_seeds(robot, q, batch_size, device, name="q_current")[:, 0]
+
+
+def _outside(robot, seeds: Tensor, inside: Tensor, name: str) -> None:
     bt, st = (~inside).nonzero()[0].tolist()
     raise ValueError(
-        f"seeds[{bt}, {st}] = {seeds[bt, st].tolist()} is outside the joint limits "
+        f"{name}[{bt}, {st}] = {seeds[bt, st].tolist()} is outside the joint limits "
         f"{robot.limits.tolist()}"
     )
 

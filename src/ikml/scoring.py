@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -14,9 +13,7 @@ from torch import Tensor
 from ikml import kernels
 from ikml.inputs import target_kind
 from ikml.robot import Robot
-
-if TYPE_CHECKING:
-    from ikml.problem import IKProblem
+from ikml.rows import KIND_CODES, host_targets, pose_rows, tensor_targets
 
 __all__ = [
     "KIND_CODES",
@@ -29,7 +26,6 @@ __all__ = [
 ]
 
 Z_AXIS = (0.0, 0.0, 1.0)
-KIND_CODES = {"position": 0, "pose": 1, "axis": 2}  # ikml.kernels.chain.KIND_*
 _AXIS_Z64 = np.array(Z_AXIS)
 
 
@@ -98,51 +94,33 @@ def host_scorable(q: Tensor, targets: Tensor) -> bool:
 
 
 def score_host(
-    problem: IKProblem, q: np.ndarray, targets: np.ndarray
+    robot: Robot,
+    kind: str,
+    q: np.ndarray,
+    targets: np.ndarray,
+    tool_axis: Sequence[float],
+    tol_m: float,
+    rot_tol_rad: float,
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-    """err_m (N,), rot_rad (N,) or None, success (N,) (converged and within the limits) of
-    q (N, n) [rad] against targets (N, 3) / (N, 12) / (N, 6) in `host_targets`' layout, float64,
-    in one compiled call (torch where numba is missing)."""
-    kind = problem.kind
+    """err_m (N,), rot_rad (N,) or None, ok (N,) (converged and within the limits; collisions
+    are the caller's) of q (N, n) [rad] against targets (N, 3) / (N, 12) / (N, 6) in
+    `ikml.rows`' layout, float64, in one compiled call (torch where numba is missing)."""
     q = np.ascontiguousarray(q, dtype=np.float64)
     if not kernels.available():
-        robot = problem.robot
         qt = torch.from_numpy(q)
-        err, rot = pose_errors(robot, qt, tensor_targets(targets, kind), problem.tool_axis)
-        ok = problem.converged(err, rot) & robot.within_limits(qt)
-        free = problem.collision_free(qt)
-        ok = ok if free is None else ok & free
+        err, rot = pose_errors(robot, qt, tensor_targets(targets, kind), tool_axis)
+        ok = (err < tol_m) & robot.within_limits(qt)
+        if rot is not None:
+            ok = ok & (rot < rot_tol_rad)
         return err.numpy(), None if rot is None else rot.numpy(), ok.numpy()
     from ikml.kernels.chain import check_rows  # numba loads on first use
 
-    pre, post, limits = problem.robot.kernel_chain(np.float64)
-    axis = problem.axis_array()
+    pre, post, limits = robot.kernel_chain(np.float64)
+    axis = _AXIS_Z64 if tool_axis is Z_AXIS else np.asarray(tool_axis, dtype=np.float64)
     threads = kernels.threads_for(q.shape[0])
     err, rot, ok = check_rows(KIND_CODES[kind], q, targets, axis, pre, post, limits,
-                              problem.tol_m, problem.rot_tol_rad, threads)  # fmt: skip
-    free = problem.collision_free(q)
-    return err, None if kind == "position" else rot, ok if free is None else ok & free
-
-
-def host_targets(targets: Tensor) -> np.ndarray:
-    """Targets (B, 3) / (B, 4, 4) / (B, 6) as the compiled kernels take them: float64 numpy
-    (B, 3), (B, 12) (a pose's top rows [R | p] flattened) or (B, 6), C-contiguous."""
-    t = targets.detach()
-    if t.ndim == 3:
-        t = t[:, :3, :].reshape(t.shape[0], 12)
-    if t.device.type != "cpu" or t.dtype != torch.float64:
-        t = t.to("cpu", torch.float64)
-    return np.ascontiguousarray(t.numpy())
-
-
-def tensor_targets(rows: np.ndarray, kind: str) -> Tensor:
-    """The inverse of `host_targets`: rows (B, 3) / (B, 12) / (B, 6) -> a float64 CPU tensor of
-    the kind's shape ((B, 4, 4) for poses)."""
-    t = torch.from_numpy(rows)
-    if kind != "pose":
-        return t
-    bottom = t.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(t.shape[0], 1, 4)
-    return torch.cat([t.reshape(-1, 3, 4), bottom], dim=1)
+                              tol_m, rot_tol_rad, threads)  # fmt: skip
+    return err, None if kind == "position" else rot, ok
 
 
 def _pose_errors_compiled(
@@ -152,10 +130,7 @@ def _pose_errors_compiled(
 
     pre, post, _ = robot.kernel_chain(np.float64)
     q_np = np.ascontiguousarray(q.numpy())
-    if kind == "pose":
-        t_np = np.ascontiguousarray(targets[:, :3, :].numpy()).reshape(-1, 12)
-    else:
-        t_np = np.ascontiguousarray(targets.numpy())
+    t_np = pose_rows(targets.numpy()) if kind == "pose" else np.ascontiguousarray(targets.numpy())
     axis = _AXIS_Z64 if tool_axis is Z_AXIS else np.asarray(tool_axis, dtype=np.float64)
     threads = kernels.threads_for(q_np.shape[0])
     err_m, rot = score_rows(KIND_CODES[kind], q_np, t_np, axis, pre, post, threads)

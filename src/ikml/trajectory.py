@@ -22,14 +22,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.api import _as_tensor, _robot, get_solver
+from ikml.api import as_robot, as_tensor, resolve_method
 from ikml.collision.pack import collision_scene
-from ikml.inputs import check_seed
+from ikml.inputs import check_q_current, check_seed
 from ikml.options import option_float, option_int
 from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
 from ikml.robot import Robot
+from ikml.solvers.protocol import Solver
 from ikml.solvers.ranked import ObjectiveSolver
-from ikml.solvers.protocol import Solver, check_q_current
 
 __all__ = ["PathResult", "solve_path"]
 
@@ -99,12 +99,12 @@ def solve_path(
         **overrides: options of the method's config (``max_iters=50``).
     """
     start = time.perf_counter()
-    robot_obj, name = _robot(robot)
+    robot_obj, name = as_robot(robot)
     seed = check_seed(seed)
     max_step_rad = option_float("max_step_rad", max_step_rad, 0.0, low_open=True)
     retry_hypotheses = option_int("retry_hypotheses", retry_hypotheses, 1)
     branches = option_int("branches", branches, 0)
-    t = _as_tensor(targets, "targets", None)
+    t = as_tensor(targets, "targets")
     single = t.ndim == 2 or (t.ndim == 3 and tuple(t.shape[1:]) == (4, 4))
     paths = t[None] if single else t
     if paths.ndim not in (3, 4) or paths.shape[1] < 1:
@@ -113,18 +113,13 @@ def solve_path(
             f"paths, got {tuple(t.shape)}"
         )
     p, n_way = paths.shape[0], paths.shape[1]
-    q_start = _as_tensor(q0, "q0", None).to(torch.float64)
-    q_start = q_start[None] if q_start.ndim == 1 else q_start
-    if q_start.shape[0] != p:
-        raise ValueError(f"q0 must be (n,) or (P, n) with P = {p} paths, got {tuple(q0.shape)}")
-    if isinstance(method, str):
-        inner = get_solver(method, robot=name, **overrides)
-    elif isinstance(method, Solver):
-        if overrides:
-            raise ValueError(f"overrides {sorted(overrides)} need a method name, not a Solver")
-        inner = method
-    else:
-        raise TypeError(f"method must be a method name or a Solver, got {type(method).__name__}")
+    q_given = as_tensor(q0, "q0").to(torch.float64)
+    q_start = q_given[None] if q_given.ndim == 1 else q_given
+    if q_start.ndim != 2 or q_start.shape[0] != p:
+        raise ValueError(
+            f"q0 must be (n,) or (P, n) with P = {p} paths, got {tuple(q_given.shape)}"
+        )
+    inner = resolve_method(method, name, **overrides)
     warm = ObjectiveSolver(inner, "closest", n_hypotheses=1, joint_weights=joint_weights)
     wide = ObjectiveSolver(inner, "closest", n_hypotheses=retry_hypotheses,
                            joint_weights=joint_weights)  # fmt: skip
@@ -135,7 +130,7 @@ def solve_path(
         return IKProblem(robot_obj, paths[rows, k], tol_mm=tol_mm, rot_tol_deg=rot_tol_deg,
                          scene=scene)  # fmt: skip
 
-    check_q_current(problem_at(0, slice(None)), q_start)
+    check_q_current(robot_obj, q_start, p, q_start.device)
     best = list(_walk(problem_at, torch.arange(p), q_start, n_way, max_step_rad, warm, wide, gen))
     q, ok, err, rot, step = best
     broken = (~ok.all(dim=1)) | (step > max_step_rad).any(dim=1)

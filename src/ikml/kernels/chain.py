@@ -31,6 +31,8 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from ikml.kernels import run_chunks
+from ikml.kernels.codes import KIND_AXIS, KIND_POS, KIND_POSE
+from ikml.kernels.codes import RIGID_TO_ROUNDING as _RIGID_TO_ROUNDING
 
 __all__ = [
     "HAS_CLOCK",
@@ -50,9 +52,6 @@ __all__ = [
     "position_error_m",
     "score_rows",
 ]
-
-KIND_POS, KIND_POSE, KIND_AXIS = 0, 1, 2
-
 
 # fdlibm's kernel polynomials (|r| <= π/4, error < 2^-58) and Cody-Waite constants for π/2
 _S1, _S2, _S3 = -1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04
@@ -1046,9 +1045,6 @@ def _moves(refine, j):
     return False
 
 
-# |RᵀR - I| at or below which a rotation is one to rounding (float64 FK of a 7-joint chain
-# leaves ~1e-16)
-_RIGID_TO_ROUNDING = 1e-13
 
 
 @njit(cache=True, nogil=True)

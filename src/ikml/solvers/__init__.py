@@ -5,6 +5,8 @@
 - `search`: `IterativeSolver`, the one batched-search core (working set, ranking, restarts,
   history) that `newton`, `ccd` and `population` supply init/step to.
 - `predictor`: `PredictorSolver`, a learned predictor as a one-shot solver.
+- `ranked`: `ObjectiveSolver`, several refined hypotheses per target ranked by an objective
+  (`ikml.objectives`), and ``n_solutions`` distinct solutions.
 - `scipy_opt`: Nelder-Mead and COBYLA through scipy, one target at a time.
 
 "Candidates per target" (S in ``(B, S, n)``) has one meaning and four config names, each the

@@ -32,26 +32,43 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from ikml import kernels
-from ikml.cache import KeyedCache
+from ikml.cache import KeyedCache, LastProblem
+from ikml.kernels.codes import KIND_POS
 from ikml.lsq import columns, damped_step, norm0, residual
 from ikml.options import option_float, option_int
 from ikml.problem import DEFAULT_ROT_WEIGHT, IKProblem
 from ikml.result import Outcome
 from ikml.robot import Robot
-from ikml.scoring import KIND_CODES
-from ikml.solvers.protocol import Call
+from ikml.rows import KIND_CODES
+from ikml.solvers.protocol import Call, SeedNet
 from ikml.solvers.search import Candidates, IterativeSolver
 
 __all__ = ["LeastSquaresRefiner", "LevenbergMarquardt", "NewtonRaphson"]
 
 _BACKENDS = ("auto", "kernel", "torch")
+
+
+class _KernelPlan(NamedTuple):
+    """What a compiled call needs of a problem (`LeastSquaresRefiner._kernel_plan`), built once
+    per robot, target kind, tolerances and scene."""
+
+    code: int  # the target kind (`ikml.rows.KIND_CODES`)
+    pre: np.ndarray  # (3, 4) the chain's base transform rows
+    post: np.ndarray  # (m, 4, 4) its joint factors (`ikml.robot.Robot.kernel_chain`)
+    limits: np.ndarray  # (n, 3) [lo, hi, period]
+    axis: np.ndarray  # (3,) the flange axis of axis targets
+    joints: np.ndarray  # (k,) int64 the refined joints
+    retries: np.ndarray  # (r,) int64 seeds per restart round
+    fparams: np.ndarray  # (7,) tol_m, rot_tol_rad, rot_weight, λ₀, k, cap, eps floor
+    no_seeds: np.ndarray  # (0, 0, n) the "no seeds given" array of the working dtype
+    scene: Any  # the compiled collision scene (`ikml.collision.pack.Scene.kernel`) or None
 
 
 class _State(NamedTuple):
@@ -133,7 +150,7 @@ class LeastSquaresRefiner(IterativeSolver):
         )
         self._compiled = None
         self._plans: KeyedCache[tuple] = KeyedCache()
-        self._last: tuple = (None, ())  # (problem, plan) of the last host call
+        self._last: LastProblem[_KernelPlan | tuple] = LastProblem()
 
     # -------------------------------------------------------------- the step (subclasses)
     def damping(self) -> tuple[float, float, float | None]:
@@ -186,53 +203,36 @@ class LeastSquaresRefiner(IterativeSolver):
         `backend_for` picks it and the call is on the host, else the torch loop."""
         problem = call.problem
         plan = self._host_plan(problem) if call.host else None
-        if not plan:
+        if plan is None:
             self._joints(problem.robot)
             return super().run(call)
-        return self._run_kernel(call, plan)
+        return self._run_kernel(call, plan, None, self.name)
 
-    def run_seeded(self, call: Call, stage, key: str | None = None) -> Outcome | None:
-        """`run` from the seeds a compiled predictor stage (`ikml.solvers.predictor.SeedNet`)
-        hands on, with the prediction and ranking inside the same compiled call
-        (`ikml.kernels.newton.solve_seeded`): the result `run` would give on those seeds, bit
-        for bit, without the Python between the stages. None where that needs `run` (the torch
-        loop, float32 iterations, a history or callback). ``key``: the name of its time in the
-        outcome (default: this solver's)."""
+    def run_from_compiled(self, call: Call, seeds: SeedNet, key: str) -> Outcome | None:
+        """`run` from the candidates a compiled predictor stage (`SeedNet`) hands on, with the
+        prediction and ranking inside the same compiled call (`ikml.kernels.newton.
+        solve_seeded`): the result `run` would give on those seeds, bit for bit, without the
+        Python between the stages. None where that needs `run` (the torch loop, float32
+        iterations, a history or callback)."""
         problem = call.problem
         if self.dtype is not torch.float64 or problem.history or self.callback is not None:
             return None
         plan = self._host_plan(problem)
-        if not plan:
+        if plan is None:
             return None
-        start = time.perf_counter()
-        code, pre, post, limits, axis, joints, retries, fparams, _, scene = plan
-        deadline_s = math.inf if self.max_time_ms is None else _compiled_solve()[1](
-            self.max_time_ms)
-        b = call.batch_size
-        out = _compiled_seeded()(
-            stage.net, stage.n_use, stage.hand_on, stage.q_bounds, stage.rank_weight,
-            code, call.np_targets(), axis, pre, post, limits, joints, self.max_iters, retries,
-            fparams, call.draw(), 1 if b == 1 else kernels.threads_for(b * stage.hand_on,
-                                                                     self.threads),
-            deadline_s, self.seeds_per_round or 0, self.seed_round_iters or 0, scene,
-        )  # fmt: skip
-        rot = None if code == 0 else out["rot_rad"]  # KIND_CODES["position"]
-        return Outcome(out["q"], out["err_m"], rot, out["success"], out["iterations"],
-                       {key or self.name: time.perf_counter() - start}, None, None,
-                       None if scene is None else out["min_distance_m"])  # fmt: skip
+        return self._run_kernel(call, plan, seeds, key)
 
     # -------------------------------------------------------------- the compiled backend
-    def _host_plan(self, problem: IKProblem) -> tuple:
+    def _host_plan(self, problem: IKProblem) -> _KernelPlan | None:
         """`_kernel_plan`, kept for the last small problem (`ikml.IK`'s stand-in, the same
         object every call) without even the key lookup."""
-        if problem is self._last[0]:
-            return self._last[1]
-        plan = self._kernel_plan(problem)
-        if problem.batch_size <= 8:  # kept alive by this: only small ones (IK's stand-ins)
-            self._last = (problem, plan)
-        return plan
+        plan = self._last.get(problem)
+        if plan is None:
+            plan = self._kernel_plan(problem)
+            self._last.put(problem, plan)
+        return plan or None
 
-    def _kernel_plan(self, problem: IKProblem) -> tuple:
+    def _kernel_plan(self, problem: IKProblem) -> _KernelPlan | tuple:
         """What a kernel call for problems like ``problem`` needs (its robot, target kind,
         tolerances, tool axis), cached: a one-target solve costs microseconds, and building
         these would be a good share of that. ``()`` where the torch loop solves them."""
@@ -241,7 +241,7 @@ class LeastSquaresRefiner(IterativeSolver):
                problem.kind, id(problem.scene))  # fmt: skip
         return self._plans.get(key, self._make_plan, problem)
 
-    def _make_plan(self, problem: IKProblem) -> tuple:
+    def _make_plan(self, problem: IKProblem) -> _KernelPlan | tuple:
         if self.backend_for(problem) != "kernel":
             return ()
         if problem.scene is not None and self.dtype is not torch.float64:
@@ -254,46 +254,62 @@ class LeastSquaresRefiner(IterativeSolver):
              16 * np.finfo(np_dtype).eps],
             dtype=np.float64,
         )  # fmt: skip
-        return (
+        return _KernelPlan(
             KIND_CODES[problem.kind],
             *robot.kernel_chain(np_dtype),
             np.asarray(problem.tool_axis, dtype=np_dtype),
             np.asarray(self._joints(robot), dtype=np.int64),
             np.asarray(self.retries, dtype=np.int64),
             fparams,
-            np.empty((0, 0, robot.dof), dtype=np_dtype),  # "no seeds"
+            np.empty((0, 0, robot.dof), dtype=np_dtype),
             None if problem.scene is None or problem.scene.empty else problem.scene.kernel(),
         )
 
-    def _run_kernel(self, call: Call, plan: tuple) -> Outcome:
+    def _run_kernel(
+        self, call: Call, plan: _KernelPlan, net: SeedNet | None, key: str
+    ) -> Outcome:
+        """The one compiled call of both entry points: from the call's seeds (or random ones)
+        through `solve_batch`, or from a compiled predictor's candidates (``net``) through
+        `solve_seeded`; the outcome's time is named ``key``."""
         start = time.perf_counter()
-        problem = call.problem
         exact = self.dtype is torch.float64
-        np_dtype = np.float64 if exact else np.float32
-        record = problem.history or self.callback is not None
-        code, pre, post, limits, axis, joints, retries, fparams, no_seeds, scene = plan
+        deadline_s = math.inf
+        if self.max_time_ms is not None:
+            deadline_s = _compiled_solve()[1](self.max_time_ms)
+        b = call.batch_size
         targets = call.np_targets()
-        if not exact:
-            targets = targets.astype(np.float32)
-        seeds = None if call.seeds is None else call.np_seeds(np_dtype)
-        n_draw = self.n_seeds or 1
-        rows = call.batch_size * (n_draw if seeds is None else max(seeds.shape[1], n_draw))
-        solve_batch, deadline_after, _ = _compiled_solve()
-        deadline_s = math.inf if self.max_time_ms is None else deadline_after(self.max_time_ms)
-        out = solve_batch(
-            code, targets, axis, no_seeds if seeds is None else seeds, n_draw,
-            pre, post, limits, joints, self.max_iters, retries, fparams, call.draw(), record,
-            kernels.threads_for(rows, self.threads), deadline_s=deadline_s,
-            group=self.seeds_per_round or 0, group_iters=self.seed_round_iters or 0,
-            collisions=scene,
-        )  # fmt: skip
-        times = {self.name: time.perf_counter() - start}
+        if net is not None:
+            threads = 1 if b == 1 else kernels.threads_for(b * net.hand_on, self.threads)
+            out = _compiled_solve()[2](
+                net.net, net.n_use, net.hand_on, net.q_bounds, net.rank_weight,
+                plan.code, targets, plan.axis, plan.pre, plan.post, plan.limits, plan.joints,
+                self.max_iters, plan.retries, plan.fparams, call.draw(), threads, deadline_s,
+                self.seeds_per_round or 0, self.seed_round_iters or 0, plan.scene,
+            )  # fmt: skip
+            record = False
+        else:
+            np_dtype = np.float64 if exact else np.float32
+            record = call.problem.history or self.callback is not None
+            if not exact:
+                targets = targets.astype(np.float32)
+            seeds = None if call.seeds is None else call.np_seeds(np_dtype)
+            n_draw = self.n_seeds or 1
+            rows = b * (n_draw if seeds is None else max(seeds.shape[1], n_draw))
+            out = _compiled_solve()[0](
+                plan.code, targets, plan.axis, plan.no_seeds if seeds is None else seeds,
+                n_draw, plan.pre, plan.post, plan.limits, plan.joints, self.max_iters,
+                plan.retries, plan.fparams, call.draw(), record,
+                kernels.threads_for(rows, self.threads), deadline_s=deadline_s,
+                group=self.seeds_per_round or 0, group_iters=self.seed_round_iters or 0,
+                collisions=plan.scene,
+            )  # fmt: skip
+        times = {key: time.perf_counter() - start}
         history = out["history"] if record else None
         if exact:
             # the kernel's errors are the float64 FK of this very q, and its success flag is
             # converged AND within the limits: nothing to recompute
-            rot = None if code == 0 else out["rot_rad"]  # KIND_CODES["position"]
-            dist = None if scene is None else out["min_distance_m"]
+            rot = None if plan.code == KIND_POS else out["rot_rad"]
+            dist = None if plan.scene is None else out["min_distance_m"]
             res = Outcome(out["q"], out["err_m"], rot, out["success"], out["iterations"], times,
                           None, history, dist)  # fmt: skip
         else:  # float32 iterations: scored in float64 like every other result
@@ -370,11 +386,6 @@ def _compiled_solve():
 
         _SOLVE_BATCH = solve_batch, deadline_after, solve_seeded
     return _SOLVE_BATCH
-
-
-def _compiled_seeded():
-    """`ikml.kernels.newton.solve_seeded`, imported on first use (numba loads then)."""
-    return _compiled_solve()[2]
 
 
 class NewtonRaphson(LeastSquaresRefiner):

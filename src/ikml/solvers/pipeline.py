@@ -8,7 +8,6 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from ikml.problem import DEFAULT_ROT_WEIGHT
 from ikml.result import Outcome
 from ikml.solvers.protocol import Call, Solver, SolverBase, as_method
 
@@ -53,12 +52,13 @@ class Pipeline(SolverBase):
         self.stages = [as_method(stage) for stage in stages]
         self.name = name
         self._keys = [f"{i}:{stage.name}" for i, stage in enumerate(self.stages)]
-        # a predictor and the refiner it seeds, as one compiled call where both can
-        # (`PredictorSolver.kernel_seeds`, `LeastSquaresRefiner.run_seeded`)
+        # a predictor and the refiner it seeds, as one compiled call where both can (the
+        # hooks `SolverBase.compiled_seeds` and `run_from_compiled`, overridden by
+        # `PredictorSolver` and `LeastSquaresRefiner`)
         self._fused = (
             len(self.stages) == 2
-            and callable(getattr(self.stages[0], "kernel_seeds", None))
-            and callable(getattr(self.stages[1], "run_seeded", None))
+            and type(self.stages[0]).compiled_seeds is not SolverBase.compiled_seeds
+            and type(self.stages[1]).run_from_compiled is not SolverBase.run_from_compiled
         )
         self._fused_key = "+".join(self._keys)
         # a stage's result needs scoring only where the merge after it compares it: not when
@@ -79,8 +79,9 @@ class Pipeline(SolverBase):
         if self._fused:
             # one compiled call where both stages can: the result of the loop below, without
             # the Python between the stages (most of a one-target hybrid's time)
-            seeds = self.stages[0].kernel_seeds(call)
-            out = None if seeds is None else self.stages[1].run_seeded(call, seeds, self._fused_key)
+            seeds = self.stages[0].compiled_seeds(call)
+            out = None if seeds is None else self.stages[1].run_from_compiled(
+                call, seeds, self._fused_key)  # fmt: skip
             if out is not None:
                 return out
         pending = call.seeds  # given seeds, until a stage that uses seeds has taken them
@@ -114,7 +115,7 @@ class Pipeline(SolverBase):
                 histories.append(out.history_m)
             # a stage that starts from the best so far and keeps its best seed holds the merge
             merged = best is None or (i > 0 and self._merges[i])
-            best = out if merged else _better(call, best, out, _rot_weight(stage))
+            best = out if merged else _better(call, best, out, stage.rot_weight)
             # its ranked candidates when this stage's result is the best so far (they hold it)
             handoff = (
                 out.candidates if out.candidates is not None and best is out else best.q[:, None]
@@ -130,10 +131,6 @@ class Pipeline(SolverBase):
 
 
 _F64 = {True: np.float64, False: torch.float64}
-
-
-def _rot_weight(stage) -> float:
-    return getattr(stage, "rot_weight", DEFAULT_ROT_WEIGHT)
 
 
 def _device(call: Call) -> torch.device:

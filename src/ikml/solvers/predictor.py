@@ -5,32 +5,25 @@ from __future__ import annotations
 import os
 import time
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from ikml import kernels
+from ikml.cache import LastProblem
 from ikml.inputs import check_kind
 from ikml.models.base import Predictor, check_robot, input_kind, load_predictor
 from ikml.options import option_float, option_int
 from ikml.problem import DEFAULT_ROT_WEIGHT, IKProblem
 from ikml.result import Outcome
-from ikml.scoring import KIND_CODES
-from ikml.solvers.protocol import Call, SolverBase
+from ikml.rows import KIND_CODES, position_of_rows
+from ikml.solvers.protocol import Call, SeedNet, SolverBase
 
 __all__ = ["PredictorSolver", "SeedNet"]
 
 
-class SeedNet(NamedTuple):
-    """A predictor stage in compiled form (`PredictorSolver.kernel_seeds`)."""
-
-    net: Any  # `ikml.kernels.mlp.MLP`, M heads of n joints, reading the targets' host rows
-    n_use: int  # the first n_use heads are the candidates (ranked when > 1)
-    hand_on: int  # the best hand_on of them seed the next stage
-    q_bounds: np.ndarray  # (2, n) [lo, hi] [rad] the candidates' clamp
-    rank_weight: float  # metres per radian of the ranking score
 
 # target kinds a predictor of each input kind can predict (position ones use the position of any)
 _KINDS_OF_INPUT = {"position": ("position", "pose", "axis"), "pose": ("pose",)}
@@ -101,9 +94,9 @@ class PredictorSolver(SolverBase):
         self._stamp: tuple | None = None
         self._check_key: tuple | None = None
         self._check_value: tuple = ()
-        self._check_problem: IKProblem | None = None
+        self._check_last: LastProblem[tuple] = LastProblem()
         self._q_bounds: tuple = (None, None)
-        self._seed_last: tuple = (None, None, None)
+        self._seeds_last: LastProblem[SeedNet] = LastProblem()
         self.name = str(name)
 
     @property
@@ -130,10 +123,8 @@ class PredictorSolver(SolverBase):
             rows = call.np_targets()
             if inputs == "pose":
                 x = rows.reshape(-1, 3, 4)  # the pose rows [R | p]
-            elif problem.kind == "position":
-                x = rows
             else:
-                x = np.ascontiguousarray(rows[:, _POSITION_COLUMNS[problem.kind]])
+                x = position_of_rows(rows, problem.kind)
             q = np.minimum(host(x), hi)  # a new array: never the predictor's own
             np.maximum(q, lo, out=q)
         else:
@@ -177,10 +168,10 @@ class PredictorSolver(SolverBase):
             return Outcome(q, None, None, None, iterations, times, candidates)
         return call.outcome(q, iterations, times, candidates=candidates)
 
-    def kernel_seeds(self, call: Call) -> SeedNet | None:
-        """What a refiner needs to run this stage inside its own compiled call
-        (`ikml.solvers.newton.LeastSquaresRefiner.run_seeded`): the predictor's compiled net and
-        the candidate rule, or None where `run` must (a tensor or seeded call, jitter, a
+    def compiled_seeds(self, call: Call) -> SeedNet | None:
+        """What a refiner needs to run this stage inside its own compiled call (the hook
+        `LeastSquaresRefiner.run_from_compiled`): the predictor's compiled net and the
+        candidate rule, or None where `run` must (a tensor or seeded call, jitter, a
         predictor without a compiled net). Raises what `run` raises for a predictor that does
         not fit the problem. Up to 64 targets the result is `run`'s bit for bit; above, `run`
         predicts on torch, whose float32 sums round differently (seeds equal to ~1e-6 rad)."""
@@ -188,9 +179,9 @@ class PredictorSolver(SolverBase):
             return None
         problem = call.problem
         predictor, inputs, host, lo, hi = self._checked(problem)
-        last = self._seed_last  # (predictor, problem, SeedNet) of the last small call
-        if last[1] is problem and last[0] is predictor:
-            return last[2]
+        last = self._seeds_last.get(problem, predictor)
+        if last is not None:
+            return last
         own = self.n_samples > 1 and self.jitter_rad == 0.0
         if host is None or not (own or self.n_samples == 1):
             return None
@@ -204,32 +195,32 @@ class PredictorSolver(SolverBase):
         if bounds[0] is not lo:  # the robot's cached bounds: stacked once per robot
             bounds = self._q_bounds = (lo, np.stack([lo, hi]))
         seeds = SeedNet(net, self.n_samples, self.hand_on, bounds[1], self.rot_weight)
-        if problem.batch_size <= 8:  # kept alive by this: only small ones (IK's stand-ins)
-            self._seed_last = (predictor, problem, seeds)
+        self._seeds_last.put(problem, seeds, predictor)
         return seeds
 
     def _checked(self, problem: IKProblem):
         """(predictor, its input kind, its host prediction or None), the predictor checked
         against the problem's robot and target kind; the check is kept until either changes."""
         predictor = self.predictor
-        value = self._check_value
-        if value and value[0] is predictor and self._check_problem is problem:
+        value = self._check_last.get(problem, predictor)
+        if value is not None:
             return value  # the same problem as the last call (`ikml.IK`'s stand-in)
+        value = self._check_value
         key = (id(predictor), id(problem.robot), problem.robot.hash, problem.kind)
         if self._check_key == key:
+            self._check_last.put(problem, value, predictor)
             return value
         meta: dict[str, Any] = getattr(predictor, "meta", None) or {}
         if "robot_hash" in meta:
             check_robot(meta, problem.robot, f"of solver {self.name!r}")
         inputs = input_kind(predictor)
-        check_kind(problem, _KINDS_OF_INPUT[inputs], f"{self.name} (a {inputs} predictor)")
+        check_kind(problem.kind, _KINDS_OF_INPUT[inputs], f"{self.name} (a {inputs} predictor)")
         own = self.n_samples > 1 and self.jitter_rad == 0.0
         lo, hi = problem.robot.limit_bounds(np.float64)
         fast = self._host_predict(predictor, self.n_samples if own else None)
         value = predictor, inputs, fast, lo, hi
         self._check_key, self._check_value = key, value
-        # kept alive by this: only small problems (a big batch's targets would stay in memory)
-        self._check_problem = problem if problem.batch_size <= 8 else None
+        self._check_last.put(problem, value, predictor)
         return value
 
     @staticmethod
@@ -299,9 +290,6 @@ class PredictorSolver(SolverBase):
         if isinstance(cands, np.ndarray):
             return cands[np.arange(cands.shape[0])[:, None], order]
         return cands.gather(1, order[..., None].expand(-1, -1, cands.shape[2]))
-
-
-_POSITION_COLUMNS = {"pose": [3, 7, 11], "axis": [0, 1, 2]}  # of the host rows of each kind
 
 
 def _keep_solving_seeds(call: Call, q, seeds):

@@ -20,23 +20,24 @@ its outcome in that form; `Outcome.host` and `Outcome.torch` convert where forms
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.inputs import check_generator, check_seeds
-from ikml.problem import IKProblem
+from ikml.inputs import check_generator, check_q_current, check_seeds
+from ikml.problem import DEFAULT_ROT_WEIGHT, IKProblem
 from ikml.result import IKResult, Outcome
-from ikml.scoring import host_targets, score_host, tensor_targets
+from ikml.rows import host_targets, tensor_targets
+from ikml.scoring import score_host
 
 __all__ = [
     "Call",
+    "SeedNet",
     "Solver",
     "SolverBase",
     "as_method",
-    "check_q_current",
     "draw_seed",
     "to_result",
 ]
@@ -67,6 +68,17 @@ def draw_seed(generator: torch.Generator | None) -> int:
     """One 63-bit integer from the generator (torch's default one when None): a compiled
     solver's random seed, so the same generator state gives the same random start points."""
     return int(torch.randint(0, 2**63 - 1, (1,), generator=generator, dtype=torch.int64))
+
+
+class SeedNet(NamedTuple):
+    """A predictor stage in compiled form (`SolverBase.compiled_seeds`): what a refiner needs to
+    run the prediction and the ranking of its candidates inside its own compiled call."""
+
+    net: Any  # `ikml.kernels.mlp.MLP`, M heads of n joints, reading the targets' host rows
+    n_use: int  # the first n_use heads are the candidates (ranked when > 1)
+    hand_on: int  # the best hand_on of them seed the next stage
+    q_bounds: np.ndarray  # (2, n) [lo, hi] [rad] the candidates' clamp
+    rank_weight: float  # metres per radian of the ranking score
 
 
 _MASK63 = (1 << 63) - 1
@@ -172,8 +184,8 @@ class Call:
     def draw(self) -> int:
         """The next 63-bit integer of this call's random stream (a compiled solver's seed): from
         its generator (advancing it, as every solve does), or for an integer seed a Weyl
-        sequence from it (a torch generator per call costs ~4 µs, as much as a one-target
-        solve; the kernels mix every value through splitmix64 per target, so consecutive
+        sequence from it (a torch generator per call costs as much as a one-target solve;
+        the kernels mix every value through splitmix64 per target, so consecutive
         seeds give unrelated start points)."""
         stream = self._stream
         state = stream[1]
@@ -222,7 +234,9 @@ class Call:
         if isinstance(q, np.ndarray):
             t = self.np_targets()
             rep = np.repeat(t, k, axis=0) if k > 1 else t
-            err, rot, _ = score_host(self.problem, q.reshape(b * k, n), rep)
+            p = self.problem
+            err, rot, _ = score_host(p.robot, p.kind, q.reshape(b * k, n), rep, p.tool_axis,
+                                     p.tol_m, p.rot_tol_rad)  # fmt: skip
         else:
             problem = self.torch_problem()
             t = problem.targets.to(q.dtype)
@@ -264,7 +278,11 @@ class Call:
         """err_m (B,), rot_rad (B,) or None, success (B,) of q (B, n), in float64, in q's form:
         success = converged and within the limits (judged in float64)."""
         if isinstance(q, np.ndarray):
-            return score_host(self.problem, q, self.np_targets())
+            p = self.problem
+            err, rot, ok = score_host(p.robot, p.kind, q, self.np_targets(), p.tool_axis,
+                                      p.tol_m, p.rot_tol_rad)  # fmt: skip
+            free = p.collision_free(q)
+            return err, rot, ok if free is None else ok & free
         problem = self.torch_problem()
         q64 = q.detach()
         q64 = q64 if q64.dtype == torch.float64 else q64.to(torch.float64)
@@ -286,18 +304,38 @@ class SolverBase:
 
     A subclass defines ``name`` and ``run(call) -> Outcome`` and may set ``uses_seeds`` (it
     starts from given seeds), ``keeps_seeds`` (its result is never worse than its best seed: a
-    `Pipeline` then needs no merge before it), ``one_shot`` (it reports zero iterations) and
-    ``rot_weight`` (the metres per radian its rankings use, `IKProblem.score`).
+    `Pipeline` then needs no merge before it), ``one_shot`` (it reports zero iterations),
+    ``rot_weight`` (the metres per radian its rankings use, `IKProblem.score`) and
+    ``ranks_by_q_current`` (it reads the call's ``q_current`` itself, as an objective's
+    reference; every other solver takes q_current as its first seed, a warm start).
+
+    Two hooks fuse a two-stage `Pipeline` (a predictor and the refiner it seeds) into one
+    compiled call: the first stage's `compiled_seeds` and the second's `run_from_compiled`.
+    Both default to None ("not here"), and the pipeline then runs its stages one by one.
     """
 
     name: str = "solver"
     uses_seeds = True
     keeps_seeds = False
     one_shot = False  # every outcome reports zero iterations (a predictor)
+    rot_weight: float = DEFAULT_ROT_WEIGHT
+    ranks_by_q_current = False
 
     def run(self, call: Call) -> Outcome:
         """The method: one solve of the call's targets (see the module doc for the forms)."""
         raise NotImplementedError
+
+    def compiled_seeds(self, call: Call) -> SeedNet | None:
+        """This stage as a compiled predictor for the next stage's `run_from_compiled`, or None
+        where `run` must answer the call (the default)."""
+        return None
+
+    def run_from_compiled(self, call: Call, seeds: SeedNet, key: str) -> Outcome | None:
+        """`run` from the candidates a compiled predictor stage proposes (``seeds``), the
+        prediction and ranking inside this stage's own compiled call; the outcome's time is
+        named ``key``. None where that cannot be done here (the default): then the stages run
+        one by one."""
+        return None
 
     def solve(
         self,
@@ -312,21 +350,38 @@ class SolverBase:
     ) -> IKResult:
         """Solve every target of ``problem`` from seeds (B, S, n) or (B, n) [rad] or the
         method's own start points; returns the best q (B, n) per target. ``q_current``
-        (B, n) [rad] is the arm's current configuration, for objectives that measure against
-        it (`ikml.solvers.ranked`). ``world``, ``self_collision``, ``collision_margin_m``:
-        the collision scene, as in `ikml.solve` (or give the problem its ``scene``)."""
+        (B, n) [rad] is the arm's current configuration: the first seed (a warm start), and
+        what an objective such as ``closest`` measures against (`ikml.solvers.ranked`).
+        ``world``, ``self_collision``, ``collision_margin_m``: the collision scene, as in
+        `ikml.solve` (or give the problem its ``scene``)."""
         if world is not None or self_collision:
             from ikml.collision.pack import collision_scene
 
             scene = collision_scene(problem.robot, problem.robot, world, self_collision,
                                     collision_margin_m)  # fmt: skip
             problem = replace(problem, scene=scene)
-        check_generator(problem, generator)
-        seeds = check_seeds(problem, seeds)
+        dev, b = problem.targets.device, problem.batch_size
+        check_generator(dev, generator)
+        seeds = check_seeds(problem.robot, seeds, b, dev)
         call = Call.of_tensors(problem, seeds, generator)
         if q_current is not None:
-            call.q_current = check_q_current(problem, q_current)
+            self.take_q_current(call, check_q_current(problem.robot, q_current, b, dev))
         return to_result(problem, self.run(call))
+
+    def take_q_current(self, call: Call, q_current: np.ndarray | Tensor) -> None:
+        """Give the call its checked q_current (B, n) [rad]: the reference of a solver that
+        `ranks_by_q_current`, else the first seed (before any given ones)."""
+        call.q_current = q_current
+        if self.ranks_by_q_current:
+            return
+        first = q_current[:, None]
+        given = call.seeds
+        if given is None:
+            call.seeds = first
+        elif isinstance(given, np.ndarray) or isinstance(first, np.ndarray):
+            call.seeds = np.concatenate([np.asarray(first), np.asarray(given)], axis=1)
+        else:
+            call.seeds = torch.cat([first.to(given), given], dim=1)
 
 
 class _Foreign(SolverBase):
@@ -359,17 +414,6 @@ def as_method(solver: Solver) -> SolverBase:
     if not isinstance(solver, Solver):
         raise TypeError(f"{type(solver).__name__} is not a Solver (it needs name and solve)")
     return _Foreign(solver)
-
-
-def check_q_current(problem: IKProblem, q: Tensor, batch_size: int | None = None) -> Tensor:
-    """q_current (B, n) [rad] validated like seeds (finite, within 1e-6 rad of the limits,
-    then clamped), float64."""
-    if isinstance(q, Tensor) and q.ndim != 2:
-        raise ValueError(f"q_current must be (B, {problem.robot.dof}), got {tuple(q.shape)}")
-    try:
-        return check_seeds(problem, q, batch_size=batch_size)[:, 0]
-    except ValueError as exc:
-        raise ValueError(str(exc).replace("seeds", "q_current")) from None
 
 
 def to_result(problem: IKProblem, out: Outcome) -> IKResult:

@@ -60,6 +60,7 @@ class ObjectiveSolver(SolverBase):
     """
 
     keeps_seeds = False
+    ranks_by_q_current = True  # q_current is the reference of closest, and the first start
 
     def __init__(
         self,

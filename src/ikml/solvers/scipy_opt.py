@@ -109,7 +109,7 @@ class ScipyMinimizer(SolverBase):
         """Minimise from the call's seeds (B, S, n) or ``n_starts`` uniform random starts per
         target, on numpy arrays (the objective is one compiled FK per evaluation)."""
         problem = call.problem
-        check_kind(problem, ("position",), self.name)
+        check_kind(problem.kind, ("position",), self.name)
         kernels.require(self.name)
         robot, b = problem.robot, call.batch_size
         watch = Stopwatch(problem.targets.device)

@@ -191,7 +191,7 @@ class IterativeSolver(SolverBase):
         """Search from the call's seeds (B, S, n), or from `start` points; restart the unsolved.
         The torch loop, in tensors (a host call's arrays become CPU tensors, zero-copy)."""
         problem = call.torch_problem()
-        check_kind(problem, self.kinds, self.name)
+        check_kind(problem.kind, self.kinds, self.name)
         seeds = call.torch_seeds(self.dtype)
         gen = call.torch_generator()
         rows = problem.batch_size * (seeds.shape[1] if seeds is not None else self.n_seeds or 1)
