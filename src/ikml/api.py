@@ -41,7 +41,7 @@ from ikml.inputs import (
     prepare_targets,
 )
 from ikml.models.base import RobotMismatchError
-from ikml.options import option_float
+from ikml.options import option_float, plain_option
 from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
 from ikml.registry import available_methods, available_robots, check_name, conf_dir, method_group
 from ikml.result import IKResult
@@ -94,6 +94,7 @@ def get_solver(method: str = "lm", robot: str = "iiwa7", **overrides: Any) -> So
     # what the config resolves against is part of the key: the artefact root and the cwd
     # (checkpoint paths), the config folder
     where = (os.environ.get("IKML_ROOT"), os.environ.get("IKML_CONF"), os.getcwd())
+    overrides = {k: plain_option(k, v) for k, v in overrides.items()}
     try:
         key = (method, robot, _frozen(overrides), where)
     except TypeError:  # an unhashable override value: build without caching

@@ -59,6 +59,8 @@ def prepare_targets(t: Tensor | np.ndarray) -> Tensor | np.ndarray:
             raise TypeError(f"targets must be a torch.Tensor, got {type(t).__name__}")
         if not t.is_floating_point():
             raise ValueError(f"targets must be a float tensor, got dtype {t.dtype}")
+        if t.device.type == "meta":
+            raise ValueError("targets is on the meta device, which holds no values")
     if not (t.ndim == 2 and t.shape[1] in (3, 6)) and not (t.ndim == 3 and t.shape[1:] == (4, 4)):
         raise ValueError(
             "targets must be (B, 3) positions [m], (B, 4, 4) poses or (B, 6) positions + "
@@ -323,6 +325,8 @@ def as_real_array(x: Any, name: str) -> np.ndarray | Tensor:
             x.is_floating_point() or x.dtype in _TORCH_INTS
         ):
             raise ValueError(f"{name} must be real numbers, got dtype {x.dtype}")
+        if x.device.type == "meta":
+            raise ValueError(f"{name} is on the meta device, which holds no values")
         return x
     if not isinstance(x, np.ndarray | list | tuple):
         raise TypeError(

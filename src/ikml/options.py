@@ -7,19 +7,39 @@ import math
 import numbers
 from typing import Any
 
+import numpy as np
 import torch
 
-__all__ = ["option_float", "option_int", "parse_dtype"]
+__all__ = ["option_float", "option_int", "parse_dtype", "plain_option"]
+
+
+def plain_option(name: str, value: Any) -> Any:
+    """An option value from Python or numpy as plain Python: numpy scalars (``np.int64(50)``,
+    ``np.float32(0.5)``, ``np.bool_``) become int, float, bool; lists, tuples and mappings are
+    converted inside; a NaN or infinite number is refused by a ValueError naming the option
+    (configs cannot hold numpy types, and no option means anything by NaN)."""
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if isinstance(value, list | tuple):
+        return type(value)(plain_option(f"{name}[{i}]", v) for i, v in enumerate(value))
+    if isinstance(value, dict):
+        return {k: plain_option(f"{name}.{k}", v) for k, v in value.items()}
+    return value
 
 
 def option_int(name: str, value: Any, low: int | None = None, high: int | None = None) -> int:
     """An option that must be an integer in [low, high]; ValueError naming it.
 
-    Integral floats (``30.0``, as sweeps produce) pass; ``0.5``, bools, strings and NaN do not."""
+    Integral floats (``30.0``, as sweeps produce) and numpy scalars pass; ``0.5``, bools,
+    strings, NaN and infinities do not."""
     ok = isinstance(value, numbers.Integral) or (
-        isinstance(value, float) and math.isfinite(value) and value.is_integer()
+        isinstance(value, numbers.Real)
+        and math.isfinite(float(value))
+        and float(value).is_integer()
     )
-    ok = ok and not isinstance(value, bool)
+    ok = ok and not isinstance(value, bool | np.bool_)
     if ok and ((low is not None and value < low) or (high is not None and value > high)):
         ok = False
     if not ok:

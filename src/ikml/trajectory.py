@@ -28,8 +28,12 @@ from ikml.inputs import check_q_current, check_seed
 from ikml.options import option_float, option_int
 from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
 from ikml.robot import Robot
-from ikml.solvers.protocol import Solver
-from ikml.solvers.ranked import ObjectiveSolver
+from ikml.solvers.protocol import Solver, as_method
+from ikml.solvers.ranked import MAX_HYPOTHESES, ObjectiveSolver
+
+# the bounds of the count options (each costs time in proportion, past these for nothing)
+MAX_BRANCHES = 64
+MAX_WAYPOINTS = 1_000_000
 
 __all__ = ["PathResult", "solve_path"]
 
@@ -102,8 +106,8 @@ def solve_path(
     robot_obj, name = as_robot(robot)
     seed = check_seed(seed)
     max_step_rad = option_float("max_step_rad", max_step_rad, 0.0, low_open=True)
-    retry_hypotheses = option_int("retry_hypotheses", retry_hypotheses, 1)
-    branches = option_int("branches", branches, 0)
+    retry_hypotheses = option_int("retry_hypotheses", retry_hypotheses, 1, MAX_HYPOTHESES)
+    branches = option_int("branches", branches, 0, MAX_BRANCHES)
     t = as_tensor(targets, "targets")
     single = t.ndim == 2 or (t.ndim == 3 and tuple(t.shape[1:]) == (4, 4))
     paths = t[None] if single else t
@@ -113,13 +117,24 @@ def solve_path(
             f"paths, got {tuple(t.shape)}"
         )
     p, n_way = paths.shape[0], paths.shape[1]
+    if n_way > MAX_WAYPOINTS:
+        raise ValueError(
+            f"a path has at most {MAX_WAYPOINTS} waypoints (solve longer ones in pieces, each "
+            f"from the last one's joints), got {n_way}"
+        )
     q_given = as_tensor(q0, "q0").to(torch.float64)
     q_start = q_given[None] if q_given.ndim == 1 else q_given
     if q_start.ndim != 2 or q_start.shape[0] != p:
         raise ValueError(
             f"q0 must be (n,) or (P, n) with P = {p} paths, got {tuple(q_given.shape)}"
         )
-    inner = resolve_method(method, name, **overrides)
+    inner = as_method(resolve_method(method, name, **overrides))
+    if not inner.tracks_seeds:
+        raise ValueError(
+            f"solve_path needs a method that lands near its seed (a Newton refiner such as lm, "
+            f"or a hybrid ending in one): {inner.name!r} does not keep the branch of the "
+            "previous waypoint's joints, so its paths would flip"
+        )
     warm = ObjectiveSolver(inner, "closest", n_hypotheses=1, joint_weights=joint_weights)
     wide = ObjectiveSolver(inner, "closest", n_hypotheses=retry_hypotheses,
                            joint_weights=joint_weights)  # fmt: skip

@@ -87,6 +87,8 @@ class CCD(IterativeSolver):
         callback: ``callback(iteration, best_err_mm (B,))`` per sweep (after the solve).
     """
 
+    tracks_seeds = False  # each sweep turns every joint to its own optimum: no branch is kept
+
     kinds = ("position",)
 
     def __init__(

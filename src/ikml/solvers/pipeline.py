@@ -51,6 +51,7 @@ class Pipeline(SolverBase):
                 raise TypeError(f"stage {i} ({type(stage).__name__}) is not a Solver")
         self.stages = [as_method(stage) for stage in stages]
         self.name = name
+        self.tracks_seeds = self.stages[-1].tracks_seeds and self.stages[-1].uses_seeds
         self._keys = [f"{i}:{stage.name}" for i, stage in enumerate(self.stages)]
         # a predictor and the refiner it seeds, as one compiled call where both can (the
         # hooks `SolverBase.compiled_seeds` and `run_from_compiled`, overridden by

@@ -70,6 +70,7 @@ class PredictorSolver(SolverBase):
     """
 
     uses_seeds = False
+    tracks_seeds = False  # a prediction ignores where the arm is
     #: a one-shot stage: zero iterations (a `Pipeline` adds nothing for it)
     one_shot = True
 

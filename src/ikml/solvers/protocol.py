@@ -100,7 +100,7 @@ class Call:
             such as ``closest`` measures against (`ikml.solvers.ranked`).
     """
 
-    __slots__ = ("_np", "_seed", "_stream", "_torch", "batch_size", "host", "problem",
+    __slots__ = ("_np", "_seed", "_stream", "_torch", "batch_size", "host", "offset", "problem",
                  "q_current", "scored", "seeds")  # fmt: skip
 
     def __init__(
@@ -130,6 +130,7 @@ class Call:
         self.scored = scored
         self._torch = torch_problem
         self.q_current = None
+        self.offset = 0  # the caller's row of this call's first target (`subset`)
 
     @classmethod
     def of_tensors(
@@ -151,6 +152,7 @@ class Call:
         call = Call(self.problem, self.host, self.batch_size, self._np, seeds, None, self._seed,
                     scored, self._torch, self._stream)  # fmt: skip
         call.q_current = self.q_current
+        call.offset = self.offset
         return call
 
     def repeated(self, k: int, seeds: np.ndarray | Tensor | None) -> Call:
@@ -164,6 +166,22 @@ class Call:
         rep = p.with_targets(p.targets.repeat_interleave(k, dim=0))
         return Call(rep, False, self.batch_size * k, None, seeds, None, self._seed, True, rep,
                     self._stream)  # fmt: skip
+
+    def subset(self, start: int, stop: int) -> Call:
+        """Targets ``start:stop`` of this call, with their seeds and q_current, on the same
+        random stream: one chunk of a big call."""
+        seeds = None if self.seeds is None else self.seeds[start:stop]
+        if self.host:
+            call = Call(self.problem, True, stop - start, self.np_targets()[start:stop], seeds,
+                        None, self._seed, self.scored, None, self._stream)  # fmt: skip
+        else:
+            p = self.torch_problem()
+            sub = p.with_targets(p.targets[start:stop])
+            call = Call(sub, False, stop - start, None, seeds, None, self._seed, self.scored,
+                        sub, self._stream)  # fmt: skip
+        call.q_current = None if self.q_current is None else self.q_current[start:stop]
+        call.offset = self.offset + start
+        return call
 
     # ------------------------------------------------------------------ host form
     def np_targets(self) -> np.ndarray:
@@ -307,7 +325,10 @@ class SolverBase:
     `Pipeline` then needs no merge before it), ``one_shot`` (it reports zero iterations),
     ``rot_weight`` (the metres per radian its rankings use, `IKProblem.score`) and
     ``ranks_by_q_current`` (it reads the call's ``q_current`` itself, as an objective's
-    reference; every other solver takes q_current as its first seed, a warm start).
+    reference; every other solver takes q_current as its first seed, a warm start) and
+    ``tracks_seeds`` (a local method: from a seed near a solution it lands near that seed, on
+    its branch, so `ikml.solve_path` can follow a path with it; CCD, which turns each joint to
+    its own optimum, and the population methods do not).
 
     Two hooks fuse a two-stage `Pipeline` (a predictor and the refiner it seeds) into one
     compiled call: the first stage's `compiled_seeds` and the second's `run_from_compiled`.
@@ -320,6 +341,7 @@ class SolverBase:
     one_shot = False  # every outcome reports zero iterations (a predictor)
     rot_weight: float = DEFAULT_ROT_WEIGHT
     ranks_by_q_current = False
+    tracks_seeds = True
 
     def run(self, call: Call) -> Outcome:
         """The method: one solve of the call's targets (see the module doc for the forms)."""

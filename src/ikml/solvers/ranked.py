@@ -28,9 +28,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.objectives import OBJECTIVES, objective_values
+from ikml.objectives import Objective, get_objective
 from ikml.options import option_float, option_int
-from ikml.problem import DEFAULT_ROT_WEIGHT
 from ikml.result import Outcome
 from ikml.solvers.protocol import Call, Solver, SolverBase, as_method
 from ikml.solvers.search import uniform_seeds
@@ -38,6 +37,15 @@ from ikml.solvers.search import uniform_seeds
 __all__ = ["ObjectiveSolver", "with_objective"]
 
 _ALPHAS = np.array([0.3, 0.6, 0.9])  # how far along the chord to the reference the pulls start
+# the bounds of the count options: each costs time and memory in proportion (n_solutions
+# about its square: every kept solution is compared with every later one), and past these no
+# caller gains anything but a stalled process
+MAX_HYPOTHESES = 4096
+MAX_SOLUTIONS = 1024
+MAX_PULL_ROUNDS = 64
+# rows (targets x hypotheses) solved at a time: a big batch runs in chunks of targets, so its
+# memory is that of one chunk's hypotheses plus the answers, as the plain solve's is
+CHUNK_ROWS = 1 << 16
 
 
 class ObjectiveSolver(SolverBase):
@@ -45,12 +53,15 @@ class ObjectiveSolver(SolverBase):
 
     Args:
         inner: the solver that refines each start point (``lm``, ``nr``, a hybrid).
-        objective: ``"speed"``, ``"closest"`` (needs the call's ``q_current``), ``"posture"``
-            (needs ``q_ref``) or ``"manipulability"`` (`ikml.objectives`).
-        n_hypotheses: start points per target (S), q_current and given seeds included.
+        objective: a registered objective's name (``"speed"``, ``"closest"``: needs the call's
+            ``q_current``, ``"posture"``: needs ``q_ref``, ``"manipulability"``) or an
+            `ikml.objectives.Objective`.
+        n_hypotheses: start points per target (S), q_current and given seeds included (at
+            most `MAX_HYPOTHESES`).
         joint_weights: (n,) weights of the joint distances of ``closest`` and ``posture``.
         q_ref: (n,) or (B, n) [rad] the reference posture of ``posture``.
-        n_solutions: return up to this many distinct solutions per target as ``candidates``.
+        n_solutions: return up to this many distinct solutions per target as ``candidates``
+            (at most `MAX_SOLUTIONS`).
         min_distance_rad: solutions closer than this (max over joints) count as one.
         spread_rad: the standard deviation [rad] of the fresh start points around the reference
             (``closest``, ``posture``).
@@ -65,7 +76,7 @@ class ObjectiveSolver(SolverBase):
     def __init__(
         self,
         inner: Solver,
-        objective: str = "closest",
+        objective: str | Objective = "closest",
         n_hypotheses: int = 8,
         joint_weights: Sequence[float] | None = None,
         q_ref: Sequence[float] | Tensor | np.ndarray | None = None,
@@ -75,29 +86,40 @@ class ObjectiveSolver(SolverBase):
         pull_rounds: int = 6,
         name: str | None = None,
     ) -> None:
-        if objective not in OBJECTIVES:
-            raise ValueError(f"objective must be one of {list(OBJECTIVES)}, got {objective!r}")
+        self._objective = get_objective(objective)
         self.inner = as_method(inner)
-        self.objective = objective
-        self.n_hypotheses = option_int("n_hypotheses", n_hypotheses, 1)
-        self.n_solutions = (
-            None if n_solutions is None else option_int("n_solutions", n_solutions, 1)
-        )
+        self.objective = self._objective.name
+        self.n_hypotheses = option_int("n_hypotheses", n_hypotheses, 1, MAX_HYPOTHESES)
+        self.n_solutions = None
+        if n_solutions is not None:
+            self.n_solutions = option_int("n_solutions", n_solutions, 1, MAX_SOLUTIONS)
         self.min_distance_rad = option_float("min_distance_rad", min_distance_rad, 0.0)
         self.spread_rad = option_float("spread_rad", spread_rad, 0.0)
-        self.pull_rounds = option_int("pull_rounds", pull_rounds, 0)
+        self.pull_rounds = option_int("pull_rounds", pull_rounds, 0, MAX_PULL_ROUNDS)
         self.joint_weights = (
             None if joint_weights is None else _vector(joint_weights, "joint_weights")
         )
         if self.joint_weights is not None and (self.joint_weights < 0).any():
             raise ValueError(f"joint_weights must be >= 0, got {self.joint_weights.tolist()}")
         self.q_ref = None if q_ref is None else _vector(q_ref, "q_ref", ndim=(1, 2))
-        if objective == "posture" and self.q_ref is None:
-            raise ValueError("objective='posture' needs q_ref, the reference joints (n,) [rad]")
-        self.rot_weight = getattr(self.inner, "rot_weight", DEFAULT_ROT_WEIGHT)
-        self.name = name or f"{self.inner.name}:{objective}"
+        if self._objective.reference_name == "q_ref" and self.q_ref is None:
+            raise ValueError(
+                f"objective={self.objective!r} needs q_ref, the reference joints (n,) [rad]"
+            )
+        self.rot_weight = self.inner.rot_weight
+        self.tracks_seeds = self.inner.tracks_seeds
+        self.name = name or f"{self.inner.name}:{self.objective}"
 
     def run(self, call: Call) -> Outcome:
+        """Every target ranked over its hypotheses; a big batch in chunks of targets of at most
+        `CHUNK_ROWS` hypotheses, one after another from the same random stream."""
+        b = call.batch_size
+        step = max(1, CHUNK_ROWS // self.n_hypotheses)
+        if b <= step:
+            return self._run(call)
+        return _concat([self._run(call.subset(i, min(i + step, b))) for i in range(0, b, step)])
+
+    def _run(self, call: Call) -> Outcome:
         problem = call.problem
         robot, b = problem.robot, call.batch_size
         reference = self._reference(call)
@@ -108,7 +130,7 @@ class ObjectiveSolver(SolverBase):
         if weights is not None and not call.host:
             weights = torch.as_tensor(weights, device=hyps.device)
         q, ok, err, rot, iterations, time_s = self._solve_from(call, hyps)
-        value = objective_values(self.objective, robot, q, reference, weights)
+        value = self._objective.value(robot, q, reference, weights)
         order = _order(ok, value, problem.score(err, rot, self.rot_weight))
         pick = order[:, 0]
         rows = np.arange(b) if call.host else torch.arange(b, device=hyps.device)
@@ -132,7 +154,7 @@ class ObjectiveSolver(SolverBase):
                 starts_t = robot.wrap(starts_t)
             q2, ok2, err2, rot2, it2, t2 = self._solve_from(call, starts_t)
             iterations, time_s = iterations + it2, time_s + t2
-            v2 = objective_values(self.objective, robot, q2, reference, weights)
+            v2 = self._objective.value(robot, q2, reference, weights)
             o2 = _order(ok2, v2, problem.score(err2, rot2, self.rot_weight))[:, 0]
             cand = [q2[rows, o2], ok2[rows, o2], err2[rows, o2],
                     None if rot2 is None else rot2[rows, o2], v2[rows, o2]]  # fmt: skip
@@ -159,20 +181,12 @@ class ObjectiveSolver(SolverBase):
                 out.iterations.reshape(b, s).sum(1), sum(out.times_s.values()))  # fmt: skip
 
     def _reference(self, call: Call) -> Tensor | None:
-        """(B, n) float64: q_current for closest, q_ref for posture, else None."""
-        b, n = call.batch_size, call.problem.robot.dof
-        if self.objective == "closest":
-            if call.q_current is None:
-                raise ValueError(
-                    "objective='closest' needs q_current, the arm's current joints (B, n) [rad]"
-                )
-            return _as_tensor(call.q_current)
-        if self.objective == "posture":
-            ref = torch.as_tensor(self.q_ref, dtype=torch.float64)
-            if ref.shape[-1] != n or (ref.ndim == 2 and ref.shape[0] != b):
-                raise ValueError(f"q_ref must be ({n},) or ({b}, {n}), got {tuple(ref.shape)}")
-            return ref.expand(b, n)
-        return None
+        """(B, n) float64 what the objective measures against (`Objective.reference`)."""
+        q_now = None if call.q_current is None else _as_tensor(call.q_current)
+        q_ref = self.q_ref
+        if q_ref is not None and q_ref.ndim == 2 and q_ref.shape[0] != call.batch_size:
+            q_ref = q_ref[call.offset : call.offset + call.batch_size]  # this chunk's rows
+        return self._objective.reference(q_now, q_ref, call.batch_size, call.problem.robot.dof)
 
     def _hypotheses(self, call: Call, reference: Tensor | None) -> Tensor:
         """(B, S, n): q_current, the given seeds, then fresh start points: for ``closest`` and
@@ -188,14 +202,28 @@ class ObjectiveSolver(SolverBase):
         if fresh > 0 or not parts:
             tp = call.torch_problem()
             gen = call.torch_generator()
-            b, k, robot = call.batch_size, max(fresh, 1), tp.robot
-            if reference is None:
-                parts.append(uniform_seeds(tp, b, k, torch.float64, gen).cpu())
-            else:
-                noise = torch.randn(b, k, robot.dof, generator=gen, dtype=torch.float64)
-                parts.append(robot.clamp(reference.cpu()[:, None] + self.spread_rad * noise))
+            b, k = call.batch_size, max(fresh, 1)
+            starts = self._objective.starts(tp.robot, reference, b, k, self.spread_rad, gen)
+            if starts is None:
+                starts = uniform_seeds(tp, b, k, torch.float64, gen).cpu()
+            parts.append(starts)
         dev = call.problem.targets.device
         return torch.cat([p.to(dev) for p in parts], dim=1)
+
+
+def _concat(outs: list[Outcome]) -> Outcome:
+    """The outcomes of consecutive chunks of targets as one (times summed per key)."""
+    first = outs[0]
+    cat = np.concatenate if isinstance(first.q, np.ndarray) else torch.cat
+    times: dict[str, float] = {}
+    for out in outs:
+        for key, t in out.times_s.items():
+            times[key] = times.get(key, 0.0) + t
+
+    def join(i: int):
+        return None if first[i] is None else cat([o[i] for o in outs])
+
+    return Outcome(join(0), join(1), join(2), join(3), join(4), times, join(6), None, join(8))
 
 
 def _as_tensor(x) -> Tensor:
@@ -262,12 +290,16 @@ def with_objective(
     solution: TRAC-IK's Speed), else wrapped in an `ObjectiveSolver` with ``options``
     (``n_hypotheses``, ``joint_weights``, ``q_ref``, ``min_distance_rad``)."""
     options = {k: v for k, v in options.items() if v is not None}
-    if (objective in (None, "speed")) and n_solutions is None:
+    if objective is not None:
+        objective = get_objective(objective)  # "" or an unknown name: refused, never speed
+    if n_solutions is not None:
+        n_solutions = option_int("n_solutions", n_solutions, 1, MAX_SOLUTIONS)
+    if (objective is None or objective.name == "speed") and n_solutions is None:
         if options:
             raise ValueError(
                 f"{sorted(options)} apply to an objective or n_solutions; none was given"
             )
         return solver
     if n_solutions is not None and "n_hypotheses" not in options:
-        options["n_hypotheses"] = max(8, 2 * int(n_solutions))
+        options["n_hypotheses"] = min(MAX_HYPOTHESES, max(8, 2 * n_solutions))
     return ObjectiveSolver(solver, objective or "speed", n_solutions=n_solutions, **options)

@@ -89,6 +89,8 @@ class PopulationSolver(IterativeSolver):
         callback: ``callback(iteration, best_err_mm (B,))`` per iteration (after the solve).
     """
 
+    tracks_seeds = False  # a population roams the whole space: no branch is kept
+
     kinds = ("position",)
     # seeds beyond pop_size do not enter the population
     keeps_seeds = False
