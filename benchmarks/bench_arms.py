@@ -67,10 +67,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import core_hog
+from _common import core_hog, write_result
 
 import ikml
-from ikml.files import write_json_atomic
 from ikml.problem import IKProblem
 from ikml.solvers import LevenbergMarquardt
 
@@ -802,7 +801,7 @@ def erd_main(args) -> None:
     }
     arm_rows = [{k: v for k, v in e.items() if not k.startswith("_")} for e in entries]
     out = Path(args.out or "outputs/benchmarks/bench_arms_erd.json")
-    write_json_atomic(out, {"meta": meta, "arms": arm_rows, "rows": rows, "kernel": kernel})
+    write_result(out, {"meta": meta, "arms": arm_rows, "rows": rows, "kernel": kernel})
     print(f"\nwrote {out}")
 
 
@@ -901,7 +900,7 @@ def main() -> None:
         "random-seed lm iterations over the hybrid's (same mode, threads)",
     }
     out = Path(args.out)
-    write_json_atomic(out, {"meta": meta, "rows": rows})
+    write_result(out, {"meta": meta, "rows": rows})
     print(f"\nwrote {out}")
 
 

@@ -29,9 +29,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _common import write_result
 
 import ikml
-from ikml.files import write_json_atomic
 from ikml.kernels.chain import position_error_m
 from ikml.problem import IKProblem
 from ikml.tables.paper import paper_table5_row
@@ -374,7 +374,7 @@ def main() -> None:
         "paper_table5": {m: paper_table5_row(m) for m in rows if paper_table5_row(m)},
         "cross_check": checks,
     }
-    write_json_atomic(args.out, result)
+    write_result(args.out, result)
     print(f"\nwrote {args.out}")
 
 

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import core_hog
+from _common import core_hog, write_result
 
 
 def _peak_rss_mb() -> float:
@@ -251,9 +251,7 @@ def main() -> None:
         "loadavg_at_end": os.getloadavg(),
         "ray_identical": identical,
     }
-    tmp_out = out.with_suffix(".json.tmp")
-    tmp_out.write_text(json.dumps({"meta": meta, "rows": table, "all_rows": rows}, indent=2))
-    tmp_out.replace(out)
+    write_result(out, {"meta": meta, "rows": table, "all_rows": rows})
     print(f"wrote {out}")
 
 

@@ -62,13 +62,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import core_hog
+from _common import core_hog, write_result
 
 import ikml
+from ikml.collision.geometry import resolve_mesh
 from ikml.collision.pack import as_world, collision_model, collision_scene
-from ikml.collision.spheres import resolve_mesh
 from ikml.collision.world import World
-from ikml.files import write_json_atomic
 from ikml.problem import IKProblem
 from ikml.robot.transforms import rot_x, rot_y, rot_z
 
@@ -1014,7 +1013,7 @@ def main() -> None:
     ]
     clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
     out = Path(args.out)
-    write_json_atomic(
+    write_result(
         out,
         {
             "meta": meta,

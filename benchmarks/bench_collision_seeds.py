@@ -35,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _common import write_result
 
 import ikml
-from ikml.files import write_json_atomic
 
 TOL_MM = 1.0
 ROT_TOL_DEG = math.degrees(0.01) * (1 - 1e-9)  # ikml's threshold is strict: < 0.01 rad
@@ -216,7 +216,7 @@ def main() -> None:
               f"{r['solve_self_collision']['success_rate']:>8.4f} "
               f"{r['solve_self_collision']['mean_iterations']:>8.2f} {t:>8.0f}")  # fmt: skip
     out = Path(args.out)
-    write_json_atomic(out, {"meta": meta, "rows": rows})
+    write_result(out, {"meta": meta, "rows": rows})
     print(f"\nwrote {out}")
 
 

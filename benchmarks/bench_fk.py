@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _common import write_result
 
-from ikml.files import write_json_atomic
 from ikml.registry import robot_config
 from ikml.robot import load_robot
 
@@ -251,7 +251,7 @@ def main() -> None:
         "dataset": dataset,
         "created_unix": time.time(),
     }
-    write_json_atomic(args.out, result)
+    write_result(args.out, result)
     print(f"wrote {args.out}")
 
 

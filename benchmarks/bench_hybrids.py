@@ -14,9 +14,9 @@ import time
 from pathlib import Path
 
 import torch
+from _common import write_result
 
 import ikml
-from ikml.files import write_json_atomic
 from ikml.problem import IKProblem
 from ikml.solvers import NewtonRaphson, Pipeline
 from ikml.solvers.predictor import PredictorSolver
@@ -110,7 +110,7 @@ def main() -> None:
             f"{r['latency_ms']:10.3f}"
         )
     out = Path(args.out)
-    write_json_atomic(out, {"n": args.n, "threads": torch.get_num_threads(), "rows": rows})
+    write_result(out, {"n": args.n, "threads": torch.get_num_threads(), "rows": rows})
     print(f"\nwrote {out}")
 
 

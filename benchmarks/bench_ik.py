@@ -29,10 +29,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import core_hog
+from _common import core_hog, write_result
 
 import ikml
-from ikml.files import write_json_atomic
 from ikml.problem import IKProblem
 from ikml.solvers import LevenbergMarquardt, NewtonRaphson
 
@@ -522,7 +521,7 @@ def main() -> None:
         "med/anch: median latency / the anchor's; (turns): solvers timed in turn per target",
     }
     out = Path(args.out)
-    write_json_atomic(out, {"meta": meta, "rows": rows})
+    write_result(out, {"meta": meta, "rows": rows})
     print(f"\nwrote {out}")
 
 

@@ -22,7 +22,8 @@ import sys
 import time
 from pathlib import Path
 
-from ikml.files import write_json_atomic
+from _common import write_result
+
 from ikml.tables.paper import paper_table4_row
 from ikml.tables.table4 import TABLE4_COLUMNS
 
@@ -144,7 +145,7 @@ def main() -> None:
         print("| " + " | ".join(cells) + " |")
     out = args.out or root / "outputs" / "benchmarks" / "bench_models.json"
     paper = {m: paper_table4_row(m) for m in results if paper_table4_row(m)}
-    write_json_atomic(out, {"data": args.data, "results": results, "paper": paper})
+    write_result(out, {"data": args.data, "results": results, "paper": paper})
     print(f"wrote {out}")
 
 

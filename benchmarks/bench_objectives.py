@@ -44,12 +44,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import core_hog
+from _common import core_hog, write_result
 from bench_arms import _urdf_of
 
 import ikml
 from ikml.eval import sample_joint_paths
-from ikml.files import write_json_atomic
 from ikml.problem import IKProblem
 
 POS_TOL_MM = 1.0
@@ -496,7 +495,7 @@ def main() -> None:
         "over ikml.IK one target a call",
     }
     out = Path(args.out)
-    write_json_atomic(out, {"meta": meta, "rows": rows, "goals": GOALS})
+    write_result(out, {"meta": meta, "rows": rows, "goals": GOALS})
     print(f"\nwrote {out}")
 
 

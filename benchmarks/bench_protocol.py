@@ -17,7 +17,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from _common import core_hog
+from _common import core_hog, write_result
 
 HERE = Path(__file__).resolve().parent
 NEW_SRC = HERE.parent / "src"
@@ -110,7 +110,7 @@ def main() -> None:
             print(f"{case:42s} {base * 1e6:12.2f} {new * 1e6:10.2f} {new / base:9.3f}")
     out = HERE.parent / "outputs" / "benchmarks"
     out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_protocol.json").write_text(json.dumps(table, indent=2))
+    write_result(out / "bench_protocol.json", {"rows": table})
 
 
 if __name__ == "__main__":

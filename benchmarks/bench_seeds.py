@@ -34,10 +34,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import core_hog
+from _common import core_hog, write_result
 
 import ikml
-from ikml.files import write_json_atomic
 
 TOL_MM = 1.0
 ROT_TOL_DEG = math.degrees(0.01) * (1 - 1e-9)  # ikml's threshold is strict: < 0.01 rad
@@ -445,7 +444,7 @@ def main() -> None:
             print(f"  rows={r['rows']:8d} {r['load']:5s} batch={r['batch_us_per_target']:7.1f} "
                   f"us/target single p50={r['single_us_p50']:7.1f} us "
                   f"iters={r['mean_iterations']:.2f}")  # fmt: skip
-    write_json_atomic(out, {"meta": meta, "rows": rows, "protocol": proto, "scaling": scale,
+    write_result(out, {"meta": meta, "rows": rows, "protocol": proto, "scaling": scale,
                             "knn_rows": knn})  # fmt: skip
     print(f"\nwrote {out}")
 

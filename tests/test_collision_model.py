@@ -16,6 +16,7 @@ import pytorch_kinematics as pk
 import torch
 from conftest import installed, needs_robots
 
+import ikml.collision.build as cb
 import ikml.collision.model as cm
 from ikml.collision import (
     CollisionModel,
@@ -25,6 +26,7 @@ from ikml.collision import (
     link_geometries,
     union_distance,
 )
+from ikml.collision.srdf import parse_srdf
 from ikml.robot import from_dh, from_urdf, load_robot
 from ikml.robot.transforms import homogeneous, rot_x, rot_y, rot_z
 
@@ -462,7 +464,7 @@ def test_cache_is_hit_then_rebuilt_when_the_urdf_changes(tmp_path, monkeypatch, 
     def no_fit(*args, **kwargs):
         raise AssertionError("refitted")
 
-    monkeypatch.setattr(cm, "fit_link", no_fit)
+    monkeypatch.setattr(cb, "fit_link", no_fit)
     again = build_collision_model(robot, root=root, pair_samples=500)
     for key in ("centers_m", "radii_m", "pairs", "link_poses_m", "bound_radii_m"):
         assert np.array_equal(getattr(again, key), getattr(first, key))
@@ -485,7 +487,7 @@ def test_cache_is_hit_then_rebuilt_when_the_urdf_changes(tmp_path, monkeypatch, 
     # a damaged file is rebuilt, not trusted (the first URDF again: the first robot is valid)
     path.write_text(_toy_urdf())
     files[0].write_bytes(b"not a zip")
-    with caplog.at_level("WARNING", logger="ikml.collision.model"):
+    with caplog.at_level("WARNING", logger="ikml.collision.build"):
         fixed = build_collision_model(robot, root=root, pair_samples=500)
     assert "unreadable" in caplog.text and np.array_equal(fixed.radii_m, first.radii_m)
     assert CollisionModel.load(files[0]).info["key"] == first.info["key"]
@@ -536,7 +538,7 @@ def test_panda_pairs_exclude_adjacent_and_srdf_disabled(panda_model):
     _, model = panda_model
     srdf = Path(model.info["srdf"])
     assert srdf.name == "panda.srdf" and model.info["srdf_entries"] == 35
-    entries = cm._parse_srdf(srdf)
+    entries = parse_srdf(srdf)
     disabled = {frozenset(e[:2]) for e in entries}
     pairs = {frozenset(p) for p in model.pair_names()}
     assert not pairs & disabled
@@ -633,7 +635,7 @@ def test_srdf_default_pairs_can_be_judged_by_sampling(panda_model):
     robot, _ = panda_model
     model = build_collision_model(robot, cache=False, pair_samples=2000,
                                   sample_srdf_defaults=True)  # fmt: skip
-    entries = cm._parse_srdf(Path(model.info["srdf"]))
+    entries = parse_srdf(Path(model.info["srdf"]))
     default = {frozenset(e[:2]) for e in entries if e[2] == "Default"}
     pairs = {frozenset(p) for p in model.pair_names()}
     # the wrist's link5 / link7 meet when it folds: the sampling pass keeps it checked

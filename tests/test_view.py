@@ -117,16 +117,17 @@ def test_set_target_solves_and_draws_the_solution(lm_viewer, iiwa7):
     assert np.linalg.norm(iiwa7.fk(q)[0].numpy() - target) < 1e-3
     assert bool(iiwa7.within_limits(q)[0])
     # the scene shows that q: the flange frame sits on the target, the joint sliders read q
-    assert np.linalg.norm(np.asarray(lm_viewer.arm.frames[-1].position) - target) < 1e-3
-    assert np.allclose([s.value for s in lm_viewer.joint_sliders], np.degrees(sol.q), atol=0.06)
-    assert tuple(lm_viewer.arm.cylinders[0].color) == ARM_RGB
-    assert np.allclose(lm_viewer.gizmo.position, target)
-    assert "reached" in lm_viewer.status_md.content
-    assert f"{sol.iterations} iterations" in lm_viewer.status_md.content
-    assert not lm_viewer.gap.visible
+    assert np.linalg.norm(np.asarray(lm_viewer.drawings.arm.frames[-1].position) - target) < 1e-3
+    sliders = lm_viewer.panel.joint_sliders
+    assert np.allclose([s.value for s in sliders], np.degrees(sol.q), atol=0.06)
+    assert tuple(lm_viewer.drawings.arm.cylinders[0].color) == ARM_RGB
+    assert np.allclose(lm_viewer.drawings.gizmo.position, target)
+    assert "reached" in lm_viewer.panel.status_md.content
+    assert f"{sol.iterations} iterations" in lm_viewer.panel.status_md.content
+    assert not lm_viewer.drawings.gap.visible
     # the sliders are limited to the joint limits
     lim = np.degrees(iiwa7.limits.numpy())
-    assert [(s.min, s.max) for s in lm_viewer.joint_sliders] == [
+    assert [(s.min, s.max) for s in lm_viewer.panel.joint_sliders] == [
         (round(lo, 1), round(hi, 1)) for lo, hi in lim
     ]
 
@@ -138,13 +139,13 @@ def test_unreachable_target_shows_the_best_effort_in_red(lm_viewer, iiwa7):
     assert sol.err_mm > (1.5 - iiwa7.reach_m) * 1e3 - 1.0
     flange = iiwa7.fk(torch.as_tensor(sol.q)[None])[0].numpy()
     assert sol.err_mm == pytest.approx(np.linalg.norm(flange - far) * 1e3, rel=1e-6)
-    assert all(tuple(c.color) == BEST_EFFORT_RGB for c in lm_viewer.arm.cylinders)
-    assert lm_viewer.gap.visible
-    assert np.allclose(np.asarray(lm_viewer.gap.points)[0], [flange, far], atol=1e-6)
-    assert "unreachable" in lm_viewer.status_md.content
+    assert all(tuple(c.color) == BEST_EFFORT_RGB for c in lm_viewer.drawings.arm.cylinders)
+    assert lm_viewer.drawings.gap.visible
+    assert np.allclose(np.asarray(lm_viewer.drawings.gap.points)[0], [flange, far], atol=1e-6)
+    assert "unreachable" in lm_viewer.panel.status_md.content
     # it keeps working: a reachable target afterwards is solved and drawn in the normal colour
     back = lm_viewer.set_target(iiwa7.fk(iiwa7.sample_q(1, torch.Generator().manual_seed(2)))[0])
-    assert back.success and tuple(lm_viewer.arm.cylinders[0].color) == ARM_RGB
+    assert back.success and tuple(lm_viewer.drawings.arm.cylinders[0].color) == ARM_RGB
 
 
 def test_a_drag_from_a_client_is_solved_live(lm_viewer, iiwa7):
@@ -169,13 +170,13 @@ def test_a_drag_from_a_client_is_solved_live(lm_viewer, iiwa7):
     assert sol.success
     assert np.linalg.norm(iiwa7.fk(torch.as_tensor(sol.q)[None])[0].numpy() - target) < 1e-3
     # a joint slider moved in the client moves the arm, and the target follows the flange
-    slider = lm_viewer.joint_sliders[0]
+    slider = lm_viewer.panel.joint_sliders[0]
     before = lm_viewer.solution.serial
     client_send(lm_viewer.port, [vm.GuiUpdateMessage(slider._impl.uuid, {"value": 30.0})])
     sol = lm_viewer.wait_for(before)
     assert sol.q[0] == pytest.approx(np.radians(30.0)) and sol.iterations == 0
     flange = iiwa7.fk(torch.as_tensor(sol.q)[None])[0].numpy()
-    assert np.allclose(lm_viewer.gizmo.position, flange, atol=1e-9)
+    assert np.allclose(lm_viewer.drawings.gizmo.position, flange, atol=1e-9)
 
 
 def test_path_targets_start_and_end_at_the_target():
@@ -217,20 +218,20 @@ def test_a_path_through_the_target_is_drawn_and_replayed(lm_viewer, iiwa7):
     assert res.q.shape == (24, 7) and bool(res.success.all()) and not bool(res.flips.any())
     # the first waypoint is solved from the shown solution: the arm does not jump
     assert float(np.abs(res.q[0].numpy() - start.q).max()) < 0.3
-    points = np.asarray(lm_viewer.path_line.points)
-    assert points.shape == (23, 2, 3) and lm_viewer.path_line.visible
+    points = np.asarray(lm_viewer.drawings.path_line.points)
+    assert points.shape == (23, 2, 3) and lm_viewer.drawings.path_line.visible
     assert np.allclose(points[0, 0], target) and np.allclose(points[1:, 0], points[:-1, 1])
-    assert (np.asarray(lm_viewer.path_line.colors) == PATH_RGB).all()
+    assert (np.asarray(lm_viewer.drawings.path_line.colors) == PATH_RGB).all()
     before = lm_viewer.solution.serial
     assert lm_viewer.replay(fps=1000.0) == 24
     sol = lm_viewer.solution
     assert sol.serial == before + 24 and np.allclose(sol.q, res.q[-1].numpy())
     # the drawn arm follows: its flange frame is on the last waypoint (the target again)
-    assert np.linalg.norm(np.asarray(lm_viewer.arm.frames[-1].position) - target) < 1e-3
+    assert np.linalg.norm(np.asarray(lm_viewer.drawings.arm.frames[-1].position) - target) < 1e-3
     # a bound no step meets: every step flagged, drawn red, never hidden
     broken = lm_viewer.plan_path("line", 0.3, 4, max_step_rad=1e-4)
     assert bool(broken.flips.all())
-    assert (np.asarray(lm_viewer.path_line.colors) == PATH_BROKEN_RGB).all()
+    assert (np.asarray(lm_viewer.drawings.path_line.colors) == PATH_BROKEN_RGB).all()
     with pytest.raises(ValueError, match="fps must be"):
         lm_viewer.replay(fps=0.0)
 
@@ -241,13 +242,49 @@ def test_the_path_button_solves_and_replays_from_a_client(lm_viewer, iiwa7):
     q = torch.tensor([[-0.5, 0.6, 0.4, -1.3, -0.2, 0.9, 0.0]], dtype=torch.float64)
     lm_viewer.set_target(iiwa7.fk(q)[0].numpy())
     before = lm_viewer.solution.serial
-    button = lm_viewer.path_button
+    button = lm_viewer.panel.path_button
     client_send(lm_viewer.port, [vm.GuiUpdateMessage(button._impl.uuid, {"value": True})])
     # the replay moves the arm through all 60 waypoints of the default circle
     sol = lm_viewer.wait_for(before + 59, timeout_s=60.0)
     assert lm_viewer.path is not None and lm_viewer.path.q.shape == (60, 7)
-    assert "60/60 waypoints solved, 0 flips" in lm_viewer.path_md.content
+    assert "60/60 waypoints solved, 0 flips" in lm_viewer.panel.path_md.content
     assert sol.serial > before
+
+
+def test_a_command_line_override_of_the_method_reaches_the_path_solve(tmp_path, monkeypatch, iiwa7):
+    """Paths are solved by the viewer's own solver, as the command line built it: a method
+    rebuilt by name would have lost ``solver.max_iters=3``."""
+    import ikml.view.paths
+
+    got = []
+
+    def spy(*args, **kwargs):
+        got.append(kwargs["method"])
+        return real(*args, **kwargs)
+
+    real = ikml.view.paths.solve_path
+    monkeypatch.setattr(ikml.view.paths, "solve_path", spy)
+    viewer = build_viewer(cfg_for(tmp_path, "solver=lm", "solver.max_iters=3"))
+    try:
+        assert viewer.solver.max_iters == 3
+        q = torch.tensor([[0.4, 0.8, -0.3, -1.1, 0.2, 0.7, 0.1]], dtype=torch.float64)
+        viewer.set_target(iiwa7.fk(q)[0].numpy())
+        res = viewer.plan_path("circle", 0.05, 8)
+        assert res.q.shape == (8, 7)
+        assert len(got) == 1 and got[0] is viewer.solver and got[0].max_iters == 3
+    finally:
+        viewer.close()
+
+
+def test_a_solver_that_is_no_method_by_name_solves_paths_too(iiwa7):
+    from ikml.solvers.newton import LevenbergMarquardt
+    from ikml.view import IKViewer
+
+    with IKViewer(iiwa7, LevenbergMarquardt(name="my lm"), port=0,
+                  target_m=np.array([0.45, 0.10, -0.35])) as viewer:  # fmt: skip
+        assert not viewer.panel.path_button.disabled
+        res = viewer.plan_path("line", 0.04, 6)
+        assert bool(res.success.all()) and "6/6 waypoints solved" in viewer.panel.path_md.content
 
 
 def test_full_pose_targets_use_the_gizmo_orientation(tmp_path, iiwa7):
@@ -255,7 +292,7 @@ def test_full_pose_targets_use_the_gizmo_orientation(tmp_path, iiwa7):
 
     viewer = build_viewer(cfg_for(tmp_path, "solver=lm", "view.full_pose=true"))
     try:
-        assert not viewer.gizmo.disable_rotations
+        assert not viewer.drawings.gizmo.disable_rotations
         pose = iiwa7.fk_pose(iiwa7.sample_q(1, torch.Generator().manual_seed(4)))[0].numpy()
         sol = viewer.set_target(pose[:3, 3], SO3.from_matrix(pose[:3, :3]).wxyz)
         assert sol.success and sol.rot_err_deg is not None and sol.rot_err_deg < 1.0
@@ -278,13 +315,13 @@ def test_hybrid_shows_its_learned_seed_and_the_point_clouds(root, iiwa7):
         assert np.allclose(sol.seed_q, seed.q[0].numpy())
         assert sol.seed_err_mm == pytest.approx(float(seed.err_mm[0]))
         assert sol.success and sol.err_mm < sol.seed_err_mm
-        assert all(c.opacity == pytest.approx(0.3) for c in viewer.seed_arm.cylinders)
-        assert all(c.visible for c in viewer.seed_arm.cylinders)
-        assert "learned seed (tree" in viewer.seed_md.content
-        assert "before refinement" in viewer.seed_md.content
+        assert all(c.opacity == pytest.approx(0.3) for c in viewer.drawings.seed_arm.cylinders)
+        assert all(c.visible for c in viewer.drawings.seed_arm.cylinders)
+        assert "learned seed (tree" in viewer.panel.seed_md.content
+        assert "before refinement" in viewer.panel.seed_md.content
         # the seed drawing is at the seed's configuration
         seed_flange = iiwa7.fk(torch.as_tensor(sol.seed_q)[None])[0].numpy()
-        assert np.allclose(viewer.seed_arm.joints[-1].position, seed_flange, atol=1e-6)
+        assert np.allclose(viewer.drawings.seed_arm.joints[-1].position, seed_flange, atol=1e-6)
         # toggles: the dataset's reachable set is the dataset's positions
         from ikml.data import load_dataset
 
@@ -292,27 +329,28 @@ def test_hybrid_shows_its_learned_seed_and_the_point_clouds(root, iiwa7):
             data_cfg = compose("view", overrides=["data=tiny"]).data
         ds = load_dataset(iiwa7, data_cfg, root / "datasets")
         pos = torch.cat([ds.pos_train, ds.pos_test]).numpy().astype(np.float32)
-        cloud = np.asarray(viewer.dataset_cloud.points, dtype=np.float32)
+        cloud = np.asarray(viewer.drawings.dataset_cloud.points, dtype=np.float32)
         assert cloud.shape == (2000, 3)
-        assert not viewer.dataset_cloud.visible and not viewer.workspace_cloud.visible
+        drawings = viewer.drawings
+        assert not drawings.dataset_cloud.visible and not drawings.workspace_cloud.visible
         viewer.show_dataset(True)
         viewer.show_workspace(True)
-        assert viewer.dataset_cloud.visible and viewer.show_dataset_gui.value
-        assert viewer.workspace_cloud.visible and viewer.show_workspace_gui.value
+        assert viewer.drawings.dataset_cloud.visible and viewer.panel.show_dataset_gui.value
+        assert viewer.drawings.workspace_cloud.visible and viewer.panel.show_workspace_gui.value
         dist = np.linalg.norm(cloud[:50, None, :] - pos[None, :, :], axis=-1).min(axis=1)
         assert dist.max() < 1e-3  # float16 transport rounds to about 0.5 mm
         shoulder = iiwa7.shoulder_m.numpy()
-        ws = np.asarray(viewer.workspace_cloud.points, dtype=np.float64)
+        ws = np.asarray(viewer.drawings.workspace_cloud.points, dtype=np.float64)
         assert np.linalg.norm(ws - shoulder, axis=1).max() <= iiwa7.reach_m + 2e-3
     finally:
         viewer.close()
 
 
 def test_missing_dataset_disables_its_toggle_and_says_how_to_make_it(lm_viewer):
-    assert lm_viewer.dataset_cloud is None
-    assert lm_viewer.show_dataset_gui.disabled
-    assert "python -m ikml.generate" in (lm_viewer.show_dataset_gui.hint or "")
-    assert not lm_viewer.show_seed_gui.value  # lm has no learned stage
+    assert lm_viewer.drawings.dataset_cloud is None
+    assert lm_viewer.panel.show_dataset_gui.disabled
+    assert "python -m ikml.generate" in (lm_viewer.panel.show_dataset_gui.hint or "")
+    assert not lm_viewer.panel.show_seed_gui.value  # lm has no learned stage
 
 
 def test_urdf_visuals_are_drawn_and_outside_names_refused(tmp_path, caplog):
@@ -358,10 +396,10 @@ def test_urdf_visuals_are_drawn_and_outside_names_refused(tmp_path, caplog):
         )
     )
     try:
-        names = sorted(m.name for m in viewer.arm.meshes)
+        names = sorted(m.name for m in viewer.drawings.arm.meshes)
         assert names == ["/arm/frames/l2/visual0", "/arm/frames/l4/visual0"]
         assert "secret.stl" in caplog.text and "skipped" in caplog.text
-        assert viewer.workspace_cloud is None and viewer.show_workspace_gui.disabled
+        assert viewer.drawings.workspace_cloud is None and viewer.panel.show_workspace_gui.disabled
         assert viewer.solution.success
     finally:
         viewer.close()
@@ -414,7 +452,7 @@ def test_the_world_is_drawn_and_the_solver_avoids_it(shelf_viewer, iiwa7):
 
     viewer = shelf_viewer
     world = as_world("table_shelf")
-    drawing = viewer.world_drawing
+    drawing = viewer.drawings.world_drawing
     assert len(drawing.boxes) == len(world.boxes) == 9
     assert not drawing.spheres and not drawing.capsules and drawing.cloud is None
     assert len(drawing.handles) == 9 and all(h.visible for h in drawing.handles)
@@ -435,11 +473,11 @@ def test_the_world_is_drawn_and_the_solver_avoids_it(shelf_viewer, iiwa7):
     q = torch.as_tensor(sol.q)[None]
     assert float(viewer.scene.min_distances(q)[0]) >= 0.0
     assert sol.min_distance_m == pytest.approx(float(viewer.scene.min_distances(q)[0]), abs=1e-9)
-    assert "reached" in viewer.status_md.content
+    assert "reached" in viewer.panel.status_md.content
     assert f"min distance {1000 * sol.min_distance_m:.1f} mm · collision-free" in (
-        viewer.status_md.content
+        viewer.panel.status_md.content
     )
-    assert all(tuple(c.color) == ARM_RGB for c in viewer.arm.cylinders)
+    assert all(tuple(c.color) == ARM_RGB for c in viewer.drawings.arm.cylinders)
     # a path through it is solved against the same scene: every waypoint clear
     res = viewer.plan_path("line", 0.04, 6)
     assert bool(res.success.all())
@@ -452,7 +490,7 @@ def test_colliding_links_are_red_and_free_ones_are_not(shelf_viewer):
     from ikml.view.scene import JOINT_RGB
 
     viewer = shelf_viewer
-    arm = viewer.arm
+    arm = viewer.drawings.arm
     starts = {arm.names[a]: i for i, (a, _) in enumerate(arm._segments)}
     joints = {arm.names[k]: i for i, k in enumerate(arm._joint_ids)}
     for q, link in ((Q_LINK5, "link5"), (Q_LINK4, "link4")):
@@ -461,9 +499,9 @@ def test_colliding_links_are_red_and_free_ones_are_not(shelf_viewer):
         sol = viewer.set_joints(q)
         assert sol.colliding == (link,) and not sol.collision_free and not sol.success
         assert sol.min_distance_m < 0
-        assert "colliding" in viewer.status_md.content
+        assert "colliding" in viewer.panel.status_md.content
         assert f"min distance {1000 * sol.min_distance_m:.1f} mm · colliding" in (
-            viewer.status_md.content
+            viewer.panel.status_md.content
         )
         red = [i for i, c in enumerate(arm.cylinders) if tuple(c.color) == COLLISION_RGB]
         red_joints = [i for i, j in enumerate(arm.joints) if tuple(j.color) == COLLISION_RGB]
@@ -474,12 +512,12 @@ def test_colliding_links_are_red_and_free_ones_are_not(shelf_viewer):
         # the rest of the arm in its usual colours (the target is met: q was set by hand)
         assert all(tuple(arm.cylinders[i].color) == ARM_RGB
                    for i in range(len(arm.cylinders)) if i not in red)  # fmt: skip
-        assert tuple(viewer.base_disc.color) == BASE_RGB
+        assert tuple(viewer.drawings.base_disc.color) == BASE_RGB
     # folded onto its base: self-collision, the base disc (the root body) red too
     assert expected_colliding(viewer, Q_FOLDED) >= {"base", "link5"}
     sol = viewer.set_joints(Q_FOLDED)
     assert set(sol.colliding) == expected_colliding(viewer, Q_FOLDED)
-    assert tuple(viewer.base_disc.color) == COLLISION_RGB
+    assert tuple(viewer.drawings.base_disc.color) == COLLISION_RGB
     assert tuple(arm.cylinders[starts["link5"]].color) == COLLISION_RGB
     # a free configuration: nothing red
     assert expected_colliding(viewer, Q_FREE) == set()
@@ -487,8 +525,8 @@ def test_colliding_links_are_red_and_free_ones_are_not(shelf_viewer):
     assert sol.colliding == () and sol.collision_free and sol.success and sol.min_distance_m > 0
     assert all(tuple(c.color) == ARM_RGB for c in arm.cylinders)
     assert all(tuple(j.color) == JOINT_RGB for j in arm.joints)
-    assert tuple(viewer.base_disc.color) == BASE_RGB
-    assert "collision-free" in viewer.status_md.content
+    assert tuple(viewer.drawings.base_disc.color) == BASE_RGB
+    assert "collision-free" in viewer.panel.status_md.content
 
 
 def test_the_collision_spheres_toggle_shows_spheres_that_follow_the_arm(shelf_viewer):
@@ -500,19 +538,20 @@ def test_the_collision_spheres_toggle_shows_spheres_that_follow_the_arm(shelf_vi
     viewer = shelf_viewer
     viewer.set_joints(Q_FREE)
     viewer.show_collision_spheres(False)
-    assert not viewer.show_spheres_gui.disabled
-    if viewer.collision_spheres is None:  # nothing built before the first time they are shown
-        assert not viewer.show_spheres_gui.value
+    assert not viewer.panel.show_spheres_gui.disabled
+    if viewer.drawings.collision_spheres is None:  # nothing built before they are first shown
+        assert not viewer.panel.show_spheres_gui.value
     # the checkbox, ticked in a client, builds and shows them at the shown q
-    client_send(viewer.port, [vm.GuiUpdateMessage(viewer.show_spheres_gui._impl.uuid,
+    client_send(viewer.port, [vm.GuiUpdateMessage(viewer.panel.show_spheres_gui._impl.uuid,
                                                   {"value": True})])  # fmt: skip
     for _ in range(200):
-        if viewer.collision_spheres is not None and viewer.collision_spheres.spheres[0].visible:
+        spheres = viewer.drawings.collision_spheres
+        if spheres is not None and spheres.spheres[0].visible:
             break
         import time
 
         time.sleep(0.05)
-    spheres = viewer.collision_spheres.spheres
+    spheres = viewer.drawings.collision_spheres.spheres
     centers, radii, body = viewer.scene.sphere_centers(torch.tensor([Q_FREE], dtype=torch.float64))
     assert len(spheres) == centers.shape[1] == 34
     assert all(s.visible for s in spheres)
@@ -527,7 +566,7 @@ def test_the_collision_spheres_toggle_shows_spheres_that_follow_the_arm(shelf_vi
     assert [tuple(s.color) == COLLISION_RGB for s in spheres] == [n == "link5" for n in names]
     assert sol.colliding == ("link5",)
     viewer.show_collision_spheres(False)
-    assert not any(s.visible for s in spheres) and not viewer.show_spheres_gui.value
+    assert not any(s.visible for s in spheres) and not viewer.panel.show_spheres_gui.value
     viewer.set_joints(Q_FREE)  # hidden spheres stay where they were
     assert np.allclose([s.position for s in spheres], centers[0].numpy(), atol=1e-9)
 
@@ -548,7 +587,7 @@ def test_every_kind_of_obstacle_from_a_yaml_file_is_drawn(tmp_path):
         )
     )
     try:
-        world, drawing = viewer.world, viewer.world_drawing
+        world, drawing = viewer.world, viewer.drawings.world_drawing
         (box,), (sphere,) = drawing.boxes, drawing.spheres
         rot = SO3(np.asarray(box.wxyz)).as_matrix()
         assert np.allclose(rot, world.packed[0, 11:20].reshape(3, 3), atol=1e-9)
@@ -573,11 +612,11 @@ def test_every_kind_of_obstacle_from_a_yaml_file_is_drawn(tmp_path):
 
 def test_no_world_builds_and_computes_nothing_of_it(lm_viewer):
     assert lm_viewer.world is None and lm_viewer.scene is None
-    assert lm_viewer.world_drawing is None and lm_viewer.collision_spheres is None
-    assert lm_viewer.show_spheres_gui.disabled and not lm_viewer.show_spheres_gui.value
+    assert lm_viewer.drawings.world_drawing is None and lm_viewer.drawings.collision_spheres is None
+    assert lm_viewer.panel.show_spheres_gui.disabled and not lm_viewer.panel.show_spheres_gui.value
     sol = lm_viewer.solution
     assert sol.min_distance_m is None and sol.collision_free is None and sol.colliding == ()
-    assert "min distance" not in lm_viewer.status_md.content
+    assert "min distance" not in lm_viewer.panel.status_md.content
     with pytest.raises(ValueError, match="no collision scene"):
         lm_viewer.show_collision_spheres(True)
 

@@ -94,7 +94,10 @@ def get_solver(method: str = "lm", robot: str = "iiwa7", **overrides: Any) -> So
     # what the config resolves against is part of the key: the artefact root and the cwd
     # (checkpoint paths), the config folder
     where = (os.environ.get("IKML_ROOT"), os.environ.get("IKML_CONF"), os.getcwd())
-    overrides = {k: plain_option(k, v) for k, v in overrides.items()}
+    try:
+        overrides = {k: plain_option(k, v) for k, v in overrides.items()}
+    except ValueError as exc:
+        raise ValueError(f"method {method!r}: {exc}") from None
     try:
         key = (method, robot, _frozen(overrides), where)
     except TypeError:  # an unhashable override value: build without caching

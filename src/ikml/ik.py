@@ -298,7 +298,7 @@ class IK:
             tool_spec = self._framed_problems.get(key, self._stand_ins, framing.tool_robot)[kind]
             tt = framing.tool_targets
             tool_rows = np.ascontiguousarray(tt[:, :3, :].reshape(b, 12))
-            err, rot, success = Call(tool_spec, True, b, tool_rows, None, None, 0).score(out.q)
+            err, rot, success = Call(tool_spec, True, b, tool_rows, None, None, 0).judge(out.q)
         m_rad = m_m = None
         if framing.margins:
             m_rad, m_m = self._meter(out.q)

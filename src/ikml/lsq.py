@@ -141,7 +141,7 @@ def residual(
 
 
 def norm0(x: Tensor) -> Tensor:
-    """Euclidean norm over dim 0; linalg.norm's strided reduction is ~30x slower here."""
+    """Euclidean norm over dim 0; linalg.norm's strided reduction is far slower here."""
     return (x * x).sum(dim=0).sqrt()
 
 

@@ -3,7 +3,6 @@ output folder, solve the missing chunks on the engine, assemble, summarise."""
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -16,15 +15,17 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+import ikml.batch.record as record
 import ikml.batch.store as store
 from ikml.batch.assemble import StaleChunks, assemble
 from ikml.batch.engines import Task
 from ikml.batch.solve import ChunkSpec, resolve_device
 from ikml.batch.sources import TargetSource, check_finite, chunk_bounds, open_source
+from ikml.batch.verify import OutputRows, check_outputs, read_summary
 from ikml.cli import failures, stage_options
 from ikml.config import build, get_float, get_int
 from ikml.extras import MissingExtra
-from ikml.files import write_json_atomic
+from ikml.files import file_sha256, write_json_atomic
 from ikml.method import pick_method
 from ikml.registry import conf_dir
 
@@ -122,23 +123,39 @@ def _run_batch(cfg: DictConfig, out: Path) -> dict[str, Any]:
     }
     engine = build(cfg.engine, "engine")
     method_name = str(method_cfg.get("name", group))
-    complete = store.check_record(out, manifest, bool(bcfg.overwrite))
-    if complete and (out / "summary.json").is_file():
-        summary = json.loads((out / "summary.json").read_text())
-        log.info("%s is already complete; nothing to do", out)
-        return {**summary, "chunks_resumed": n_chunks, "time_s": 0.0, "targets_per_s": 0.0}
-
+    finished_run = record.check_record(out, manifest, bool(bcfg.overwrite))
     settings_sha256 = store.settings_digest(manifest)
     check = store.ChunkCheck(
         robot, settings_sha256, bcfg.tol_mm, bcfg.rot_tol_deg, source.row_shape, sampled
     )
-    done = store.finished(out, n_chunks, check, source.chunk)
-    if done:
-        log.info("resuming %s: %d of %d chunks already finished", out, len(done), n_chunks)
+    about = {"engine": engine.name, "method": method_name, "robot": robot.name}
+    kept: OutputRows | None = None  # the finished run's rows that passed their re-check
+    redo: list[int] | None = None  # the chunks whose rows there did not
+    if finished_run is not None:
+        verdict = check_outputs(out, source, n_chunks, check, finished_run)
+        if verdict.intact and verdict.stats is not None:
+            return _complete(out, manifest, finished_run, verdict.stats, about, n_chunks)
+        shown = "; ".join(verdict.problems[:3]) + ("; ..." if len(verdict.problems) > 3 else "")
+        log.warning(
+            "%s: the finished run's outputs fail their re-check (%s): chunks %s are "
+            "taken from chunk files or solved again",
+            out,
+            shown,
+            verdict.bad,
+        )
+        kept, redo = verdict.rows, verdict.bad
+
+    done = store.finished(out, n_chunks, check, source.chunk, indices=redo)
+    resumed = len(done) + (0 if kept is None else len(kept.good))
+    if resumed:
+        log.info("resuming %s: %d of %d chunks already finished", out, resumed, n_chunks)
     else:
         check_finite(source, n_chunks)
-    # the record only once the input has been read through: a refused input leaves none behind
-    store.write_record(out, manifest, complete=False)
+    if kept is None:
+        # the record only once the input has been read through: a refused input leaves none
+        # behind; a repair keeps the finished run's record (and with it the digests its kept
+        # rows are re-checked against) until the outputs are replaced
+        record.write_record(out, manifest, complete=False)
     spec = ChunkSpec(
         robot=robot_cfg,
         method=method_cfg,
@@ -151,12 +168,12 @@ def _run_batch(cfg: DictConfig, out: Path) -> dict[str, Any]:
     label = f"batch {method_name} ({engine.name})" if bool(bcfg.progress) else None
     solve = _ChunkRun(out, source, sampled, engine, spec, check, label)
     start = time.perf_counter()
-    todo = [i for i in range(n_chunks) if i not in done]
+    todo = [i for i in range(n_chunks) if i not in done and not (kept is not None and kept.has(i))]
     solve(todo)
     solved = set(todo)
     while True:
         try:
-            stats = assemble(out, source, n_chunks, check)
+            assembled = assemble(out, source, n_chunks, check, kept)
             break
         except StaleChunks as exc:
             ours = [i for i in exc.indices if i in solved]
@@ -170,19 +187,16 @@ def _run_batch(cfg: DictConfig, out: Path) -> dict[str, Any]:
     elapsed = time.perf_counter() - start
 
     summary = {
-        **stats,
+        **assembled.stats,
         "n_chunks": n_chunks,
         "chunk_size": chunk_size,
         "chunks_resumed": n_chunks - len(solved),
         "time_s": elapsed,
         "targets_per_s": solve.rows_solved / elapsed if elapsed > 0 else 0.0,
-        "engine": engine.name,
-        "method": method_name,
-        "robot": robot.name,
+        **about,
         "output": str(out),
     }
-    write_json_atomic(out / "summary.json", summary)
-    store.write_record(out, manifest, complete=True)
+    _write_summary(out, manifest, summary, assembled.record)
     if not bool(bcfg.keep_chunks):
         for i in range(n_chunks):
             store.chunk_path(out, i).unlink(missing_ok=True)
@@ -191,6 +205,44 @@ def _run_batch(cfg: DictConfig, out: Path) -> dict[str, Any]:
         except OSError:
             pass
     return summary
+
+
+def _write_summary(
+    out: Path, manifest: dict, summary: dict[str, Any], outputs: dict[str, Any]
+) -> None:
+    """summary.json, then the finished run's record with the digests of both."""
+    write_json_atomic(out / "summary.json", summary)
+    digests = {**outputs, "summary_sha256": file_sha256(out / "summary.json")}
+    record.write_record(out, manifest, complete=True, outputs=digests)
+
+
+def _complete(
+    out: Path,
+    manifest: dict,
+    finished_run: dict[str, Any],
+    stats: dict[str, Any],
+    about: dict[str, Any],
+    n_chunks: int,
+) -> dict[str, Any]:
+    """The summary of a finished run whose outputs passed their re-check; summary.json is
+    written again from the outputs when it is missing or not the one recorded."""
+    summary = read_summary(out, finished_run)
+    if summary is None:
+        log.warning("%s: summary.json is missing or altered; written again from the outputs", out)
+        summary = {
+            **stats,
+            "n_chunks": n_chunks,
+            "chunk_size": manifest["chunk_size"],
+            "chunks_resumed": n_chunks,
+            "time_s": 0.0,
+            "targets_per_s": 0.0,
+            **about,
+            "output": str(out),
+        }
+        outputs = {k: finished_run[k] for k in ("outputs", "chunk_sha256", "chunk_time_s")}
+        _write_summary(out, manifest, summary, outputs)
+    log.info("%s is already complete; nothing to do", out)
+    return {**summary, "chunks_resumed": n_chunks, "time_s": 0.0, "targets_per_s": 0.0}
 
 
 class _ChunkRun:
@@ -252,6 +304,7 @@ class _ChunkRun:
             ) as bar,
         ):
             for index, arrays in self.engine.map(self.spec, tasks()):
+                _check_solved(index, arrays, self.spec)
                 if self.sampled:
                     arrays = {**arrays, "targets": in_flight.pop(index)}
                 writes.append(pool.submit(self._write, index, arrays, digests.pop(index)))
@@ -264,6 +317,19 @@ class _ChunkRun:
             for write in writes:
                 write.result()
         self.rows_solved += solved
+
+
+def _check_solved(index: int, arrays: dict[str, np.ndarray], spec: ChunkSpec) -> None:
+    """Refuse a solver's non-finite q before it is written: the chunk check would reject the
+    file as corrupt, and solving it again would give the same."""
+    finite = np.isfinite(arrays["q"]).all(axis=1)
+    if not finite.all():
+        row = int(np.flatnonzero(~finite)[0])
+        raise ValueError(
+            f"method {spec.method.get('name', spec.method.get('_target_'))!r} returned a "
+            f"non-finite q for row {row} of chunk {index}; a damaged checkpoint? (a failed "
+            "row must keep a finite best-effort q)"
+        )
 
 
 def format_summary(summary: dict[str, Any]) -> str:

@@ -1,10 +1,10 @@
-"""The output folder of a batch run: its record (``batch.json``) and its chunk files.
+"""The chunk files of a batch run (its record, ``batch.json``, is `ikml.batch.record`'s).
 
 A chunk file proves that it belongs to its place before it is resumed or assembled: it holds
 its index, a digest of the input rows it solved and a digest of the run's settings (the
-record), and its q must reproduce its own errors and success flags by FK. A file that is
-missing, unreadable (flipped bytes, truncated, not an npz), of another place, run or input,
-or whose q does not solve the rows it marks solved is not finished: it is solved again.
+record), and its q must be finite and reproduce its own errors and success flags by FK. A file
+that is missing, unreadable (flipped bytes, truncated, not an npz), of another place, run or
+input, or whose q does not solve the rows it marks solved is not finished: it is solved again.
 The FK re-check runs once per content: a file this run wrote, or checked on resume, is not
 re-checked on assembly while its members' CRC-32s are the ones it had.
 """
@@ -14,16 +14,17 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import zipfile
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from ikml.files import atomic_path, remove_stale, write_json_atomic
+from ikml.files import atomic_path, remove_stale
 from ikml.robot import Robot
 
 __all__ = [
@@ -31,14 +32,12 @@ __all__ = [
     "OUTPUT_FILES",
     "RESULT_KEYS",
     "ChunkCheck",
-    "check_record",
     "chunk_path",
     "finished",
     "read_chunk",
     "rows_digest",
     "settings_digest",
     "write_chunk",
-    "write_record",
 ]
 
 log = logging.getLogger(__name__)
@@ -67,7 +66,8 @@ def rows_digest(rows: np.ndarray) -> str:
 
 
 def settings_digest(manifest: dict[str, Any]) -> str:
-    """SHA-256 of a run's settings: its record without the ``complete`` flag."""
+    """SHA-256 of a run's settings: its manifest (the record without ``complete`` and what the
+    finished run's outputs must be)."""
     settings = {k: v for k, v in manifest.items() if k != "complete"}
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
 
@@ -212,24 +212,38 @@ class ChunkCheck:
             return "was solved for other input rows"
         if self.sampled and not np.array_equal(arrays["targets"], rows):
             return "holds other targets than its sampler draws"
-        return self._fk_mismatch(arrays, rows) if fk else None
+        time_s = float(arrays["time_s"])
+        if not (math.isfinite(time_s) and time_s >= 0):
+            return f"reports a solve time of {time_s} s"
+        return self.results_mismatch(arrays, rows) if fk else None
 
-    def _fk_mismatch(self, arrays: dict[str, np.ndarray], rows: np.ndarray) -> str | None:
-        """Why q does not reproduce the chunk's errors and success flags, or None."""
+    def results_mismatch(self, arrays: dict[str, np.ndarray], rows: np.ndarray) -> str | None:
+        """Why the results ``arrays`` (q (m, n) [rad], err_mm (m,), success (m,), iterations
+        (m,), [rot_err_deg (m,)]) are not what solving ``rows`` gave, or None: q must be finite
+        (no solver returns NaN; a failed row keeps its best finite q) and reproduce the errors
+        by float64 FK, and every row marked solved must meet the tolerances and the limits."""
         from ikml.scoring import pose_errors  # the compiled FK: loaded by the first check only
 
-        q = torch.from_numpy(np.ascontiguousarray(arrays["q"]))
+        q_np = arrays["q"]
+        if not np.isfinite(q_np).all():
+            row = int(np.flatnonzero(~np.isfinite(q_np).all(axis=1))[0])
+            return f"holds a non-finite q in row {row}"
+        if (arrays["iterations"] < 0).any():
+            row = int(np.flatnonzero(arrays["iterations"] < 0)[0])
+            return f"reports {int(arrays['iterations'][row])} iterations for row {row}"
+        q = torch.from_numpy(np.ascontiguousarray(q_np))
         err_m, rot_rad = pose_errors(self.robot, q, torch.from_numpy(rows))
         err_mm = err_m.numpy() * 1e3
-        stored = arrays["err_mm"]
-        same = np.abs(stored - err_mm) <= _ERR_ABS_MM + _ERR_REL * np.abs(err_mm)
-        same |= np.isnan(stored) & np.isnan(err_mm)
-        if not same.all():
-            row = int(np.flatnonzero(~same)[0])
-            return f"reports err_mm {stored[row]:.6g} for row {row}, its q gives {err_mm[row]:.6g}"
+        reason = _differs("err_mm", arrays["err_mm"], err_mm)
+        if reason is not None:
+            return reason
         ok = err_mm < self.tol_mm * (1 + _ERR_REL) + _ERR_ABS_MM
         if rot_rad is not None:
-            ok &= np.degrees(rot_rad.numpy()) < self.rot_tol_deg * (1 + _ERR_REL) + _ERR_ABS_MM
+            rot_deg = np.degrees(rot_rad.numpy())
+            reason = _differs("rot_err_deg", arrays["rot_err_deg"], rot_deg)
+            if reason is not None:
+                return reason
+            ok &= rot_deg < self.rot_tol_deg * (1 + _ERR_REL) + _ERR_ABS_MM
         ok &= self.robot.within_limits(q).numpy()
         claimed = arrays["success"]
         if (claimed & ~ok).any():
@@ -238,72 +252,30 @@ class ChunkCheck:
         return None
 
 
+def _differs(name: str, stored: np.ndarray, fk: np.ndarray) -> str | None:
+    """Why the ``stored`` errors are not the ``fk`` ones (finite: from a finite q), or None."""
+    same = np.abs(stored - fk) <= _ERR_ABS_MM + _ERR_REL * np.abs(fk)  # False for NaN
+    if same.all():
+        return None
+    row = int(np.flatnonzero(~same)[0])
+    return f"reports {name} {stored[row]:.6g} for row {row}, its q gives {fk[row]:.6g}"
+
+
 def finished(
-    out: Path, n_chunks: int, check: ChunkCheck, rows: Callable[[int], np.ndarray]
+    out: Path,
+    n_chunks: int,
+    check: ChunkCheck,
+    rows: Callable[[int], np.ndarray],
+    indices: Iterable[int] | None = None,
 ) -> set[int]:
     """Indices of the chunks in ``out/chunks`` that prove their place (``rows(i)``: chunk i's
-    input rows); removes the temp files a kill left."""
+    input rows), of ``indices`` (default: all); removes the temp files a kill left."""
     done: set[int] = set()
     chunk_dir = out / "chunks"
     if not chunk_dir.is_dir():
         return done
     remove_stale(chunk_dir, ".*.tmp")  # a killed writer's; a live writer's are left alone
-    for i in range(n_chunks):
+    for i in range(n_chunks) if indices is None else sorted(indices):
         if chunk_path(out, i).is_file() and check.load(out, i, rows(i)) is not None:
             done.add(i)
     return done
-
-
-def _ours(out: Path) -> list[Path]:
-    return [out / f"{k}.npy" for k in OUTPUT_FILES] + [out / "summary.json", out / "chunks"]
-
-
-def _has_chunks(out: Path) -> bool:
-    return (out / "chunks").is_dir() and any((out / "chunks").glob("*.npz"))
-
-
-def check_record(out: Path, manifest: dict, overwrite: bool) -> bool:
-    """Check ``out`` against the run ``manifest`` (nothing is written but what ``overwrite``
-    discards); returns True when it holds a finished run of this manifest.
-
-    A record of other settings refuses the run, unless it is of a run that never finished a
-    chunk (it stopped on a bad input, or was killed early): nothing of it is lost by
-    replacing it.
-    """
-    path = out / "batch.json"
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"batch.output {str(out)!r} exists and is not a directory")
-    if overwrite:
-        for p in _ours(out):
-            if p.is_dir():
-                for child in p.glob("*.npz"):
-                    child.unlink()
-            elif p.exists():
-                p.unlink()
-        path.unlink(missing_ok=True)
-    if path.is_file():
-        old = json.loads(path.read_text())
-        differ = sorted(k for k in manifest if k != "complete" and old.get(k) != manifest[k])
-        if not differ:
-            return bool(old.get("complete"))
-        produced = old.get("complete") or _has_chunks(out)
-        produced = produced or any(p.exists() for p in _ours(out) if p.name != "chunks")
-        if produced:
-            raise ValueError(
-                f"batch.output {str(out)!r} holds a run with other settings ({', '.join(differ)} "
-                "differ); use another batch.output, or batch.overwrite=true to start over"
-            )
-        log.info("replacing the record of a run in %s that finished no chunk", out)
-        return False
-    clash = [p.name for p in _ours(out) if p.exists()]
-    if clash:
-        raise ValueError(
-            f"batch.output {str(out)!r} holds {clash} but no batch.json: not an ikml.batch "
-            "output; use another directory"
-        )
-    return False
-
-
-def write_record(out: Path, manifest: dict, complete: bool) -> None:
-    """Write ``out/batch.json``: what the run is, and whether it finished."""
-    write_json_atomic(out / "batch.json", {**manifest, "complete": bool(complete)})

@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from ikml.cache import KeyedCache
-from ikml.collision.model import Body, build_collision_model
+from ikml.collision.build import build_collision_model
+from ikml.collision.model import Body
 from ikml.collision.world import ROW, World
 from ikml.options import option_float
 from ikml.robot import Robot

@@ -1,7 +1,7 @@
 """A fitted regression tree's prediction, compiled (numba), normalisation included.
 
-scikit-learn's ``tree_.predict`` costs ~10 µs for one row (a Python-level call, a float32 copy
-of the input, a (B, n, 1) result), most of a one-target DTNR solve. The tree is a handful of
+scikit-learn's ``tree_.predict`` is slow for one row (a Python-level call, a float32 copy of
+the input, a (B, n, 1) result): most of a one-target DTNR solve. The tree is a handful of
 arrays (`scikit-learn's Tree structure`_): this walks them directly, with the same comparison
 (the feature cast to float32, as the tree was fitted, against the float64 threshold), so the
 leaf and therefore the prediction are the ones ``tree_.predict`` returns.

@@ -1,4 +1,5 @@
-"""The arm: `Robot` (FK, Jacobians, limits, sampling, the compiled chain; `ikml.robot.model`) and
+"""The arm: `Robot` (FK, Jacobians, limits, sampling, the compiled chain; `ikml.robot.model`, on
+`ikml.robot.compile` and `ikml.robot.kinematics`) and
 its builders (`from_dh`, `from_urdf`, `from_package_urdf`, `load_robot` by config name;
 `ikml.robot.build`), which read URDFs through `ikml.robot.urdf` (the float64 joint table, the
 root-to-end chain and its checks, derived robot names)."""

@@ -16,7 +16,9 @@ batched 4x4 matrix products (few ops: per-op overhead dominates); large ones on 
 columns laid out (4, 3, N), one GEMM per joint, in cache-sized chunks (memory traffic dominates).
 The tests hold both paths to pk to 1e-12 m.
 
-Building a robot (DH tables, URDF files, configs by name) is `ikml.robot.build`.
+Folding the chain into the product is `ikml.robot.compile`; the torch kernels of both layouts
+are `ikml.robot.kinematics` (bound as `Robot`'s methods). Building a robot (DH tables, URDF
+files, configs by name) is `ikml.robot.build`.
 
 Units: metres and radians throughout; millimetres and degrees only in the builders' arguments
 (configs) and in reports.
@@ -24,44 +26,31 @@ Units: metres and radians throughout; millimetres and degrees only in the builde
 
 from __future__ import annotations
 
-import copy
 import hashlib
-import itertools
 import math
 from collections.abc import Mapping, Sequence
-from typing import NamedTuple
 
 import numpy as np
 import pytorch_kinematics as pk
 import torch
 from torch import Tensor
 
-from ikml.robot.transforms import axis_to_z_frame, homogeneous
+from ikml.robot import kinematics as _kin
+from ikml.robot.compile import (
+    PRISMATIC,
+    REVOLUTE,
+    compile_chain,
+    factor_matrices,
+    serial_copy,
+    t3d,
+)
+from ikml.robot.kinematics import Consts, small_host_array
 
 __all__ = ["PRISMATIC", "REVOLUTE", "Robot"]
 
 _F64 = torch.float64
 _TORCH_OF = {np.dtype(np.float32): torch.float32, np.dtype(np.float64): torch.float64}
 
-
-#: joint kinds of the compiled chain (``Robot.kernel_chain``'s descriptor row)
-REVOLUTE, PRISMATIC = 0, 1
-
-
-class _Consts(NamedTuple):
-    """The compiled chain in one dtype and on one device (cached per (dtype, device)); m is the
-    number of physical joints (mimic ones included), n the number of variables."""
-
-    pre: Tensor  # (4, 4) P_0
-    mc: Tensor  # (m, 4, 4) the c_i part of J_i(q_i) · P_i (Cz · P_i; P_i for prismatic)
-    ms: Tensor  # (m, 4, 4) the s_i part (Sz · P_i; Dz · P_i for prismatic)
-    m0: Tensor  # (m, 4, 4) the constant part (Ez · P_i; 0 for prismatic)
-    post_t: Tensor  # (m, 4, 4) P_i^T, for the column layout
-    pre_cols: Tensor  # (4, 3, 1) the columns of P_0's top rows
-    sign: Tensor  # (2, 1, 1) [1, -1]: the column layout's xy rotation
-    limits: Tensor  # (n, 2) [rad | m]
-    mult: Tensor  # (m,) mimic multipliers (1 for a variable's own joint)
-    off: Tensor  # (m,) mimic offsets [rad | m] (0 for a variable's own joint)
 
 
 class Robot:
@@ -100,7 +89,7 @@ class Robot:
         self.chain = chain
         self.name = str(name)
         self.source = dict(source or {})
-        pre, post, kinds, names = self._compile(chain)
+        pre, post, kinds, names = compile_chain(chain)
         self._link_mimic(names, kinds, dict(mimic or {}))
         unknown = sorted(set(continuous) - set(self.joint_names))
         if unknown:
@@ -137,23 +126,12 @@ class Robot:
         self._pre = torch.as_tensor(pre, dtype=_F64)  # (4, 4) P_0
         post_t = torch.as_tensor(np.stack(post), dtype=_F64)  # (m, 4, 4) P_1..P_m
         self._kinds = np.asarray(kinds, dtype=np.int64)
-        # Rz(q) · P = cos q · (Cz P) + sin q · (Sz P) + (Ez P): linear in (cos q, sin q);
-        # Tz(q) · P = 1 · P + q · (Dz P): linear in (1, q)
-        cz = torch.diag(torch.tensor([1.0, 1.0, 0.0, 0.0], dtype=_F64))
-        ez = torch.diag(torch.tensor([0.0, 0.0, 1.0, 1.0], dtype=_F64))
-        sz = torch.zeros(4, 4, dtype=_F64)
-        sz[0, 1], sz[1, 0] = -1.0, 1.0
-        dz = torch.zeros(4, 4, dtype=_F64)
-        dz[2, 3] = 1.0
         # the masks as tensors once: the hot paths move them to a device, nothing more
         self._slides_t = torch.from_numpy(self._kinds == PRISMATIC)  # (m,) physical joints
         self._pris_t = torch.from_numpy(self.is_prismatic.copy())  # (n,) variables
         self._cont_t = torch.from_numpy(self.is_continuous.copy())  # (n,)
-        pris = self._slides_t[:, None, None]
-        self._mc = torch.where(pris, post_t, cz @ post_t)
-        self._ms = torch.where(pris, dz @ post_t, sz @ post_t)
-        self._m0 = torch.where(pris, torch.zeros_like(post_t), ez @ post_t)
-        self._cache: dict[tuple[torch.dtype, torch.device], _Consts] = {}
+        self._mc, self._ms, self._m0 = factor_matrices(post_t, self._slides_t)
+        self._cache: dict[tuple[torch.dtype, torch.device], Consts] = {}
         self._kernel_cache: dict[np.dtype, tuple[np.ndarray, ...]] = {}
         self._bounds_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         self._derived: dict[tuple, Robot] = {}
@@ -163,44 +141,6 @@ class Robot:
         self.limits_of: str | None = None
 
     # ------------------------------------------------------------------ construction
-    @staticmethod
-    def _compile(
-        chain: pk.SerialChain,
-    ) -> tuple[np.ndarray, list[np.ndarray], list[int], list[str]]:
-        """Fold pk's frames into P_0 and [P_1..P_m] around z-axis joint motions; the kinds and
-        names of the m movable joints."""
-        acc = np.eye(4)
-        pre: np.ndarray | None = None
-        post: list[np.ndarray] = []
-        kinds: list[int] = []
-        names: list[str] = []
-        for frame in chain._serial_frames:
-            for offset in (frame.link.offset, frame.joint.offset):
-                if offset is not None:
-                    acc = acc @ offset.get_matrix()[0].detach().cpu().numpy().astype(np.float64)
-            jtype = frame.joint.joint_type
-            if jtype == "fixed":
-                continue
-            if jtype not in ("revolute", "prismatic"):
-                raise ValueError(
-                    f"joint {frame.joint.name!r} is {jtype}; ikml supports revolute, continuous "
-                    f"and prismatic joints (a planar or floating joint can be fixed with "
-                    f"robot.fixed_joints or left out with robot.root_link)"
-                )
-            a = homogeneous(axis_to_z_frame(frame.joint.axis.detach().cpu().numpy()))
-            acc = acc @ a
-            if pre is None:
-                pre = acc
-            else:
-                post.append(acc)
-            acc = a.T.copy()
-            kinds.append(PRISMATIC if jtype == "prismatic" else REVOLUTE)
-            names.append(frame.joint.name)
-        if pre is None:
-            raise ValueError("the chain has no movable joint")
-        post.append(acc)
-        return pre, post, kinds, names
-
     def _link_mimic(
         self, names: list[str], kinds: list[int], mimic: dict[str, tuple[str, float, float]]
     ) -> None:
@@ -367,10 +307,10 @@ class Robot:
             digest = hashlib.sha256(np.round(t, 12).tobytes()).hexdigest()[:8]
             end = self.chain._serial_frames[-1]
             tool = pk.Frame(
-                f"{end.name}_tool", joint=pk.Joint(f"{end.name}_tool_fixed", offset=_t3d(t))
+                f"{end.name}_tool", joint=pk.Joint(f"{end.name}_tool_fixed", offset=t3d(t))
             )
             frames = [*self.chain._serial_frames, tool]
-            chain = _serial_copy(self.chain, frames)
+            chain = serial_copy(self.chain, frames)
             hit = self._derive(
                 chain, self.limits.numpy(), f"{self.name}+tool{digest}",
                 {"tool_offset": t.tolist()},
@@ -455,7 +395,7 @@ class Robot:
 
     def within_limits(self, q: Tensor, tol_rad: float = 1e-9) -> Tensor:
         """q (..., n) [rad] -> (...,) bool: every joint inside its limits (with slack tol_rad)."""
-        host = _small_host_array(q)
+        host = small_host_array(q)
         if host is not None:
             lo, hi = self.limit_bounds(host.dtype, tol_rad)
             inside = (host >= lo) & (host <= hi)
@@ -465,7 +405,7 @@ class Robot:
 
     def clamp(self, q: Tensor) -> Tensor:
         """q (..., n) [rad] -> q clamped into the joint limits."""
-        host = _small_host_array(q)
+        host = small_host_array(q)
         if host is not None:
             lo, hi = self.limit_bounds(host.dtype)
             # minimum/maximum: np.clip's dispatch costs more than the work on small arrays
@@ -513,112 +453,19 @@ class Robot:
         return lim[:, 0] + u * (lim[:, 1] - lim[:, 0])
 
     # ------------------------------------------------------------------ kernels
-    # Two layouts of the same product, both held to pytorch-kinematics by the tests: small batches
-    # are bound by per-op overhead, so they take few ops on (N, 4, 4) matrices; large batches are
-    # bound by memory traffic, where batched 4x4 products are slow, so they run on columns laid out
-    # (4, 3, N) (each column of the 3x4 transform a contiguous (3, N) block, the fixed factor one
-    # GEMM), in chunks that stay in cache.
+    # Two layouts of the same product (`ikml.robot.kinematics`): (N, 4, 4) matrices up to SMALL_N
+    # rows, where per-op overhead dominates; columns (4, 3, N) above, in chunks of CHUNK_N rows.
     SMALL_N = 512
     CHUNK_N = 65536
 
-    def _consts(self, dtype: torch.dtype, device: torch.device) -> _Consts:
-        key = (dtype, device)
-        hit = self._cache.get(key)
-        if hit is None:
-            pre, mc, ms, m0 = (
-                t.to(device=device, dtype=dtype) for t in (self._pre, self._mc, self._ms, self._m0)
-            )
-            pre_cols = pre[:3].T.reshape(4, 3, 1).contiguous()  # (4, 3, 1) columns of P_0
-            sign = torch.tensor([1.0, -1.0], dtype=dtype, device=device)[:, None, None]
-            limits = self.limits_in(dtype, device)
-            p_i = torch.where(
-                self._slides_t.to(device)[:, None, None], mc, mc + m0
-            )
-            post_t = p_i.transpose(1, 2).contiguous()  # (m, 4, 4) P_i^T
-            mult = torch.as_tensor(self._mult, dtype=dtype, device=device)
-            off = torch.as_tensor(self._off, dtype=dtype, device=device)
-            hit = _Consts(pre, mc, ms, m0, post_t, pre_cols, sign, limits, mult, off)
-            self._cache[key] = hit
-        return hit
-
-    def _motion(self, q: Tensor, k: _Consts) -> tuple[Tensor, Tensor]:
-        """Variables q (..., n) -> the factors' (c, s) pairs (..., m) of the physical joints:
-        (cos, sin) of revolute joints, (1, value) of prismatic ones; mimic joints follow."""
-        if not self._identity:
-            q = q[..., self._src_t.to(q.device)] * k.mult + k.off
-        c, s = _cos_sin(q)
-        if self.is_prismatic.any():
-            pris = self._slides_t.to(q.device)
-            c = torch.where(pris, torch.ones_like(c), c)
-            s = torch.where(pris, q, s)
-        return c, s
-
-    def _to_variables(self, jac: Tensor, dim: int) -> Tensor:
-        """Jacobian columns of the m physical joints (along ``dim``) -> of the n variables: a
-        mimic joint's column, times its multiplier, adds into its source's."""
-        if self._identity:
-            return jac
-        shape = [1] * jac.ndim
-        shape[dim] = -1
-        mult = torch.as_tensor(self._mult, dtype=jac.dtype, device=jac.device).reshape(shape)
-        out_shape = list(jac.shape)
-        out_shape[dim] = self.dof
-        out = torch.zeros(out_shape, dtype=jac.dtype, device=jac.device)
-        return out.index_add(dim, self._src_t.to(jac.device), jac * mult)
-
-    def _columns(self, z: Tensor, p: Tensor, p_ee: Tensor, dim: int, joint_dim: int) -> Tensor:
-        """Geometric-Jacobian columns (stacked along ``dim``) from the joint axes z, origins p and
-        the flange position p_ee (3-vectors along ``dim``, joints along ``joint_dim``):
-        [z x (p_ee - p); z] revolute, [z; 0] prismatic."""
-        v = _cross(z, p_ee - p, dim=dim)
-        w = z
-        if self.is_prismatic.any():
-            shape = [1] * z.ndim
-            shape[joint_dim] = -1
-            pris = self._slides_t.to(z.device).reshape(shape)
-            v = torch.where(pris, z, v)
-            w = torch.where(pris, torch.zeros_like(z), z)
-        return torch.cat([v, w], dim=dim)
-
-    def _frames_mat(self, q: Tensor) -> list[Tensor]:
-        """q (N, n) -> m + 1 transforms (N, 4, 4): frame k is the pose just before physical
-        joint k+1's motion (its z column is that joint's axis); frame m is the flange."""
-        k = self._consts(q.dtype, q.device)
-        pre, mc, ms, m0 = k.pre, k.mc, k.ms, k.m0
-        c, s = self._motion(q, k)
-        c, s = c[..., None, None], s[..., None, None]
-        a = (c * mc + s * ms + m0).unbind(1)  # m x (N, 4, 4): J_i(q_i) · P_i
-        t = pre.expand(q.shape[0], 4, 4)
-        frames = [t]
-        for a_i in a:
-            t = torch.bmm(t, a_i)  # bmm skips matmul's broadcasting logic: tiny batches
-            frames.append(t)
-        return frames
-
-    def _chain_cols(self, qt: Tensor, keep_frames: bool) -> tuple[Tensor, list[Tensor]]:
-        """qt (n, N) -> flange columns (4, 3, N), and the pre-joint columns (4, 3, N) of every
-        physical joint when keep_frames (column 2 = joint axis, column 3 = joint origin)."""
-        n_rows = qt.shape[1]
-        k = self._consts(qt.dtype, qt.device)
-        post_t, cols, sign = k.post_t, k.pre_cols, k.sign
-        c, s = self._motion(qt.T, k)
-        c, s = c.T[:, None, None], s.T[:, None, None]  # (m, 1, 1, N)
-        t = cols.expand(4, 3, n_rows)
-        frames = []
-        for i in range(len(self._kinds)):
-            if keep_frames:
-                frames.append(t)
-            if self._kinds[i] == PRISMATIC:
-                # columns of T · Tz(d): x, y, z unchanged, p' = p + d z
-                u = torch.cat([t[:3], t[3:] + s[i] * t[2:3]])
-            else:
-                xy = t[:2]
-                # columns of T · Rz(q): [x', y'] = c [x, y] + s [y, -x]; z and p unchanged
-                u = torch.cat(
-                    [c[i] * xy + s[i] * (xy.flip(0) * sign), t[2:].expand(2, 3, n_rows)]
-                )
-            t = (post_t[i] @ u.reshape(4, 3 * n_rows)).reshape(4, 3, n_rows)
-        return t, frames
+    # the kernels (`ikml.robot.kinematics`), bound as methods
+    _consts = _kin.consts
+    _motion = _kin.motion
+    _to_variables = _kin.to_variables
+    _columns = _kin.columns
+    _frames_mat = _kin.frames_mat
+    _chain_cols = _kin.chain_cols
+    _cols_to_pose = staticmethod(_kin.cols_to_pose)
 
     def fk_jacobian_cols(self, qt: Tensor) -> tuple[Tensor, Tensor]:
         """Structure-of-arrays FK + Jacobian for solver loops, no validation.
@@ -646,14 +493,6 @@ class Robot:
         if isinstance(parts[0], tuple):
             return tuple(torch.cat(p) for p in zip(*parts))
         return torch.cat(parts)
-
-    @staticmethod
-    def _cols_to_pose(t: Tensor) -> Tensor:
-        """(4, 3, N) columns -> (N, 4, 4) homogeneous transforms."""
-        top = t.permute(2, 1, 0)  # (N, 3, 4)
-        bottom = torch.zeros_like(top[:, :1])
-        bottom[..., 3] = 1.0
-        return torch.cat([top, bottom], dim=1)
 
     def fk_unchecked(self, q: Tensor) -> Tensor:
         """q (N, n) [rad] -> (N, 3) [m], no validation."""
@@ -735,50 +574,3 @@ class Robot:
         return chain.forward_kinematics(self.full_q(q.reshape(-1, self.dof))).get_matrix()
 
 
-def _small_host_array(t: Tensor, max_numel: int = 65536) -> np.ndarray | None:
-    """A numpy view of a small float CPU tensor off the autograd graph, else None.
-
-    Small-batch bookkeeping (limit checks, clamps) costs a few numpy calls instead of torch ops,
-    whose fixed cost of microseconds each dominates a one-target solve.
-    """
-    if (
-        t.device.type == "cpu"
-        and t.dtype in (torch.float64, torch.float32)
-        and not t.requires_grad
-        and t.numel() <= max_numel
-    ):
-        return t.numpy()
-    return None
-
-
-def _cross(a: Tensor, b: Tensor, dim: int) -> Tensor:
-    """Cross product along ``dim`` (size 3) by slicing: cheaper than linalg.cross on strided
-    batch-last layouts."""
-    a0, a1, a2 = a.unbind(dim)
-    b0, b1, b2 = b.unbind(dim)
-    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=dim)
-
-
-def _cos_sin(x: Tensor) -> tuple[Tensor, Tensor]:
-    """cos and sin of joint angles x. Float64 on the CPU off the autograd graph goes through
-    numpy's libm: torch's multi-threaded float64 cos was seen off by up to 1e-8 in some
-    processes (about one in fifteen, depending on how its threads started), where FK must hold
-    pytorch-kinematics to 1e-12 m."""
-    if x.dtype == torch.float64 and x.device.type == "cpu" and not x.requires_grad:
-        a = x.numpy()
-        return torch.from_numpy(np.cos(a)), torch.from_numpy(np.sin(a))
-    return torch.cos(x), torch.sin(x)
-
-
-def _t3d(m: np.ndarray) -> pk.Transform3d:
-    return pk.Transform3d(matrix=torch.as_tensor(m, dtype=_F64), dtype=_F64)
-
-
-def _serial_copy(chain: pk.SerialChain, frames: list[pk.Frame]) -> pk.SerialChain:
-    """A new float64 serial chain through copies of ``frames`` (a serial path from the root),
-    ending at the last one."""
-    copies = [copy.copy(f) for f in frames]
-    for parent, child in itertools.pairwise(copies):
-        parent.children = [child]
-    copies[-1].children = []
-    return pk.SerialChain(pk.Chain(copies[0], dtype=_F64), copies[-1].name, dtype=_F64)

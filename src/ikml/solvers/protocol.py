@@ -282,7 +282,7 @@ class Call:
         if errors is None:
             if not self.scored:
                 return Outcome(q, None, None, None, iterations, times_s, candidates, history_m)
-            err, rot, success = self.score(q)
+            err, rot, success = self.judge(q)
         else:
             err, rot = errors
             if success is None:
@@ -292,7 +292,7 @@ class Call:
                     success = success & (free if isinstance(q, np.ndarray) else free.to(q.device))
         return Outcome(q, err, rot, success, iterations, times_s, candidates, history_m)
 
-    def score(self, q: np.ndarray | Tensor) -> tuple[Any, Any, Any]:
+    def judge(self, q: np.ndarray | Tensor) -> tuple[Any, Any, Any]:
         """err_m (B,), rot_rad (B,) or None, success (B,) of q (B, n), in float64, in q's form:
         success = converged and within the limits (judged in float64)."""
         if isinstance(q, np.ndarray):
@@ -443,7 +443,7 @@ def to_result(problem: IKProblem, out: Outcome) -> IKResult:
     t = problem.targets
     if out.err_m is None:
         call = Call.of_tensors(problem, None, None)
-        err, rot, ok = call.score(out.q)
+        err, rot, ok = call.judge(out.q)
         out = out._replace(err_m=err, rot_rad=rot, success=ok)
     # errors in the targets' precision, but never coarser than float32 (bf16 would round 1 mm)
     dt = t.dtype if t.dtype in (torch.float32, torch.float64) else torch.float64

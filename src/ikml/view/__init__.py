@@ -24,22 +24,22 @@ Collision-aware (``view.world=table_shelf``, a scene of ``conf/world``, or a YAM
 and path keeps the arm clear of them, links in collision are drawn red, the status shows the
 solution's min distance, and "collision spheres" shows the robot's spheres following the arm.
 
-Modules: `app` (`IKViewer`: the server, the scene, the GUI, the solver thread), `scene` (the
-palette, the arm drawing, point clouds, obstacles, collision spheres), `meshes` (URDF visuals),
-`stage` (options, `build_viewer`, the entry point; ``__main__`` runs it).
+Paths are solved by `ikml.solve_path` with the viewer's own solver, as the command line built
+it (``solver=lm solver.max_iters=5`` holds for its paths too).
+
+Modules: `app` (`IKViewer`, composed of the parts below), `server` (the viser server, the host
+check, the camera), `gui` (the page: the scene's drawings and the GUI panel, and how they show a
+solution), `solving` (`ViewSolution`, solving a target, the solver thread), `paths` (the paths
+through the target: waypoints, solve, drawing, playback), `scene` (the palette, the arm drawing,
+point clouds, obstacles, collision spheres), `meshes` (URDF visuals), `stage` (options,
+`build_viewer`, the entry point; ``__main__`` runs it).
 """
 
-from ikml.view.app import (
-    ARM_RGB,
-    BEST_EFFORT_RGB,
-    COLLISION_RGB,
-    PATH_SHAPES,
-    SEED_RGB,
-    IKViewer,
-    ViewSolution,
-    check_host,
-    path_targets,
-)
+from ikml.view.app import IKViewer
+from ikml.view.paths import PATH_SHAPES, path_targets
+from ikml.view.scene import ARM_RGB, BEST_EFFORT_RGB, COLLISION_RGB, SEED_RGB
+from ikml.view.server import check_host
+from ikml.view.solving import ViewSolution
 from ikml.view.stage import build_viewer, main, validate, view_world
 
 __all__ = [

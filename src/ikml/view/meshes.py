@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ikml.collision.spheres import resolve_mesh  # the one rule for URDF mesh names
+from ikml.collision.geometry import resolve_mesh  # the one rule for URDF mesh names
 
 __all__ = ["resolve_mesh", "visual_mesh"]
 

@@ -1,4 +1,4 @@
-"""What the viewer draws: the arm as capsules, link frames and mesh visuals
+"""What the viewer draws: its palette, the arm as capsules, link frames and mesh visuals
 (`ArmDrawing`), the point clouds, and for collision-aware solving the world's obstacles
 (`WorldDrawing`), the robot's collision spheres (`SphereDrawing`) and which of its bodies
 collide (`body_clearances`)."""
@@ -14,10 +14,17 @@ from ikml.robot import Robot
 from ikml.view.meshes import visual_mesh
 
 __all__ = [
+    "ARM_RGB",
+    "BASE_RGB",
+    "BEST_EFFORT_RGB",
     "COLLISION_RGB",
+    "DATASET_RGB",
     "JOINT_RGB",
     "OBSTACLE_RGB",
+    "SEED_RGB",
     "SPHERE_RGB",
+    "TARGET_RGB",
+    "WORKSPACE_RGB",
     "ArmDrawing",
     "SphereDrawing",
     "WorldDrawing",
@@ -28,6 +35,13 @@ __all__ = [
     "z_to",
 ]
 
+ARM_RGB = (232, 126, 34)  # the refined solution
+BEST_EFFORT_RGB = (200, 30, 60)  # the best effort on an unreachable target
+SEED_RGB = (70, 110, 170)  # the learned seed, drawn faded
+TARGET_RGB = (40, 170, 70)
+BASE_RGB = (110, 110, 120)  # the base disc (red when the root body collides)
+WORKSPACE_RGB = (120, 150, 200)
+DATASET_RGB = (150, 80, 190)
 JOINT_RGB = (90, 90, 100)
 COLLISION_RGB = (230, 0, 0)  # a body in collision (with the world or another body)
 OBSTACLE_RGB = (150, 155, 165)  # the world's obstacles

@@ -18,7 +18,8 @@ from ikml.options import option_float
 from ikml.registry import conf_dir
 from ikml.robot import Robot
 from ikml.solvers import Solver
-from ikml.view.app import IKViewer, check_host
+from ikml.view.app import IKViewer
+from ikml.view.server import check_host
 
 __all__ = ["build_viewer", "main", "validate", "view_world"]
 
