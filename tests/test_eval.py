@@ -5,6 +5,9 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -325,20 +328,37 @@ def test_eval_posture_pulls_toward_q_ref(tmp_path):
         evaluate(_cfg(tmp_path, *common, "eval.objective=posture", "eval.q_ref=[0.1]"))
 
 
-def test_path_protocol_hands_the_command_line_options_to_solve_path(tmp_path):
-    from ikml.eval import _method_overrides
+@pytest.mark.parametrize("method", ["solver=lm", "hybrid=dtnr"])
+def test_path_protocol_solves_with_the_solver_eval_built(tmp_path, monkeypatch, request, method):
+    import ikml.trajectory
+    from ikml.solvers import Solver
 
-    with initialize_config_dir(str(conf_dir()), version_base="1.3"):
-        lm = compose("eval", overrides=["solver=lm", "solver.max_iters=30", "solver.retries=[]"])
-        dtnr = compose("eval", overrides=["hybrid=dtnr", f"paths.root_dir={tmp_path}"])
-    assert _method_overrides("solver", "lm", lm.solver, "iiwa7") == {
-        "max_iters": 30,
-        "retries": [],
-    }
-    # a hybrid's checkpoint under this run's artefact root, not the default one
-    assert _method_overrides("hybrid", "dtnr", dtnr.hybrid, "iiwa7") == {
-        "stages.0.predictor": f"{tmp_path}/checkpoints/iiwa7/tree"
-    }
+    seen = []
+    real = ikml.trajectory.solve_path
+
+    def spy(targets, q0, method, **kwargs):
+        seen.append((method, kwargs))
+        return real(targets, q0, method, **kwargs)
+
+    monkeypatch.setattr(ikml.trajectory, "solve_path", spy)
+    if method == "solver=lm":
+        options = ["solver.max_iters=30", "solver.retries=[]"]
+    else:  # the checkpoints under another root than the run's: only the built solver knows it
+        ckpts = request.getfixturevalue("tiny_checkpoints") / "checkpoints"
+        options = [f"paths.ckpt_dir={ckpts}"]
+    metrics = evaluate(_cfg(tmp_path, method, *options, "eval.targets=path", "eval.n_targets=2",
+                            "eval.path.n_waypoints=4", "eval.batch=true"))  # fmt: skip
+    assert seen and metrics["eval/n_paths"] == 2
+    # one built solver for every call (warm-up included), no method rebuilt by name
+    solvers = {id(m) for m, _ in seen}
+    assert len(solvers) == 1 and all(isinstance(m, Solver) for m, _ in seen)
+    assert not {k for _, kw in seen for k in kw} - {"robot", "max_step_rad", "tol_mm",
+                                                     "rot_tol_deg", "seed"}  # fmt: skip
+    solver = seen[0][0]
+    if method == "solver=lm":  # the command line's options reach it
+        assert (solver.name, solver.max_iters, list(solver.retries)) == ("lm", 30, [])
+    else:  # it solved: it found its predictor under paths.ckpt_dir, not the default root
+        assert solver.name == "dtnr" and _saved(tmp_path)["row"]["method"] == "dtnr"
 
 
 def test_eval_with_a_world_judges_collisions_and_keeps_its_own_row(tmp_path):
@@ -357,3 +377,49 @@ def test_eval_with_a_world_judges_collisions_and_keeps_its_own_row(tmp_path):
     assert sorted(r["world"] for r in rows) == ["-", "table_shelf"]
     with pytest.raises(Exception, match="kitchen"):
         evaluate(_cfg(tmp_path, *common, "eval.world=kitchen"))
+
+
+# --------------------------------------------------------------------------- labels in table5.csv
+def test_four_concurrent_labelled_evals_keep_four_rows(tmp_path):
+    """Four ``python -m ikml.eval`` processes of one method under four labels, started together
+    into one table5.csv: a row each, ``method`` the label and ``method_name`` the method."""
+    env = {**os.environ, "IKML_ROOT": str(tmp_path)}
+    args = ["solver=lm", "eval.n_targets=2", "eval.batch=true", "eval.warmup=0",
+            "eval.reference_check=false"]  # fmt: skip
+    labels = [f"lm-run{k}" for k in range(4)]
+    pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "ikml.eval", *args, f"eval.label={label}"],
+            cwd=tmp_path,
+            env=env,
+            **pipes,
+        )
+        for label in labels
+    ]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0] * 4, [err[-2000:] for _, err in outs]
+    with (tmp_path / "outputs" / "table5.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert sorted((r["method"], r["method_name"]) for r in rows) == [(lb, "lm") for lb in labels]
+    # each process logged to its own eval.log, as the single-module stage did
+    logs = sorted(p.name for p in (tmp_path / "outputs" / "eval" / "runs").glob("*/*.log"))
+    assert logs == ["eval.log"] * 4
+
+
+def test_a_labelled_row_sits_beside_the_unlabelled_one_and_old_rows_stay(tmp_path):
+    table = tmp_path / "outputs" / "table5.csv"
+    table.parent.mkdir(parents=True)
+    # a table written before method_name existed: its row is kept, its method_name empty
+    table.write_text("method,mode,robot,targets,success_rate\nnr,batch,iiwa7,position,0.5\n")
+    common = ("solver=lm", "eval.n_targets=2", "eval.batch=true", "eval.reference_check=false")
+    evaluate(_cfg(tmp_path, *common))
+    assert _saved(tmp_path)["row"]["method_name"] == "lm"
+    evaluate(_cfg(tmp_path, *common, "eval.label=lm-single"))
+    assert _saved(tmp_path)["row"]["method"] == "lm-single"
+    evaluate(_cfg(tmp_path, *common, "eval.label=lm-single"))  # the same label: replaced
+    with table.open(newline="") as f:
+        rows = {r["method"]: r for r in csv.DictReader(f)}
+    assert sorted(rows) == ["lm", "lm-single", "nr"]
+    assert [rows[m]["method_name"] for m in ("lm", "lm-single", "nr")] == ["lm", "lm", ""]
+    assert rows["nr"]["success_rate"] == "0.5"

@@ -1,5 +1,6 @@
 """What TensorBoard shows: the event files of a train and an eval run, read back with
-tensorboard's own reader, hold every tag the README's table promises, with the run's values."""
+tensorboard's own reader, hold every tag the docs' table promises (docs/stages.md), with the
+run's values."""
 
 from __future__ import annotations
 
@@ -16,13 +17,13 @@ from ikml.eval import evaluate
 from ikml.registry import conf_dir
 from ikml.train import train
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+STAGES_DOC = Path(__file__).resolve().parents[1] / "docs" / "stages.md"
 _TAG = re.compile(r"`([A-Za-z0-9_]+(?:/[A-Za-z0-9_]+|-[A-Za-z]+))`")
 
 
 def promised_tags() -> dict[str, set[str]]:
-    """{run kind: tags} from the README's "What TensorBoard shows" table."""
-    section = README.read_text().split("## What TensorBoard shows", 1)[1].split("\n## ", 1)[0]
+    """{run kind: tags} from the docs' "What TensorBoard shows" table."""
+    section = STAGES_DOC.read_text().split("## What TensorBoard shows", 1)[1].split("\n## ", 1)[0]
     promised: dict[str, set[str]] = {}
     for line in section.splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
@@ -111,7 +112,7 @@ def test_train_events_hold_the_promised_tags_and_values(runs):
     net_dir, net = runs["ffnn"]
     scalars, _ = events(net_dir)
     missing = (promised["train (net)"] | promised["train (any model)"]) - set(scalars)
-    assert not missing, f"README promises {sorted(missing)}; the net's run has {sorted(scalars)}"
+    assert not missing, f"docs/stages.md promises {sorted(missing)}; the net's run has {sorted(scalars)}"
     assert len(scalars["val/loss"]) == 2 and len(scalars["train/loss_epoch"]) == 2
     assert len(scalars["train/loss_step"]) == net["global_steps"]
     lr = [e.value for e in sorted(scalars["lr-Adam"], key=lambda e: e.step)]
@@ -122,7 +123,7 @@ def test_train_events_hold_the_promised_tags_and_values(runs):
     lin_dir, lin = runs["linear"]
     scalars, _ = events(lin_dir)
     missing = promised["train (any model)"] - set(scalars)
-    assert not missing, f"README promises {sorted(missing)}; the linear run has {sorted(scalars)}"
+    assert not missing, f"docs/stages.md promises {sorted(missing)}; the linear run has {sorted(scalars)}"
     assert scalars["table4/r2"][0].value == pytest.approx(lin["r2"], rel=1e-6)
     assert "val/loss" not in scalars  # scikit-learn models log no training curves
 
@@ -134,7 +135,7 @@ def test_eval_events_hold_the_promised_tags_values_and_figure(runs):
     run_dir, metrics = runs["eval"]
     scalars, images = events(run_dir)
     missing = promised["eval"] - set(scalars)
-    assert not missing, f"README promises {sorted(missing)}; the eval run has {sorted(scalars)}"
+    assert not missing, f"docs/stages.md promises {sorted(missing)}; the eval run has {sorted(scalars)}"
     assert promised["eval (image)"] <= set(images)
     for tag in ("eval/success_rate", "eval/err_mm_p50", "eval/iterations"):
         assert scalars[tag][0].value == pytest.approx(metrics[tag], rel=1e-6), tag

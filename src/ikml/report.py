@@ -215,7 +215,7 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
 
     t5 = [r for r in _read_csv(log_dir / "table5.csv") if r.get("robot", robot.name) == robot.name]
     t5.sort(key=lambda r: (r.get("targets") or "position", r["mode"] != "per_target", r["method"]))
-    rows5 = [_row(T5_COLUMNS, r, paper_table5_row(r["method"])) for r in t5]
+    rows5 = [_row(T5_COLUMNS, r, paper_table5_row(r.get("method_name") or r["method"])) for r in t5]
     sections.append(
         ("Table 5: methods on the paper's protocol", *_table([c[0] for c in T5_COLUMNS], rows5))
         if rows5

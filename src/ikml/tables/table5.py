@@ -7,6 +7,8 @@ table; the solvers' metres become millimetres in `ikml.result.IKResult.err_mm`.
 
 Definitions (the paper names the columns but not all formulas; ours are these):
 
+- ``method``: ``eval.label`` when given, else the method's name; ``method_name``: the
+  method's name (empty in rows written before the column existed).
 - ``iterations``: mean iterations per target (summed over pipeline stages and restarts).
 - ``best_fitness_mm`` / ``worst_fitness_mm``: min / max final position error over all targets.
 - ``best_time_s`` / ``worst_time_s``: min / max per-target wall time (per-target mode);
@@ -61,6 +63,7 @@ __all__ = [
 
 TABLE5_COLUMNS = [
     "method",
+    "method_name",
     "mode",
     "robot",
     "targets",
