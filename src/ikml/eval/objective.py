@@ -13,7 +13,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from ikml.config import get_float, get_int
-from ikml.objectives import OBJECTIVES
+from ikml.objectives import get_objective
 from ikml.robot import Robot
 from ikml.solvers import Solver
 from ikml.solvers.ranked import with_objective
@@ -44,9 +44,7 @@ def check_objective_options(cfg: DictConfig) -> None:
     """``eval.objective`` and the options it reads (ValueError names the bad one); the joint
     vectors' lengths need the robot and are checked when the solver is wrapped."""
     ecfg = cfg.eval
-    objective = ecfg.get("objective", "speed")
-    if objective not in OBJECTIVES:
-        raise ValueError(f"eval.objective must be one of {list(OBJECTIVES)}, got {objective!r}")
+    get_objective(ecfg.get("objective", "speed"), "eval.objective")
     for key in ("n_hypotheses", "n_solutions"):
         if ecfg.get(key) is not None:
             get_int(cfg, f"eval.{key}", 1)
@@ -63,18 +61,19 @@ def objective_solver(cfg: DictConfig, robot: Robot, solver: Solver) -> Solver:
     """The solver as ``eval.objective`` and ``eval.n_solutions`` ask (unchanged for speed with
     one solution), named ``<method>:<objective>[:k<K>]`` in the table."""
     ecfg = cfg.eval
-    objective, k = ecfg.get("objective", "speed"), ecfg.get("n_solutions")
-    if objective == "speed" and k is None:
+    objective = get_objective(ecfg.get("objective", "speed"), "eval.objective")
+    k = ecfg.get("n_solutions")
+    if objective.name == "speed" and k is None:
         return solver
     options: dict[str, Any] = {"n_hypotheses": ecfg.get("n_hypotheses")}
-    if objective in ("closest", "posture"):
+    if objective.reference_name is not None:  # a distance to a reference: weighted joints
         options["joint_weights"] = joint_vector(cfg, "joint_weights", robot.dof)
-    if objective == "posture":
+    if objective.reference_name == "q_ref":
         q_ref = joint_vector(cfg, "q_ref", robot.dof)
         # no reference given: the middle of the limits, the posture farthest from them all
         options["q_ref"] = robot.limits.double().mean(dim=1).numpy() if q_ref is None else q_ref
     if k is not None:
         options["min_distance_rad"] = float(ecfg.min_distance_rad)
     base = getattr(solver, "name", type(solver).__name__)
-    name = f"{base}:{objective}" + ("" if k is None else f":k{int(k)}")
+    name = f"{base}:{objective.name}" + ("" if k is None else f":k{int(k)}")
     return with_objective(solver, objective, None if k is None else int(k), name=name, **options)

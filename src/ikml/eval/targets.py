@@ -21,7 +21,7 @@ from ikml.config import build
 from ikml.eval.objective import joint_vector
 from ikml.eval.timing import solve_batch, solve_per_target
 from ikml.files import atomic_path, write_json_atomic
-from ikml.objectives import manipulability
+from ikml.objectives import get_objective, manipulability
 from ikml.problem import DEFAULT_ROT_TOL_DEG, IKProblem
 from ikml.robot import Robot
 from ikml.solvers import LevenbergMarquardt, Solver
@@ -116,6 +116,8 @@ def evaluate_targets(cfg, robot: Robot, solver: Solver, device, out_dir: Path):
     metrics.json keeps, the convergence curve or None)."""
     ecfg = cfg.eval
     objective = ecfg.get("objective", "speed")
+    # an objective measured against the arm's current joints: eval gives it a q_current
+    needs_now = get_objective(objective, "eval.objective").reference_name == "q_current"
     sampler = build(ecfg.sampler, "eval.sampler")
     targets = sampler.sample(
         robot, int(ecfg.n_targets), generator=torch.Generator().manual_seed(int(ecfg.seed))
@@ -123,14 +125,14 @@ def evaluate_targets(cfg, robot: Robot, solver: Solver, device, out_dir: Path):
     targets = targets.to(device=device, dtype=torch.float64)
     scene = eval_scene(cfg, robot)
     reference = None
-    if ecfg.reference_check or objective == "closest":
+    if ecfg.reference_check or needs_now:
         reference = reference_solve(robot, targets, ecfg.tol_mm, ecfg.rot_tol_deg, scene)
     reachable = (
         reference.success
         if ecfg.reference_check
         else torch.ones(targets.shape[0], dtype=torch.bool, device=device)
     )
-    q_current = _q_current(robot, reference, ecfg, device) if objective == "closest" else None
+    q_current = _q_current(robot, reference, ecfg, device) if needs_now else None
 
     run = (solve_batch if ecfg.batch else solve_per_target)(
         solver, robot, targets, ecfg, q_current, scene
