@@ -45,7 +45,7 @@ MAX_SOLUTIONS = 1024
 MAX_PULL_ROUNDS = 64
 # rows (targets x hypotheses) solved at a time: a big batch runs in chunks of targets, so its
 # memory is that of one chunk's hypotheses plus the answers, as the plain solve's is
-CHUNK_ROWS = 1 << 16
+CHUNK_ROWS = 1 << 14
 
 
 class ObjectiveSolver(SolverBase):
