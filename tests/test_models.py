@@ -130,6 +130,58 @@ def test_bad_model_options_raise_value_errors():
         PolynomialPredictor(degree=0)
 
 
+FFNN_CONFIGS = [name for name in MODEL_NAMES if name.startswith("ffnn")]
+
+
+@pytest.mark.parametrize("name", FFNN_CONFIGS)
+def test_the_loss_options_are_one_dataclass_from_config_to_checkpoint(name, iiwa7, tmp_path):
+    """Every loss option a config sets reaches the predictor's `LossOptions`, the module's
+    hyper-parameters and the checkpoint's init under its own key, with the config's value."""
+    from ikml.models.base import read_meta
+    from ikml.models.losses import LossOptions
+
+    cfg = compose_train([f"model={name}", "model.hidden=[8,8]"])
+    predictor = instantiate(cfg.model, _convert_="partial")
+    in_config = {k: cfg.model[k] for k in LossOptions.names() if k in cfg.model}
+    assert in_config, "the config sets no loss option"
+    assert predictor.losses == LossOptions(**in_config)
+    for key, value in in_config.items():
+        assert getattr(predictor, key) == value  # still read as attributes
+    predictor.module = predictor.build(synthetic(iiwa7, 120, seed=1), iiwa7)
+    hp = predictor.module.hparams
+    assert {k: hp[k] for k in LossOptions.names()} == predictor.losses.as_dict()
+    save_checkpoint(predictor, tmp_path / name, {"kind": "ffnn", "class":
+        "ikml.models.ffnn.FFNNPredictor", "robot_hash": iiwa7.hash, "dof": 7})  # fmt: skip
+    _, meta = read_meta(tmp_path / name)
+    assert {k: meta["init"][k] for k in LossOptions.names()} == predictor.losses.as_dict()
+    assert load_predictor(tmp_path / name).losses == predictor.losses
+
+
+def test_loss_options_are_validated_in_one_place():
+    from ikml.config import build as build_config
+    from ikml.models.losses import LossOptions
+    from ikml.models.training import FFNNModule
+
+    layout = ([8], "torch.nn.SiLU", [0.0] * 3, [1.0] * 3, [0.0] * 7, [1.0] * 7, [[-1.0, 1.0]] * 7)
+    for bad, fragment in (
+        ({"rot_weight": -1.0}, "rot_weight must be a finite number >= 0"),
+        ({"rot_warmup_epochs": 1.5}, "rot_warmup_epochs must be an integer"),
+        ({"limit_weight": float("inf")}, "limit_weight must be a finite number"),
+        ({"refine_steps": 65}, r"refine_steps must be an integer in \[0, 64\]"),
+        ({"loss": ["mse"]}, "unknown loss"),
+    ):
+        for build in (LossOptions, lambda **kw: FFNNPredictor("x", [8], **kw),
+                      lambda **kw: FFNNModule(*layout, **kw)):  # fmt: skip
+            with pytest.raises(ValueError, match=fragment):
+                build(**bad)
+    # an option the dataclass does not know is refused, not ignored
+    with pytest.raises(TypeError, match="seed_wieght"):
+        FFNNPredictor("x", [8], seed_wieght=0.1)
+    cfg = compose_train(["model=ffnn", "+model.seed_wieght=0.1"])
+    with pytest.raises(ValueError, match=r"model: .*seed_wieght"):
+        build_config(cfg.model, "model")
+
+
 # ---------------------------------------------------------------------------- metrics
 def test_regression_metrics_flavours(gen):
     q = torch.rand(500, 7, generator=gen, dtype=torch.float64) * 4 - 2

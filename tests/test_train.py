@@ -197,6 +197,77 @@ def test_ffnn_resumes_from_the_last_lightning_checkpoint(root):
     assert metrics["global_steps"] == 2 * m1["global_steps"] > 0
 
 
+# a training option Lightning would misread -> what the one line must say. Lightning reads
+# max_epochs=-1 as "no limit" (it trained forever) and asserted on 'abc' or 1.5
+BAD_TRAINING_OPTIONS = {
+    "model.max_epochs=-1": "model.max_epochs must be an integer in [1, 1048576], got -1",
+    "model.max_epochs=0": "model.max_epochs must be an integer in [1, 1048576], got 0",
+    "model.max_epochs=abc": "model.max_epochs must be an integer in [1, 1048576], got 'abc'",
+    "model.max_epochs=1.5": "model.max_epochs must be an integer in [1, 1048576], got 1.5",
+    "model.max_epochs=inf": "model.max_epochs must be an integer in [1, 1048576], got inf",
+    "model.max_epochs=null": "trainer.max_epochs must be an integer in [1, 1048576], got None",
+    "trainer.max_epochs=-1": "trainer.max_epochs must be an integer in [1, 1048576], got -1",
+    "model.batch_size=0": "model.batch_size must be an integer in [1, 16777216], got 0",
+    "model.batch_size=2.5": "model.batch_size must be an integer in [1, 16777216], got 2.5",
+    "+model.rot_warmup_epochs=-2": "model.rot_warmup_epochs must be an integer in [0, 1048576]",
+    "trainer.log_every_n_steps=0": "trainer.log_every_n_steps must be an integer in [1, ",
+    "trainer.check_val_every_n_epoch=abc": "trainer.check_val_every_n_epoch must be an integer",
+    "+trainer.max_steps=0": "trainer.max_steps must be -1 (no limit) or >= 1, got 0",
+    "+trainer.accumulate_grad_batches=0": "trainer.accumulate_grad_batches must be an integer",
+    "trainer.fast_dev_run=-1": "trainer.fast_dev_run must be an integer in [0, ",
+    "callbacks.model_checkpoint.save_top_k=-5": "callbacks.model_checkpoint.save_top_k must be",
+    "+callbacks.model_checkpoint.every_n_epochs=x": "callbacks.model_checkpoint.every_n_epochs",
+    "torch_threads=0": "torch_threads must be an integer >= 1, got 0",
+}
+
+
+@pytest.mark.parametrize("override", sorted(BAD_TRAINING_OPTIONS))
+def test_bad_training_options_are_one_line_before_lightning_sees_them(
+    override, tmp_path, monkeypatch, capsys
+):
+    from ikml import cli
+    from ikml.train import validate
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("IKML_ROOT", str(tmp_path))
+
+    def never():
+        pytest.fail("the stage ran on a bad training option")
+
+    with pytest.raises(SystemExit) as exit_info:
+        cli.run(never, "train", "train", validate, argv=["model=ffnn", "data=tiny", override])
+    assert exit_info.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ikml.train: "), lines
+    assert BAD_TRAINING_OPTIONS[override] in lines[0]
+    assert list(tmp_path.iterdir()) == []  # nothing generated, nothing trained
+
+
+def test_train_itself_refuses_a_bad_epoch_count_before_building_anything(tmp_path, monkeypatch):
+    import ikml.data
+
+    def unreachable(*args, **kwargs):  # past this point a -1 trained forever
+        raise AssertionError("train() went on to load the data")
+
+    monkeypatch.setattr(ikml.data, "ensure_dataset", unreachable)
+    cfg = cfg_for(tmp_path, ["model=ffnn", "model.max_epochs=-1", *SMALL_FFNN])
+    with pytest.raises(ValueError, match=r"model\.max_epochs must be an integer"):
+        train(cfg)
+
+
+def test_lightning_gets_the_counts_as_plain_ints(tmp_path):
+    """A sweep's integral floats (``range`` over floats, ``2.0``) pass the check and reach
+    the Trainer as ints: Lightning asserts isinstance(max_epochs, int) mid-run."""
+    from ikml.train import trainer_counts
+
+    cfg = cfg_for(tmp_path, ["model=ffnn", "model.max_epochs=2.0", "trainer.log_every_n_steps=5.0"])
+    counts = trainer_counts(cfg)
+    assert counts["max_epochs"] == 2 and type(counts["max_epochs"]) is int
+    assert counts["log_every_n_steps"] == 5 and type(counts["log_every_n_steps"]) is int
+    tree = trainer_counts(cfg_for(tmp_path, ["model=tree"]))  # no epochs of its own: one
+    assert tree["max_epochs"] == 1
+
+
 def run_train(root: Path, *overrides: str) -> subprocess.CompletedProcess:
     """``python -m ikml.train data=tiny <overrides>`` with ``root`` as $IKML_ROOT and cwd."""
     return subprocess.run(

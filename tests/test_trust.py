@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -210,6 +211,20 @@ def test_a_tree_whose_children_point_back_is_refused_at_load(iiwa7, tmp_path):
         load_predictor(folder)
 
 
+def test_a_tree_with_a_nan_leaf_value_is_refused_at_load(iiwa7, tmp_path):
+    from sklearn.tree import DecisionTreeRegressor
+
+    def poison(est):
+        est.tree_.value[-1, 2, 0] = np.nan  # one leaf's joint 2: NaN for every target in it
+
+    folder = _crafted(
+        iiwa7, tmp_path / "tree", DecisionTreeRegressor(max_depth=4, random_state=0), poison,
+        name="tree",
+    )  # fmt: skip
+    with pytest.raises(ValueError, match=r"tree_\.value must be finite"):
+        load_predictor(folder)
+
+
 def test_a_tree_whose_nodes_share_a_child_is_refused_at_load(iiwa7, tmp_path):
     from sklearn.tree import DecisionTreeRegressor
 
@@ -286,6 +301,8 @@ def _set(**attrs):
         ({"n_samples_fit_": 10**9}, "n_samples_fit_"),
         ({"weights": "exec"}, "weights"),
         ({"effective_metric_": "chebyshev"}, "effective_metric_"),
+        ({"_y": lambda e: np.where(e._y > 0.5, np.nan, e._y)}, "_y must be finite"),
+        ({"_fit_X": lambda e: np.where(e._fit_X > 0.5, np.inf, e._fit_X)}, "_fit_X must be"),
     ],
 )
 def test_crafted_neighbour_models_are_refused_naming_the_field(iiwa7, tmp_path, attrs, field):
@@ -316,6 +333,9 @@ def test_more_neighbours_than_fitted_rows_are_refused(iiwa7, tmp_path):
         ({"coef_": lambda e: e.coef_.astype(object)}, "coef_"),
         ({"intercept_": lambda e: e.intercept_[:3]}, "intercept_"),
         ({"n_features_in_": 9}, "n_features_in_"),
+        ({"coef_": lambda e: np.full_like(e.coef_, np.nan)}, r"coef_ must be finite"),
+        ({"intercept_": lambda e: e.intercept_ + np.inf}, r"intercept_ must be finite"),
+        ({"coef_": lambda e: e.coef_.astype(np.complex128)}, "coef_ must be a float array"),
     ],
 )
 def test_crafted_linear_models_are_refused_naming_the_field(iiwa7, tmp_path, attrs, field):
@@ -360,9 +380,12 @@ def test_a_polynomial_degree_other_than_the_pipelines_is_refused(iiwa7, tmp_path
 
 
 def test_every_allowlisted_estimator_has_a_check_of_its_fitted_state():
-    from ikml.models.sklearn import _FITTED_CHECKS, SKOPS_ALLOWLIST
+    from ikml.models import sklearn
+    from ikml.models.skops_audit import FITTED_CHECKS, SKOPS_ALLOWLIST
 
-    assert set(_FITTED_CHECKS) == set(SKOPS_ALLOWLIST)
+    assert set(FITTED_CHECKS) == set(SKOPS_ALLOWLIST)
+    # the audit moved out of the predictors' module; its public names are still read there
+    assert sklearn.SKOPS_ALLOWLIST is SKOPS_ALLOWLIST and sklearn.audit_skops is not None
 
 
 def test_a_normaliser_of_the_wrong_length_is_refused(iiwa7, tmp_path):
@@ -514,6 +537,110 @@ def test_huge_layout_is_refused_before_allocation(iiwa7, tmp_path, hidden, why):
         load_predictor(folder)
     grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024
     assert grown_mb < 200
+
+
+def _net_checkpoint(robot, folder: Path, **init) -> dict:
+    """A small untrained net saved as a checkpoint; returns its meta."""
+    predictor = FFNNPredictor(name="ffnn", hidden=[8, 8], **init)
+    predictor.module = predictor.build(_data(robot), robot)
+    return save_checkpoint(predictor, folder, _meta(robot, predictor, "ffnn"))
+
+
+def _set_at(key: str, index: tuple, value) -> callable:
+    def edit(state: dict) -> None:
+        state[key][index] = value
+
+    return edit
+
+
+def _retype(key: str, dtype: torch.dtype) -> callable:
+    def edit(state: dict) -> None:
+        state[key] = state[key].to(dtype)
+
+    return edit
+
+
+FINITE, SCALE = "must be finite", "must be positive and finite"
+MULTI_HEAD = {"loss": "refined", "hypotheses": 3}
+
+
+@pytest.mark.parametrize(
+    ("init", "key", "edit", "fragment"),
+    [
+        ({}, "net.layers.0.weight", _set_at("net.layers.0.weight", (3, 1), float("nan")), FINITE),
+        ({}, "net.layers.2.bias", _set_at("net.layers.2.bias", (0,), float("inf")), FINITE),
+        ({}, "in_std", _set_at("in_std", (1,), 0.0), SCALE),
+        ({}, "in_std", _set_at("in_std", (0,), float("nan")), SCALE),
+        ({}, "out_std", _set_at("out_std", (6,), -0.5), SCALE),
+        ({}, "out_mean", _set_at("out_mean", (2,), float("-inf")), FINITE),
+        ({}, "limits", _set_at("limits", (0, 1), float("nan")), FINITE),
+        # finite in float64, inf in the float32 the net computes in
+        ({}, "out_mean", lambda st: st.update({"out_mean": st["out_mean"].double() * 1e300}),
+         FINITE),
+        ({}, "net.layers.0.weight", _retype("net.layers.0.weight", torch.complex64),
+         "is torch.complex64"),
+        ({}, "in_std", _retype("in_std", torch.complex128), "is torch.complex128"),
+        ({}, "net.layers.4.bias", _retype("net.layers.4.bias", torch.int64), "is torch.int64"),
+        # a multi-head net: its last layer holds every head's outputs
+        (MULTI_HEAD, "net.layers.4.weight", _set_at("net.layers.4.weight", (20, 0), float("nan")),
+         FINITE),
+    ],
+)  # fmt: skip
+def test_net_checkpoints_with_bad_tensor_values_are_refused_naming_the_field(
+    iiwa7, tmp_path, init, key, edit, fragment
+):
+    """Shapes alone let these through: NaN weights or a zero scale made every one-shot
+    prediction NaN; a complex tensor was cast to real with a warning."""
+    folder = tmp_path / "ffnn"
+    meta = _net_checkpoint(iiwa7, folder, **init)
+    file = folder / meta["file"]
+    ckpt = torch.load(file, weights_only=True)
+    edit(ckpt["state_dict"])
+    torch.save(ckpt, file)
+    _rehash(folder, meta)
+    with pytest.raises(ValueError, match=f"checkpoint tensor {re.escape(key)} ") as info:
+        load_predictor(folder)
+    assert fragment in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("in_std", 0.0, r"checkpoint in_std must be a positive number, got 0\.0"),
+        ("out_std", float("nan"), "checkpoint out_std must be a positive number"),
+        ("out_mean", complex(1.0, 2.0), "checkpoint out_mean must be a finite number"),
+    ],
+)
+def test_net_checkpoint_normaliser_records_must_be_finite_positive_scales(
+    iiwa7, tmp_path, key, value, message
+):
+    folder = tmp_path / "ffnn"
+    meta = _net_checkpoint(iiwa7, folder)
+    file = folder / meta["file"]
+    ckpt = torch.load(file, weights_only=True)
+    ckpt["hyper_parameters"][key][0] = value
+    torch.save(ckpt, file)
+    _rehash(folder, meta)
+    with pytest.raises(ValueError, match=message):
+        load_predictor(folder)
+
+
+@pytest.mark.parametrize(
+    ("tensor", "message"),
+    [
+        (torch.tensor([1.0, float("nan")]), r"state_dict tensor net\.w \(torch\.float32\)"),
+        (torch.tensor([1.0, 2.0], dtype=torch.complex64), r"net\.w \(torch\.complex64\)"),
+    ],
+)
+def test_resuming_from_non_finite_or_complex_weights_is_refused(tmp_path, tensor, message):
+    from ikml.models.base import check_resume_checkpoint
+
+    path = tmp_path / "last.ckpt"
+    torch.save({"state_dict": {"net.w": tensor, "step": torch.tensor(3)}}, path)
+    with pytest.raises(ValueError, match=message):
+        check_resume_checkpoint(path)
+    torch.save({"state_dict": {"net.w": torch.ones(2), "step": torch.tensor(3)}}, path)
+    check_resume_checkpoint(path)  # finite weights and an integer counter: fine
 
 
 @pytest.mark.parametrize(

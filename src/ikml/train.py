@@ -38,6 +38,7 @@ from ikml.models.base import (
     input_kind,
     save_checkpoint,
 )
+from ikml.options import option_int
 from ikml.registry import check_name, conf_dir
 from ikml.robot import Robot, load_robot, robot_config_name
 from ikml.tables.table4 import (
@@ -48,7 +49,7 @@ from ikml.tables.table4 import (
     regression_metrics,
 )
 
-__all__ = ["main", "train", "upsert_table4", "validate"]
+__all__ = ["main", "train", "trainer_counts", "upsert_table4", "validate"]
 
 log = logging.getLogger(__name__)
 
@@ -127,6 +128,82 @@ def _check_resume_files(cfg: DictConfig) -> None:
             raise ValueError(f"ckpt_path={cfg.ckpt_path}: {exc}") from None
 
 
+_MAX_EPOCHS = 1 << 20
+_MAX_ROWS = 1 << 24
+_MAX_STEPS = 1 << 40
+_ABSENT = object()
+# the count and size options of a run: dotted key -> (lowest, highest, null allowed). Lightning
+# reads max_epochs=-1 as "no limit" (it trains forever) and asserts deep inside on a string or
+# a fraction, so each is checked here first, naming the key; only keys the config has are read
+_MODEL_COUNTS = {
+    "model.max_epochs": (1, _MAX_EPOCHS, True),
+    "model.batch_size": (1, _MAX_ROWS, False),
+    "model.predict_batch": (1, _MAX_ROWS, False),
+    "model.rot_warmup_epochs": (0, _MAX_EPOCHS, False),
+}
+_TRAINER_COUNTS = {
+    "max_epochs": (1, _MAX_EPOCHS, False),
+    "min_epochs": (0, _MAX_EPOCHS, True),
+    "log_every_n_steps": (1, _MAX_STEPS, True),
+    "check_val_every_n_epoch": (1, _MAX_EPOCHS, True),
+    "num_nodes": (1, 1 << 16, False),
+    "accumulate_grad_batches": (1, _MAX_ROWS, False),
+}
+# a callback's counts (EarlyStopping, ModelCheckpoint), wherever one sets them
+_CALLBACK_COUNTS = {
+    "patience": (0, _MAX_EPOCHS, False),
+    "save_top_k": (-1, _MAX_EPOCHS, False),
+    "every_n_epochs": (0, _MAX_EPOCHS, True),
+    "every_n_train_steps": (0, _MAX_STEPS, True),
+}
+
+
+def _count(cfg: DictConfig, key: str, bounds: tuple[int, int, bool]) -> Any:
+    """The integer at ``key`` within ``bounds`` (None where allowed; _ABSENT if the config has
+    no such key); ValueError naming the key otherwise."""
+    low, high, nullable = bounds
+    try:
+        value = OmegaConf.select(cfg, key, default=_ABSENT, throw_on_missing=True)
+    except Exception as exc:  # a missing `???` or a broken interpolation
+        raise ValueError(f"{key}: {' '.join(str(exc).split())}") from None
+    if value is _ABSENT or (value is None and nullable):
+        return value
+    return option_int(key, value, low, high)
+
+
+def trainer_counts(cfg: DictConfig) -> dict[str, int | None]:
+    """The validated count options of a run's Trainer (``trainer.max_epochs``, ...) as plain
+    ints, what `train` hands Lightning in place of the config's values (``1.0`` from a sweep
+    would fail Lightning's isinstance asserts); first the model's own (``model.max_epochs``,
+    ``model.batch_size``, ...) that they interpolate, so an error names the key the user set.
+
+    Raises:
+        ValueError: naming the first option that is not an integer within its bounds (a
+            ``max_epochs`` below 1, ``-1`` included, or ``abc``, or ``1.5``).
+    """
+    for key, bounds in _MODEL_COUNTS.items():
+        _count(cfg, key, bounds)
+    counts = {}
+    for key, bounds in _TRAINER_COUNTS.items():
+        value = _count(cfg, f"trainer.{key}", bounds)
+        if value is not _ABSENT:
+            counts[key] = value
+    max_steps = _count(cfg, "trainer.max_steps", (-1, _MAX_STEPS, False))
+    if max_steps is not _ABSENT:
+        if max_steps == 0:  # -1 is Lightning's "no limit" (max_epochs bounds the run)
+            raise ValueError("trainer.max_steps must be -1 (no limit) or >= 1, got 0")
+        counts["max_steps"] = max_steps
+    fast = OmegaConf.select(cfg, "trainer.fast_dev_run", default=_ABSENT)
+    if fast is not _ABSENT and not isinstance(fast, bool):
+        counts["fast_dev_run"] = _count(cfg, "trainer.fast_dev_run", (0, _MAX_STEPS, False))
+    callbacks = OmegaConf.select(cfg, "callbacks", default=None)
+    for name, entry in (callbacks or {}).items():
+        if isinstance(entry, DictConfig):
+            for key, bounds in _CALLBACK_COUNTS.items():
+                _count(cfg, f"callbacks.{name}.{key}", bounds)
+    return counts
+
+
 def validate(cfg: DictConfig) -> None:
     """The options naming paths and sizes, checked before anything runs (ValueError names it)."""
     from ikml.data import data_spec
@@ -137,6 +214,9 @@ def validate(cfg: DictConfig) -> None:
     get_int(cfg, "n_fitness_targets", 1)
     get_int(cfg, "fitness_seed", 0)
     get_int(cfg, "seed", 0)
+    if OmegaConf.select(cfg, "torch_threads", default=None) is not None:
+        get_int(cfg, "torch_threads", 1)
+    trainer_counts(cfg)
     _check_resume_files(cfg)
 
 
@@ -198,7 +278,9 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 
     loggers = _instantiate_dict(cfg.get("logger"), "logger")
     callbacks = _instantiate_dict(cfg.get("callbacks"), "callbacks", have_logger=bool(loggers))
-    trainer = build(cfg.trainer, "trainer", callbacks=callbacks, logger=loggers or False)
+    trainer = build(
+        cfg.trainer, "trainer", callbacks=callbacks, logger=loggers or False, **trainer_counts(cfg)
+    )
 
     save_dir = Path(cfg.save_dir)
     log.info(

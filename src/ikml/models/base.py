@@ -409,14 +409,15 @@ def load_predictor(path: str | os.PathLike, robot: Robot | str | None = None) ->
 
 def check_resume_checkpoint(path: str | os.PathLike) -> None:
     """ValueError unless the Lightning checkpoint at ``path`` loads with torch's weights-only
-    unpickler (tensors, numbers, strings and containers only): a resumed run reads it whole,
-    and a pickle that names a function would otherwise be code."""
+    unpickler (tensors, numbers, strings and containers only: a resumed run reads it whole,
+    and a pickle that names a function would otherwise be code) and its ``state_dict`` holds
+    finite real floating tensors only."""
     path = Path(path)
     try:
         with warnings.catch_warnings():
             # torch warns about the pickle protocol of any non-torch pickle; the refusal says it
             warnings.simplefilter("ignore")
-            torch.load(path, map_location="cpu", weights_only=True)
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         # torch's message is a paragraph; its cause is the line after "WeightsUnpickler error:"
         why = str(exc).partition("WeightsUnpickler error:")[2].strip().split("\n")[0]
@@ -427,6 +428,20 @@ def check_resume_checkpoint(path: str | os.PathLike) -> None:
     except Exception as exc:  # unreadable, truncated, not a zip: none is resumed from
         msg = " ".join(str(exc).split())[:200]
         raise ValueError(f"{path} is not a readable checkpoint: {msg}") from None
+    state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} has no state_dict; refusing to resume from it")
+    for key, tensor in state.items():
+        if not isinstance(tensor, Tensor):
+            continue
+        # the weights training goes on from: NaN or inf ones would only train NaN further
+        dense = tensor.layout == torch.strided and not tensor.is_meta
+        if not dense or tensor.is_complex() or not bool(torch.isfinite(tensor).all()):
+            what = tensor.dtype if dense else tensor.layout
+            raise ValueError(
+                f"{path}: state_dict tensor {key} ({what}) is not a dense, real, finite tensor; "
+                "refusing to resume from it"
+            )
 
 
 # ---------------------------------------------------------------------------- saving

@@ -4,7 +4,8 @@ predicting (with a compiled forward pass for small batches), saved and loaded as
 The pieces: the network (`ikml.models.net`), its losses (`ikml.models.losses`), the
 LightningModule and DataModule (`ikml.models.training`). A checkpoint is a minimal Lightning
 ``.ckpt`` read with torch's weights-only unpickler; its layout and every tensor's shape are
-validated before anything is allocated.
+validated before anything is allocated, and every tensor's dtype (real floating) and values
+(finite; normaliser scales > 0) before the net is built.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from ikml.models.base import (
     input_features,
     model_file,
 )
-from ikml.models.losses import LOSSES, self_collision_hinge
+from ikml.models.losses import LossOptions, self_collision_hinge
 from ikml.models.net import ACTIVATIONS, activation_class, check_layout
 from ikml.models.training import FFNNModule, RowsDataModule
 from ikml.options import option_float, option_int
@@ -42,6 +43,8 @@ __all__ = ["ACTIVATIONS", "FFNNPredictor"]
 log = logging.getLogger(__name__)
 
 _COMPILED_MAX_ROWS = 64  # below this, the compiled row-by-row forward beats torch's fixed costs
+# the layout and normalisation keys of a checkpoint's hyper-parameters; the loss options
+# (`LossOptions`) beside them, of which checkpoints from before each option hold only some
 _HPARAM_KEYS = frozenset(
     {
         "hidden",
@@ -57,24 +60,9 @@ _HPARAM_KEYS = frozenset(
 )
 # keys added with pose inputs and with refinement-aware training: checkpoints from before them
 # have none (M = 1 hypothesis)
-_HPARAM_OPTIONAL = frozenset(
-    {
-        "inputs",
-        "rot_weight",
-        "rot_warmup_epochs",
-        "hypotheses",
-        "refine_steps",
-        "seed_weight",
-        "mean_weight",
-        "refine_k",
-        "refine_lambda_min",
-        "self_collision_weight",
-        "self_collision_margin_m",
-    }
-)
+_HPARAM_OPTIONAL = frozenset({"inputs", "hypotheses", *LossOptions.names()}) - _HPARAM_KEYS
 _MAX_HYPOTHESES = 256
-_MAX_REFINE_STEPS = 64
-_SELF_MARGIN_RANGE_M = (-0.05, 1.0)  # self_collision_margin_m, as ikml.solve's collision_margin_m
+_MAX_EPOCHS = 1 << 20
 # the columns of the host rows that are the net's features: positions (B, 3); pose rows
 # [R | p] (B, 3, 4) or (B, 4, 4) flattened row-major: p, then R's first two columns
 _HOST_COLS = {"position": (0, 1, 2), "pose": (3, 7, 11, 0, 4, 8, 1, 5, 9)}
@@ -89,35 +77,24 @@ class FFNNPredictor:
         hidden: hidden widths (12 for the paper's 13 layers).
         activation: import path of the activation class.
         optimizer: ``_partial_`` optimizer; scheduler: ``_partial_`` scheduler or None.
-        loss: ``"mse"`` (paper), ``"fk"`` (position error through FK; pose nets: + the
-            weighted geodesic rotation error) or ``"refined"`` (that error after
-            ``refine_steps`` unrolled LM steps; `ikml.models.losses`).
-        limit_weight: weight of the limit penalty of the ``fk`` and ``refined`` losses.
-        inputs: ``"position"`` (B, 3) [m] or ``"pose"`` (B, 4, 4), fed to the net as position +
-            6-D rotation (`ikml.models.base.pose_features`).
-        rot_weight: metres of ``fk`` loss per radian of rotation error (pose nets).
-        rot_warmup_epochs: epochs over which that weight grows from 0 (pose nets; see
-            `ikml.models.training.FFNNModule`).
         batch_size: rows per step.
         normalize_inputs / normalize_outputs: standardise positions / joint vectors.
-        max_epochs: epochs (read by ``conf/trainer``; recorded in meta).
+        max_epochs: epochs (read by ``conf/trainer``; recorded in meta), an integer >= 1 or
+            None (the trainer decides).
         kind: the family, ``"ffnn"``.
         predict_batch: rows per forward pass at inference.
+        inputs: ``"position"`` (B, 3) [m] or ``"pose"`` (B, 4, 4), fed to the net as position +
+            6-D rotation (`ikml.models.base.pose_features`).
         hypotheses: M joint vectors per target (winner-takes-all training; needs the
             ``refined`` loss when M > 1). `predict` gives the first head, `predict_many` and
             `host_predict_many` all of them (unranked: a predictor solver ranks them).
-        refine_steps: K, the LM steps the ``refined`` loss unrolls (`ikml.lsq.unrolled_lm`).
-        seed_weight: ``refined``: weight of the winning seed's own error.
-        mean_weight: ``refined`` with M > 1: weight of the mean error over all heads.
-        refine_k, refine_lambda_min: ``refined``: the unrolled LM's damping, as the refiner's
-            (``conf/solver/lm.yaml``).
-        self_collision_weight: ``refined``: weight of the self-collision term, the mean over
-            every head of relu(``self_collision_margin_m`` - d_self(seed)) [m], d_self the
-            robot's sphere-model self distance (`ikml.models.losses.self_collision_penalty`);
-            0 (the default): off, the loss without it bit for bit. > 0 needs the ``refined``
-            loss and a robot with a collision model (`ikml.collision`).
-        self_collision_margin_m: the clearance [m] the term asks of every head, in
-            [-0.05, 1] (as ``collision_margin_m`` of `ikml.solve`).
+        **loss_options: the loss and its weights, the fields of
+            `ikml.models.losses.LossOptions` (``loss``, ``limit_weight``, ``rot_weight``,
+            ``rot_warmup_epochs``, ``refine_steps``, ``seed_weight``, ``mean_weight``,
+            ``refine_k``, ``refine_lambda_min``, ``self_collision_weight``,
+            ``self_collision_margin_m``), validated there, kept in ``losses`` and readable as
+            attributes (``predictor.rot_weight``). ``self_collision_weight`` > 0 also needs a
+            robot with a collision model (`ikml.collision`).
     """
 
     def __init__(
@@ -127,8 +104,6 @@ class FFNNPredictor:
         activation: str = "torch.nn.SiLU",
         optimizer: Callable[..., torch.optim.Optimizer] | None = None,
         scheduler: Callable[..., Any] | None = None,
-        loss: str = "mse",
-        limit_weight: float = 1.0,
         batch_size: int = 1024,
         normalize_inputs: bool = True,
         normalize_outputs: bool = True,
@@ -136,63 +111,39 @@ class FFNNPredictor:
         kind: str = "ffnn",
         predict_batch: int = 65536,
         inputs: str = "position",
-        rot_weight: float = 0.5,
-        rot_warmup_epochs: int = 0,
         hypotheses: int = 1,
-        refine_steps: int = 2,
-        seed_weight: float = 0.1,
-        mean_weight: float = 0.05,
-        refine_k: float = 0.1,
-        refine_lambda_min: float = 1e-9,
-        self_collision_weight: float = 0.0,
-        self_collision_margin_m: float = 0.01,
+        **loss_options: Any,
     ) -> None:
-        if loss not in LOSSES:
-            raise ValueError(f"unknown loss {loss!r}; choose one of {sorted(LOSSES)}")
+        self.losses = LossOptions(**loss_options)
         self.name, self.kind = str(name), str(kind)
         self.hypotheses = option_int("hypotheses", hypotheses, 1, _MAX_HYPOTHESES)
-        if self.hypotheses > 1 and loss != "refined":
-            raise ValueError(
-                f"hypotheses={hypotheses} needs loss='refined' (winner takes all), got {loss!r}"
-            )
-        self.refine_steps = option_int("refine_steps", refine_steps, 0, _MAX_REFINE_STEPS)
-        self.seed_weight = _nonnegative(seed_weight, "seed_weight")
-        self.mean_weight = _nonnegative(mean_weight, "mean_weight")
-        self.refine_k = _nonnegative(refine_k, "refine_k")
-        self.refine_lambda_min = _nonnegative(refine_lambda_min, "refine_lambda_min")
-        self.self_collision_weight = _nonnegative(self_collision_weight, "self_collision_weight")
-        self.self_collision_margin_m = option_float(
-            "self_collision_margin_m", self_collision_margin_m, *_SELF_MARGIN_RANGE_M
-        )
-        if self.self_collision_weight > 0 and loss != "refined":
-            raise ValueError(
-                f"self_collision_weight={self_collision_weight} needs loss='refined', got {loss!r}"
-            )
+        self.losses.check_heads(self.hypotheses)
         self.inputs = check_input_kind(inputs)
-        self.rot_weight = option_float("rot_weight", rot_weight)
-        if self.rot_weight < 0:
-            raise ValueError(f"rot_weight must be >= 0, got {rot_weight}")
-        self.rot_warmup_epochs = option_int("rot_warmup_epochs", rot_warmup_epochs, 0, 1 << 20)
         self.hidden = check_layout(
             list(hidden) if not isinstance(hidden, str) else hidden, INPUT_KINDS[self.inputs]
         )
         self.activation = str(activation)
         activation_class(self.activation)
         self.optimizer, self.scheduler = optimizer, scheduler
-        self.loss = loss
-        self.limit_weight = option_float("limit_weight", limit_weight)
-        if self.limit_weight < 0:
-            raise ValueError(f"limit_weight must be >= 0, got {limit_weight}")
         self.batch_size = option_int("batch_size", batch_size, 1, 1 << 24)
         self.normalize_inputs, self.normalize_outputs = (
             bool(normalize_inputs),
             bool(normalize_outputs),
         )
-        self.max_epochs = max_epochs
+        # None: the trainer's own; a count below 1 is Lightning's "no limit" (trains forever)
+        self.max_epochs = (
+            None if max_epochs is None else option_int("max_epochs", max_epochs, 1, _MAX_EPOCHS)
+        )
         self.predict_batch = option_int("predict_batch", predict_batch, 1, 1 << 24)
         self.module: FFNNModule | None = None
         self.meta: dict[str, Any] = {}
         self._compiled = None  # the compiled net (`ikml.kernels.mlp.MLP`); False: not available
+
+    def __getattr__(self, name: str) -> Any:
+        # the loss options read as attributes (predictor.rot_weight, .loss, .refine_steps)
+        if name in LossOptions.names() and "losses" in self.__dict__:
+            return getattr(self.__dict__["losses"], name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def __repr__(self) -> str:
         return (
@@ -219,22 +170,12 @@ class FFNNPredictor:
             out_mean=out_norm.mean.tolist(),
             out_std=out_norm.std.tolist(),
             limits=robot.limits.tolist(),
-            loss=self.loss,
-            limit_weight=self.limit_weight,
             optimizer=self.optimizer,
             scheduler=self.scheduler,
             robot=robot,
             inputs=self.inputs,
-            rot_weight=self.rot_weight,
-            rot_warmup_epochs=self.rot_warmup_epochs,
             hypotheses=self.hypotheses,
-            refine_steps=self.refine_steps,
-            seed_weight=self.seed_weight,
-            mean_weight=self.mean_weight,
-            refine_k=self.refine_k,
-            refine_lambda_min=self.refine_lambda_min,
-            self_collision_weight=self.self_collision_weight,
-            self_collision_margin_m=self.self_collision_margin_m,
+            **self.losses.as_dict(),
         )
 
     def fit(
@@ -302,9 +243,9 @@ class FFNNPredictor:
         kind's host rows), or None without numba or the activation's compiled form: a hybrid
         then predicts, ranks and refines in one compiled call (`ikml.solvers.pipeline.Pipeline`)
         at every batch size. (On its own, `host_predict_many` runs large batches on torch; inside
-        the refiner's call the compiled forward pass beat that plus a separate ranking pass at
-        100 and 10^3 targets and matched it at 10^4: 7.4 vs 8.0, 4.3 vs 5.2, 4.0 vs 4.0 µs per
-        target, Panda poses.)"""
+        the refiner's call the compiled forward pass beats that plus a separate ranking pass on
+        small and mid-size batches and matches it on large ones; docs/performance.md has the
+        figures.)"""
         if self.module is None:
             return None
         return self._compiled_net()
@@ -347,7 +288,7 @@ class FFNNPredictor:
         # a large batch: torch's matrix products beat the row-by-row loop several times. They
         # run in chunks on the kernels' thread pool, one torch thread each: torch's own
         # intra-op threads wait on each other at every op when another process holds a core
-        # (10x slower with one core busy), where a pool thread that shares its core just takes
+        # (far slower with one core busy), where a pool thread that shares its core just takes
         # fewer chunks
         cols = list(_HOST_COLS[self.inputs])
         x = torch.from_numpy(np.ascontiguousarray(rows[:, cols], dtype=np.float32))
@@ -449,23 +390,13 @@ class FFNNPredictor:
                 "kind": self.kind,
                 "hidden": self.hidden,
                 "activation": self.activation,
-                "loss": self.loss,
-                "limit_weight": self.limit_weight,
                 "batch_size": self.batch_size,
                 "normalize_inputs": self.normalize_inputs,
                 "normalize_outputs": self.normalize_outputs,
                 "max_epochs": self.max_epochs,
                 "inputs": self.inputs,
-                "rot_weight": self.rot_weight,
-                "rot_warmup_epochs": self.rot_warmup_epochs,
                 "hypotheses": self.hypotheses,
-                "refine_steps": self.refine_steps,
-                "seed_weight": self.seed_weight,
-                "mean_weight": self.mean_weight,
-                "refine_k": self.refine_k,
-                "refine_lambda_min": self.refine_lambda_min,
-                "self_collision_weight": self.self_collision_weight,
-                "self_collision_margin_m": self.self_collision_margin_m,
+                **self.losses.as_dict(),
             },
             "hypotheses": self.hypotheses,
             "refine_steps": self.refine_steps,
@@ -515,8 +446,6 @@ def _checked_hparams(hp: Any, predictor: FFNNPredictor, dof: Any) -> dict[str, A
             f"{predictor.hidden}/{predictor.activation}"
         )
     activation_class(hp["activation"])
-    if hp["loss"] not in LOSSES:
-        raise ValueError(f"checkpoint loss {hp['loss']!r} is not one of {sorted(LOSSES)}")
     n_out = len(hp["out_mean"]) if isinstance(hp["out_mean"], list) else -1
     if dof is not None and n_out != dof:
         raise ValueError(f"checkpoint predicts {n_out} joints, meta.json says dof={dof}")
@@ -526,7 +455,11 @@ def _checked_hparams(hp: Any, predictor: FFNNPredictor, dof: Any) -> dict[str, A
         if not isinstance(values, list) or len(values) != length or length < 1:
             raise ValueError(f"checkpoint {key} must be a list of {length} numbers")
         for v in values:
-            option_float(f"checkpoint {key}", v)
+            # a scale of 0 divides by 0 (every prediction NaN), a negative one mirrors the net
+            if key in _SCALES:
+                option_float(f"checkpoint {key}", v, 0.0, low_open=True)
+            else:
+                option_float(f"checkpoint {key}", v)
     limits = hp["limits"]
     if not isinstance(limits, list) or len(limits) != n_out:
         raise ValueError(f"checkpoint limits must be ({n_out}, 2)")
@@ -535,27 +468,15 @@ def _checked_hparams(hp: Any, predictor: FFNNPredictor, dof: Any) -> dict[str, A
             raise ValueError(f"checkpoint limits must be ({n_out}, 2)")
         for v in row:
             option_float("checkpoint limits", v)
-    option_float("checkpoint limit_weight", hp["limit_weight"])
-    option_float("checkpoint rot_weight", hp.get("rot_weight", 0.5))
-    option_int("checkpoint rot_warmup_epochs", hp.get("rot_warmup_epochs", 0), 0, 1 << 20)
     heads = option_int("checkpoint hypotheses", hp.get("hypotheses", 1), 1, _MAX_HYPOTHESES)
     if heads != predictor.hypotheses:
         raise ValueError(
             f"checkpoint net has {heads} hypotheses, meta.json's init says {predictor.hypotheses}"
         )
-    if heads > 1 and hp["loss"] != "refined":
-        raise ValueError(f"checkpoint has {heads} hypotheses with loss {hp['loss']!r}")
-    option_int("checkpoint refine_steps", hp.get("refine_steps", 0), 0, _MAX_REFINE_STEPS)
-    for key in ("seed_weight", "mean_weight", "refine_k", "refine_lambda_min"):
-        if key in hp:
-            option_float(f"checkpoint {key}", hp[key])
-    weight = option_float(
-        "checkpoint self_collision_weight", hp.get("self_collision_weight", 0.0), 0.0
-    )
-    option_float("checkpoint self_collision_margin_m", hp.get("self_collision_margin_m", 0.01),
-                 *_SELF_MARGIN_RANGE_M)  # fmt: skip
-    if weight > 0 and hp["loss"] != "refined":
-        raise ValueError(f"checkpoint has self_collision_weight={weight} with loss {hp['loss']!r}")
+    try:
+        LossOptions.pick(hp).check_heads(heads)
+    except ValueError as exc:
+        raise ValueError(f"checkpoint hyper_parameters: {exc}") from None
     return dict(hp)
 
 
@@ -586,10 +507,32 @@ def _check_state_dict(state: dict[str, Any], hp: dict[str, Any]) -> None:
         if not isinstance(tensor, Tensor) or tuple(tensor.shape) != shape:
             got = tuple(tensor.shape) if isinstance(tensor, Tensor) else type(tensor).__name__
             raise ValueError(f"checkpoint tensor {key} is {got}, the layout needs {shape}")
+        _check_values(key, tensor)
 
 
-def _nonnegative(value: Any, what: str) -> float:
-    v = option_float(what, value)
-    if v < 0:
-        raise ValueError(f"{what} must be >= 0, got {value!r}")
-    return v
+# the normaliser scales: dividing by them must give finite features
+_SCALES = frozenset({"in_std", "out_std"})
+_REAL_FLOATS = frozenset({torch.float16, torch.bfloat16, torch.float32, torch.float64})
+
+
+def _check_values(key: str, tensor: Tensor) -> None:
+    """ValueError naming ``key`` unless ``tensor`` is a dense real floating tensor whose values
+    are finite in the net's float32 (a normaliser scale: > 0 too). The shapes alone let NaN
+    weights or a zero scale through, and every prediction would be NaN."""
+    if tensor.layout != torch.strided or tensor.dtype not in _REAL_FLOATS or tensor.is_meta:
+        kind = tensor.dtype if tensor.layout == torch.strided else tensor.layout
+        raise ValueError(
+            f"checkpoint tensor {key} is {kind}{' on the meta device' if tensor.is_meta else ''}; "
+            "only dense real floating tensors (float16/bfloat16/float32/float64) are read"
+        )
+    values = tensor.detach().to(torch.float32)  # what the net computes in: 1e300 is inf
+    bad = ~torch.isfinite(values)
+    if key in _SCALES:
+        bad |= values <= 0
+    if bool(bad.any()):
+        at = tuple(int(i) for i in bad.nonzero()[0])
+        what = "positive and finite (a normaliser scale)" if key in _SCALES else "finite"
+        raise ValueError(
+            f"checkpoint tensor {key} must be {what} in float32, got {float(values[at])!r} "
+            f"at {at if len(at) > 1 else at[0]}"
+        )

@@ -27,8 +27,10 @@ that `ikml.models.base.pose_from_features` turns back into the target poses).
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -38,12 +40,14 @@ from torch import Tensor
 from ikml.cache import KeyedCache
 from ikml.lsq import unrolled_lm
 from ikml.models.base import pose_from_features
+from ikml.options import option_float, option_int
 from ikml.robot import Robot
 from ikml.scoring import pose_errors
 
 __all__ = [
     "LOSSES",
     "LossHost",
+    "LossOptions",
     "SelfCollisionHinge",
     "fk_loss",
     "geodesic_rad",
@@ -329,3 +333,95 @@ LOSSES: dict[str, Callable[..., Tensor]] = {
     "fk": fk_loss,
     "refined": refined_loss,
 }
+
+
+_MAX_REFINE_STEPS = 64
+_MAX_WARMUP_EPOCHS = 1 << 20
+SELF_MARGIN_RANGE_M = (-0.05, 1.0)  # self_collision_margin_m, as ikml.solve's collision_margin_m
+
+
+@dataclass(frozen=True)
+class LossOptions:
+    """The FFNN's loss options (``conf/model/ffnn*.yaml``), validated once: the predictor, the
+    LightningModule and a checkpoint's hyper-parameters all read them from here.
+
+    Attributes:
+        loss: a key of `LOSSES`: ``"mse"`` (paper), ``"fk"`` (position error through FK; pose
+            nets: + the weighted geodesic rotation error) or ``"refined"`` (that error after
+            ``refine_steps`` unrolled LM steps).
+        limit_weight: weight of the limit penalty of the ``fk`` and ``refined`` losses
+            [1/rad^2 in m], >= 0.
+        rot_weight: metres of loss per radian of rotation error (pose nets), >= 0.
+        rot_warmup_epochs: pose nets: epochs over which that weight grows from 0 (0: from the
+            start; `ikml.models.training.FFNNModule`).
+        refine_steps: K, the LM steps the ``refined`` loss unrolls (`ikml.lsq.unrolled_lm`),
+            in [0, 64].
+        seed_weight: ``refined``: weight of the winning seed's own error, >= 0.
+        mean_weight: ``refined`` with M > 1 heads: weight of the mean error over all heads.
+        refine_k, refine_lambda_min: ``refined``: the unrolled LM's damping, as the refiner's
+            (``conf/solver/lm.yaml``), >= 0.
+        self_collision_weight: ``refined``: weight of the mean over every head of
+            relu(``self_collision_margin_m`` - d_self(seed)) [m] (`self_collision_penalty`);
+            0: off, the loss without it bit for bit. > 0 needs the ``refined`` loss.
+        self_collision_margin_m: the clearance [m] that term asks of every head, in
+            [-0.05, 1] (as ``collision_margin_m`` of `ikml.solve`).
+    """
+
+    loss: str = "mse"
+    limit_weight: float = 1.0
+    rot_weight: float = 0.5
+    rot_warmup_epochs: int = 0
+    refine_steps: int = 2
+    seed_weight: float = 0.1
+    mean_weight: float = 0.05
+    refine_k: float = 0.1
+    refine_lambda_min: float = 1e-9
+    self_collision_weight: float = 0.0
+    self_collision_margin_m: float = 0.01
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.loss, str) or self.loss not in LOSSES:
+            raise ValueError(f"unknown loss {self.loss!r}; choose one of {sorted(LOSSES)}")
+        checked: dict[str, Any] = {
+            "rot_warmup_epochs": option_int(
+                "rot_warmup_epochs", self.rot_warmup_epochs, 0, _MAX_WARMUP_EPOCHS
+            ),
+            "refine_steps": option_int("refine_steps", self.refine_steps, 0, _MAX_REFINE_STEPS),
+            "self_collision_margin_m": option_float(
+                "self_collision_margin_m", self.self_collision_margin_m, *SELF_MARGIN_RANGE_M
+            ),
+        }
+        for name in ("limit_weight", "rot_weight", "seed_weight", "mean_weight", "refine_k",
+                     "refine_lambda_min", "self_collision_weight"):  # fmt: skip
+            checked[name] = option_float(name, getattr(self, name), 0.0)
+        for name, value in checked.items():  # plain ints and floats, whatever came in
+            object.__setattr__(self, name, value)
+        if self.self_collision_weight > 0 and self.loss != "refined":
+            raise ValueError(
+                f"self_collision_weight={self.self_collision_weight:g} needs loss='refined', "
+                f"got {self.loss!r}"
+            )
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        """The option names, in declaration order."""
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def pick(cls, record: Mapping[str, Any]) -> LossOptions:
+        """The options of a mapping that may hold other keys too (a checkpoint's
+        hyper-parameters); a missing option takes its default (older checkpoints)."""
+        return cls(**{name: record[name] for name in cls.names() if name in record})
+
+    def as_dict(self) -> dict[str, Any]:
+        """Every option by name (a checkpoint's hyper-parameters, meta.json's init)."""
+        return dataclasses.asdict(self)
+
+    def check_heads(self, hypotheses: int) -> None:
+        """ValueError unless ``hypotheses`` heads can train with this loss: M > 1 needs
+        ``refined`` (winner takes all)."""
+        if hypotheses > 1 and self.loss != "refined":
+            raise ValueError(
+                f"hypotheses={hypotheses} needs loss='refined' (winner takes all), "
+                f"got {self.loss!r}"
+            )

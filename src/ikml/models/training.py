@@ -24,9 +24,9 @@ from ikml.models.base import (
     input_features,
     pose_from_features,
 )
-from ikml.models.losses import LOSSES, self_collision_hinge
+from ikml.models.losses import LOSSES, LossOptions, self_collision_hinge
 from ikml.models.net import FFNN
-from ikml.options import option_float
+from ikml.options import option_int
 from ikml.robot import Robot
 from ikml.scoring import pose_errors
 
@@ -41,29 +41,23 @@ class FFNNModule(L.LightningModule):
         in_mean, in_std: (D,) input standardisation (D = 3 positions [m], 9 pose features).
         out_mean, out_std: (n,) [rad].
         limits: (n, 2) joint limits [rad] (limit penalty, clamped validation error).
-        loss: a key of `LOSSES` (``"mse"``, ``"fk"`` or ``"refined"``).
-        limit_weight: weight of the limit penalty of the ``fk`` and ``refined`` losses
-            [1/rad^2 in m].
         optimizer: ``torch.optim`` class partial (``_partial_: true``), called with the params.
         scheduler: optional ``lr_scheduler`` partial, called with the optimizer (stepped per epoch).
         robot: the arm, needed for the ``fk`` loss and the validation position error.
         inputs: the input kind (`ikml.models.base.INPUT_KINDS`); D must be its width.
-        rot_weight: metres of ``fk`` loss per radian of rotation error (pose nets).
-        rot_warmup_epochs: pose nets: the rotation weight grows linearly from 0 to
-            ``rot_weight`` over this many epochs (0: from the start). With the full weight from
-            the first step the net settles on matching orientations and gives up on positions,
-            with a small one the reverse; positions first, then orientations, gets both closer.
         hypotheses: M joint vectors per target (the last layer has M n outputs); M > 1 needs
             the ``refined`` loss (winner takes all).
-        refine_steps: K, the LM steps the ``refined`` loss unrolls.
-        seed_weight: ``refined``: weight of the winning seed's own error.
-        mean_weight: ``refined``, M > 1: weight of the mean error over all heads.
-        refine_k, refine_lambda_min: ``refined``: the unrolled LM's damping (`ikml.lsq`).
-        self_collision_weight: ``refined``: weight of the self-collision term (the mean over
-            every head of relu(margin - d_self(seed)) [m], `ikml.models.losses`); 0: off. With
-            a weight > 0 and the robot, validation also logs ``val/self_collision_pct``, the
-            share of the heads (clamped) whose sphere models penetrate themselves.
-        self_collision_margin_m: that term's margin [m].
+        **loss_options: the fields of `ikml.models.losses.LossOptions` (``loss``,
+            ``limit_weight``, ``rot_weight``, ...), validated there. ``rot_warmup_epochs``:
+            pose nets: the rotation weight grows linearly from 0 to ``rot_weight`` over this
+            many epochs. With the full weight from the first step the net settles on matching
+            orientations and gives up on positions, with a small one the reverse; positions
+            first, then orientations, gets both closer. With ``self_collision_weight`` > 0
+            and the robot, validation also logs ``val/self_collision_pct``, the share of the
+            heads (clamped) whose sphere models penetrate themselves.
+
+    The hyper-parameters (``hparams``, what a checkpoint stores) hold the layout, the
+    normalisation and every loss option by name.
     """
 
     def __init__(
@@ -75,49 +69,25 @@ class FFNNModule(L.LightningModule):
         out_mean: Sequence[float],
         out_std: Sequence[float],
         limits: Sequence[Sequence[float]],
-        loss: str = "mse",
-        limit_weight: float = 1.0,
         optimizer: Callable[..., torch.optim.Optimizer] | None = None,
         scheduler: Callable[..., Any] | None = None,
         robot: Robot | None = None,
         inputs: str = "position",
-        rot_weight: float = 0.5,
-        rot_warmup_epochs: int = 0,
         hypotheses: int = 1,
-        refine_steps: int = 2,
-        seed_weight: float = 0.1,
-        mean_weight: float = 0.05,
-        refine_k: float = 0.1,
-        refine_lambda_min: float = 1e-9,
-        self_collision_weight: float = 0.0,
-        self_collision_margin_m: float = 0.01,
+        **loss_options: Any,
     ) -> None:
         super().__init__()
-        if loss not in LOSSES:
-            raise ValueError(f"unknown loss {loss!r}; choose one of {sorted(LOSSES)}")
-        self.hypotheses = int(hypotheses)
-        if self.hypotheses < 1:
-            raise ValueError(f"hypotheses must be >= 1, got {hypotheses}")
-        if self.hypotheses > 1 and loss != "refined":
-            raise ValueError(
-                f"hypotheses={hypotheses} needs loss='refined' (winner takes all), got {loss!r}"
-            )
+        options = LossOptions(**loss_options)
+        self.hypotheses = option_int("hypotheses", hypotheses, 1)
+        options.check_heads(self.hypotheses)
         self.inputs = check_input_kind(inputs)
         if len(in_mean) != INPUT_KINDS[self.inputs]:
             raise ValueError(
                 f"a {self.inputs} net takes {INPUT_KINDS[self.inputs]} inputs, got "
                 f"{len(in_mean)} normalisation means"
             )
-        self_collision_weight = option_float("self_collision_weight", self_collision_weight, 0.0)
-        self_collision_margin_m = option_float(
-            "self_collision_margin_m", self_collision_margin_m, -0.05, 1.0
-        )
-        if self_collision_weight > 0 and loss != "refined":
-            raise ValueError(
-                f"self_collision_weight={self_collision_weight} needs loss='refined', got {loss!r}"
-            )
-        self.rot_weight = float(rot_weight)  # the loss's current weight (see the warm-up)
-        self.rot_warmup_epochs = int(rot_warmup_epochs)
+        self.rot_weight = options.rot_weight  # the loss's current weight (see the warm-up)
+        self.rot_warmup_epochs = options.rot_warmup_epochs
         hidden = [int(h) for h in hidden]
         self.save_hyperparameters(
             {
@@ -128,19 +98,9 @@ class FFNNModule(L.LightningModule):
                 "out_mean": list(out_mean),
                 "out_std": list(out_std),
                 "limits": [list(row) for row in limits],
-                "loss": loss,
-                "limit_weight": float(limit_weight),
                 "inputs": self.inputs,
-                "rot_weight": self.rot_weight,
-                "rot_warmup_epochs": self.rot_warmup_epochs,
                 "hypotheses": self.hypotheses,
-                "refine_steps": int(refine_steps),
-                "seed_weight": float(seed_weight),
-                "mean_weight": float(mean_weight),
-                "refine_k": float(refine_k),
-                "refine_lambda_min": float(refine_lambda_min),
-                "self_collision_weight": self_collision_weight,
-                "self_collision_margin_m": self_collision_margin_m,
+                **options.as_dict(),
             }
         )
         n = len(out_mean)
@@ -151,7 +111,7 @@ class FFNNModule(L.LightningModule):
         self.register_buffer("out_mean", torch.tensor(list(out_mean), dtype=f32))
         self.register_buffer("out_std", torch.tensor(list(out_std), dtype=f32))
         self.register_buffer("limits", torch.tensor([list(r) for r in limits], dtype=f32))
-        self.loss_fn = LOSSES[loss]
+        self.loss_fn = LOSSES[options.loss]
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         self.robot = robot
