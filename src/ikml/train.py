@@ -253,8 +253,8 @@ def evaluate_predictor(
     inputs = input_kind(predictor)
     metrics = regression_metrics(predictor.predict(data.targets("val", inputs, robot)), data.q_val)
     targets = fitness_targets(robot, n_fitness_targets, fitness_seed, inputs)
-    heads = getattr(predictor, "hypotheses", 1)
-    if heads > 1 and hasattr(predictor, "predict_many"):  # scored as its solver ranks the heads
+    heads = predictor.hypotheses
+    if heads > 1:  # scored as its solver ranks the heads
         q_fit = best_head(robot, predictor.predict_many(targets, heads), targets,
                           getattr(predictor, "rot_weight", 0.5))  # fmt: skip
     else:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -38,6 +39,7 @@ __all__ = [
     "PREDICTOR_CLASSES",
     "Normalizer",
     "Predictor",
+    "PredictorBase",
     "RobotMismatchError",
     "TrainData",
     "check_input_kind",
@@ -93,7 +95,7 @@ def check_input_kind(inputs: Any) -> str:
 def input_kind(predictor: Any) -> str:
     """What a predictor's ``predict`` takes: its ``inputs`` attribute, ``"position"`` for
     predictors (and checkpoints) from before pose inputs existed."""
-    return getattr(predictor, "inputs", "position")
+    return predictor.inputs
 
 
 def pose_features(poses: Tensor, rot_scale_m: float = 1.0) -> Tensor:
@@ -233,28 +235,87 @@ class Normalizer:
 
 @runtime_checkable
 class Predictor(Protocol):
-    """A learned map from flange targets to joint vectors.
+    """A learned map from flange targets to joint vectors: every entry point a solver uses.
 
-    ``fit`` learns from a `TrainData` split and returns a dict of training facts (tree depth,
-    epochs, ...); ``predict`` maps targets -> q (B, n) [rad] in float64 on the targets' device;
-    ``save`` writes the model file(s) into a folder and returns the ``meta.json`` fields that
-    describe them; the class method ``load(folder, meta)`` restores it.
+    - ``fit`` learns from a `TrainData` split and returns a dict of training facts (tree
+      depth, epochs, ...); ``save`` writes the model file(s) into a folder and returns the
+      ``meta.json`` fields that describe them; the class method ``load(folder, meta)``
+      restores it.
+    - ``inputs`` (`INPUT_KINDS`): ``"position"`` maps positions (B, 3) [m], ``"pose"`` poses
+      (B, 4, 4); ``hypotheses``: how many a net's heads propose per target (1 otherwise).
+    - ``predict(targets)``: q (B, n) [rad] in float64 on the targets' device;
+      ``predict_many(targets, k)``: k hypotheses per target (B, k, n) (a net's heads, a k-NN
+      model's nearest rows; ValueError for a model of one prediction).
+    - ``host_predict_many(x, k)``: the same on float64 numpy rows (positions (B, 3), or pose
+      rows [R | p] (B, 3, 4)) -> (B, k, n) (k = None: the model's own count), what a
+      one-target call runs; ``host_predict(x)``: positions (B, 3) -> the prediction (B, n);
+    - ``kernel_net()``: the compiled net (`ikml.kernels.mlp.MLP`) a refiner runs inside its
+      own compiled call, or None.
 
-    What ``predict`` takes is the predictor's input kind, an optional ``inputs`` attribute
-    (`input_kind`; one of `INPUT_KINDS`): ``"position"`` (the default, and every checkpoint
-    from before it existed) maps positions (B, 3) [m]; ``"pose"`` maps poses (B, 4, 4).
-    A predictor that can propose several hypotheses per target also has
-    ``predict_many(targets, k) -> (B, k, n)`` (nearest neighbours: the k nearest rows).
+    `PredictorBase` gives every entry point beyond ``predict`` a default; ikml's predictors
+    inherit it, and so can one's own.
     """
 
     kind: str
-    meta: dict[str, Any]
+    meta: dict[str, Any] | None
+    inputs: str
+    hypotheses: int
 
     def fit(self, data: TrainData, *, robot: Robot, **context: Any) -> dict[str, Any]: ...
 
     def predict(self, targets: Tensor) -> Tensor: ...
 
+    def predict_many(self, targets: Tensor, k: int) -> Tensor: ...
+
+    def host_predict(self, x: np.ndarray) -> np.ndarray: ...
+
+    def host_predict_many(self, x: np.ndarray, k: int | None = None) -> np.ndarray: ...
+
+    def kernel_net(self) -> Any: ...
+
     def save(self, folder: Path) -> dict[str, Any]: ...
+
+
+class PredictorBase:
+    """The defaults of the `Predictor` entry points beyond ``predict``: one hypothesis per
+    target, predicted on torch, no compiled net. A subclass overrides what it does better."""
+
+    kind: str = "predictor"
+    name: str = "predictor"
+    meta: dict[str, Any] | None = None
+    inputs: str = "position"
+    hypotheses: int = 1
+
+    def predict(self, targets: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def predict_many(self, targets: Tensor, k: int) -> Tensor:
+        """k = 1: the prediction (B, 1, n); more: ValueError (one prediction per target)."""
+        if k != 1:
+            raise ValueError(
+                f"predictor {self.name!r} ({type(self).__name__}) makes one prediction per "
+                f"target, not k={k}; more candidates come from jitter (n_samples with "
+                "jitter_rad > 0)"
+            )
+        return self.predict(targets)[:, None]
+
+    def host_predict_many(self, x: np.ndarray, k: int | None = None) -> np.ndarray:
+        """`predict_many` on numpy rows (positions (B, 3), pose rows (B, 3, 4), (B, 4, 4) or
+        (B, 12)), through torch."""
+        rows = np.ascontiguousarray(x, dtype=np.float64).reshape(x.shape[0], -1)
+        t = torch.from_numpy(rows)
+        if self.inputs == "pose":
+            bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=t.dtype).expand(t.shape[0], 1, 4)
+            t = torch.cat([t[:, :12].reshape(-1, 3, 4), bottom], dim=1)
+        return self.predict_many(t, 1 if k is None else k).numpy()
+
+    def host_predict(self, x: np.ndarray) -> np.ndarray:
+        """Positions (B, 3) float64 [m] -> q (B, n) float64 [rad] (`host_predict_many`'s one)."""
+        return self.host_predict_many(x, 1)[:, 0]
+
+    def kernel_net(self) -> Any:
+        """The compiled net, or None (the default: none)."""
+        return None
 
 
 # ---------------------------------------------------------------------------- loading

@@ -27,6 +27,7 @@ from ikml.files import write_content_addressed
 from ikml.models.base import (
     INPUT_KINDS,
     Normalizer,
+    PredictorBase,
     TrainData,
     check_input_kind,
     input_features,
@@ -69,7 +70,7 @@ _HOST_COLS = {"position": (0, 1, 2), "pose": (3, 7, 11, 0, 4, 8, 1, 5, 9)}
 _HOST_WIDTHS = {"position": (3,), "pose": (12, 16)}
 
 
-class FFNNPredictor:
+class FFNNPredictor(PredictorBase):
     """The FFNN as a `Predictor`: built from ``conf/model/ffnn.yaml``, trained by a Trainer.
 
     Args:

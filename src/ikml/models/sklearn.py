@@ -23,6 +23,7 @@ from ikml.files import write_content_addressed
 from ikml.models.base import (
     INPUT_KINDS,
     Normalizer,
+    PredictorBase,
     TrainData,
     check_input_kind,
     input_features,
@@ -162,7 +163,7 @@ _HOST_WIDTHS = {"position": (3,), "pose": (12, 16)}
 _POSE_COLS = [3, 7, 11, 0, 4, 8, 1, 5, 9]
 
 
-class SklearnPredictor:
+class SklearnPredictor(PredictorBase):
     """Any scikit-learn regressor as a `Predictor`, with optional standardisation.
 
     Args:

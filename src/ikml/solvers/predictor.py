@@ -89,7 +89,12 @@ class PredictorSolver(SolverBase):
         self.hand_on = option_int("hand_on", hand_on, 1)
         if self.hand_on > self.n_samples:
             raise ValueError(f"hand_on must be <= n_samples = {n_samples}, got {hand_on}")
-        self._path = None if hasattr(predictor, "predict") else Path(predictor)
+        if not isinstance(predictor, str | os.PathLike | Predictor):
+            raise TypeError(
+                f"predictor must be a checkpoint folder or a Predictor (subclass "
+                f"ikml.models.base.PredictorBase), got {type(predictor).__name__}"
+            )
+        self._path = None if isinstance(predictor, Predictor) else Path(predictor)
         self._meta_json = None if self._path is None else str(self._path / "meta.json")
         self._predictor = predictor if self._path is None else None
         self._stamp: tuple | None = None
@@ -188,8 +193,7 @@ class PredictorSolver(SolverBase):
             return None
         if inputs == "position" and problem.kind != "position":
             return None
-        kernel_net = getattr(predictor, "kernel_net", None)
-        net = None if kernel_net is None else kernel_net()
+        net = predictor.kernel_net()
         if net is None:
             return None
         bounds = self._q_bounds
@@ -211,7 +215,7 @@ class PredictorSolver(SolverBase):
         if self._check_key == key:
             self._check_last.put(problem, value, predictor)
             return value
-        meta: dict[str, Any] = getattr(predictor, "meta", None) or {}
+        meta: dict[str, Any] = predictor.meta or {}
         if "robot_hash" in meta:
             check_robot(meta, problem.robot, f"of solver {self.name!r}")
         inputs = input_kind(predictor)
@@ -226,30 +230,20 @@ class PredictorSolver(SolverBase):
 
     @staticmethod
     def _host_predict(predictor: Predictor, many: int | None):
-        """The predictor's numpy prediction ``x -> q`` ((B, n), or (B, many, n)), or None where
-        it has none (then the torch prediction runs). Predictors offer ``host_predict(x)``
-        (positions (B, 3) -> (B, n)) and ``host_predict_many(x, k)`` (positions (B, 3), or pose
-        rows (B, 3, 4) for a pose predictor -> its first k hypotheses (B, k, n): a net's heads,
-        a k-NN model's nearest rows)."""
+        """The predictor's numpy prediction ``x -> q`` ((B, n), or (B, many, n)):
+        ``host_predict(x)`` (positions (B, 3) -> (B, n)) or ``host_predict_many(x, k)``
+        (positions (B, 3), or pose rows (B, 3, 4) for a pose predictor -> its first k
+        hypotheses (B, k, n): a net's heads, a k-NN model's nearest rows)."""
         if many is None and input_kind(predictor) == "position":
-            return getattr(predictor, "host_predict", None)
-        fast = getattr(predictor, "host_predict_many", None)
-        if fast is None:
-            return None
+            return predictor.host_predict
+        fast = predictor.host_predict_many
         if many is None:
             return lambda x: fast(x, 1)[:, 0]
         return lambda x: fast(x, many)
 
     def _many(self, predictor: Predictor, x: Tensor) -> Tensor:
         """The predictor's n_samples hypotheses per target (B, S, n)."""
-        many = getattr(predictor, "predict_many", None)
-        if many is None:
-            raise ValueError(
-                f"predictor solver {self.name!r}: n_samples={self.n_samples} with jitter_rad=0 "
-                f"asks the predictor for {self.n_samples} hypotheses, and "
-                f"{type(predictor).__name__} makes one; set jitter_rad > 0 for jittered copies"
-            )
-        return many(x, self.n_samples)
+        return predictor.predict_many(x, self.n_samples)
 
     def _jittered(self, call: Call, q):
         """q (B, n) -> q and S - 1 Gaussian perturbations of it (B, S, n), unclamped, in q's
