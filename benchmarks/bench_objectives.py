@@ -329,7 +329,7 @@ def case_solutions(args, load: str) -> dict:
     res, t_batch = ikml_batch(
         arm, poses, args.seed, n_solutions=k, min_distance_rad=args.min_distance_rad
     )
-    cand = np.asarray(res.candidates, dtype=np.float64)  # (B, K, n), NaN rows unused
+    cand = np.asarray(res.solutions, dtype=np.float64)  # (B, K, n), NaN rows unused
     b, _, n = cand.shape
     ok = solved(robot, cand.reshape(-1, n), poses.repeat_interleave(k, 0)).reshape(b, k)
     n_ik = np.array([distinct_count(cand[i][ok[i]], args.min_distance_rad) for i in range(b)])

@@ -18,7 +18,7 @@ args = parser.parse_args()
 robot = ikml.load_robot("panda")
 poses = robot.fk_pose(robot.sample_q(args.n, torch.Generator().manual_seed(0)))  # (n, 4, 4)
 res = ikml.solve(poses, method="lm", robot="panda", n_solutions=args.k, min_distance_rad=0.1)
-cand = res.candidates  # (n, k, 7) [rad], NaN rows where fewer were found
+cand = res.solutions  # (n, k, 7) [rad], NaN rows where fewer were found
 found = (~torch.isnan(cand).any(dim=2)).sum(dim=1)  # (n,)
 print(f"solutions per target: mean {found.double().mean():.2f} of {args.k}, "
       f"min {int(found.min())}, max {int(found.max())}")  # fmt: skip

@@ -1,5 +1,5 @@
 """The closest solution: a warm start from the current joints, and the solution of a full pose
-nearest to them (TRAC-IK's Distance), against the first solution found (speed).
+nearest to them (TRAC-IK's Distance), against the first solution found from random seeds.
 
 Usage: python examples/closest.py [--n 200] [--noise-rad 0.3]
 """
@@ -24,10 +24,17 @@ poses = robot.fk_pose(q_true)  # (n, 4, 4)
 noise = args.noise_rad * torch.randn(q_true.shape, generator=gen, dtype=torch.float64)
 q_now = robot.clamp(q_true + noise)
 
-for objective in ("speed", "closest"):
-    res = ikml.solve(poses, method="lm", robot="panda", objective=objective, q_current=q_now)
+# speed without q_current starts anywhere; with it, q_current is the first seed (a warm start);
+# closest also ranks hypotheses by their distance to it
+runs = {
+    "random": {"objective": "speed"},
+    "warm": {"objective": "speed", "q_current": q_now},
+    "closest": {"objective": "closest", "q_current": q_now},
+}
+for label, kw in runs.items():
+    res = ikml.solve(poses, method="lm", robot="panda", **kw)
     dist_rad = torch.linalg.norm(res.q - q_now, dim=1)  # joint distance, unit weights
-    print(f"{objective:8s} success {res.success_rate:.3f}, "
+    print(f"{label:8s} success {res.success_rate:.3f}, "
           f"median distance to q_current {dist_rad.median():.3f} rad")  # fmt: skip
 
 # one target at a time, as a control loop calls it

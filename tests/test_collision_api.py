@@ -93,7 +93,7 @@ def test_objectives_and_every_solution_keep_to_the_scene(robot, scene, free_targ
     d = _recheck(scene, res)
     assert res.success.double().mean() >= 0.9 and (d[res.success.numpy()] >= MARGIN).all()
     many = ikml.solve(poses[:10], method="lm", robot=robot, n_solutions=4, seed=5, **kw)
-    cands = many.candidates.reshape(-1, robot.dof)
+    cands = many.solutions.reshape(-1, robot.dof)
     cands = cands[~torch.isnan(cands).any(dim=1)]
     assert len(cands) >= 10
     assert bool((scene.min_distances(cands) >= MARGIN).all())

@@ -84,10 +84,12 @@ def test_viewer_builds_and_solves_without_serving(tmp_path):
 @needs_robots
 def test_closest(tmp_path):
     out = run_example("closest.py", "--n", "40", tmp_path=tmp_path)
-    speed = number(r"speed\s+success [\d.]+, median distance to q_current ([\d.]+)", out)
+    dist = r"\s+success [\d.]+, median distance to q_current ([\d.]+)"
+    random, warm = number("random" + dist, out), number("warm" + dist, out)
     closest = number(r"closest\s+success ([\d.]+)", out)
-    near = number(r"closest\s+success [\d.]+, median distance to q_current ([\d.]+)", out)
-    assert closest >= 0.95 and near < speed
+    near = number("closest" + dist, out)
+    # the warm start lands near q_current, closest at least as near; random seeds anywhere
+    assert closest >= 0.95 and near <= warm < random
     assert "ikml.IK closest: success True" in out
 
 

@@ -82,7 +82,7 @@ def test_manipulability_ranks_by_yoshikawas_measure(iiwa7):
 def test_n_solutions_are_distinct_solved_and_nan_padded(iiwa7):
     _, poses = _poses(iiwa7, 20, 6)
     res = ikml.solve(poses, method="lm", n_solutions=6, min_distance_rad=0.2)
-    cands = res.candidates
+    cands = res.solutions
     assert cands.shape == (20, 6, 7)
     found = ~torch.isnan(cands[..., 0])
     assert found[:, 0].all() and found.sum(1).float().mean() >= 3
@@ -102,7 +102,7 @@ def test_n_solutions_are_distinct_solved_and_nan_padded(iiwa7):
     far = poses[:1].clone()
     far[:, :3, 3] = 5.0
     none = ikml.solve(far, method="lm", n_solutions=3, retries=[])
-    assert torch.isnan(none.candidates).all() and not none.success.any()
+    assert torch.isnan(none.solutions).all() and not none.success.any()
 
 
 def test_objectives_through_ik_equal_solve_bit_for_bit(iiwa7):
@@ -116,7 +116,7 @@ def test_objectives_through_ik_equal_solve_bit_for_bit(iiwa7):
     np.testing.assert_array_equal(out.q, ref.q.numpy())
     np.testing.assert_array_equal(out.success, ref.success.numpy())
     many = ikml.IK("lm", n_solutions=4)(poses.numpy())
-    assert many.candidates.shape == (12, 4, 7)
+    assert many.solutions.shape == (12, 4, 7)
 
 
 def _smooth_paths(robot, p: int, t: int, seed: int):

@@ -112,7 +112,7 @@ def test_train_events_hold_the_promised_tags_and_values(runs):
     net_dir, net = runs["ffnn"]
     scalars, _ = events(net_dir)
     missing = (promised["train (net)"] | promised["train (any model)"]) - set(scalars)
-    assert not missing, f"docs/stages.md promises {sorted(missing)}; the net's run has {sorted(scalars)}"
+    assert not missing, f"the docs promise {sorted(missing)}; the net's run has {sorted(scalars)}"
     assert len(scalars["val/loss"]) == 2 and len(scalars["train/loss_epoch"]) == 2
     assert len(scalars["train/loss_step"]) == net["global_steps"]
     lr = [e.value for e in sorted(scalars["lr-Adam"], key=lambda e: e.step)]
@@ -123,7 +123,7 @@ def test_train_events_hold_the_promised_tags_and_values(runs):
     lin_dir, lin = runs["linear"]
     scalars, _ = events(lin_dir)
     missing = promised["train (any model)"] - set(scalars)
-    assert not missing, f"docs/stages.md promises {sorted(missing)}; the linear run has {sorted(scalars)}"
+    assert not missing, f"the docs promise {sorted(missing)}; the linear run has {sorted(scalars)}"
     assert scalars["table4/r2"][0].value == pytest.approx(lin["r2"], rel=1e-6)
     assert "val/loss" not in scalars  # scikit-learn models log no training curves
 
@@ -135,7 +135,7 @@ def test_eval_events_hold_the_promised_tags_values_and_figure(runs):
     run_dir, metrics = runs["eval"]
     scalars, images = events(run_dir)
     missing = promised["eval"] - set(scalars)
-    assert not missing, f"docs/stages.md promises {sorted(missing)}; the eval run has {sorted(scalars)}"
+    assert not missing, f"the docs promise {sorted(missing)}; the eval run has {sorted(scalars)}"
     assert promised["eval (image)"] <= set(images)
     for tag in ("eval/success_rate", "eval/err_mm_p50", "eval/iterations"):
         assert scalars[tag][0].value == pytest.approx(metrics[tag], rel=1e-6), tag

@@ -216,7 +216,7 @@ def solve(
         q_current: (B, n) [rad] the arm's current joints: the first seed (a warm start)
             under every objective, and what ``closest`` measures against.
         n_solutions: up to this many distinct solutions per target in
-            ``IKResult.candidates`` (B, K, n), NaN rows where fewer were found (distinct =
+            ``IKResult.solutions`` (B, K, n), NaN rows where fewer were found (distinct =
             farther apart than ``min_distance_rad``, max over joints).
         base_pose: (4, 4) or (B, 4, 4) [m] the pose of the robot's base in the world frame
             the targets are given in (one for all, or one per target); q is unchanged, and so

@@ -56,7 +56,7 @@ class IKArrays(NamedTuple):
     err_mm: np.ndarray  # (B,) position error of q [mm]
     rot_err_deg: np.ndarray | None  # (B,) orientation error [deg]; None for position targets
     iterations: np.ndarray  # (B,) int64 iterations spent
-    candidates: np.ndarray | None = None  # (B, K, n) [rad] distinct solutions (n_solutions)
+    solutions: np.ndarray | None = None  # (B, K, n) [rad] distinct solutions (n_solutions)
     # (B,) [rad] / [m] distance to the robot's own limits over its revolute / prismatic joints
     # (+inf without any), only where a limit margin was asked (`ikml.frames.limit_margins`)
     limit_margin_rad: np.ndarray | None = None
@@ -161,7 +161,6 @@ class IK:
         self._scene = lambda solved: collision_scene(
             self.robot, solved, world, self_collision, collision_margin_m)  # fmt: skip
         self._collides = self._scene(self.robot) is not None
-        self._many = n_solutions is not None
         self._method = as_method(self.solver)
         self._problems = self._stand_ins(self.robot)
         # (robot, tolerances) of framed calls (limits shrunk, a tool) -> their stand-ins
@@ -232,7 +231,7 @@ class IK:
             out.err_m * 1000.0,
             None if rot is None else np.degrees(rot),
             out.iterations,
-            out.candidates if self._many else None,
+            out.solutions,
         )
         return res if spec.scene is None else self._with_distances(res, out, spec)
 
@@ -308,7 +307,7 @@ class IK:
             err * 1000.0,
             None if rot is None else np.degrees(rot),
             out.iterations,
-            out.candidates if self._many else None,
+            out.solutions,
             m_rad,
             m_m,
         )

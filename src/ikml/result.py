@@ -31,13 +31,15 @@ class Outcome(NamedTuple):
     # (B,) [m] the raw minimum distance over the collision scene of q (the compiled loop
     # measures it), or None (no scene, or not measured: `to_result` measures it)
     min_distance_m: Any | None = None
+    solutions: Any | None = None  # (B, K, n) [rad] distinct solutions (n_solutions), NaN-padded
 
     def host(self) -> Outcome:
         """The same outcome as numpy arrays (zero-copy from CPU tensors)."""
         if isinstance(self.q, np.ndarray):
             return self
         return Outcome(*(_np(v) for v in self[:5]), self.times_s, _np(self.candidates),
-                       _np(self.history_m), _np(self.min_distance_m))  # fmt: skip
+                       _np(self.history_m), _np(self.min_distance_m),
+                       _np(self.solutions))  # fmt: skip
 
     def torch(self, device: torch.device | str = "cpu") -> Outcome:
         """The same outcome as tensors on ``device`` (zero-copy from numpy on the CPU)."""
@@ -47,7 +49,7 @@ class Outcome(NamedTuple):
         cpu = dev.type == "cpu"
         return Outcome(*(_t(v, dev, cpu) for v in self[:5]), self.times_s,
                        _t(self.candidates, dev, cpu), _t(self.history_m, dev, cpu),
-                       _t(self.min_distance_m, dev, cpu))  # fmt: skip
+                       _t(self.min_distance_m, dev, cpu), _t(self.solutions, dev, cpu))  # fmt: skip
 
 
 def _np(x: Any) -> Any:
@@ -82,6 +84,8 @@ class IKResult:
         candidates: (B, S, n) [rad] the ranked candidates (best first, ``q`` among them) that a
             one-shot stage hands on to the next stage of a `Pipeline` as its seeds, or None
             (then the next stage starts from ``q``).
+        solutions: (B, K, n) [rad] up to K distinct solutions per target (``n_solutions=K``),
+            best first, NaN rows where fewer were found; else None.
         limit_margin_rad: (B,) [rad] float64, only where a limit margin was asked
             (``limit_margin_rad=`` / ``limit_margin_m=`` of `ikml.solve`; else None): each q's
             smallest distance to the robot's own limits over its revolute joints (negative
@@ -102,6 +106,7 @@ class IKResult:
     history_mm: Tensor | None = None
     rot_err_deg: Tensor | None = None
     candidates: Tensor | None = None
+    solutions: Tensor | None = None
     limit_margin_rad: Tensor | None = None
     limit_margin_m: Tensor | None = None
     min_distance_m: Tensor | None = None

@@ -156,8 +156,8 @@ def solve_path(
                                  n_solutions=branches, joint_weights=joint_weights)  # fmt: skip
         first = spread.solve(problem_at(0, idx), generator=gen, q_current=q_start[idx])
         runs = [tuple(None if x is None else x[idx] for x in best)]
-        for k in range(first.candidates.shape[1]):
-            cand = first.candidates[:, k]
+        for k in range(first.solutions.shape[1]):
+            cand = first.solutions[:, k]
             # a path without a k-th branch starts from q0 again (it ties with the q0 run)
             start_k = torch.where(torch.isnan(cand), q_start[idx], cand)
             runs.append(_walk(problem_at, idx, start_k, n_way, max_step_rad, warm, wide, gen))

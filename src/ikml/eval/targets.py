@@ -151,8 +151,8 @@ def evaluate_targets(cfg, robot: Robot, solver: Solver, device, out_dir: Path):
             else torch.from_numpy(weights)
         )
         dist = ((q_cpu - q_current.cpu()) ** 2 * w).sum(dim=1).sqrt()
-    if run["candidates"] is not None:
-        found = (~torch.isnan(run["candidates"].detach().cpu()).any(dim=2)).sum(dim=1)
+    if run["solutions"] is not None:
+        found = (~torch.isnan(run["solutions"].detach().cpu()).any(dim=2)).sum(dim=1)
     row = {
         "method": getattr(solver, "name", type(solver).__name__),
         "mode": "batch" if ecfg.batch else "per_target",

@@ -38,7 +38,7 @@ def solve_per_target(solver: Solver, robot: Robot, targets: Tensor, ecfg, q_curr
 
     Returns:
         ``q`` (B, n) float64, ``iterations`` (B,), ``time_s`` (B,) [s], ``history_mm`` (T, B)
-        or None, ``candidates`` (B, K, n) or None.
+        or None, ``solutions`` (B, K, n) or None.
     """
     device = targets.device
     extra = (lambda i: {}) if q_current is None else (lambda i: {"q_current": q_current[i : i + 1]})
@@ -60,7 +60,7 @@ def solve_per_target(solver: Solver, robot: Robot, targets: Tensor, ecfg, q_curr
         times.append(time.perf_counter() - start)
         qs.append(res.q.detach().double())
         its.append(res.iterations)
-        cands.append(res.candidates)
+        cands.append(res.solutions)
         if res.history_mm is not None:
             hists.append(res.history_mm[:, 0])
     return {
@@ -68,7 +68,7 @@ def solve_per_target(solver: Solver, robot: Robot, targets: Tensor, ecfg, q_curr
         "iterations": torch.cat(its),
         "time_s": torch.tensor(times, dtype=torch.float64),
         "history_mm": pad_histories(hists) if len(hists) == len(problems) else None,
-        "candidates": None if cands[0] is None else torch.cat(cands),
+        "solutions": None if cands[0] is None else torch.cat(cands),
     }
 
 
@@ -95,7 +95,7 @@ def solve_batch(solver: Solver, robot: Robot, targets: Tensor, ecfg, q_current=N
         "iterations": res.iterations,
         "time_s": torch.tensor([elapsed], dtype=torch.float64),
         "history_mm": None if res.history_mm is None else res.history_mm.detach().double().cpu(),
-        "candidates": res.candidates,
+        "solutions": res.solutions,
     }
 
 

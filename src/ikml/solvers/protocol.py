@@ -472,6 +472,7 @@ def to_result(problem: IKProblem, out: Outcome) -> IKResult:
             history_mm=None if hist is None else torch.from_numpy(hist * 1000.0),
             rot_err_deg=rot_deg if rot_deg is None or rot_deg.dtype == dt else rot_deg.to(dt),
             candidates=None if cands is None else torch.from_numpy(cands),
+            solutions=None if out.solutions is None else torch.from_numpy(out.solutions),
         )
     out = out.torch(t.device)
     err_mm = out.err_m * 1000.0
@@ -486,4 +487,5 @@ def to_result(problem: IKProblem, out: Outcome) -> IKResult:
         history_mm=None if out.history_m is None else out.history_m * 1000.0,
         rot_err_deg=rot_deg if rot_deg is None or rot_deg.dtype == dt else rot_deg.to(dt),
         candidates=out.candidates,
+        solutions=out.solutions,
     )

@@ -15,7 +15,7 @@ the compiled loop for one objective, where a ranking of solves that cost microse
 serves all of them.
 
 With ``n_solutions = K`` the K best distinct solutions per target (farther apart than
-``min_distance_rad`` in joint space, by the max-norm) come back as ``candidates`` (B, K, n), NaN
+``min_distance_rad`` in joint space, by the max-norm) come back as ``solutions`` (B, K, n), NaN
 rows where fewer were found.
 """
 
@@ -60,7 +60,7 @@ class ObjectiveSolver(SolverBase):
             most `MAX_HYPOTHESES`).
         joint_weights: (n,) weights of the joint distances of ``closest`` and ``posture``.
         q_ref: (n,) or (B, n) [rad] the reference posture of ``posture``.
-        n_solutions: return up to this many distinct solutions per target as ``candidates``
+        n_solutions: return up to this many distinct solutions per target as ``solutions``
             (at most `MAX_SOLUTIONS`).
         min_distance_rad: solutions closer than this (max over joints) count as one.
         spread_rad: the standard deviation [rad] of the fresh start points around the reference
@@ -136,9 +136,9 @@ class ObjectiveSolver(SolverBase):
         rows = np.arange(b) if call.host else torch.arange(b, device=hyps.device)
         best = [q[rows, pick], ok[rows, pick], err[rows, pick],
                 None if rot is None else rot[rows, pick], value[rows, pick]]  # fmt: skip
-        candidates = None
+        solutions = None
         if self.n_solutions is not None:
-            candidates = _distinct(
+            solutions = _distinct(
                 q, ok, order, self.n_solutions, self.min_distance_rad, robot
             )
         for _ in range(self.pull_rounds if reference is not None else 0):
@@ -166,7 +166,7 @@ class ObjectiveSolver(SolverBase):
                 for x, y in zip(best, cand)
             ]
         return Outcome(best[0], best[2], best[3], best[1], iterations, {self.name: time_s},
-                       candidates)  # fmt: skip
+                       None, None, None, solutions)  # fmt: skip
 
     def _solve_from(self, call: Call, starts: Tensor):
         """Every start point (B, S, n) refined on its own (one batch of B S rows): q (B, S, n),
@@ -223,7 +223,8 @@ def _concat(outs: list[Outcome]) -> Outcome:
     def join(i: int):
         return None if first[i] is None else cat([o[i] for o in outs])
 
-    return Outcome(join(0), join(1), join(2), join(3), join(4), times, join(6), None, join(8))
+    return Outcome(join(0), join(1), join(2), join(3), join(4), times, join(6), None, join(8),
+                   join(9))
 
 
 def _as_tensor(x) -> Tensor:
