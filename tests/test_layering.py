@@ -20,7 +20,7 @@ LAYERS = [
      "ikml.rows",
      "ikml.kernels", "ikml.lsq", "ikml.result", "ikml.robot", "ikml.tables.paper",
      "ikml.tables.table5", "ikml.solvers.timing"),
-    ("ikml.inputs", "ikml.config", "ikml.cli", "ikml.targets", "ikml.viz", "ikml.objectives",
+    ("ikml.inputs", "ikml.config", "ikml.cli", "ikml.targets", "ikml.figures", "ikml.objectives",
      "ikml.collision"),
     ("ikml.scoring",),  # the one error function
     ("ikml.problem", "ikml.frames", "ikml.tables.table4"),

@@ -720,7 +720,7 @@ def _arm_pixels(png: Path) -> tuple[int, float]:
     shutil.which("chromium") is None, reason="needs Debian's chromium (apt-get install chromium)"
 )
 def test_headless_chromium_screenshot_shows_the_arm(lm_viewer, tmp_path):
-    from ikml.viz.browser import screenshot
+    from ikml.figures.browser import screenshot
 
     url = f"http://127.0.0.1:{lm_viewer.port}/"
     for attempt in range(3):  # software WebGL on a busy machine can take longer to draw

@@ -40,8 +40,9 @@ class KeyedCache(Generic[T]):
 
 
 class LastProblem(Generic[T]):
-    """The value built for the last small problem, found by identity: ``get(problem, *deps)``
-    returns it while the same objects come back, ``put(problem, value, *deps)`` replaces it.
+    """The value built for the last small problem, found by identity: ``get(problem, dep)``
+    returns it while the same objects come back, ``put(problem, value, dep)`` replaces it
+    (``dep``: one more object the value was built from, a predictor; None if none).
 
     `ikml.IK` hands its solver the same stand-in problem on every call, so an identity check
     is all a repeated one-target call pays (a key lookup costs a good share of a solve). Only
@@ -49,22 +50,19 @@ class LastProblem(Generic[T]):
     batch's targets would stay in memory.
     """
 
-    __slots__ = ("_deps", "_max", "_problem", "_value")
+    __slots__ = ("_dep", "_max", "_problem", "_value")
 
     def __init__(self, max_targets: int = 8) -> None:
         self._max = max_targets
         self._problem: Any = None
-        self._deps: tuple = ()
+        self._dep: Any = None
         self._value: T | None = None
 
-    def get(self, problem: Any, *deps: Any) -> T | None:
-        if problem is not self._problem or len(deps) != len(self._deps):
-            return None
-        for a, b in zip(deps, self._deps):
-            if a is not b:
-                return None
-        return self._value
+    def get(self, problem: Any, dep: Any = None) -> T | None:
+        if problem is self._problem and dep is self._dep:
+            return self._value
+        return None
 
-    def put(self, problem: Any, value: T, *deps: Any) -> None:
+    def put(self, problem: Any, value: T, dep: Any = None) -> None:
         if problem.batch_size <= self._max:
-            self._problem, self._value, self._deps = problem, value, deps
+            self._problem, self._value, self._dep = problem, value, dep

@@ -6,7 +6,7 @@ convergence graphs with SD bands (``convergence.json`` of the newest eval run of
 the tuning graphs of the ``conf/sweep/`` multiruns when they exist (time in green, fitness in
 blue), a 3-D plot of the arm in a solved pose, the decision tree's first three layers, and the
 workspace figures of the newest ``ikml.generate`` run. The paper's numbers come from
-`ikml.tables.paper`, the figures from `ikml.viz`. Units as the tables: mm and s.
+`ikml.tables.paper`, the figures from `ikml.figures`. Units as the tables: mm and s.
 """
 
 from __future__ import annotations
@@ -130,7 +130,7 @@ def _tree_figure(ckpt_dir: Path, robot: Robot):
     if not (folder / "meta.json").is_file():
         return None
     from ikml.models import load_predictor
-    from ikml.viz.tree import plot_tree_layers
+    from ikml.figures.tree import plot_tree_layers
 
     return plot_tree_layers(load_predictor(folder, robot))
 
@@ -226,10 +226,10 @@ def build_report(log_dir: Path, ckpt_dir: Path, robot: Robot, out_dir: Path) -> 
         )
     )
 
-    from ikml.viz.arm import plot_arm
-    from ikml.viz.canvas import png_bytes
-    from ikml.viz.convergence import plot_convergence_grid
-    from ikml.viz.tuning import plot_tuning
+    from ikml.figures.arm import plot_arm
+    from ikml.figures.canvas import png_bytes
+    from ikml.figures.convergence import plot_convergence_grid
+    from ikml.figures.tuning import plot_tuning
 
     runs = _newest_runs(log_dir, "eval", robot.name)
     curves = {}

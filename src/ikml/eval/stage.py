@@ -167,6 +167,6 @@ def _tensorboard(log_dir: Path, row: dict, curve: dict | None) -> None:
                 writer.add_scalar("convergence/err_mm_mean", mean, it)
                 writer.add_scalar("convergence/err_mm_mean_plus_sd", mean + sd, it)
                 writer.add_scalar("convergence/err_mm_mean_minus_sd", max(mean - sd, 0.0), it)
-            from ikml.viz.convergence import plot_convergence
+            from ikml.figures.convergence import plot_convergence
 
             writer.add_figure("convergence/band", plot_convergence({row["method"]: curve}), 0)

@@ -34,7 +34,7 @@ from ikml.kernels.chain import (
     no_collisions,
 )
 
-__all__ = ["deadline_after", "solve_batch", "solve_seeded"]
+__all__ = ["bind_serial", "deadline_after", "solve_batch", "solve_bound", "solve_seeded"]
 
 # (0, 0): nothing is recorded into them, so one pair serves every call
 _NO_HISTORY = (np.empty((0, 0), dtype=np.float64), np.empty((0, 0), dtype=np.float32))
@@ -113,6 +113,49 @@ def solve_batch(
     _run(_solve_range, b, args, n_threads)
     return _result(q_out, f_out, i_out, success,
                    hist[: int(i_out[1].max())] if history and b else None)  # fmt: skip
+
+
+def bind_serial(
+    kind: int,
+    axis_local: np.ndarray,
+    n_draw: int,
+    pre: np.ndarray,
+    post: np.ndarray,
+    limits: np.ndarray,
+    refine: np.ndarray,
+    max_iters: int,
+    retries: np.ndarray,
+    fparams: np.ndarray,
+    group: int = 0,
+    group_iters: int = 0,
+    collisions: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple:
+    """The arguments of `solve_batch` that stay the same from call to call of one solver on one
+    kind of problem (random seeds, no history, no deadline), bound once for `solve_bound`."""
+    dt = pre.dtype
+    no_seeds = np.empty((0, 0, limits.shape[0]), dtype=dt)
+    fixed = (axis_local, no_seeds, 0, int(n_draw), int(group), int(group_iters), pre, post,
+             limits, refine, int(max_iters), retries, fparams)  # fmt: skip
+    tail = (0, math.inf, *(collisions or _NONE))
+    hist = _NO_HISTORY[0] if dt == np.float64 else _NO_HISTORY[1]
+    return limits.shape[0], dt, int(kind), fixed, tail, hist
+
+
+def solve_bound(bound: tuple, targets: np.ndarray, rng_seed: int) -> tuple:
+    """`solve_batch` of ``targets`` (B, ...) from ``n_draw`` random seeds each, on the calling
+    thread, with the arguments `bind_serial` bound: the same result bit for bit, without the
+    per-call Python of the general entry (a one-target call's overhead is a good share of its
+    time). Returns q (B, n), f (3, B) [err_m, rot_rad, min_distance_m], i (2, B) [steps,
+    evaluations], success (B,)."""
+    n, dt, kind, fixed, tail, hist = bound
+    b = targets.shape[0]
+    q_out = np.empty((b, n), dtype=dt)
+    f_out = np.empty((3, b), dtype=dt)
+    i_out = np.empty((2, b), dtype=np.int64)
+    success = np.empty(b, dtype=np.bool_)
+    _solve_range(0, b, kind, targets, *fixed, np.uint64(rng_seed), *tail, q_out, f_out, i_out,
+                 success, hist)  # fmt: skip
+    return q_out, f_out, i_out, success
 
 
 def _run(kernel, b: int, args: tuple, n_threads: int) -> None:

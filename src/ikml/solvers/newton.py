@@ -69,6 +69,7 @@ class _KernelPlan(NamedTuple):
     fparams: np.ndarray  # (7,) tol_m, rot_tol_rad, rot_weight, λ₀, k, cap, eps floor
     no_seeds: np.ndarray  # (0, 0, n) the "no seeds given" array of the working dtype
     scene: Any  # the compiled collision scene (`ikml.collision.pack.Scene.kernel`) or None
+    bound: tuple  # `ikml.kernels.newton.bind_serial` of these: the lean serial call
 
 
 class _State(NamedTuple):
@@ -254,16 +255,19 @@ class LeastSquaresRefiner(IterativeSolver):
              16 * np.finfo(np_dtype).eps],
             dtype=np.float64,
         )  # fmt: skip
-        return _KernelPlan(
-            KIND_CODES[problem.kind],
-            *robot.kernel_chain(np_dtype),
-            np.asarray(problem.tool_axis, dtype=np_dtype),
-            np.asarray(self._joints(robot), dtype=np.int64),
-            np.asarray(self.retries, dtype=np.int64),
-            fparams,
-            np.empty((0, 0, robot.dof), dtype=np_dtype),
-            None if problem.scene is None or problem.scene.empty else problem.scene.kernel(),
-        )
+        code = KIND_CODES[problem.kind]
+        pre, post, limits = robot.kernel_chain(np_dtype)
+        axis = np.asarray(problem.tool_axis, dtype=np_dtype)
+        joints = np.asarray(self._joints(robot), dtype=np.int64)
+        retries = np.asarray(self.retries, dtype=np.int64)
+        scene = None if problem.scene is None or problem.scene.empty else problem.scene.kernel()
+        from ikml.kernels.newton import bind_serial  # numba loads on first use
+
+        bound = bind_serial(code, axis, self.n_seeds or 1, pre, post, limits, joints,
+                            self.max_iters, retries, fparams, self.seeds_per_round or 0,
+                            self.seed_round_iters or 0, scene)  # fmt: skip
+        return _KernelPlan(code, pre, post, limits, axis, joints, retries, fparams,
+                           np.empty((0, 0, robot.dof), dtype=np_dtype), scene, bound)
 
     def _run_kernel(
         self, call: Call, plan: _KernelPlan, net: SeedNet | None, key: str
@@ -287,6 +291,20 @@ class LeastSquaresRefiner(IterativeSolver):
                 self.seeds_per_round or 0, self.seed_round_iters or 0, plan.scene,
             )  # fmt: skip
             record = False
+        elif (
+            exact
+            and call.seeds is None
+            and deadline_s == math.inf
+            and not call.problem.history
+            and self.callback is None
+            and (b == 1 or kernels.threads_for(b * (self.n_seeds or 1), self.threads) == 1)
+        ):
+            # the lean serial entry: the same kernel and arguments, bound once per plan
+            q, f, i, ok = _compiled_solve()[3](plan.bound, targets, call.draw())
+            rot = None if plan.code == KIND_POS else f[1]
+            dist = None if plan.scene is None else f[2]
+            return Outcome(q, f[0], rot, ok, i[0], {key: time.perf_counter() - start}, None,
+                           None, dist)  # fmt: skip
         else:
             np_dtype = np.float64 if exact else np.float32
             record = call.problem.history or self.callback is not None
@@ -382,9 +400,9 @@ def _compiled_solve():
     measurable share of it."""
     global _SOLVE_BATCH
     if _SOLVE_BATCH is None:
-        from ikml.kernels.newton import deadline_after, solve_batch, solve_seeded
+        from ikml.kernels.newton import deadline_after, solve_batch, solve_bound, solve_seeded
 
-        _SOLVE_BATCH = solve_batch, deadline_after, solve_seeded
+        _SOLVE_BATCH = solve_batch, deadline_after, solve_seeded, solve_bound
     return _SOLVE_BATCH
 
 

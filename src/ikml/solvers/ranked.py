@@ -117,7 +117,22 @@ class ObjectiveSolver(SolverBase):
         step = max(1, CHUNK_ROWS // self.n_hypotheses)
         if b <= step:
             return self._run(call)
-        return _concat([self._run(call.subset(i, min(i + step, b))) for i in range(0, b, step)])
+        # the answers written into arrays of the whole batch as each chunk ends: only one
+        # chunk's answers exist twice at a time (a list of chunks to concatenate would hold
+        # the whole batch's twice)
+        out = self._run(call.subset(0, step))
+        whole = [None if x is None else _rows_like(x, b) for x in out]
+        times: dict[str, float] = {}
+        for start in range(0, b, step):
+            if start:
+                out = self._run(call.subset(start, min(start + step, b)))
+            for field, x in enumerate(out):
+                if whole[field] is not None and x is not None and field != _TIMES:
+                    whole[field][start : start + x.shape[0]] = x
+            for key, t in out.times_s.items():
+                times[key] = times.get(key, 0.0) + t
+        whole[_TIMES] = times
+        return Outcome(*whole)
 
     def _run(self, call: Call) -> Outcome:
         problem = call.problem
@@ -211,20 +226,17 @@ class ObjectiveSolver(SolverBase):
         return torch.cat([p.to(dev) for p in parts], dim=1)
 
 
-def _concat(outs: list[Outcome]) -> Outcome:
-    """The outcomes of consecutive chunks of targets as one (times summed per key)."""
-    first = outs[0]
-    cat = np.concatenate if isinstance(first.q, np.ndarray) else torch.cat
-    times: dict[str, float] = {}
-    for out in outs:
-        for key, t in out.times_s.items():
-            times[key] = times.get(key, 0.0) + t
+_TIMES = Outcome._fields.index("times_s")
 
-    def join(i: int):
-        return None if first[i] is None else cat([o[i] for o in outs])
 
-    return Outcome(join(0), join(1), join(2), join(3), join(4), times, join(6), None, join(8),
-                   join(9))
+def _rows_like(x, b: int):
+    """An empty array (numpy or torch, as x) of b rows of x's row shape and dtype; None for
+    the times (a dict) and for per-call fields no chunk fills (the history)."""
+    if isinstance(x, dict):
+        return {}
+    if isinstance(x, np.ndarray):
+        return np.empty((b, *x.shape[1:]), dtype=x.dtype)
+    return torch.empty((b, *x.shape[1:]), dtype=x.dtype, device=x.device)
 
 
 def _as_tensor(x) -> Tensor:

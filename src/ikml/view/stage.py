@@ -141,7 +141,7 @@ def main(cfg: DictConfig) -> None:
             raise ValueError(str(exc)) from None
     try:
         if cfg.view.get("screenshot"):
-            from ikml.viz.browser import screenshot
+            from ikml.figures.browser import screenshot
 
             url = f"http://127.0.0.1:{viewer.port}/"
             out = screenshot(

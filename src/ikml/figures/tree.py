@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from ikml.viz.canvas import new_figure
+from ikml.figures.canvas import new_figure
 
 __all__ = ["plot_tree_layers"]
 

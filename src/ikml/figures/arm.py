@@ -7,7 +7,7 @@ import torch
 from torch import Tensor
 
 from ikml.robot import Robot
-from ikml.viz.canvas import new_figure
+from ikml.figures.canvas import new_figure
 
 __all__ = ["plot_arm"]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from ikml.viz.canvas import new_figure
+from ikml.figures.canvas import new_figure
 
 __all__ = ["plot_tuning"]
 

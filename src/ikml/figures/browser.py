@@ -63,7 +63,7 @@ def screenshot(
     Returns:
         ``path``.
     """
-    websockets = require("websockets", "view", "ikml.viz.browser.screenshot")
+    websockets = require("websockets", "view", "ikml.figures.browser.screenshot")
     exe = chromium_path()
     if exe is None:
         raise FileNotFoundError(

@@ -6,7 +6,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from ikml.viz.canvas import new_figure
+from ikml.figures.canvas import new_figure
 
 __all__ = ["plot_convergence", "plot_convergence_grid"]
 
