@@ -42,8 +42,8 @@ def validate(cfg: DictConfig) -> None:
 
 
 def _figures(cfg: DictConfig, robot, ds, out_dir: Path) -> list[str]:
-    from ikml.targets import sample_ball, sample_paper_eq5, sample_sphere
     from ikml.figures import plot_sampling, plot_task_space
+    from ikml.targets import sample_ball, sample_paper_eq5, sample_sphere
 
     n = int(cfg.n_figure_points)
     if n <= 0:

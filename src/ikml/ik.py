@@ -42,6 +42,7 @@ from ikml.inputs import (
 from ikml.models.base import RobotMismatchError
 from ikml.problem import DEFAULT_ROT_TOL_DEG, DEFAULT_TOL_MM, IKProblem
 from ikml.robot import Robot
+from ikml.rows import pose_rows
 from ikml.solvers.protocol import Call, Solver, as_method
 from ikml.solvers.ranked import with_objective
 
@@ -217,7 +218,7 @@ class IK:
             gen = seed
         else:
             seed, gen = check_seed(seed), None
-        rows = np.ascontiguousarray(arr if kind != "pose" else arr[:, :3, :].reshape(b, 12))
+        rows = pose_rows(arr) if kind == "pose" else np.ascontiguousarray(arr)
         call = Call(spec, True, b, rows, seeds, gen, None if gen else seed)
         if q_current is not None:
             q_now = as_real_array(q_current, "q_current")
@@ -277,7 +278,7 @@ class IK:
         else:
             seed, gen = check_seed(seed), None
         t = framing.targets
-        rows = np.ascontiguousarray(t if kind != "pose" else t[:, :3, :].reshape(b, 12))
+        rows = pose_rows(t) if kind == "pose" else np.ascontiguousarray(t)
         call = Call(spec, True, b, rows, seeds, gen, None if gen else seed)
         if q_current is not None:
             q_now = as_real_array(q_current, "q_current")
@@ -296,7 +297,7 @@ class IK:
             key = (framing.tool_robot, self._tols)
             tool_spec = self._framed_problems.get(key, self._stand_ins, framing.tool_robot)[kind]
             tt = framing.tool_targets
-            tool_rows = np.ascontiguousarray(tt[:, :3, :].reshape(b, 12))
+            tool_rows = pose_rows(tt)
             err, rot, success = Call(tool_spec, True, b, tool_rows, None, None, 0).judge(out.q)
         m_rad = m_m = None
         if framing.margins:

@@ -129,8 +129,8 @@ def _tree_figure(ckpt_dir: Path, robot: Robot):
     folder = ckpt_dir / robot.name / "tree"
     if not (folder / "meta.json").is_file():
         return None
-    from ikml.models import load_predictor
     from ikml.figures.tree import plot_tree_layers
+    from ikml.models import load_predictor
 
     return plot_tree_layers(load_predictor(folder, robot))
 

@@ -21,6 +21,8 @@ from torch import Tensor
 from ikml.kernels.codes import KIND_AXIS, KIND_POS, KIND_POSE
 
 __all__ = [
+    "INPUT_COLUMNS",
+    "INPUT_WIDTHS",
     "KIND_CODES",
     "POSE_FEATURE_COLUMNS",
     "POSITION_COLUMNS",
@@ -38,6 +40,10 @@ POSITION_COLUMNS = {"position": (0, 1, 2), "pose": (3, 7, 11), "axis": (0, 1, 2)
 #: a pose row's position, then its rotation's first two columns: a pose predictor's nine inputs
 #: (the third column is their cross product, so it carries nothing more)
 POSE_FEATURE_COLUMNS = (3, 7, 11, 0, 4, 8, 1, 5, 9)
+#: what a predictor of each input kind reads of a row: the columns, and the row widths it takes
+#: (a pose predictor also whole (4, 4) poses flattened: the same first twelve columns)
+INPUT_COLUMNS = {"position": (0, 1, 2), "pose": POSE_FEATURE_COLUMNS}
+INPUT_WIDTHS = {"position": (3,), "pose": (12, 16)}
 
 
 def pose_rows(poses: np.ndarray) -> np.ndarray:

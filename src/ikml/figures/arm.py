@@ -6,8 +6,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.robot import Robot
 from ikml.figures.canvas import new_figure
+from ikml.robot import Robot
 
 __all__ = ["plot_arm"]
 

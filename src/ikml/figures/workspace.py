@@ -1,6 +1,6 @@
 """Workspace figures: the task space (paper Fig. 2) and uniform vs non-uniform sampling (Fig. 3).
 
-Drawn on `ikml.figures.canvas` figures (no pyplot state) and written atomically (temp file + rename).
+Drawn on `ikml.figures.canvas` figures (no pyplot state), written atomically (temp file + rename).
 Positions are in metres, as everywhere in code.
 """
 
@@ -14,8 +14,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ikml.robot import Robot
 from ikml.figures.canvas import new_figure, save_png
+from ikml.robot import Robot
 
 __all__ = ["plot_sampling", "plot_task_space"]
 

@@ -38,6 +38,7 @@ from ikml.models.net import ACTIVATIONS, activation_class, check_layout
 from ikml.models.training import FFNNModule, RowsDataModule
 from ikml.options import option_float, option_int
 from ikml.robot import Robot
+from ikml.rows import INPUT_COLUMNS, INPUT_WIDTHS
 
 __all__ = ["ACTIVATIONS", "FFNNPredictor"]
 
@@ -66,8 +67,6 @@ _MAX_HYPOTHESES = 256
 _MAX_EPOCHS = 1 << 20
 # the columns of the host rows that are the net's features: positions (B, 3); pose rows
 # [R | p] (B, 3, 4) or (B, 4, 4) flattened row-major: p, then R's first two columns
-_HOST_COLS = {"position": (0, 1, 2), "pose": (3, 7, 11, 0, 4, 8, 1, 5, 9)}
-_HOST_WIDTHS = {"position": (3,), "pose": (12, 16)}
 
 
 class FFNNPredictor(PredictorBase):
@@ -268,7 +267,7 @@ class FFNNPredictor(PredictorBase):
         if type(x) is not np.ndarray or x.ndim not in (2, 3):
             raise ValueError(f"host_predict_many takes a numpy array (B, ...), got {type(x)}")
         rows = x.reshape(x.shape[0], math.prod(x.shape[1:]))
-        if rows.shape[1] not in _HOST_WIDTHS[self.inputs]:
+        if rows.shape[1] not in INPUT_WIDTHS[self.inputs]:
             shapes = "(B, 3) positions" if self.inputs == "position" else "(B, 3, 4) pose rows"
             raise ValueError(f"a {self.inputs} net takes {shapes}, got {x.shape}")
         net = self._compiled
@@ -291,7 +290,7 @@ class FFNNPredictor(PredictorBase):
         # intra-op threads wait on each other at every op when another process holds a core
         # (far slower with one core busy), where a pool thread that shares its core just takes
         # fewer chunks
-        cols = list(_HOST_COLS[self.inputs])
+        cols = list(INPUT_COLUMNS[self.inputs])
         x = torch.from_numpy(np.ascontiguousarray(rows[:, cols], dtype=np.float32))
         module = self.module.cpu().eval()
         with torch.no_grad():
@@ -358,7 +357,7 @@ class FFNNPredictor(PredictorBase):
         self._compiled = pack_mlp(
             layers,
             act,
-            np.asarray(_HOST_COLS[self.inputs]),
+            np.asarray(INPUT_COLUMNS[self.inputs]),
             m.in_mean.double().numpy(),
             m.in_std.double().numpy(),
             np.tile(m.out_mean.double().numpy(), heads),

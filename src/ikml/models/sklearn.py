@@ -40,6 +40,7 @@ from ikml.models.skops_audit import (
 )
 from ikml.options import option_float, option_int
 from ikml.robot import Robot
+from ikml.rows import INPUT_WIDTHS, POSE_FEATURE_COLUMNS
 
 # the audit's public names stay importable from here, where they used to live
 __all__ = ["SKOPS_ALLOWLIST", "PolynomialPredictor", "SklearnPredictor", "audit_skops"]
@@ -157,12 +158,6 @@ class _Fast:
         return y * self.out_std + self.out_mean
 
 
-# host rows of each input kind: (B, 3) positions; (B, 12) or (B, 16) flattened pose rows
-_HOST_WIDTHS = {"position": (3,), "pose": (12, 16)}
-# pose rows [R | p] flattened: the position, then R's first two columns (`pose_features`)
-_POSE_COLS = [3, 7, 11, 0, 4, 8, 1, 5, 9]
-
-
 class SklearnPredictor(PredictorBase):
     """Any scikit-learn regressor as a `Predictor`, with optional standardisation.
 
@@ -257,14 +252,14 @@ class SklearnPredictor(PredictorBase):
         if type(x) is not np.ndarray or x.ndim not in (2, 3):
             raise ValueError(f"host_predict_many takes a numpy array (B, ...), got {type(x)}")
         rows = x.reshape(x.shape[0], -1)
-        if rows.shape[1] not in _HOST_WIDTHS[self.inputs]:
+        if rows.shape[1] not in INPUT_WIDTHS[self.inputs]:
             shapes = "(B, 3) positions" if self.inputs == "position" else "(B, 3, 4) pose rows"
             raise ValueError(f"a {self.inputs} model takes {shapes}, got {x.shape}")
         if self._fast is None:  # the fitted check; builds the fast path
             dummy = torch.eye(4, dtype=torch.float64)[None]
             self._features(dummy[:, :3, 3] if self.inputs == "position" else dummy)
         if self.inputs == "pose":
-            feats = rows[:, _POSE_COLS]  # a copy: position, then the rotation's first columns
+            feats = rows[:, list(POSE_FEATURE_COLUMNS)]  # a copy (fancy indexing)
             if self.rot_scale_m != 1.0:
                 feats[:, 3:] *= self.rot_scale_m
         else:
