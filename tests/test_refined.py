@@ -321,6 +321,41 @@ def test_a_position_net_fuses_with_newton_on_position_targets(iiwa7, position_ne
     torch.testing.assert_close(a.iterations, c.iterations, atol=0, rtol=0)
 
 
+@pytest.mark.parametrize("kind", ["position", "axis", "pose"])
+def test_a_tree_and_its_refiner_run_as_one_call_bit_for_bit(iiwa7, kind):
+    """dtnr / dtlm: the tree walk inside the refiner's compiled call (`TreeWalk`), the
+    stage-by-stage result exactly, at every batch size and on one thread or two; a position
+    tree's other target kinds run stage by stage (the net's rule)."""
+    from sklearn.tree import DecisionTreeRegressor
+
+    from ikml.models.base import TrainData
+    from ikml.models.sklearn import SklearnPredictor
+    from ikml.solvers import NewtonRaphson
+
+    gen = torch.Generator().manual_seed(31)
+    q = iiwa7.sample_q(3000, gen)
+    pos = iiwa7.fk(q)
+    tree = SklearnPredictor(DecisionTreeRegressor(random_state=0), name="tree")
+    tree.fit(TrainData(pos[:2500], q[:2500], pos[2500:], q[2500:]), robot=iiwa7)
+    for refiner in (NewtonRaphson(), LevenbergMarquardt(retries=[3], threads=2)):
+        pipe = Pipeline([PredictorSolver(tree, name="tree"), refiner])
+        slow = _unfused(pipe)
+        qt = iiwa7.sample_q(300, gen)
+        targets = {"position": iiwa7.fk(qt), "pose": iiwa7.fk_pose(qt)}.get(kind)
+        if kind == "axis":
+            pose = iiwa7.fk_pose(qt)
+            targets = torch.cat([pose[:, :3, 3], pose[:, :3, 2]], dim=1)
+        for b in (1, 7, 300):
+            problem = IKProblem(iiwa7, targets[:b])
+            a = pipe.solve(problem, generator=torch.Generator().manual_seed(4))
+            c = slow.solve(problem, generator=torch.Generator().manual_seed(4))
+            fused = f"0:tree+1:{refiner.name}"
+            assert (list(a.stage_times_s) == [fused]) == (kind == "position")
+            for field in ("q", "err_mm", "success", "iterations"):
+                torch.testing.assert_close(getattr(a, field), getattr(c, field), atol=0, rtol=0)
+        assert a.success_rate >= 0.85  # the 300 targets
+
+
 def test_the_hybrid_runs_stage_by_stage_where_one_call_cannot(iiwa7, pose_net):
     """Given seeds, a history, float32 LM, jitter and a tensor call on the graph take the
     stage-by-stage path (and still solve); a large batch stays one call."""

@@ -1499,3 +1499,51 @@ def _seeded_range(
     _solve_range(lo_b, hi_b, kind, targets, axis_local, seeds, lo_b, 0, group, group_iters,
                  pre, post, limits, refine, max_iters, retries, fparams, rng_seed, 0, deadline_s,
                  cgeo, cpairs, q_out, f_out, i_out, success_out, hist)  # fmt: skip
+
+
+# ------------------------------------------------------------------ a tree's walk, and refine
+@njit(cache=True, nogil=True)
+def _tree_predict(x, left, right, feature, threshold, value, in_norm, out_norm, max_depth, out):
+    """A fitted tree's prediction (`ikml.kernels.tree`): out (B, n) = value of the leaf of each
+    standardised row of x (B, D), destandardised; ValueError for a walk longer than
+    ``max_depth`` steps."""
+    n_out = value.shape[1]
+    xf = np.empty(x.shape[1], dtype=np.float32)  # the row standardised, as the tree was fitted
+    for b in range(x.shape[0]):
+        for f in range(x.shape[1]):
+            xf[f] = np.float32((x[b, f] - in_norm[0, f]) / in_norm[1, f])
+        node = 0
+        depth = 0
+        while left[node] >= 0:  # a leaf has no children (-1)
+            if depth == max_depth:
+                raise ValueError("decision tree walk exceeds the tree's max_depth (a cycle?)")
+            node = left[node] if xf[feature[node]] <= threshold[node] else right[node]
+            depth += 1
+        for j in range(n_out):
+            out[b, j] = value[node, j] * out_norm[1, j] + out_norm[0, j]
+
+
+@njit(cache=True, nogil=True)
+def _tree_seeded_range(
+    lo_b, hi_b, x, left, right, feature, threshold, value, in_norm, out_norm, max_depth,
+    q_bounds, ints, targets, axis_local, pre, post, limits, refine, retries, fparams, rng_seed,
+    deadline_s, cgeo, cpairs, q_out, f_out, i_out, success_out,
+):  # fmt: skip
+    """Targets lo_b..hi_b-1: the tree's prediction of each (`_predict` on its position rows x),
+    clamped into q_bounds (2, n), as the one given seed of the Newton loop (`_solve_range`), in
+    one compiled call. ints: [kind, max_iters, group, group_iters]. The arithmetic of
+    predicting and refining in two calls, without the Python between them."""
+    kind, max_iters, group, group_iters = ints[0], ints[1], ints[2], ints[3]
+    n = limits.shape[0]
+    nb = hi_b - lo_b
+    pred = np.empty((nb, value.shape[1]))
+    _tree_predict(x[lo_b:hi_b], left, right, feature, threshold, value, in_norm, out_norm,
+                  max_depth, pred)  # fmt: skip
+    seeds = np.empty((nb, 1, n))
+    for i in range(nb):
+        for j in range(n):
+            seeds[i, 0, j] = max(min(pred[i, j], q_bounds[1, j]), q_bounds[0, j])
+    hist = np.empty((0, 0), dtype=q_out.dtype)
+    _solve_range(lo_b, hi_b, kind, targets, axis_local, seeds, lo_b, 0, group, group_iters,
+                 pre, post, limits, refine, max_iters, retries, fparams, rng_seed, 0, deadline_s,
+                 cgeo, cpairs, q_out, f_out, i_out, success_out, hist)  # fmt: skip

@@ -49,6 +49,13 @@ class MLP(NamedTuple):
     params: np.ndarray  # (P,) float32, `pack`'s layout
     n_out: int  # K
 
+    def bind_seeded(self, *args, **kwargs):
+        """`ikml.kernels.newton.bind_seeded` of this net: its heads ranked and refined in one
+        compiled call (the `ikml.solvers.protocol.SeedNet` entry)."""
+        from ikml.kernels.newton import bind_seeded
+
+        return bind_seeded(self, *args, **kwargs)
+
     def with_cols(self, cols: np.ndarray) -> MLP:
         """The same net reading other input columns (D,)."""
         n_layers = int(self.spec[1])

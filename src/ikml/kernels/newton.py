@@ -22,6 +22,7 @@ is in `ikml.kernels.chain`, beside the FK it calls (see there why).
 from __future__ import annotations
 
 import math
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -34,7 +35,15 @@ from ikml.kernels.chain import (
     no_collisions,
 )
 
-__all__ = ["bind_serial", "deadline_after", "solve_batch", "solve_bound", "solve_seeded"]
+__all__ = [
+    "SeededCall",
+    "bind_seeded",
+    "bind_serial",
+    "deadline_after",
+    "solve_batch",
+    "solve_bound",
+    "solve_seeded",
+]
 
 # (0, 0): nothing is recorded into them, so one pair serves every call
 _NO_HISTORY = (np.empty((0, 0), dtype=np.float64), np.empty((0, 0), dtype=np.float32))
@@ -187,14 +196,41 @@ def deadline_after(max_time_ms: float | None) -> float:
     return monotonic_s() + max_time_ms * 1e-3
 
 
-def solve_seeded(
+class SeededCall(NamedTuple):
+    """A fused predict-refine kernel with every argument but the targets, the random seed and
+    the deadline bound once (`MLP.bind_seeded`, `ikml.kernels.tree.TreeWalk.bind_seeded`):
+    ``call(targets, rng_seed, n_threads, deadline_s) -> (q (B, n), f (3, B), i (2, B),
+    success (B,))``, the outputs of `solve_batch`. A one-target call then pays no per-call
+    Python beyond its output arrays."""
+
+    kernel: Any  # the compiled range function: (lo, hi, x, *net, targets, *chain, ...)
+    net: tuple  # the net's arrays and options, after its input rows x
+    chain: tuple  # after the targets: axis, pre, post, limits, refine, retries, fparams
+    scene: tuple  # (cgeo, cpairs)
+    n: int  # joints
+    columns: list | None  # the net's input: these columns of the rows (None: the rows)
+
+    def __call__(self, targets: np.ndarray, rng_seed: int, n_threads: int = 1,
+                 deadline_s: float = math.inf) -> tuple:  # fmt: skip
+        b = targets.shape[0]
+        x = targets if self.columns is None else np.ascontiguousarray(targets[:, self.columns])
+        q_out = np.empty((b, self.n))
+        f_out = np.empty((3, b))
+        i_out = np.empty((2, b), dtype=np.int64)
+        success = np.empty(b, dtype=np.bool_)
+        args = (x, *self.net, targets, *self.chain, np.uint64(rng_seed), float(deadline_s),
+                *self.scene, q_out, f_out, i_out, success)  # fmt: skip
+        _run(self.kernel, b, args, n_threads)
+        return q_out, f_out, i_out, success
+
+
+def bind_seeded(
     net,
     n_use: int,
     hand_on: int,
     q_bounds: np.ndarray,
     rank_weight: float,
     kind: int,
-    targets: np.ndarray,
     axis_local: np.ndarray,
     pre: np.ndarray,
     post: np.ndarray,
@@ -203,29 +239,33 @@ def solve_seeded(
     max_iters: int,
     retries: np.ndarray,
     fparams: np.ndarray,
-    rng_seed: int,
-    n_threads: int = 1,
-    deadline_s: float = math.inf,
     group: int = 0,
     group_iters: int = 0,
     collisions: tuple[np.ndarray, np.ndarray] | None = None,
-) -> dict[str, np.ndarray]:
-    """A net's hypotheses refined in one compiled call: `solve_batch` from the seeds that
-    predicting the target rows (the net's input columns index them) with ``net``
-    (`ikml.kernels.mlp.MLP`, n_heads * n outputs), clamping its first ``n_use`` heads into
-    ``q_bounds`` (2, n) [lo, hi] and ranking them (`ikml.kernels.chain.rank_candidates` with
-    ``rank_weight``; not for n_use = 1) would give, the best ``hand_on`` per target handed on.
-    float64 throughout; no history. Returns what `solve_batch` returns (history None)."""
-    b, n = targets.shape[0], limits.shape[0]
-    q_out = np.empty((b, n))
-    f_out = np.empty((3, b))
-    i_out = np.empty((2, b), dtype=np.int64)
-    success = np.empty(b, dtype=np.bool_)
+) -> SeededCall:
+    """A net's hypotheses refined in one compiled call, bound: what predicting the target rows
+    (the net's input columns index them) with ``net`` (`ikml.kernels.mlp.MLP`, n_heads * n
+    outputs), clamping its first ``n_use`` heads into ``q_bounds`` (2, n) [lo, hi], ranking them
+    (`ikml.kernels.chain.rank_candidates` with ``rank_weight``; not for n_use = 1) and refining
+    the best ``hand_on`` per target (`solve_batch` from those seeds) would give. float64
+    throughout; no history."""
     ints = np.array([kind, n_use, hand_on, max_iters, group, group_iters], dtype=np.int64)
-    args = (
-        targets, net.spec, net.norm, net.params, ints, q_bounds, float(rank_weight), targets,
-        axis_local, pre, post, limits, refine, retries, fparams, np.uint64(rng_seed),
-        float(deadline_s), *(collisions or _NONE), q_out, f_out, i_out, success,
+    return SeededCall(
+        _seeded_range, (net.spec, net.norm, net.params, ints, q_bounds, float(rank_weight)),
+        (axis_local, pre, post, limits, refine, retries, fparams), collisions or _NONE,
+        limits.shape[0], None,
     )  # fmt: skip
-    _run(_seeded_range, b, args, n_threads)
-    return _result(q_out, f_out, i_out, success, None)
+
+
+def solve_seeded(net, n_use: int, hand_on: int, q_bounds: np.ndarray, rank_weight: float,
+                 kind: int, targets: np.ndarray, axis_local: np.ndarray, pre: np.ndarray,
+                 post: np.ndarray, limits: np.ndarray, refine: np.ndarray, max_iters: int,
+                 retries: np.ndarray, fparams: np.ndarray, rng_seed: int, n_threads: int = 1,
+                 deadline_s: float = math.inf, group: int = 0, group_iters: int = 0,
+                 collisions: tuple[np.ndarray, np.ndarray] | None = None,
+                 ) -> dict[str, np.ndarray]:  # fmt: skip
+    """`bind_seeded` and its call in one: returns what `solve_batch` returns (history None)."""
+    call = bind_seeded(net, n_use, hand_on, q_bounds, rank_weight, kind, axis_local, pre, post,
+                       limits, refine, max_iters, retries, fparams, group, group_iters,
+                       collisions)  # fmt: skip
+    return _result(*call(targets, rng_seed, n_threads, deadline_s), None)

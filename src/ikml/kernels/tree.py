@@ -16,32 +16,55 @@ arrays which still point in a circle raise a ValueError instead of looping forev
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
-from numba import njit
 
 from ikml.kernels import run_chunks, threads_for
+from ikml.kernels.chain import _tree_predict, _tree_seeded_range, no_collisions
+from ikml.kernels.codes import KIND_AXIS, KIND_POS, KIND_POSE
 
-__all__ = ["tree_arrays", "tree_predict"]
+__all__ = ["TreeWalk", "tree_arrays", "tree_predict"]
+
+_NONE = no_collisions()
+_POSITION_COLS = {KIND_POSE: [3, 7, 11], KIND_AXIS: [0, 1, 2]}  # `ikml.rows.POSITION_COLUMNS`
 
 
-@njit(cache=True, nogil=True)
-def _predict(x, left, right, feature, threshold, value, in_norm, out_norm, max_depth, out):
-    """out (B, n) = value of the leaf of each standardised row of x (B, D), destandardised;
-    ValueError for a walk longer than ``max_depth`` steps."""
-    n_out = value.shape[1]
-    xf = np.empty(x.shape[1], dtype=np.float32)  # the row standardised, as the tree was fitted
-    for b in range(x.shape[0]):
-        for f in range(x.shape[1]):
-            xf[f] = np.float32((x[b, f] - in_norm[0, f]) / in_norm[1, f])
-        node = 0
-        depth = 0
-        while left[node] >= 0:  # a leaf has no children (-1)
-            if depth == max_depth:
-                raise ValueError("decision tree walk exceeds the tree's max_depth (a cycle?)")
-            node = left[node] if xf[feature[node]] <= threshold[node] else right[node]
-            depth += 1
-        for j in range(n_out):
-            out[b, j] = value[node, j] * out_norm[1, j] + out_norm[0, j]
+class TreeWalk(NamedTuple):
+    """A fitted tree in compiled form (`tree_arrays`), for a refiner to run inside its own
+    compiled call (`bind_seeded`, the `ikml.solvers.protocol.SeedNet` entry)."""
+
+    arrays: tuple
+
+    def bind_seeded(
+        self,
+        n_use: int,
+        hand_on: int,
+        q_bounds: np.ndarray,
+        rank_weight: float,
+        kind: int,
+        axis_local: np.ndarray,
+        pre: np.ndarray,
+        post: np.ndarray,
+        limits: np.ndarray,
+        refine: np.ndarray,
+        max_iters: int,
+        retries: np.ndarray,
+        fparams: np.ndarray,
+        group: int = 0,
+        group_iters: int = 0,
+        collisions: tuple[np.ndarray, np.ndarray] | None = None,
+    ):
+        """`ikml.kernels.newton.bind_seeded` of a tree: its one prediction per target (n_use =
+        hand_on = 1; rank_weight unused) refined in one compiled call."""
+        from ikml.kernels.newton import SeededCall
+
+        ints = np.array([kind, max_iters, group, group_iters], dtype=np.int64)
+        return SeededCall(
+            _tree_seeded_range, (*self.arrays, q_bounds, ints),
+            (axis_local, pre, post, limits, refine, retries, fparams), collisions or _NONE,
+            limits.shape[0], None if kind == KIND_POS else _POSITION_COLS[kind],
+        )  # fmt: skip
 
 
 def tree_arrays(tree, in_mean, in_std, out_mean, out_std) -> tuple:
@@ -73,7 +96,9 @@ def tree_predict(x: np.ndarray, arrays: tuple) -> np.ndarray:
     out = np.empty((x.shape[0], arrays[4].shape[1]), dtype=np.float64)
     n_threads = threads_for(x.shape[0])
     if n_threads <= 1:
-        _predict(x, *arrays, out)
+        _tree_predict(x, *arrays, out)
     else:
-        run_chunks(lambda lo, hi: _predict(x[lo:hi], *arrays, out[lo:hi]), x.shape[0], n_threads)
+        run_chunks(
+            lambda lo, hi: _tree_predict(x[lo:hi], *arrays, out[lo:hi]), x.shape[0], n_threads
+        )
     return out

@@ -207,6 +207,7 @@ class SklearnPredictor(PredictorBase):
         self.in_norm: Normalizer | None = None
         self.out_norm: Normalizer | None = None
         self.meta: dict[str, Any] = {}
+        self._walk = None  # the compiled tree walk (`kernel_net`), built on first use
         self._fast: _Fast | None = None  # the prediction path, built on first use
 
     def __repr__(self) -> str:
@@ -241,6 +242,22 @@ class SklearnPredictor(PredictorBase):
         if self._fast is None:
             self._features(torch.from_numpy(x[:1]))  # the fitted check; builds the fast path
         return self._fast(x)
+
+    def kernel_net(self):
+        """A position tree's compiled walk (`ikml.kernels.tree.TreeWalk`), for a refiner to run
+        the prediction inside its own compiled call (`ikml.solvers.pipeline.Pipeline`: dtnr as
+        one call); None for other models, pose inputs, an unfitted model or without numba."""
+        if self.inputs != "position" or self.in_norm is None:
+            return None
+        if self._fast is None:  # the fitted check; builds the fast path
+            self._features(torch.zeros((1, 3), dtype=torch.float64))
+        if self._fast.tree is None:
+            return None
+        if self._walk is None or self._walk.arrays is not self._fast.tree:
+            from ikml.kernels.tree import TreeWalk
+
+            self._walk = TreeWalk(self._fast.tree)
+        return self._walk
 
     def host_predict_many(self, x: np.ndarray, k: int | None = None) -> np.ndarray:
         """The k nearest training rows' joints (B, k, n) float64 [rad], nearest first, on numpy

@@ -152,6 +152,8 @@ class LeastSquaresRefiner(IterativeSolver):
         self._compiled = None
         self._plans: KeyedCache[tuple] = KeyedCache()
         self._last: LastProblem[_KernelPlan | tuple] = LastProblem()
+        # the fused call bound for the last small problem and compiled predictor
+        self._seeded: LastProblem[Any] = LastProblem()
 
     # -------------------------------------------------------------- the step (subclasses)
     def damping(self) -> tuple[float, float, float | None]:
@@ -212,7 +214,7 @@ class LeastSquaresRefiner(IterativeSolver):
     def run_from_compiled(self, call: Call, seeds: SeedNet, key: str) -> Outcome | None:
         """`run` from the candidates a compiled predictor stage (`SeedNet`) hands on, with the
         prediction and ranking inside the same compiled call (`ikml.kernels.newton.
-        solve_seeded`): the result `run` would give on those seeds, bit for bit, without the
+        bind_seeded`): the result `run` would give on those seeds, bit for bit, without the
         Python between the stages. None where that needs `run` (the torch loop, float32
         iterations, a history or callback)."""
         problem = call.problem
@@ -272,9 +274,10 @@ class LeastSquaresRefiner(IterativeSolver):
     def _run_kernel(
         self, call: Call, plan: _KernelPlan, net: SeedNet | None, key: str
     ) -> Outcome:
-        """The one compiled call of both entry points: from the call's seeds (or random ones)
-        through `solve_batch`, or from a compiled predictor's candidates (``net``) through
-        `solve_seeded`; the outcome's time is named ``key``."""
+        """The one compiled call of both entry points: from a compiled predictor's candidates
+        (``net``: its `bind_seeded` call, bound once per small problem), from random seeds on
+        one thread (`solve_bound`, the arguments bound in the plan), or from the call's seeds
+        or any other case through `solve_batch`; the outcome's time is named ``key``."""
         start = time.perf_counter()
         exact = self.dtype is torch.float64
         deadline_s = math.inf
@@ -284,14 +287,21 @@ class LeastSquaresRefiner(IterativeSolver):
         targets = call.np_targets()
         if net is not None:
             threads = 1 if b == 1 else kernels.threads_for(b * net.hand_on, self.threads)
-            out = _compiled_solve()[2](
-                net.net, net.n_use, net.hand_on, net.q_bounds, net.rank_weight,
-                plan.code, targets, plan.axis, plan.pre, plan.post, plan.limits, plan.joints,
-                self.max_iters, plan.retries, plan.fparams, call.draw(), threads, deadline_s,
-                self.seeds_per_round or 0, self.seed_round_iters or 0, plan.scene,
-            )  # fmt: skip
-            record = False
-        elif (
+            bound = self._seeded.get(call.problem, net)
+            if bound is None:
+                bound = net.net.bind_seeded(
+                    net.n_use, net.hand_on, net.q_bounds, net.rank_weight, plan.code,
+                    plan.axis, plan.pre, plan.post, plan.limits, plan.joints, self.max_iters,
+                    plan.retries, plan.fparams, self.seeds_per_round or 0,
+                    self.seed_round_iters or 0, plan.scene,
+                )  # fmt: skip
+                self._seeded.put(call.problem, bound, net)
+            q, f, i, ok = bound(targets, call.draw(), threads, deadline_s)
+            rot = None if plan.code == KIND_POS else f[1]
+            dist = None if plan.scene is None else f[2]
+            return Outcome(q, f[0], rot, ok, i[0], {key: time.perf_counter() - start}, None,
+                           None, dist)  # fmt: skip
+        if (
             exact
             and call.seeds is None
             and deadline_s == math.inf
@@ -300,27 +310,26 @@ class LeastSquaresRefiner(IterativeSolver):
             and (b == 1 or kernels.threads_for(b * (self.n_seeds or 1), self.threads) == 1)
         ):
             # the lean serial entry: the same kernel and arguments, bound once per plan
-            q, f, i, ok = _compiled_solve()[3](plan.bound, targets, call.draw())
+            q, f, i, ok = _compiled_solve()[2](plan.bound, targets, call.draw())
             rot = None if plan.code == KIND_POS else f[1]
             dist = None if plan.scene is None else f[2]
             return Outcome(q, f[0], rot, ok, i[0], {key: time.perf_counter() - start}, None,
                            None, dist)  # fmt: skip
-        else:
-            np_dtype = np.float64 if exact else np.float32
-            record = call.problem.history or self.callback is not None
-            if not exact:
-                targets = targets.astype(np.float32)
-            seeds = None if call.seeds is None else call.np_seeds(np_dtype)
-            n_draw = self.n_seeds or 1
-            rows = b * (n_draw if seeds is None else max(seeds.shape[1], n_draw))
-            out = _compiled_solve()[0](
-                plan.code, targets, plan.axis, plan.no_seeds if seeds is None else seeds,
-                n_draw, plan.pre, plan.post, plan.limits, plan.joints, self.max_iters,
-                plan.retries, plan.fparams, call.draw(), record,
-                kernels.threads_for(rows, self.threads), deadline_s=deadline_s,
-                group=self.seeds_per_round or 0, group_iters=self.seed_round_iters or 0,
-                collisions=plan.scene,
-            )  # fmt: skip
+        np_dtype = np.float64 if exact else np.float32
+        record = call.problem.history or self.callback is not None
+        if not exact:
+            targets = targets.astype(np.float32)
+        seeds = None if call.seeds is None else call.np_seeds(np_dtype)
+        n_draw = self.n_seeds or 1
+        rows = b * (n_draw if seeds is None else max(seeds.shape[1], n_draw))
+        out = _compiled_solve()[0](
+            plan.code, targets, plan.axis, plan.no_seeds if seeds is None else seeds,
+            n_draw, plan.pre, plan.post, plan.limits, plan.joints, self.max_iters,
+            plan.retries, plan.fparams, call.draw(), record,
+            kernels.threads_for(rows, self.threads), deadline_s=deadline_s,
+            group=self.seeds_per_round or 0, group_iters=self.seed_round_iters or 0,
+            collisions=plan.scene,
+        )  # fmt: skip
         times = {key: time.perf_counter() - start}
         history = out["history"] if record else None
         if exact:
@@ -400,9 +409,9 @@ def _compiled_solve():
     measurable share of it."""
     global _SOLVE_BATCH
     if _SOLVE_BATCH is None:
-        from ikml.kernels.newton import deadline_after, solve_batch, solve_bound, solve_seeded
+        from ikml.kernels.newton import deadline_after, solve_batch, solve_bound
 
-        _SOLVE_BATCH = solve_batch, deadline_after, solve_seeded, solve_bound
+        _SOLVE_BATCH = solve_batch, deadline_after, solve_bound
     return _SOLVE_BATCH
 
 

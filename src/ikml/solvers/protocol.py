@@ -74,7 +74,9 @@ class SeedNet(NamedTuple):
     """A predictor stage in compiled form (`SolverBase.compiled_seeds`): what a refiner needs to
     run the prediction and the ranking of its candidates inside its own compiled call."""
 
-    net: Any  # `ikml.kernels.mlp.MLP`, M heads of n joints, reading the targets' host rows
+    # `ikml.kernels.mlp.MLP` (M heads of n joints reading the targets' host rows) or
+    # `ikml.kernels.tree.TreeWalk`: its ``solve_seeded`` predicts, ranks and refines
+    net: Any
     n_use: int  # the first n_use heads are the candidates (ranked when > 1)
     hand_on: int  # the best hand_on of them seed the next stage
     q_bounds: np.ndarray  # (2, n) [lo, hi] [rad] the candidates' clamp
