@@ -265,6 +265,16 @@ def _script_summary(stem: str) -> str:
     return ""
 
 
+def _records(value: Any) -> list[dict[str, Any]]:
+    """A JSON table as rows: a list of objects as it is; an object of objects (keyed by case)
+    as rows with the key first, in a ``case`` column; anything else none."""
+    if isinstance(value, list) and value and isinstance(value[0], dict):
+        return value
+    if isinstance(value, dict) and value and all(isinstance(v, dict) for v in value.values()):
+        return [{"case": k, **v} for k, v in value.items()]
+    return []
+
+
 def benchmarks_page() -> str:
     lines = [MARK.format(source="docs/benchmarks/*.json"), ""]
     files = sorted(SNAPSHOT.glob("*.json"))
@@ -284,10 +294,10 @@ def benchmarks_page() -> str:
         views = VIEWS.get(stem)
         if views is None:
             views = [(k, None, None) for k, v in data.items() if k != "meta"
-                     and isinstance(v, list) and v and isinstance(v[0], dict)]  # fmt: skip
+                     and _records(v)]  # fmt: skip
         for key, columns, summarise in views:
-            rows = data.get(key)
-            if not isinstance(rows, list) or not rows:
+            rows = _records(data.get(key))
+            if not rows:
                 continue
             lines += [f"`{key}` ({len(rows)} rows):", ""]
             if summarise is not None:
