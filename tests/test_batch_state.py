@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from test_batch import as_if_killed
 
 from ikml.batch import run_batch
 from ikml.files import file_sha256
@@ -64,13 +65,9 @@ def chunk_file(out: Path, index: int) -> Path:
 def copy_of(runs: dict[str, Path], base: str, dst: Path) -> Path:
     """A copy of a finished run; base "killed": of the kept one as a kill before assembly
     leaves it (record incomplete, no outputs)."""
-    shutil.copytree(runs["kept" if base == "killed" else base], dst)
     if base == "killed":
-        record = json.loads((dst / "batch.json").read_text())
-        (dst / "batch.json").write_text(json.dumps({**record, "complete": False}))
-        for name in (*OUTPUTS, "summary"):
-            for p in dst.glob(f"{name}.*"):
-                p.unlink()
+        return as_if_killed(runs["kept"], dst)
+    shutil.copytree(runs[base], dst)
     return dst
 
 

@@ -41,6 +41,17 @@ def chunk_seed(seed: int, index: int, stream: int = 0) -> int:
     return int(state[0] >> np.uint64(1))
 
 
+def npy_header(f) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """(shape, fortran order, dtype) of the .npy file open at its start in ``f``, which is left
+    at its data; ValueError for a format version other than 1.0 and 2.0."""
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        return np.lib.format.read_array_header_1_0(f)
+    if version == (2, 0):
+        return np.lib.format.read_array_header_2_0(f)
+    raise ValueError(f"unsupported .npy format version {version}")
+
+
 class TargetSource(Protocol):
     """Rows of targets, read one chunk at a time.
 
@@ -79,13 +90,7 @@ class NpySource:
         self.chunk_size = int(chunk_size)
         with self.path.open("rb") as f:
             try:
-                version = np.lib.format.read_magic(f)
-                if version == (1, 0):
-                    shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-                elif version == (2, 0):
-                    shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-                else:
-                    raise ValueError(f"unsupported .npy format version {version}")
+                shape, fortran, dtype = npy_header(f)
             except ValueError as exc:
                 raise ValueError(f"{str(self.path)!r} is not a readable .npy file: {exc}") from exc
             self._offset = f.tell()

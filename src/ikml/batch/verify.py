@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from ikml.batch.assemble import Stats, chunk_bytes, chunk_sha256, output_layout
-from ikml.batch.sources import TargetSource, chunk_bounds
+from ikml.batch.sources import TargetSource, chunk_bounds, npy_header
 from ikml.batch.store import ChunkCheck
 
 __all__ = ["OutputRows", "Verdict", "check_outputs", "read_summary"]
@@ -54,13 +54,7 @@ def _open_output(out: Path, key: str, shape: tuple[int, ...], descr: str) -> _Ou
         return f"{path.name} is missing"
     try:
         with path.open("rb") as f:
-            version = np.lib.format.read_magic(f)
-            if version == (1, 0):
-                found, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-            elif version == (2, 0):
-                found, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-            else:
-                return f"{path.name} has .npy format version {version}"
+            found, fortran, dtype = npy_header(f)
             offset = f.tell()
     except (OSError, ValueError, EOFError) as exc:
         return f"{path.name} is unreadable ({exc})"

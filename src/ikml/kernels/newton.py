@@ -36,10 +36,12 @@ from ikml.kernels.chain import (
 )
 
 __all__ = [
+    "RefineArgs",
     "SeededCall",
     "bind_seeded",
     "bind_serial",
     "deadline_after",
+    "seeded_chain",
     "solve_batch",
     "solve_bound",
     "solve_seeded",
@@ -124,30 +126,35 @@ def solve_batch(
                    hist[: int(i_out[1].max())] if history and b else None)  # fmt: skip
 
 
-def bind_serial(
-    kind: int,
-    axis_local: np.ndarray,
-    n_draw: int,
-    pre: np.ndarray,
-    post: np.ndarray,
-    limits: np.ndarray,
-    refine: np.ndarray,
-    max_iters: int,
-    retries: np.ndarray,
-    fparams: np.ndarray,
-    group: int = 0,
-    group_iters: int = 0,
-    collisions: tuple[np.ndarray, np.ndarray] | None = None,
-) -> tuple:
+class RefineArgs(NamedTuple):
+    """The refinement's arguments that stay the same from call to call of one solver on one
+    kind of problem (`solve_batch` documents each)."""
+
+    kind: int
+    axis_local: np.ndarray
+    pre: np.ndarray
+    post: np.ndarray
+    limits: np.ndarray
+    refine: np.ndarray
+    max_iters: int
+    retries: np.ndarray
+    fparams: np.ndarray
+    group: int = 0
+    group_iters: int = 0
+    collisions: tuple[np.ndarray, np.ndarray] | None = None
+
+
+def bind_serial(args: RefineArgs, n_draw: int) -> tuple:
     """The arguments of `solve_batch` that stay the same from call to call of one solver on one
     kind of problem (random seeds, no history, no deadline), bound once for `solve_bound`."""
-    dt = pre.dtype
-    no_seeds = np.empty((0, 0, limits.shape[0]), dtype=dt)
-    fixed = (axis_local, no_seeds, 0, int(n_draw), int(group), int(group_iters), pre, post,
-             limits, refine, int(max_iters), retries, fparams)  # fmt: skip
-    tail = (0, math.inf, *(collisions or _NONE))
+    a = args
+    dt = a.pre.dtype
+    no_seeds = np.empty((0, 0, a.limits.shape[0]), dtype=dt)
+    fixed = (a.axis_local, no_seeds, 0, int(n_draw), int(a.group), int(a.group_iters), a.pre,
+             a.post, a.limits, a.refine, int(a.max_iters), a.retries, a.fparams)  # fmt: skip
+    tail = (0, math.inf, *(a.collisions or _NONE))
     hist = _NO_HISTORY[0] if dt == np.float64 else _NO_HISTORY[1]
-    return limits.shape[0], dt, int(kind), fixed, tail, hist
+    return a.limits.shape[0], dt, int(a.kind), fixed, tail, hist
 
 
 def solve_bound(bound: tuple, targets: np.ndarray, rng_seed: int) -> tuple:
@@ -225,23 +232,7 @@ class SeededCall(NamedTuple):
 
 
 def bind_seeded(
-    net,
-    n_use: int,
-    hand_on: int,
-    q_bounds: np.ndarray,
-    rank_weight: float,
-    kind: int,
-    axis_local: np.ndarray,
-    pre: np.ndarray,
-    post: np.ndarray,
-    limits: np.ndarray,
-    refine: np.ndarray,
-    max_iters: int,
-    retries: np.ndarray,
-    fparams: np.ndarray,
-    group: int = 0,
-    group_iters: int = 0,
-    collisions: tuple[np.ndarray, np.ndarray] | None = None,
+    net, n_use: int, hand_on: int, q_bounds: np.ndarray, rank_weight: float, args: RefineArgs
 ) -> SeededCall:
     """A net's hypotheses refined in one compiled call, bound: what predicting the target rows
     (the net's input columns index them) with ``net`` (`ikml.kernels.mlp.MLP`, n_heads * n
@@ -249,12 +240,18 @@ def bind_seeded(
     (`ikml.kernels.chain.rank_candidates` with ``rank_weight``; not for n_use = 1) and refining
     the best ``hand_on`` per target (`solve_batch` from those seeds) would give. float64
     throughout; no history."""
-    ints = np.array([kind, n_use, hand_on, max_iters, group, group_iters], dtype=np.int64)
+    a = args
+    ints = np.array([a.kind, n_use, hand_on, a.max_iters, a.group, a.group_iters],
+                    dtype=np.int64)  # fmt: skip
     return SeededCall(
         _seeded_range, (net.spec, net.norm, net.params, ints, q_bounds, float(rank_weight)),
-        (axis_local, pre, post, limits, refine, retries, fparams), collisions or _NONE,
-        limits.shape[0], None,
+        seeded_chain(a), a.collisions or _NONE, a.limits.shape[0], None,
     )  # fmt: skip
+
+
+def seeded_chain(a: RefineArgs) -> tuple:
+    """The chain arguments of a fused kernel, after its targets."""
+    return a.axis_local, a.pre, a.post, a.limits, a.refine, a.retries, a.fparams
 
 
 def solve_seeded(net, n_use: int, hand_on: int, q_bounds: np.ndarray, rank_weight: float,
@@ -265,7 +262,7 @@ def solve_seeded(net, n_use: int, hand_on: int, q_bounds: np.ndarray, rank_weigh
                  collisions: tuple[np.ndarray, np.ndarray] | None = None,
                  ) -> dict[str, np.ndarray]:  # fmt: skip
     """`bind_seeded` and its call in one: returns what `solve_batch` returns (history None)."""
-    call = bind_seeded(net, n_use, hand_on, q_bounds, rank_weight, kind, axis_local, pre, post,
-                       limits, refine, max_iters, retries, fparams, group, group_iters,
-                       collisions)  # fmt: skip
+    args = RefineArgs(kind, axis_local, pre, post, limits, refine, max_iters, retries, fparams,
+                      group, group_iters, collisions)  # fmt: skip
+    call = bind_seeded(net, n_use, hand_on, q_bounds, rank_weight, args)
     return _result(*call(targets, rng_seed, n_threads, deadline_s), None)

@@ -37,33 +37,18 @@ class TreeWalk(NamedTuple):
     arrays: tuple
 
     def bind_seeded(
-        self,
-        n_use: int,
-        hand_on: int,
-        q_bounds: np.ndarray,
-        rank_weight: float,
-        kind: int,
-        axis_local: np.ndarray,
-        pre: np.ndarray,
-        post: np.ndarray,
-        limits: np.ndarray,
-        refine: np.ndarray,
-        max_iters: int,
-        retries: np.ndarray,
-        fparams: np.ndarray,
-        group: int = 0,
-        group_iters: int = 0,
-        collisions: tuple[np.ndarray, np.ndarray] | None = None,
+        self, n_use: int, hand_on: int, q_bounds: np.ndarray, rank_weight: float, args
     ):
         """`ikml.kernels.newton.bind_seeded` of a tree: its one prediction per target (n_use =
         hand_on = 1; rank_weight unused) refined in one compiled call."""
-        from ikml.kernels.newton import SeededCall
+        from ikml.kernels.newton import SeededCall, seeded_chain
 
-        ints = np.array([kind, max_iters, group, group_iters], dtype=np.int64)
+        a = args  # `ikml.kernels.newton.RefineArgs`
+        ints = np.array([a.kind, a.max_iters, a.group, a.group_iters], dtype=np.int64)
         return SeededCall(
-            _tree_seeded_range, (*self.arrays, q_bounds, ints),
-            (axis_local, pre, post, limits, refine, retries, fparams), collisions or _NONE,
-            limits.shape[0], None if kind == KIND_POS else _POSITION_COLS[kind],
+            _tree_seeded_range, (*self.arrays, q_bounds, ints), seeded_chain(a),
+            a.collisions or _NONE, a.limits.shape[0],
+            None if a.kind == KIND_POS else _POSITION_COLS[a.kind],
         )  # fmt: skip
 
 

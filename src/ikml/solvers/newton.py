@@ -69,7 +69,8 @@ class _KernelPlan(NamedTuple):
     fparams: np.ndarray  # (7,) tol_m, rot_tol_rad, rot_weight, λ₀, k, cap, eps floor
     no_seeds: np.ndarray  # (0, 0, n) the "no seeds given" array of the working dtype
     scene: Any  # the compiled collision scene (`ikml.collision.pack.Scene.kernel`) or None
-    bound: tuple  # `ikml.kernels.newton.bind_serial` of these: the lean serial call
+    args: Any  # `ikml.kernels.newton.RefineArgs` of these
+    bound: tuple  # `ikml.kernels.newton.bind_serial` of them: the lean serial call
 
 
 class _State(NamedTuple):
@@ -263,13 +264,13 @@ class LeastSquaresRefiner(IterativeSolver):
         joints = np.asarray(self._joints(robot), dtype=np.int64)
         retries = np.asarray(self.retries, dtype=np.int64)
         scene = None if problem.scene is None or problem.scene.empty else problem.scene.kernel()
-        from ikml.kernels.newton import bind_serial  # numba loads on first use
+        from ikml.kernels.newton import RefineArgs, bind_serial  # numba loads on first use
 
-        bound = bind_serial(code, axis, self.n_seeds or 1, pre, post, limits, joints,
-                            self.max_iters, retries, fparams, self.seeds_per_round or 0,
-                            self.seed_round_iters or 0, scene)  # fmt: skip
+        args = RefineArgs(code, axis, pre, post, limits, joints, self.max_iters, retries, fparams,
+                          self.seeds_per_round or 0, self.seed_round_iters or 0, scene)  # fmt: skip
         return _KernelPlan(code, pre, post, limits, axis, joints, retries, fparams,
-                           np.empty((0, 0, robot.dof), dtype=np_dtype), scene, bound)
+                           np.empty((0, 0, robot.dof), dtype=np_dtype), scene, args,
+                           bind_serial(args, self.n_seeds or 1))  # fmt: skip
 
     def _run_kernel(
         self, call: Call, plan: _KernelPlan, net: SeedNet | None, key: str
@@ -289,12 +290,8 @@ class LeastSquaresRefiner(IterativeSolver):
             threads = 1 if b == 1 else kernels.threads_for(b * net.hand_on, self.threads)
             bound = self._seeded.get(call.problem, net)
             if bound is None:
-                bound = net.net.bind_seeded(
-                    net.n_use, net.hand_on, net.q_bounds, net.rank_weight, plan.code,
-                    plan.axis, plan.pre, plan.post, plan.limits, plan.joints, self.max_iters,
-                    plan.retries, plan.fparams, self.seeds_per_round or 0,
-                    self.seed_round_iters or 0, plan.scene,
-                )  # fmt: skip
+                bound = net.net.bind_seeded(net.n_use, net.hand_on, net.q_bounds,
+                                            net.rank_weight, plan.args)  # fmt: skip
                 self._seeded.put(call.problem, bound, net)
             q, f, i, ok = bound(targets, call.draw(), threads, deadline_s)
             rot = None if plan.code == KIND_POS else f[1]
