@@ -230,8 +230,8 @@ _TIMES = Outcome._fields.index("times_s")
 
 
 def _rows_like(x, b: int):
-    """An empty array (numpy or torch, as x) of b rows of x's row shape and dtype; None for
-    the times (a dict) and for per-call fields no chunk fills (the history)."""
+    """An empty array (numpy or torch, as x) of b rows of x's row shape and dtype (an empty
+    dict for the times, which are summed instead)."""
     if isinstance(x, dict):
         return {}
     if isinstance(x, np.ndarray):
