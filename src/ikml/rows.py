@@ -30,6 +30,7 @@ __all__ = [
     "host_targets",
     "pose_rows",
     "position_of_rows",
+    "predictor_input",
     "tensor_targets",
 ]
 
@@ -70,6 +71,15 @@ def tensor_targets(rows: np.ndarray, kind: str) -> Tensor:
         return t
     bottom = t.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(t.shape[0], 1, 4)
     return torch.cat([t.reshape(-1, 3, 4), bottom], dim=1)
+
+
+def predictor_input(rows: np.ndarray, inputs: str) -> Tensor:
+    """A predictor's host rows as the tensor its ``predict`` takes: positions (B, 3) as they
+    are, pose rows (B, 12) (or whole poses flattened, (B, 16)) as poses (B, 4, 4); float64."""
+    rows = np.ascontiguousarray(rows, dtype=np.float64).reshape(rows.shape[0], -1)
+    if inputs == "pose":
+        return tensor_targets(np.ascontiguousarray(rows[:, :12]), "pose")
+    return torch.from_numpy(rows)
 
 
 def position_of_rows(rows: np.ndarray, kind: str) -> np.ndarray:

@@ -44,7 +44,6 @@ __all__ = [
     "seeded_chain",
     "solve_batch",
     "solve_bound",
-    "solve_seeded",
 ]
 
 # (0, 0): nothing is recorded into them, so one pair serves every call
@@ -252,17 +251,3 @@ def bind_seeded(
 def seeded_chain(a: RefineArgs) -> tuple:
     """The chain arguments of a fused kernel, after its targets."""
     return a.axis_local, a.pre, a.post, a.limits, a.refine, a.retries, a.fparams
-
-
-def solve_seeded(net, n_use: int, hand_on: int, q_bounds: np.ndarray, rank_weight: float,
-                 kind: int, targets: np.ndarray, axis_local: np.ndarray, pre: np.ndarray,
-                 post: np.ndarray, limits: np.ndarray, refine: np.ndarray, max_iters: int,
-                 retries: np.ndarray, fparams: np.ndarray, rng_seed: int, n_threads: int = 1,
-                 deadline_s: float = math.inf, group: int = 0, group_iters: int = 0,
-                 collisions: tuple[np.ndarray, np.ndarray] | None = None,
-                 ) -> dict[str, np.ndarray]:  # fmt: skip
-    """`bind_seeded` and its call in one: returns what `solve_batch` returns (history None)."""
-    args = RefineArgs(kind, axis_local, pre, post, limits, refine, max_iters, retries, fparams,
-                      group, group_iters, collisions)  # fmt: skip
-    call = bind_seeded(net, n_use, hand_on, q_bounds, rank_weight, args)
-    return _result(*call(targets, rng_seed, n_threads, deadline_s), None)

@@ -22,12 +22,14 @@ import numpy as np
 
 from ikml.kernels import run_chunks, threads_for
 from ikml.kernels.chain import _tree_predict, _tree_seeded_range, no_collisions
-from ikml.kernels.codes import KIND_AXIS, KIND_POS, KIND_POSE
+from ikml.kernels.codes import KIND_POS
+from ikml.rows import KIND_CODES, POSITION_COLUMNS
 
 __all__ = ["TreeWalk", "tree_arrays", "tree_predict"]
 
 _NONE = no_collisions()
-_POSITION_COLS = {KIND_POSE: [3, 7, 11], KIND_AXIS: [0, 1, 2]}  # `ikml.rows.POSITION_COLUMNS`
+# the tree reads positions: their columns of the other kinds' rows
+_POSITION_COLS = {KIND_CODES[k]: list(c) for k, c in POSITION_COLUMNS.items() if k != "position"}
 
 
 class TreeWalk(NamedTuple):

@@ -32,6 +32,7 @@ from torch import Tensor
 from ikml.files import file_lock, file_sha256, write_json_atomic
 from ikml.frames import parent_hash
 from ikml.robot import Robot
+from ikml.rows import predictor_input
 
 __all__ = [
     "FORMAT_VERSION",
@@ -302,11 +303,7 @@ class PredictorBase:
     def host_predict_many(self, x: np.ndarray, k: int | None = None) -> np.ndarray:
         """`predict_many` on numpy rows (positions (B, 3), pose rows (B, 3, 4), (B, 4, 4) or
         (B, 12)), through torch."""
-        rows = np.ascontiguousarray(x, dtype=np.float64).reshape(x.shape[0], -1)
-        t = torch.from_numpy(rows)
-        if self.inputs == "pose":
-            bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=t.dtype).expand(t.shape[0], 1, 4)
-            t = torch.cat([t[:, :12].reshape(-1, 3, 4), bottom], dim=1)
+        t = predictor_input(x, self.inputs)
         return self.predict_many(t, 1 if k is None else k).numpy()
 
     def host_predict(self, x: np.ndarray) -> np.ndarray:

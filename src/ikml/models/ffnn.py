@@ -38,7 +38,7 @@ from ikml.models.net import ACTIVATIONS, activation_class, check_layout
 from ikml.models.training import FFNNModule, RowsDataModule
 from ikml.options import option_float, option_int
 from ikml.robot import Robot
-from ikml.rows import INPUT_COLUMNS, INPUT_WIDTHS
+from ikml.rows import INPUT_COLUMNS, INPUT_WIDTHS, predictor_input
 
 __all__ = ["ACTIVATIONS", "FFNNPredictor"]
 
@@ -277,11 +277,7 @@ class FFNNPredictor(PredictorBase):
             raise ValueError(f"predictor {self.name!r} is not fitted")
         net = self._compiled_net()
         if net is None:
-            t = torch.from_numpy(np.ascontiguousarray(rows, dtype=np.float64))
-            if self.inputs == "pose":
-                bottom = torch.zeros(t.shape[0], 1, 4, dtype=t.dtype)
-                bottom[..., 3] = 1.0
-                t = torch.cat([t[:, :12].reshape(-1, 3, 4), bottom], dim=1)
+            t = predictor_input(rows, self.inputs)
             return self.predict_many(t, self.hypotheses).numpy()
         if rows.shape[0] <= _COMPILED_MAX_ROWS:  # (B, 16) rows too: the columns are the same
             return self._host_heads(rows, net)

@@ -293,11 +293,7 @@ class LeastSquaresRefiner(IterativeSolver):
                 bound = net.net.bind_seeded(net.n_use, net.hand_on, net.q_bounds,
                                             net.rank_weight, plan.args)  # fmt: skip
                 self._seeded.put(call.problem, bound, net)
-            q, f, i, ok = bound(targets, call.draw(), threads, deadline_s)
-            rot = None if plan.code == KIND_POS else f[1]
-            dist = None if plan.scene is None else f[2]
-            return Outcome(q, f[0], rot, ok, i[0], {key: time.perf_counter() - start}, None,
-                           None, dist)  # fmt: skip
+            return _lean(plan, bound(targets, call.draw(), threads, deadline_s), key, start)
         if (
             exact
             and call.seeds is None
@@ -307,11 +303,8 @@ class LeastSquaresRefiner(IterativeSolver):
             and (b == 1 or kernels.threads_for(b * (self.n_seeds or 1), self.threads) == 1)
         ):
             # the lean serial entry: the same kernel and arguments, bound once per plan
-            q, f, i, ok = _compiled_solve()[2](plan.bound, targets, call.draw())
-            rot = None if plan.code == KIND_POS else f[1]
-            dist = None if plan.scene is None else f[2]
-            return Outcome(q, f[0], rot, ok, i[0], {key: time.perf_counter() - start}, None,
-                           None, dist)  # fmt: skip
+            out = _compiled_solve()[2](plan.bound, targets, call.draw())
+            return _lean(plan, out, key, start)
         np_dtype = np.float64 if exact else np.float32
         record = call.problem.history or self.callback is not None
         if not exact:
@@ -395,6 +388,15 @@ class LeastSquaresRefiner(IterativeSolver):
         m = e.shape[0]
         state = _State(q, e.T.reshape(b, s, m), jac.permute(2, 0, 1).reshape(b, s, m, n))
         return state, Candidates(q, err.reshape(b, s), None if rot is None else rot.reshape(b, s))
+
+
+def _lean(plan: _KernelPlan, out: tuple, key: str, start: float) -> Outcome:
+    """The outcome of a bound kernel call's (q, f (3, B), i (2, B), success): its errors are
+    the float64 FK of this very q, its success converged and within the limits."""
+    q, f, i, ok = out
+    rot = None if plan.code == KIND_POS else f[1]
+    dist = None if plan.scene is None else f[2]
+    return Outcome(q, f[0], rot, ok, i[0], {key: time.perf_counter() - start}, None, None, dist)
 
 
 _SOLVE_BATCH = None

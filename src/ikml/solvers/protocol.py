@@ -75,7 +75,7 @@ class SeedNet(NamedTuple):
     run the prediction and the ranking of its candidates inside its own compiled call."""
 
     # `ikml.kernels.mlp.MLP` (M heads of n joints reading the targets' host rows) or
-    # `ikml.kernels.tree.TreeWalk`: its ``solve_seeded`` predicts, ranks and refines
+    # `ikml.kernels.tree.TreeWalk`: its ``bind_seeded`` call predicts, ranks and refines
     net: Any
     n_use: int  # the first n_use heads are the candidates (ranked when > 1)
     hand_on: int  # the best hand_on of them seed the next stage
