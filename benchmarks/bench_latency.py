@@ -19,8 +19,9 @@ ratios to ``lm`` of the same robot, mode and load. Every answer is judged here b
 FK: < 1 mm (poses: and < 0.01 rad) at the flange, inside the joint limits (1e-6 rad slack).
 
 Also the cuRobo-v2 protocol on the Panda (its ``benchmark/ik_benchmark.py``): calls of 100 poses
-solved by ``lm`` to 1e-3 mm / 1e-5 rad, success counted at 5 mm / 0.05 rad: ms per call; and one
-pose per call at the same tolerance: its p99 / p50.
+solved by ``lm`` and by ``ffnn_pose_lm`` (where its checkpoint is) to 1e-3 mm / 1e-5 rad, success
+counted at 5 mm / 0.05 rad, both in turns on the same calls: ms per call; and one pose per call
+at the same tolerance: its p99 / p50.
 
 A learned method without a checkpoint (``checkpoints/<robot>/<model>``, under ``--ckpt-root``
 when given) is skipped with the loader's message. The issue's targets are a column where given
@@ -93,7 +94,17 @@ class Target:
         return value <= self.bound if self.op == "<=" else value >= self.bound
 
 
-CUROBO_CALL, CUROBO_ONE = "lm x100 (cuRobo protocol)", "lm 1 pose (cuRobo tolerance)"
+CUROBO_METHODS = ("lm", "ffnn_pose_lm")
+
+
+def curobo_call(method: str) -> str:
+    return f"{method} x100 (cuRobo protocol)"
+
+
+def curobo_one(method: str) -> str:
+    return f"{method} 1 pose (cuRobo tolerance)"
+
+
 TARGETS = (
     Target("panda", "ffnn_pose_lm", "p50_us", 8.0),
     Target("panda", "ffnn_pose_lm", "p99_us", 30.0),
@@ -106,9 +117,9 @@ TARGETS = (
     Target("panda", "ffnn_pose_lm", "x_fk_told", 2.0),
     Target("panda", "ffnn_pose_lm", "success", 1.0, ">="),
     Target("panda", "lm", "x_fk_sample", 1.0),
-    Target("panda", CUROBO_CALL, "ms_per_call", 1.0),
-    Target("panda", CUROBO_CALL, "success", 1.0, ">="),
-    Target("panda", CUROBO_ONE, "p99_over_p50", 5.0),
+    *(Target("panda", curobo_call(m), "ms_per_call", 1.0) for m in CUROBO_METHODS),
+    *(Target("panda", curobo_call(m), "success", 1.0, ">=") for m in CUROBO_METHODS),
+    *(Target("panda", curobo_one(m), "p99_over_p50", 5.0) for m in CUROBO_METHODS),
 )
 
 
@@ -302,41 +313,62 @@ def measure(robot, runners: list[Runner], targets: np.ndarray, load: str) -> lis
     return rows
 
 
-def curobo_protocol(robot, n: int, gen: torch.Generator, load: str) -> list[dict]:
-    """cuRobo v2's protocol with ``lm``: calls of 100 Panda poses (ms per call) and one pose
-    per call (p50 / p99), solved to 1e-3 mm / 1e-5 rad, counted at 5 mm / 0.05 rad."""
-    ik = ikml.IK("lm", robot=robot, tol_mm=CUROBO_SOLVE_MM,
-                 rot_tol_deg=math.degrees(CUROBO_SOLVE_RAD))  # fmt: skip
+def curobo_protocol(robot, n: int, gen: torch.Generator, load: str, methods,
+                    skip: Callable[[str, str], None]) -> list[dict]:  # fmt: skip
+    """cuRobo v2's protocol with each of ``methods`` that `CUROBO_METHODS` holds: calls of 100
+    Panda poses (ms per call; the methods in turns on each call, so a drift of the machine hits
+    all alike) and one pose per call (p50 / p99), solved to 1e-3 mm / 1e-5 rad, counted at
+    5 mm / 0.05 rad."""
+    iks = {}
+    for m in (m for m in CUROBO_METHODS if m in methods):
+        try:
+            iks[m] = ikml.IK(m, robot=robot, tol_mm=CUROBO_SOLVE_MM,
+                             rot_tol_deg=math.degrees(CUROBO_SOLVE_RAD))  # fmt: skip
+            iks[m](robot.fk_pose(robot.sample_q(1, gen)).numpy(), seed=0)  # loads it
+        except (ValueError, FileNotFoundError) as exc:
+            iks.pop(m, None)
+            skip(curobo_call(m), _one_line(exc))
+    if not iks:
+        return []
     n_calls = max(3, n // CUROBO_BATCH)
     poses = robot.fk_pose(robot.sample_q(CUROBO_BATCH * (n_calls + 1), gen)).numpy()
     batches = poses.reshape(n_calls + 1, CUROBO_BATCH, 4, 4)
-    ik(batches[-1], seed=0)  # warm-up
-    ms, oks = [], []
+    for ik in iks.values():
+        ik(batches[-1], seed=0)  # warm-up
+    ms = {m: [] for m in iks}
+    oks = {m: [] for m in iks}
     for c in range(n_calls):
-        t0 = time.perf_counter()
-        out = ik(batches[c], seed=c)
-        ms.append((time.perf_counter() - t0) * 1000)
-        oks.append(judge(robot, out.q, batches[c], CUROBO_SCORE_MM, CUROBO_SCORE_RAD))
+        for m, ik in iks.items():
+            t0 = time.perf_counter()
+            out = ik(batches[c], seed=c)
+            ms[m].append((time.perf_counter() - t0) * 1000)
+            oks[m].append(judge(robot, out.q, batches[c], CUROBO_SCORE_MM, CUROBO_SCORE_RAD))
     crit = f"solve {CUROBO_SOLVE_MM:g}mm/{CUROBO_SOLVE_RAD:g}rad, count 5mm/0.05rad"
-    call = {"robot": robot.name, "solver": CUROBO_CALL, "mode": "batch", "load": load,
-            "n": n_calls * CUROBO_BATCH, "success": float(np.concatenate(oks).mean()),
-            "ms_per_call": float(np.median(ms)), "ms_per_call_max": float(np.max(ms)),
-            "calls": n_calls, "curobo_v2_gpu_ms": CUROBO_GPU_MS, "criterion": crit}  # fmt: skip
+    rows = [
+        {"robot": robot.name, "solver": curobo_call(m), "mode": "batch", "load": load,
+         "n": n_calls * CUROBO_BATCH, "success": float(np.concatenate(oks[m]).mean()),
+         "ms_per_call": float(np.median(ms[m])), "ms_per_call_max": float(np.max(ms[m])),
+         "calls": n_calls, "curobo_v2_gpu_ms": CUROBO_GPU_MS, "criterion": crit}
+        for m in iks
+    ]  # fmt: skip
     singles = [np.ascontiguousarray(p[None]) for p in poses[:n]]
-    for p in singles[:WARM]:
-        ik(p, seed=0)
-    clock, times, qs = time.perf_counter_ns, np.zeros(len(singles)), []
-    for i, p in enumerate(singles):
-        t0 = clock()
-        out = ik(p, seed=i)
-        times[i] = (clock() - t0) / 1000
-        qs.append(out.q[0])
-    ok = judge(robot, np.stack(qs), poses[:n], CUROBO_SCORE_MM, CUROBO_SCORE_RAD)
-    stats = latency_stats(times)
-    one = {"robot": robot.name, "solver": CUROBO_ONE, "mode": "blocks", "load": load,
-           "n": len(singles), "success": float(ok.mean()), **stats,
-           "p99_over_p50": stats["p99_us"] / stats["p50_us"], "criterion": crit}  # fmt: skip
-    return [call, one]
+    clock = time.perf_counter_ns
+    for m, ik in iks.items():
+        for p in singles[:WARM]:
+            ik(p, seed=0)
+        times, qs = np.zeros(len(singles)), []
+        for i, p in enumerate(singles):
+            t0 = clock()
+            out = ik(p, seed=i)
+            times[i] = (clock() - t0) / 1000
+            qs.append(out.q[0])
+        ok = judge(robot, np.stack(qs), poses[:n], CUROBO_SCORE_MM, CUROBO_SCORE_RAD)
+        stats = latency_stats(times)
+        rows.append({"robot": robot.name, "solver": curobo_one(m), "mode": "blocks",
+                     "load": load, "n": len(singles), "success": float(ok.mean()), **stats,
+                     "p99_over_p50": stats["p99_us"] / stats["p50_us"],
+                     "criterion": crit})  # fmt: skip
+    return rows
 
 
 def run_robot(name: str, robot, args, skipped: list[dict]) -> tuple[list, list, list[str]]:
@@ -386,8 +418,9 @@ def run_robot(name: str, robot, args, skipped: list[dict]) -> tuple[list, list, 
             t0 = time.perf_counter()
             if runners:
                 rows += measure(robot, runners, targets, load)
-            if name == "panda" and "lm" in args.methods:
-                proto += curobo_protocol(robot, args.n, torch.Generator().manual_seed(7), load)
+            if name == "panda":
+                proto += curobo_protocol(robot, args.n, torch.Generator().manual_seed(7), load,
+                                         args.methods, skip)  # fmt: skip
             print(f"  {name} {load}: {time.perf_counter() - t0:.1f} s", flush=True)
     return rows, proto, notes
 
@@ -418,16 +451,17 @@ def print_rows(rows: list[dict]) -> None:
 def print_protocol(rows: list[dict]) -> None:
     if not rows:
         return
-    print(f"\ncuRobo v2 protocol, Panda, lm ({rows[0]['criterion']}); cuRobo v2 on a GPU: "
+    print(f"\ncuRobo v2 protocol, Panda ({rows[0]['criterion']}); cuRobo v2 on a GPU: "
           f"{CUROBO_GPU_MS} ms per call of {CUROBO_BATCH}")  # fmt: skip
     for r in rows:
         if r["mode"] == "batch":
-            print(f"  {r['load']:5s} {r['calls']} calls of {CUROBO_BATCH}: "
+            print(f"  {r['solver']:36s} {r['load']:5s} {r['calls']} calls of {CUROBO_BATCH}: "
                   f"{r['ms_per_call']:.2f} ms per call (p50; max {r['ms_per_call_max']:.2f}), "
                   f"{100 * r['success']:.1f} % solved")  # fmt: skip
         else:
-            print(f"  {r['load']:5s} one pose per call: p50 {r['p50_us']:.1f} µs, p99 "
-                  f"{r['p99_us']:.1f} µs, p99/p50 {r['p99_over_p50']:.1f}, "
+            print(f"  {r['solver']:36s} {r['load']:5s} one pose per call: p50 "
+                  f"{r['p50_us']:.1f} µs, p99 {r['p99_us']:.1f} µs, "
+                  f"p99/p50 {r['p99_over_p50']:.1f}, "
                   f"{100 * r['success']:.1f} % solved")  # fmt: skip
 
 

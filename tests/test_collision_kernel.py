@@ -119,7 +119,7 @@ def test_lm_answers_are_collision_free_where_plain_lm_collides(iiwa, scene):
     _, poses = _free_targets(iiwa, scene, 300, 2)
     pre, post, limits = iiwa.kernel_chain()
     targets = np.ascontiguousarray(poses.numpy()[:, :3, :].reshape(-1, 12))
-    fparams = np.array([1e-3, 0.01, 0.5, 1e-6, 1.0, 0.0, 1e-9])
+    fparams = np.array([1e-3, 0.01, 0.5, 1e-6, 1.0, 0.0, 1e-9, 0.0])
     no_seeds = np.zeros((len(targets), 0, 7))
     common = (1, targets, np.array([0.0, 0.0, 1.0]), no_seeds, 1, pre, post, limits,
               np.arange(7), 100, np.array([4, 16, 64]), fparams, 7, False)  # fmt: skip

@@ -111,7 +111,8 @@ def test_restarts_reach_the_same_success_on_both_backends(iiwa7, method):
 @pytest.mark.parametrize("kind", ["position", "pose"])
 def test_given_seeds_run_a_round_at_a_time_on_both_backends(iiwa7, kind):
     """seeds_per_round=1: seed 0, then seed 1 only where seed 0 failed, each for
-    seed_round_iters steps; the exact solution as the last seed is reached last, not first."""
+    seed_round_iters steps (no contraction rule); the exact solution as the last seed is
+    reached last, not first."""
     q_true, targets = _targets(iiwa7, 48, kind, seed=12)
     far = iiwa7.sample_q(48 * 2, torch.Generator().manual_seed(13)).reshape(48, 2, 7)
     seeds = torch.cat([far, q_true[:, None]], dim=1)  # (48, 3, 7): two far, then the answer
@@ -119,7 +120,7 @@ def test_given_seeds_run_a_round_at_a_time_on_both_backends(iiwa7, kind):
     got = {}
     for backend in ("kernel", "torch"):
         grouped = LevenbergMarquardt(backend=backend, retries=[], seeds_per_round=1,
-                                     seed_round_iters=2)  # fmt: skip
+                                     seed_round_iters=2, seed_round_contraction=0)  # fmt: skip
         got[backend] = grouped.solve(problem, seeds)
         lockstep = LevenbergMarquardt(backend=backend, retries=[], max_iters=2)
         together = lockstep.solve(problem, seeds)
@@ -143,6 +144,41 @@ def test_given_seeds_run_a_round_at_a_time_on_both_backends(iiwa7, kind):
         LevenbergMarquardt(seeds_per_round=0)
     with pytest.raises(ValueError, match="seed_round_iters"):
         LevenbergMarquardt(seed_round_iters=-1)
+
+
+@pytest.mark.parametrize("kind", ["position", "pose"])
+def test_a_contracting_seed_round_goes_on_past_its_soft_cap(iiwa7, kind):
+    """seed_round_contraction: past seed_round_iters steps a round goes on while each step
+    shrinks its best score below ρ times the last. A seed near the answer (Newton's basin)
+    then finishes its own round, where with ρ = 0 it hands over to the next seed after one
+    step; both backends take the same steps."""
+    q_true, targets = _targets(iiwa7, 48, kind, seed=14)
+    near = q_true + 0.15 * (torch.rand(48, 7, generator=torch.Generator().manual_seed(15)) - 0.5)
+    near = iiwa7.clamp(near)
+    seeds = torch.stack([near, q_true], dim=1)  # (48, 2, 7): close, then the answer itself
+    problem = IKProblem(iiwa7, targets.clone(), tol_mm=1e-6, rot_tol_deg=1e-7)
+    got = {}
+    for backend in ("kernel", "torch"):
+        opts = dict(backend=backend, retries=[], seeds_per_round=1, seed_round_iters=1)
+        off = LevenbergMarquardt(seed_round_contraction=0, **opts).solve(problem, seeds)
+        on = LevenbergMarquardt(**opts).solve(problem, seeds)
+        alone = LevenbergMarquardt(backend=backend, retries=[]).solve(problem, seeds[:, :1])
+        assert off.success_rate == 1.0 and on.success_rate == 1.0
+        # without the rule one step from the close seed rarely meets 1e-6 mm: the answer wins
+        handed = (off.q - q_true).abs().amax(dim=1) == 0
+        assert handed.float().mean() >= 0.8
+        # with it the close seed converges in its own round, as it does alone
+        own = alone.success & (on.q - q_true).abs().amax(dim=1).gt(0)
+        assert own.float().mean() >= 0.8
+        torch.testing.assert_close(on.q[own], alone.q[own], atol=0, rtol=0)
+        assert bool((on.iterations[own] == alone.iterations[own]).all())
+        assert bool((on.iterations[own] > 1).any())  # past the soft cap of one step
+        got[backend] = on
+    a, b = got["kernel"], got["torch"]
+    assert bool((a.iterations == b.iterations).all())
+    torch.testing.assert_close(a.q, b.q, atol=1e-8, rtol=0)
+    with pytest.raises(ValueError, match="seed_round_contraction"):
+        LevenbergMarquardt(seed_round_contraction=1.5)
 
 
 def test_refine_joints_and_their_restarts_keep_the_other_joints(iiwa7):

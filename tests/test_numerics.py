@@ -77,7 +77,7 @@ def test_degenerate_directions_never_succeed_on_either_path(iiwa7):
     pre, post, limits = iiwa7.kernel_chain(np.float64)
     axis = np.array([0.0, 0.0, 1.0])
     t_np = np.ascontiguousarray(tgt.numpy())
-    fparams = np.array([1e-3, math.pi, 0.5, 1e-9, 0.1, 0.0, 16 * np.finfo(float).eps])
+    fparams = np.array([1e-3, math.pi, 0.5, 1e-9, 0.1, 0.0, 16 * np.finfo(float).eps, 0.0])
     out = solve_batch(
         KIND_AXIS,
         t_np,
@@ -96,6 +96,10 @@ def test_degenerate_directions_never_succeed_on_either_path(iiwa7):
     )
     assert not out["success"].any()
     assert np.isfinite(out["q"]).all() and np.isfinite(out["err_m"]).all()
+    # the compiled loop reads fparams without bounds checks: a short array is refused first
+    with pytest.raises(ValueError, match="fparams"):
+        solve_batch(KIND_AXIS, t_np, axis, q.numpy()[:, None, :].copy(), 1, pre, post, limits,
+                    np.arange(7), 5, np.array([2]), fparams[:7], 0, False)  # fmt: skip
     _, rot, ok = check_rows(KIND_AXIS, q.numpy(), t_np, axis, pre, post, limits, 1e-3, math.pi)
     assert not ok.any() and not np.isfinite(rot).any()
     # torch: the one error function off the compiled path, and the least-squares residual

@@ -1,6 +1,7 @@
 # ffnn_pose's hypotheses of a full pose (its 8 heads), ranked by FK pose error, refined by LM in
 # full-pose mode (position + orientation residual) one at a time, best first: each head gets
-# seed_round_iters steps (a learned seed converges in one to three or sits in another basin),
+# seed_round_iters steps, more while each step at least halves its error (lm's
+# seed_round_contraction; a learned seed converges in one to three or sits in another basin),
 # the next head only where it did not converge, random restarts only where no head did. One
 # target's prediction, ranking and refinement run in one compiled call (Pipeline fuses a compiled
 # predictor with the refiner it seeds). Pose targets (B, 4, 4) only.

@@ -16,3 +16,4 @@ threads: null          # null: $IKML_NUM_THREADS, else 1 below 256 rows, else th
 max_time_ms: null      # a time bound per call [ms] (a batch: the whole call); past it, the best so far
 seeds_per_round: null  # given seeds (a hybrid's ranked hypotheses) this many at a time, best first; null: all at once
 seed_round_iters: null # steps of each round of given seeds; null: max_iters
+seed_round_contraction: 0.5 # past seed_round_iters, a round goes on (to max_iters) while each step shrinks its best score below 0.5x; 0: off

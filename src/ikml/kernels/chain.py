@@ -855,8 +855,11 @@ def _solve_range(
     arithmetic is the collision-free loop's, bit for bit (min_distance_m inf).
 
     Given seeds (S > 0; target b's are row b - seeds_row0 of ``seeds``) run ``group`` at a time
-    (0: all S at once), in order, one round each of at most ``group_iters`` steps (<= 0:
-    max_iters) while the target is unsolved, before the restart rounds.
+    (0: all S at once), in order, one round each of ``group_iters`` steps (<= 0: max_iters)
+    while the target is unsolved, before the restart rounds. With a contraction ρ =
+    fparams[7] > 0 such a round goes on past ``group_iters`` steps, up to max_iters, while each
+    step multiplies its best pose score (err + w·rot over its seeds) by less than ρ: a seed in
+    Newton's basin finishes, one that stalls hands over after ``group_iters``.
 
     Past ``deadline_s`` (`monotonic_s`; inf: none) a target stops at its best so far, and the
     targets after it only evaluate their first seeds: every target has a true answer."""
@@ -881,6 +884,7 @@ def _solve_range(
     state = np.empty(1, dtype=np.uint64)
     tol_m, rot_tol, w = fparams[0], fparams[1], fparams[2]
     lam0, lam_k, max_step, eps_floor = fparams[3], fparams[4], fparams[5], fparams[6]
+    rho = fparams[7]
     first, best_q, dq, e, y = vecs[0], vecs[1], vecs[2], vecs[3], vecs[4]
     record = hist.shape[0] > 0
     collide = cgeo[0, 1] > 0
@@ -890,6 +894,8 @@ def _solve_range(
     stamp = np.zeros(n_sph, dtype=np.int64)
     tick_c = 0
     engaged = np.zeros(s_max, dtype=np.bool_)
+    took = np.zeros(s_max, dtype=np.bool_)  # the deferred steps (see ``defer``)
+    dqs = np.empty((s_max, max(k, 1)), dtype=dt)
     hc = np.empty((k, k))
     rc = np.empty(k)
     gvar = np.empty(n)
@@ -922,11 +928,14 @@ def _solve_range(
                 break
             given = rnd < n_groups and n_given > 0
             cap = max_iters
+            soft = max_iters + 1  # from this evaluation on, steps only while contracting
             if given:
                 s0 = rnd * group
                 n_seeds = min(group, n_given - s0)
                 if group_iters > 0:
                     cap = group_iters
+                    if rho > 0.0 and max_iters > group_iters:
+                        cap, soft = max_iters, group_iters
             else:
                 s0 = 0
                 n_seeds = n_draw if rnd == 0 else retries[rnd - n_groups]
@@ -946,14 +955,20 @@ def _solve_range(
                     first[j] = work[0, j]
             for s in range(n_seeds):
                 engaged[s] = False
+            m_prev = np.inf
             for it in range(cap + 1):
                 any_conv = False
+                # past the soft cap the steps wait until every seed is scored: they are taken
+                # only if the round's best pose score contracted (the same arithmetic, later)
+                defer = it >= soft
+                m_now = np.inf
                 for s in range(n_seeds):
                     q = work[s]
                     chain_frames_all(q, pre, post, t, zs, ps, fr)
                     m, err, rot = _residual(kind, t, zs, ps, tgt, axis_local, w, refine, e, jac)
                     conv = err < tol_m and (kind == KIND_POS or rot < rot_tol)
                     score = err + w * rot
+                    m_now = min(m_now, score)
                     dmin = np.inf
                     used = 0
                     ce2 = 0.0
@@ -995,11 +1010,16 @@ def _solve_range(
                             e2 += e[i] * e[i]
                         lam = lam0 + lam_k * 0.5 * e2
                         # (hc doubles as the Cholesky scratch: it is rebuilt every evaluation)
-                        if (
+                        stepped = (
                             _step_normal(m, k, e, jac, hc, rc, lam, eps_floor, max_step, hc, dq)
                             if used > 0
                             else _step(m, k, e, jac, lam, eps_floor, max_step, a, y, dq)
-                        ):
+                        )
+                        if defer:
+                            took[s] = stepped
+                            for jj in range(k):
+                                dqs[s, jj] = dq[jj]
+                        elif stepped:
                             for jj in range(k):
                                 j = refine[jj]
                                 q[j] = _wrap(q[j] + dq[jj], limits[j, 0], limits[j, 1],
@@ -1014,6 +1034,16 @@ def _solve_range(
                 if record:
                     hist[evals, b] = best_err
                 evals += 1
+                if defer and not (any_conv or it == cap or late):
+                    if not m_now < rho * m_prev:
+                        break  # stalled: the next seeds' turn
+                    for s in range(n_seeds):
+                        if took[s]:
+                            for jj in range(k):
+                                j = refine[jj]
+                                work[s, j] = _wrap(work[s, j] + dqs[s, jj], limits[j, 0],
+                                                   limits[j, 1], limits[j, 2])  # fmt: skip
+                m_prev = m_now
                 if any_conv or it == cap or late:
                     break
                 steps += 1

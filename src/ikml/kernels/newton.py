@@ -84,7 +84,9 @@ def solve_batch(
             (`ikml.robot.Robot.kernel_chain`).
         refine: (k,) int64 indices of the joints that move.
         max_iters: steps per round; retries: (R,) int64 seeds per restart round.
-        fparams: [tol_m, rot_tol_rad, rot_weight, λ₀, k, max_step_rad (<= 0: none), ε floor].
+        fparams: (8,) [tol_m, rot_tol_rad, rot_weight, λ₀, k, max_step_rad (<= 0: none),
+            ε floor, ρ]: ρ > 0 lets a round of given seeds go on past ``group_iters`` steps
+            (up to max_iters) while each step multiplies its best score by less than ρ.
         rng_seed: the call's seed (uint64 range); target b draws from stream (seed, offset + b).
         history: record the best position error after every evaluation.
         n_threads: 1 = serial in the calling thread; more = chunks on a thread pool.
@@ -99,6 +101,7 @@ def solve_batch(
         min_distance_m (B,) (inf without a scene), and history (T, B) [m] (T = the most
         evaluations of any target) or None.
     """
+    _check_fparams(fparams)
     b = targets.shape[0]
     dt = targets.dtype
     q_out = np.empty((b, limits.shape[0]), dtype=dt)
@@ -110,6 +113,8 @@ def solve_batch(
         size = n_given if group <= 0 or group >= n_given else group
         n_groups = 1 if n_given == 0 else -(-n_given // size)
         cap = group_iters if group_iters > 0 and n_given > 0 else max_iters
+        if fparams[7] > 0.0:  # given rounds may go on to max_iters while contracting
+            cap = max(cap, max_iters)
         rows = n_groups * (cap + 1) + retries.shape[0] * (max_iters + 1)
         hist = np.empty((rows, b), dtype=dt)
     else:
@@ -147,6 +152,7 @@ def bind_serial(args: RefineArgs, n_draw: int) -> tuple:
     """The arguments of `solve_batch` that stay the same from call to call of one solver on one
     kind of problem (random seeds, no history, no deadline), bound once for `solve_bound`."""
     a = args
+    _check_fparams(a.fparams)
     dt = a.pre.dtype
     no_seeds = np.empty((0, 0, a.limits.shape[0]), dtype=dt)
     fixed = (a.axis_local, no_seeds, 0, int(n_draw), int(a.group), int(a.group_iters), a.pre,
@@ -171,6 +177,16 @@ def solve_bound(bound: tuple, targets: np.ndarray, rng_seed: int) -> tuple:
     _solve_range(0, b, kind, targets, *fixed, np.uint64(rng_seed), *tail, q_out, f_out, i_out,
                  success, hist)  # fmt: skip
     return q_out, f_out, i_out, success
+
+
+N_FPARAMS = 8
+
+
+def _check_fparams(fparams: np.ndarray) -> None:
+    # the compiled loop indexes them without bounds checks
+    if fparams.shape != (N_FPARAMS,) or fparams.dtype != np.float64:
+        raise ValueError(f"fparams must be a float64 array of shape ({N_FPARAMS},), "
+                         f"got {fparams.dtype} {fparams.shape}")  # fmt: skip
 
 
 def _run(kernel, b: int, args: tuple, n_threads: int) -> None:
@@ -240,6 +256,7 @@ def bind_seeded(
     the best ``hand_on`` per target (`solve_batch` from those seeds) would give. float64
     throughout; no history."""
     a = args
+    _check_fparams(a.fparams)
     ints = np.array([a.kind, n_use, hand_on, a.max_iters, a.group, a.group_iters],
                     dtype=np.int64)  # fmt: skip
     return SeededCall(

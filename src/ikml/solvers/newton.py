@@ -66,7 +66,7 @@ class _KernelPlan(NamedTuple):
     axis: np.ndarray  # (3,) the flange axis of axis targets
     joints: np.ndarray  # (k,) int64 the refined joints
     retries: np.ndarray  # (r,) int64 seeds per restart round
-    fparams: np.ndarray  # (7,) tol_m, rot_tol_rad, rot_weight, λ₀, k, cap, eps floor
+    fparams: np.ndarray  # (8,) tol_m, rot_tol_rad, rot_weight, λ₀, k, cap, eps floor, ρ
     no_seeds: np.ndarray  # (0, 0, n) the "no seeds given" array of the working dtype
     scene: Any  # the compiled collision scene (`ikml.collision.pack.Scene.kernel`) or None
     args: Any  # `ikml.kernels.newton.RefineArgs` of these
@@ -111,6 +111,10 @@ class LeastSquaresRefiner(IterativeSolver):
         seeds_per_round: given seeds run this many at a time, best first (a hybrid's ranked
             hypotheses), a round each while unsolved, before the restarts; None: all at once.
         seed_round_iters: steps of each round of given seeds (None: max_iters).
+        seed_round_contraction: past ``seed_round_iters`` steps a round of given seeds goes
+            on, up to ``max_iters``, while each step multiplies its best pose score by less
+            than this (a learned seed in Newton's basin finishes at a tight tolerance; one that
+            stalls hands over on time); 0: every round stops at ``seed_round_iters``.
     """
 
     def __init__(
@@ -130,11 +134,13 @@ class LeastSquaresRefiner(IterativeSolver):
         max_time_ms: float | None = None,
         seeds_per_round: int | None = None,
         seed_round_iters: int | None = None,
+        seed_round_contraction: float = 0.5,
     ) -> None:
         super().__init__(
             name, max_iters, n_seeds, list(retries), rot_weight, dtype, compact=True,
             callback=callback, differentiable=differentiable, threads=threads,
             seeds_per_round=seeds_per_round, seed_round_iters=seed_round_iters,
+            seed_round_contraction=seed_round_contraction,
         )  # fmt: skip
         if backend not in _BACKENDS:
             raise ValueError(f"backend must be one of {list(_BACKENDS)}, got {backend!r}")
@@ -255,7 +261,7 @@ class LeastSquaresRefiner(IterativeSolver):
         lam0, k, cap = self.damping()
         fparams = np.array(
             [problem.tol_m, problem.rot_tol_rad, self.rot_weight, lam0, k, cap or 0.0,
-             16 * np.finfo(np_dtype).eps],
+             16 * np.finfo(np_dtype).eps, self.seed_round_contraction],
             dtype=np.float64,
         )  # fmt: skip
         code = KIND_CODES[problem.kind]

@@ -90,6 +90,9 @@ class IterativeSolver(SolverBase):
             ranked hypotheses are then tried best first, and the later ones cost nothing where
             the first converges. None: all S together in the first round.
         seed_round_iters: iterations of each round of given seeds (None: max_iters).
+        seed_round_contraction: ρ in [0, 1]: past ``seed_round_iters`` iterations a round of
+            given seeds goes on, up to ``max_iters``, while each iteration multiplies its best
+            pose score (err + rot_weight · rot over the round's seeds) by less than ρ; 0: off.
     """
 
     #: the target kinds this method solves (`IKProblem.kind`)
@@ -117,6 +120,7 @@ class IterativeSolver(SolverBase):
         threads: int | None = None,
         seeds_per_round: int | None = None,
         seed_round_iters: int | None = None,
+        seed_round_contraction: float = 0.0,
     ) -> None:
         self.name = name
         self.seeds_per_round = (
@@ -126,6 +130,9 @@ class IterativeSolver(SolverBase):
             None
             if seed_round_iters is None
             else option_int("seed_round_iters", seed_round_iters, 1)
+        )
+        self.seed_round_contraction = option_float(
+            "seed_round_contraction", seed_round_contraction, 0.0, 1.0
         )
         self.max_iters = option_int("max_iters", max_iters, 1)
         self.n_seeds = None if n_seeds is None else option_int("n_seeds", n_seeds, 1)
@@ -226,12 +233,14 @@ class IterativeSolver(SolverBase):
         with watch(self.name):
             targets = problem.targets.to(self.dtype)
             x0 = self.start(problem, seeds, gen)
-            group, cap = x0.shape[1], self.max_iters
+            group, cap, soft = x0.shape[1], self.max_iters, None
             if seeds is not None:
                 group = min(group, self.seeds_per_round or group)
                 cap = self.seed_round_iters or cap
+                if self.seed_round_contraction > 0 and self.max_iters > cap:
+                    cap, soft = self.max_iters, cap  # on while contracting (`_round`)
             best, iters, trace = self._round(problem, targets, x0[:, :group], gen, record,
-                                             deadline_s, cap)  # fmt: skip
+                                             deadline_s, cap, soft)  # fmt: skip
             history = [torch.stack(trace)] if record else []
             # the later groups of the given seeds, then the restart rounds (-k: k fresh seeds)
             rounds = [*range(group, x0.shape[1], group), *(-k for k in self.retries)]
@@ -240,11 +249,12 @@ class IterativeSolver(SolverBase):
                 if todo.numel() == 0 or _past(deadline_s):
                     break
                 if r >= 0:
-                    fresh, cap_r = x0[todo, r : r + group], cap
+                    fresh, cap_r, soft_r = x0[todo, r : r + group], cap, soft
                 else:
-                    fresh, cap_r = self.restart(problem, x0[todo, 0], -r, gen), self.max_iters
+                    fresh = self.restart(problem, x0[todo, 0], -r, gen)
+                    cap_r, soft_r = self.max_iters, None
                 sub, it_r, trace_r = self._round(problem, targets[todo], fresh, gen, record,
-                                                 deadline_s, cap_r)  # fmt: skip
+                                                 deadline_s, cap_r, soft_r)  # fmt: skip
                 old = _Best(*(None if t is None else t[todo] for t in best))
                 take = problem.better(sub.err_m, sub.rot_rad, old.err_m, old.rot_rad,
                                       self.rot_weight)  # fmt: skip
@@ -275,12 +285,14 @@ class IterativeSolver(SolverBase):
 
     def _round(
         self, problem: IKProblem, targets: Tensor, x0: Tensor, gen, record: bool,
-        deadline_s: float | None = None, max_iters: int | None = None,
+        deadline_s: float | None = None, max_iters: int | None = None, soft: int | None = None,
     ) -> tuple[_Best, Tensor, list[Tensor]]:  # fmt: skip
         """One search of targets (B, ...) from x0 (B, S, n): the best per target, the steps each
         took, and after the start and after every iteration the best's (3, B) [converged, score,
         err_m]. Past ``deadline_s`` (`time.monotonic`) no further iteration starts; at most
-        ``max_iters`` iterations (None: the solver's)."""
+        ``max_iters`` iterations (None: the solver's); from iteration ``soft`` on (None: never)
+        a target takes the next only where its seeds' best pose score of the last iteration
+        is below ``seed_round_contraction`` times the one before."""
         b, dev = x0.shape[0], x0.device
         state, cand = self.init(problem, targets, x0, gen)
         first = _Best(x0[:, 0], *(torch.full((b,), math.inf, dtype=x0.dtype, device=dev),) * 2,
@@ -294,7 +306,11 @@ class IterativeSolver(SolverBase):
         # the working set: rows[i] is the target of working row i; `out` holds every target
         rows, out, out_iters = torch.arange(b, device=dev), best, iters
         trace = [_trace_row(best, problem, self.rot_weight)] if record else []
+        m_now = self._pose_score(cand)
+        m_prev = torch.full_like(m_now, math.inf)
         for it in range(self.max_iters if max_iters is None else max_iters):
+            if soft is not None and it >= soft:
+                active = active & (m_now < self.seed_round_contraction * m_prev)
             n_active = int(active.sum())
             if n_active == 0 or _past(deadline_s):
                 break
@@ -302,9 +318,12 @@ class IterativeSolver(SolverBase):
                 out, out_iters = _write_back(out, best, rows), out_iters.index_copy(0, rows, iters)
                 keep = active.nonzero()[:, 0]
                 state = _select(state, keep, active.shape[0])
-                rows, targets, iters, active = (t[keep] for t in (rows, targets, iters, active))
+                rows, targets, iters, active, m_now, m_prev = (
+                    t[keep] for t in (rows, targets, iters, active, m_now, m_prev)
+                )
                 best = _Best(*(None if t is None else t[keep] for t in best))
             state, cand = self.step(problem, targets, state, it, gen)
+            m_prev, m_now = m_now, self._pose_score(cand)
             best = self._fold(problem, best, cand, active)
             iters = iters + active.long()
             active = active & ~best.converged
@@ -314,6 +333,12 @@ class IterativeSolver(SolverBase):
             if record:
                 trace.append(_trace_row(_write_back(out, best, rows), problem, self.rot_weight))
         return _write_back(out, best, rows), out_iters.index_copy(0, rows, iters), trace
+
+    def _pose_score(self, cand: Candidates) -> Tensor:
+        """(B,) the best err + rot_weight · rot of each target's candidates (no collision
+        term: the compiled loop's round rule)."""
+        score = cand.err_m if cand.rot_rad is None else cand.err_m + self.rot_weight * cand.rot_rad
+        return score.detach().amin(dim=1)
 
     def _fold(self, problem: IKProblem, best: _Best, cand: Candidates, active: Tensor) -> _Best:
         """Each active target's best candidate of this iteration, if it beats the best so far."""
