@@ -97,6 +97,19 @@ def prepare_targets(t: Tensor | np.ndarray) -> Tensor | np.ndarray:
 
 
 
+_POSE_CHECK: list = []
+
+
+def _pose_rows_check():
+    """`ikml.kernels.chain.pose_rows_check`, imported on first use (numba loads then); an
+    import statement per call costs a good share of a one-pose solve."""
+    if not _POSE_CHECK:
+        from ikml.kernels.chain import pose_rows_check
+
+        _POSE_CHECK.append(pose_rows_check)
+    return _POSE_CHECK[0]
+
+
 def check_targets(t: Tensor | np.ndarray) -> float:
     """ValueError naming the first offending rows of (B, 3), (B, 6) or (B, 4, 4) targets.
     Returns the worst |RᵀR - I| of poses (0.0 for the other kinds)."""
@@ -107,10 +120,8 @@ def check_targets(t: Tensor | np.ndarray) -> float:
         host = t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
         arr = t.detach().numpy() if host else None
     if host and arr.ndim == 3 and kernels.available():
-        from ikml.kernels.chain import pose_rows_check  # numba loads on first use
-
         # one compiled pass: a one-pose solve spent a third of its time here in Python
-        ok, *devs = pose_rows_check(arr, MAX_ABS_POSITION_M)
+        ok, *devs = _pose_rows_check()(arr, MAX_ABS_POSITION_M)
         if ok and max(devs) <= POSE_TOL:
             return float(devs[1])
         # else the checks below name what is wrong
