@@ -1,4 +1,5 @@
-# ffnn_pose's hypotheses of a full pose (its 8 heads), ranked by FK pose error, refined by LM in
+# ffnn_pose's hypotheses of a full pose (its 8 heads), ranked by the net's ranking head where it
+# has one (model.rank_weight > 0; stages.0.rank=fk: by FK pose error), else by FK pose error, refined by LM in
 # full-pose mode (position + orientation residual) one at a time, best first: each head gets
 # seed_round_iters steps, more while each step at least halves its error (lm's
 # seed_round_contraction; a learned seed converges in one to three or sits in another basin),

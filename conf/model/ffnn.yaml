@@ -16,6 +16,7 @@ refine_k: 0.1               # refined: the unrolled LM's damping, as conf/solver
 refine_lambda_min: 1.0e-9
 self_collision_weight: 0.0  # refined: weight of mean relu(margin - d_self(head)) [m]; 0: off
 self_collision_margin_m: 0.01  # refined: the clearance it asks of every head [m]
+rank_weight: 0.0        # refined, hypotheses > 1: > 0 adds a ranking head (each head's predicted log refined error; solver rank: learned)
 batch_size: 1024
 max_epochs: 10              # ~15 min on a 2-core CPU (the paper: 100, model=ffnn_paper)
 normalize_inputs: true

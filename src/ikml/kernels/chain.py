@@ -1494,13 +1494,14 @@ def _seeded_range(
 
     The net (`_predict`, ``spec``/``norm``/``params``) maps rows x (B, C) to n_heads heads of
     n joints per target; the first n_use heads are clamped into q_bounds (2, n) [lo, hi],
-    ranked by `_rank_range` (when n_use > 1) and the best hand_on of them refine as given
+    ranked (when n_use > 1) by the net's own scores (outputs score_at + h, lower first, stable)
+    where score_at >= 0, else by `_rank_range`, and the best hand_on of them refine as given
     seeds (`_solve_range`, which documents the rest). ints: [kind, n_use, hand_on, max_iters,
-    group, group_iters]. The same arithmetic as predicting, ranking and refining in three
+    group, group_iters, score_at]. The same arithmetic as predicting, ranking and refining in three
     calls, without the Python between them (most of a one-target call); few arguments, as
     each one costs a share of a one-target call."""
     kind, n_use, hand_on, max_iters = ints[0], ints[1], ints[2], ints[3]
-    group, group_iters = ints[4], ints[5]
+    group, group_iters, score_at = ints[4], ints[5], ints[6]
     n = limits.shape[0]
     nb = hi_b - lo_b
     # the chunk's own scratch, its row i target lo_b + i
@@ -1516,7 +1517,26 @@ def _seeded_range(
             for j in range(n):
                 cands[i, h, j] = min(max(heads[i, h * n + j], q_bounds[0, j]), q_bounds[1, j])
     src = cands
-    if n_use > 1:
+    if n_use > 1 and score_at >= 0:
+        # the net's ranking head: an insertion sort of its scores (stable, as numpy's)
+        key = np.empty(n_use)
+        idx = np.empty(n_use, dtype=np.int64)
+        for i in range(nb):
+            for h in range(n_use):
+                key[h] = heads[i, score_at + h]
+                idx[h] = h
+            for h in range(1, n_use):
+                x_h = idx[h]
+                g = h - 1
+                while g >= 0 and key[idx[g]] > key[x_h]:
+                    idx[g + 1] = idx[g]
+                    g -= 1
+                idx[g + 1] = x_h
+            for h in range(n_use):
+                for j in range(n):
+                    ranked[i, h, j] = cands[i, idx[h], j]
+        src = ranked
+    elif n_use > 1:
         _rank_range(lo_b, hi_b, lo_b, kind, cands, targets, axis_local, pre, post, limits,
                     fparams[0], fparams[1], rank_weight, cgeo, cpairs, ranked, rank_f[0],
                     rank_f[1], rank_ok)  # fmt: skip

@@ -247,18 +247,23 @@ class SeededCall(NamedTuple):
 
 
 def bind_seeded(
-    net, n_use: int, hand_on: int, q_bounds: np.ndarray, rank_weight: float, args: RefineArgs
+    net, n_use: int, hand_on: int, q_bounds: np.ndarray, rank_weight: float, args: RefineArgs,
+    score_offset: int = -1,
 ) -> SeededCall:
     """A net's hypotheses refined in one compiled call, bound: what predicting the target rows
     (the net's input columns index them) with ``net`` (`ikml.kernels.mlp.MLP`, n_heads * n
-    outputs), clamping its first ``n_use`` heads into ``q_bounds`` (2, n) [lo, hi], ranking them
-    (`ikml.kernels.chain.rank_candidates` with ``rank_weight``; not for n_use = 1) and refining
-    the best ``hand_on`` per target (`solve_batch` from those seeds) would give. float64
-    throughout; no history."""
+    outputs, + n_heads ranking scores from ``score_offset`` on where that is >= 0), clamping
+    its first ``n_use`` heads into ``q_bounds`` (2, n) [lo, hi], ranking them (by the net's
+    scores, lower first, stable; else `ikml.kernels.chain.rank_candidates` with
+    ``rank_weight``; not for n_use = 1) and refining the best ``hand_on`` per target
+    (`solve_batch` from those seeds) would give. float64 throughout; no history."""
     a = args
     _check_fparams(a.fparams)
-    ints = np.array([a.kind, n_use, hand_on, a.max_iters, a.group, a.group_iters],
-                    dtype=np.int64)  # fmt: skip
+    if score_offset >= 0 and score_offset + n_use > net.n_out:
+        raise ValueError(f"score_offset {score_offset} + {n_use} heads is past the net's "
+                         f"{net.n_out} outputs")  # fmt: skip
+    ints = np.array([a.kind, n_use, hand_on, a.max_iters, a.group, a.group_iters,
+                     score_offset], dtype=np.int64)  # fmt: skip
     return SeededCall(
         _seeded_range, (net.spec, net.norm, net.params, ints, q_bounds, float(rank_weight)),
         seeded_chain(a), a.collisions or _NONE, a.limits.shape[0], None,

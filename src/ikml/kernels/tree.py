@@ -39,10 +39,11 @@ class TreeWalk(NamedTuple):
     arrays: tuple
 
     def bind_seeded(
-        self, n_use: int, hand_on: int, q_bounds: np.ndarray, rank_weight: float, args
-    ):
+        self, n_use: int, hand_on: int, q_bounds: np.ndarray, rank_weight: float, args,
+        score_offset: int = -1,
+    ):  # fmt: skip
         """`ikml.kernels.newton.bind_seeded` of a tree: its one prediction per target (n_use =
-        hand_on = 1; rank_weight unused) refined in one compiled call."""
+        hand_on = 1; rank_weight and score_offset unused) refined in one compiled call."""
         from ikml.kernels.newton import SeededCall, seeded_chain
 
         a = args  # `ikml.kernels.newton.RefineArgs`

@@ -252,6 +252,9 @@ class Predictor(Protocol):
       one-target call runs; ``host_predict(x)``: positions (B, 3) -> the prediction (B, n);
     - ``kernel_net()``: the compiled net (`ikml.kernels.mlp.MLP`) a refiner runs inside its
       own compiled call, or None.
+    - ``ranks``: whether it ranks its own hypotheses (a net's ranking head);
+      ``predict_scored(targets)`` / ``host_predict_scored(x)``: every hypothesis and its score
+      ((B, M, n), (B, M); lower first), ValueError where it does not rank.
 
     `PredictorBase` gives every entry point beyond ``predict`` a default; ikml's predictors
     inherit it, and so can one's own.
@@ -273,6 +276,13 @@ class Predictor(Protocol):
     def host_predict_many(self, x: np.ndarray, k: int | None = None) -> np.ndarray: ...
 
     def kernel_net(self) -> Any: ...
+
+    @property
+    def ranks(self) -> bool: ...
+
+    def predict_scored(self, targets: Tensor) -> tuple[Tensor, Tensor]: ...
+
+    def host_predict_scored(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
     def save(self, folder: Path) -> dict[str, Any]: ...
 
@@ -313,6 +323,22 @@ class PredictorBase:
     def kernel_net(self) -> Any:
         """The compiled net, or None (the default: none)."""
         return None
+
+    @property
+    def ranks(self) -> bool:
+        """Whether it scores its own hypotheses (the default: no)."""
+        return False
+
+    def predict_scored(self, targets: Tensor) -> tuple[Tensor, Tensor]:
+        """Every hypothesis and its score; the default: ValueError (no own ranking)."""
+        raise ValueError(
+            f"predictor {self.name!r} ({type(self).__name__}) does not rank its hypotheses; "
+            "rank them by FK (rank: fk)"
+        )
+
+    def host_predict_scored(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`predict_scored` on numpy rows; the default: ValueError (no own ranking)."""
+        return self.predict_scored(predictor_input(x, self.inputs))  # raises by default
 
 
 # ---------------------------------------------------------------------------- loading

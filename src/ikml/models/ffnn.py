@@ -272,7 +272,7 @@ class FFNNPredictor(PredictorBase):
             raise ValueError(f"a {self.inputs} net takes {shapes}, got {x.shape}")
         net = self._compiled
         if net and rows.shape[0] <= _COMPILED_MAX_ROWS:  # the one-target path: nothing more
-            return self._mlp_predict(rows, net).reshape(rows.shape[0], self.hypotheses, -1)
+            return self._split(self._mlp_predict(rows, net))[0]
         if self.module is None:
             raise ValueError(f"predictor {self.name!r} is not fitted")
         net = self._compiled_net()
@@ -323,8 +323,65 @@ class FFNNPredictor(PredictorBase):
 
     def _host_heads(self, rows: np.ndarray, net) -> np.ndarray:
         """Rows (B, C) float64 -> (B, M, n) float64 through the compiled ``net``."""
-        q = self._mlp_predict(rows, net)  # set with the net: no import per call
-        return q.reshape(rows.shape[0], self.hypotheses, -1)
+        return self._split(self._mlp_predict(rows, net))[0]  # set with the net: no import
+
+    def _split(self, out: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The compiled net's output (B, M n [+ M]) -> (heads (B, M, n), ranking scores (B, M)
+        or None)."""
+        m = self.hypotheses
+        k = out.shape[1] - self.losses.rank_outputs(m)
+        heads = out[:, :k].reshape(out.shape[0], m, -1)
+        return heads, (out[:, k:] if k < out.shape[1] else None)
+
+    @property
+    def ranks(self) -> bool:
+        """Whether the net has a ranking head (trained with ``rank_weight`` > 0)."""
+        return self.losses.rank_weight > 0
+
+    @torch.no_grad()
+    def predict_scored(self, targets: Tensor) -> tuple[Tensor, Tensor]:
+        """targets -> (every head's q (B, M, n) [rad], the ranking head's scores (B, M),
+        lower first), float64 on the targets' device; ValueError without a ranking head."""
+        self._check_ranks()
+        if self.module is None:
+            raise ValueError(f"predictor {self.name!r} is not fitted")
+        features = input_features(self.inputs, targets).detach()
+        if features.device.type == "cpu" and features.shape[0] <= _COMPILED_MAX_ROWS:
+            net = self._compiled_net()
+            if net is not None:
+                own = net.with_cols(np.arange(features.shape[1]))
+                heads, scores = self._split(
+                    self._mlp_predict(features.to(torch.float64).numpy(), own))
+                return torch.from_numpy(heads), torch.from_numpy(scores)
+        module = self.module.to(features.device).eval()
+        x = features.to(torch.float32)
+        parts = [module.forward_scored(chunk) for chunk in x.split(self.predict_batch)]
+        return (torch.cat([h for h, _ in parts]).to(torch.float64),
+                torch.cat([s for _, s in parts]).to(torch.float64))  # fmt: skip
+
+    def host_predict_scored(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`host_predict_many`'s input -> (every head's q (B, M, n) float64 [rad], the ranking
+        head's scores (B, M) float64, lower first): the compiled net for small batches, else
+        `predict_scored`. ValueError without a ranking head."""
+        self._check_ranks()
+        if type(x) is not np.ndarray or x.ndim not in (2, 3):
+            raise ValueError(f"host_predict_scored takes a numpy array (B, ...), got {type(x)}")
+        rows = x.reshape(x.shape[0], math.prod(x.shape[1:]))
+        if rows.shape[1] not in INPUT_WIDTHS[self.inputs]:
+            shapes = "(B, 3) positions" if self.inputs == "position" else "(B, 3, 4) pose rows"
+            raise ValueError(f"a {self.inputs} net takes {shapes}, got {x.shape}")
+        net = self._compiled_net() if self.module is not None else None
+        if net is not None and rows.shape[0] <= _COMPILED_MAX_ROWS:
+            return self._split(self._mlp_predict(rows, net))
+        heads, scores = self.predict_scored(predictor_input(rows, self.inputs))
+        return heads.numpy(), scores.numpy()
+
+    def _check_ranks(self) -> None:
+        if not self.ranks:
+            raise ValueError(
+                f"predictor {self.name!r} has no ranking head: train it with "
+                "model.rank_weight > 0 (and model.hypotheses > 1)"
+            )
 
     def _compiled_net(self):
         """The net packed for `ikml.kernels.mlp.mlp_predict` (input columns of this kind's
@@ -349,6 +406,7 @@ class FFNNPredictor(PredictorBase):
             if isinstance(layer, nn.Linear)
         ]
         heads = self.hypotheses
+        n_rank = self.losses.rank_outputs(heads)  # the ranking head's outputs stay raw
         self._mlp_predict = mlp_predict
         self._compiled = pack_mlp(
             layers,
@@ -356,8 +414,8 @@ class FFNNPredictor(PredictorBase):
             np.asarray(INPUT_COLUMNS[self.inputs]),
             m.in_mean.double().numpy(),
             m.in_std.double().numpy(),
-            np.tile(m.out_mean.double().numpy(), heads),
-            np.tile(m.out_std.double().numpy(), heads),
+            np.concatenate([np.tile(m.out_mean.double().numpy(), heads), np.zeros(n_rank)]),
+            np.concatenate([np.tile(m.out_std.double().numpy(), heads), np.ones(n_rank)]),
         )
         return self._compiled
 
@@ -479,7 +537,9 @@ def _checked_hparams(hp: Any, predictor: FFNNPredictor, dof: Any) -> dict[str, A
 def _check_state_dict(state: dict[str, Any], hp: dict[str, Any]) -> None:
     """Every stored tensor has exactly the shape the validated layout gives it."""
     n_in = INPUT_KINDS[hp.get("inputs", "position")]
-    dims = [n_in, *hp["hidden"], hp.get("hypotheses", 1) * len(hp["out_mean"])]
+    heads = hp.get("hypotheses", 1)
+    n_rank = LossOptions.pick(hp).rank_outputs(heads)
+    dims = [n_in, *hp["hidden"], heads * len(hp["out_mean"]) + n_rank]
     expected: dict[str, tuple[int, ...]] = {}
     for i, (a, b) in enumerate(itertools.pairwise(dims)):
         expected[f"net.layers.{2 * i}.weight"] = (b, a)

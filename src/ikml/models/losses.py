@@ -77,6 +77,8 @@ class LossHost(Protocol):
 
     def heads(self, z: Tensor) -> Tensor: ...
 
+    def rank_scores(self, z: Tensor) -> Tensor: ...
+
 
 def limit_penalty(q: Tensor, limits: Tensor) -> Tensor:
     """Mean squared excursion outside the limits [rad^2]; q (B, n), limits (n, 2)."""
@@ -179,7 +181,20 @@ def refined_loss(host: LossHost, z_pred: Tensor, q_true: Tensor, x: Tensor) -> T
     if weight > 0:  # off: not computed at all, so the loss is the one without it bit for bit
         margin = float(getattr(hp, "self_collision_margin_m", 0.01))
         loss = loss + weight * self_collision_penalty(host, q_seed, margin)
+    rank_w = float(getattr(hp, "rank_weight", 0.0))
+    if rank_w > 0:  # each head's predicted log error against its refined error (no gradient)
+        scores = host.rank_scores(z_pred)
+        loss = loss + rank_w * torch.mean((scores - rank_target(err_k.detach())) ** 2)
     return loss
+
+
+_RANK_FLOOR_M = 1e-5  # (10 µm) the ranking head's target stops rewarding errors below this
+
+
+def rank_target(err_m: Tensor) -> Tensor:
+    """What the ranking head learns for heads of refined error err_m (B, M) [m]: log(err_m +
+    10 µm), the order of the errors, without the converged ones' noise."""
+    return torch.log(err_m + _RANK_FLOOR_M)
 
 
 # ----------------------------------------------------------------------------- self-collision
@@ -365,6 +380,11 @@ class LossOptions:
             0: off, the loss without it bit for bit. > 0 needs the ``refined`` loss.
         self_collision_margin_m: the clearance [m] that term asks of every head, in
             [-0.05, 1] (as ``collision_margin_m`` of `ikml.solve`).
+        rank_weight: ``refined`` with M > 1 heads: > 0 gives the net a ranking head, M more
+            outputs trained (this weight x their mean squared error) to predict each head's
+            log refined error (`rank_target`), so a solver can rank the heads without their
+            FK (``rank: learned`` of `ikml.solvers.predictor.PredictorSolver`); 0: no such
+            head, the net and its loss bit for bit as without the option.
     """
 
     loss: str = "mse"
@@ -378,6 +398,7 @@ class LossOptions:
     refine_lambda_min: float = 1e-9
     self_collision_weight: float = 0.0
     self_collision_margin_m: float = 0.01
+    rank_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.loss, str) or self.loss not in LOSSES:
@@ -392,7 +413,7 @@ class LossOptions:
             ),
         }
         for name in ("limit_weight", "rot_weight", "seed_weight", "mean_weight", "refine_k",
-                     "refine_lambda_min", "self_collision_weight"):  # fmt: skip
+                     "refine_lambda_min", "self_collision_weight", "rank_weight"):  # fmt: skip
             checked[name] = option_float(name, getattr(self, name), 0.0)
         for name, value in checked.items():  # plain ints and floats, whatever came in
             object.__setattr__(self, name, value)
@@ -425,3 +446,12 @@ class LossOptions:
                 f"hypotheses={hypotheses} needs loss='refined' (winner takes all), "
                 f"got {self.loss!r}"
             )
+        if self.rank_weight > 0 and (hypotheses < 2 or self.loss != "refined"):
+            raise ValueError(
+                f"rank_weight={self.rank_weight:g} (a ranking head) needs loss='refined' and "
+                f"hypotheses > 1, got {self.loss!r} with {hypotheses}"
+            )
+
+    def rank_outputs(self, hypotheses: int) -> int:
+        """The ranking head's outputs: one per head with ``rank_weight`` > 0, else none."""
+        return hypotheses if self.rank_weight > 0 else 0

@@ -45,8 +45,9 @@ class FFNNModule(L.LightningModule):
         scheduler: optional ``lr_scheduler`` partial, called with the optimizer (stepped per epoch).
         robot: the arm, needed for the ``fk`` loss and the validation position error.
         inputs: the input kind (`ikml.models.base.INPUT_KINDS`); D must be its width.
-        hypotheses: M joint vectors per target (the last layer has M n outputs); M > 1 needs
-            the ``refined`` loss (winner takes all).
+        hypotheses: M joint vectors per target (the last layer has M n outputs, M more with
+            ``rank_weight`` > 0: the ranking head); M > 1 needs the ``refined`` loss (winner
+            takes all).
         **loss_options: the fields of `ikml.models.losses.LossOptions` (``loss``,
             ``limit_weight``, ``rot_weight``, ...), validated there. ``rot_warmup_epochs``:
             pose nets: the rotation weight grows linearly from 0 to ``rot_weight`` over this
@@ -104,7 +105,9 @@ class FFNNModule(L.LightningModule):
             }
         )
         n = len(out_mean)
-        self.net = FFNN(hidden, activation, in_dim=len(in_mean), out_dim=self.hypotheses * n)
+        self.n_joint_outputs = self.hypotheses * n
+        out_dim = self.n_joint_outputs + options.rank_outputs(self.hypotheses)
+        self.net = FFNN(hidden, activation, in_dim=len(in_mean), out_dim=out_dim)
         f32 = torch.float32
         self.register_buffer("in_mean", torch.tensor(list(in_mean), dtype=f32))
         self.register_buffer("in_std", torch.tensor(list(in_std), dtype=f32))
@@ -133,8 +136,23 @@ class FFNNModule(L.LightningModule):
         return self.out_norm.decode(z)
 
     def heads(self, z: Tensor) -> Tensor:
-        """The net's output z (B, M n) -> the M joint vectors (B, M, n) [rad], unclamped."""
+        """The net's output z (B, M n [+ M]) -> the M joint vectors (B, M, n) [rad],
+        unclamped."""
+        z = z[:, : self.n_joint_outputs]
         return self.decode_q(z.reshape(z.shape[0], self.hypotheses, -1))
+
+    def rank_scores(self, z: Tensor) -> Tensor:
+        """The net's output z (B, M n + M) -> the ranking head's (B, M): each head's predicted
+        log refined error (lower: better; `ikml.models.losses.rank_target`)."""
+        if z.shape[1] == self.n_joint_outputs:
+            raise ValueError("this net has no ranking head (trained with rank_weight = 0)")
+        return z[:, self.n_joint_outputs :]
+
+    def forward_scored(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """x (B, D) input features -> (the M heads' q (B, M, n) [rad], their ranking scores
+        (B, M))."""
+        z = self.net(self.in_norm.encode(x))
+        return self.heads(z), self.rank_scores(z)
 
     def forward(self, x: Tensor) -> Tensor:
         """x (B, D) input features (positions [m] or pose features) -> q (B, n) [rad],

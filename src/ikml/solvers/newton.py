@@ -297,7 +297,8 @@ class LeastSquaresRefiner(IterativeSolver):
             bound = self._seeded.get(call.problem, net)
             if bound is None:
                 bound = net.net.bind_seeded(net.n_use, net.hand_on, net.q_bounds,
-                                            net.rank_weight, plan.args)  # fmt: skip
+                                            net.rank_weight, plan.args,
+                                            score_offset=net.score_offset)  # fmt: skip
                 self._seeded.put(call.problem, bound, net)
             return _lean(plan, bound(targets, call.draw(), threads, deadline_s), key, start)
         if (

@@ -25,6 +25,7 @@ __all__ = ["PredictorSolver", "SeedNet"]
 
 
 
+_RANKS = ("auto", "fk", "learned")
 # target kinds a predictor of each input kind can predict (position ones use the position of any)
 _KINDS_OF_INPUT = {"position": ("position", "pose", "axis"), "pose": ("pose",)}
 
@@ -59,6 +60,12 @@ class PredictorSolver(SolverBase):
         hand_on: how many of the ranked candidates seed the next stage of a `Pipeline`
             (`IKResult.candidates`), at most ``n_samples``; 1 = the best only.
         rot_weight: metres per radian of the candidates' ranking score (pose and axis targets).
+        rank: how the predictor's own hypotheses (``jitter_rad = 0``) are ranked: ``"fk"`` by
+            the FK pose error of each (the rule above; colliding ones last in a scene),
+            ``"learned"`` by the predictor's own scores (a net trained with a ranking head,
+            ``model.rank_weight > 0``; ValueError for one without), lower first, stable: no
+            FK at all, and no scene; ``"auto"``: learned where the predictor ranks and the
+            problem has no collision scene, else fk.
 
     ``solve`` reports ``iterations = 0`` and returns q (B, n) float64, clamped to the joint
     limits, on the targets' device. A position predictor predicts every target kind from its
@@ -82,13 +89,21 @@ class PredictorSolver(SolverBase):
         jitter_rad: float = 0.0,
         hand_on: int = 1,
         rot_weight: float = DEFAULT_ROT_WEIGHT,
+        rank: str = "auto",
     ) -> None:
         self.rot_weight = option_float("rot_weight", rot_weight, 0.0, low_open=True)
+        if rank not in _RANKS:
+            raise ValueError(f"rank must be one of {list(_RANKS)}, got {rank!r}")
+        self.rank = rank
         self.n_samples = option_int("n_samples", n_samples, 1)
         self.jitter_rad = option_float("jitter_rad", jitter_rad, 0.0)
         self.hand_on = option_int("hand_on", hand_on, 1)
         if self.hand_on > self.n_samples:
             raise ValueError(f"hand_on must be <= n_samples = {n_samples}, got {hand_on}")
+        # the predictor's own scores rank its own hypotheses only
+        if rank == "learned" and self.jitter_rad > 0:
+            raise ValueError("rank='learned' ranks the predictor's own hypotheses: it needs "
+                             f"jitter_rad = 0, got {jitter_rad}")  # fmt: skip
         if not isinstance(predictor, str | os.PathLike | Predictor):
             raise TypeError(
                 f"predictor must be a checkpoint folder or a Predictor (subclass "
@@ -121,7 +136,7 @@ class PredictorSolver(SolverBase):
 
     def run(self, call: Call) -> Outcome:
         problem = call.problem
-        predictor, inputs, host, lo, hi = self._checked(problem)
+        predictor, inputs, host, lo, hi, learned = self._checked(problem)
         robot = problem.robot
         start = time.perf_counter()
         own = self.n_samples > 1 and self.jitter_rad == 0.0  # the predictor's own hypotheses
@@ -137,7 +152,7 @@ class PredictorSolver(SolverBase):
             tp = call.torch_problem()
             x = tp.positions if inputs == "position" else tp.targets
             x = x if x.dtype == torch.float64 else x.to(torch.float64)
-            q = self._many(predictor, x) if own else predictor.predict(x)
+            q = self._many(predictor, x, learned) if own else predictor.predict(x)
             if q.device != tp.targets.device or q.dtype != torch.float64:
                 q = q.to(device=tp.targets.device, dtype=torch.float64)
             q = robot.clamp(q)
@@ -151,7 +166,8 @@ class PredictorSolver(SolverBase):
         if self.n_samples > 1:
             start = time.perf_counter()
             cands = q if own else self._jittered(call, q)
-            ranked = self._ranked(call, cands)
+            # (learned: the prediction came ranked, and clamped)
+            ranked = cands if learned else self._ranked(call, cands)
             q = ranked[:, 0]
             if self.hand_on > 1:
                 candidates = ranked[:, : self.hand_on]
@@ -184,7 +200,7 @@ class PredictorSolver(SolverBase):
         if not call.host or call.seeds is not None:
             return None
         problem = call.problem
-        predictor, inputs, host, lo, hi = self._checked(problem)
+        predictor, inputs, host, lo, hi, learned = self._checked(problem)
         last = self._seeds_last.get(problem, predictor)
         if last is not None:
             return last
@@ -199,19 +215,22 @@ class PredictorSolver(SolverBase):
         bounds = self._q_bounds
         if bounds[0] is not lo:  # the robot's cached bounds: stacked once per robot
             bounds = self._q_bounds = (lo, np.stack([lo, hi]))
-        seeds = SeedNet(net, self.n_samples, self.hand_on, bounds[1], self.rot_weight)
+        offset = predictor.hypotheses * problem.robot.dof if learned else -1
+        seeds = SeedNet(net, self.n_samples, self.hand_on, bounds[1], self.rot_weight, offset)
         self._seeds_last.put(problem, seeds, predictor)
         return seeds
 
     def _checked(self, problem: IKProblem):
-        """(predictor, its input kind, its host prediction or None), the predictor checked
-        against the problem's robot and target kind; the check is kept until either changes."""
+        """(predictor, its input kind, its host prediction or None, lo, hi, whether its own
+        scores rank its hypotheses), the predictor checked against the problem's robot and
+        target kind; the check is kept until either changes."""
         predictor = self.predictor
         value = self._check_last.get(problem, predictor)
         if value is not None:
             return value  # the same problem as the last call (`ikml.IK`'s stand-in)
         value = self._check_value
-        key = (id(predictor), id(problem.robot), problem.robot.hash, problem.kind)
+        scene = problem.scene is not None and not problem.scene.empty
+        key = (id(predictor), id(problem.robot), problem.robot.hash, problem.kind, scene)
         if self._check_key == key:
             self._check_last.put(problem, value, predictor)
             return value
@@ -221,29 +240,54 @@ class PredictorSolver(SolverBase):
         inputs = input_kind(predictor)
         check_kind(problem.kind, _KINDS_OF_INPUT[inputs], f"{self.name} (a {inputs} predictor)")
         own = self.n_samples > 1 and self.jitter_rad == 0.0
+        ranks = bool(predictor.ranks)
+        if self.rank == "learned" and not ranks:
+            raise ValueError(
+                f"solver {self.name!r}: rank='learned' needs a predictor that ranks its own "
+                f"hypotheses (a net trained with model.rank_weight > 0); {predictor.name!r} "
+                "does not: use rank='fk' or retrain it"
+            )
+        # ranked by the predictor's own scores: its own hypotheses, where it scores them (auto:
+        # and no scene, whose FK ranking puts colliding hypotheses last)
+        learned = own and ranks and (self.rank == "learned" or (self.rank == "auto" and not scene))
         lo, hi = problem.robot.limit_bounds(np.float64)
-        fast = self._host_predict(predictor, self.n_samples if own else None)
-        value = predictor, inputs, fast, lo, hi
+        fast = self._host_predict(predictor, self.n_samples if own else None, learned)
+        value = predictor, inputs, fast, lo, hi, learned
         self._check_key, self._check_value = key, value
         self._check_last.put(problem, value, predictor)
         return value
 
     @staticmethod
-    def _host_predict(predictor: Predictor, many: int | None):
+    def _host_predict(predictor: Predictor, many: int | None, learned: bool = False):
         """The predictor's numpy prediction ``x -> q`` ((B, n), or (B, many, n)):
         ``host_predict(x)`` (positions (B, 3) -> (B, n)) or ``host_predict_many(x, k)``
         (positions (B, 3), or pose rows (B, 3, 4) for a pose predictor -> its first k
         hypotheses (B, k, n): a net's heads, a k-NN model's nearest rows)."""
         if many is None and input_kind(predictor) == "position":
             return predictor.host_predict
+        if learned and many is not None:
+            scored = predictor.host_predict_scored
+
+            def ranked(x: np.ndarray) -> np.ndarray:
+                heads, scores = scored(x)
+                order = np.argsort(scores[:, :many], axis=1, kind="stable")
+                return np.take_along_axis(heads[:, :many], order[:, :, None], axis=1)
+
+            return ranked
         fast = predictor.host_predict_many
         if many is None:
             return lambda x: fast(x, 1)[:, 0]
         return lambda x: fast(x, many)
 
-    def _many(self, predictor: Predictor, x: Tensor) -> Tensor:
-        """The predictor's n_samples hypotheses per target (B, S, n)."""
-        return predictor.predict_many(x, self.n_samples)
+    def _many(self, predictor: Predictor, x: Tensor, learned: bool) -> Tensor:
+        """The predictor's n_samples hypotheses per target (B, S, n) (learned: in its own
+        ranking's order)."""
+        if not learned:
+            return predictor.predict_many(x, self.n_samples)
+        heads, scores = predictor.predict_scored(x)
+        order = torch.argsort(scores[:, : self.n_samples], dim=1, stable=True)
+        heads = heads[:, : self.n_samples]
+        return heads.gather(1, order[..., None].expand(-1, -1, heads.shape[2]))
 
     def _jittered(self, call: Call, q):
         """q (B, n) -> q and S - 1 Gaussian perturbations of it (B, S, n), unclamped, in q's

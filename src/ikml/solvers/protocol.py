@@ -81,6 +81,9 @@ class SeedNet(NamedTuple):
     hand_on: int  # the best hand_on of them seed the next stage
     q_bounds: np.ndarray  # (2, n) [lo, hi] [rad] the candidates' clamp
     rank_weight: float  # metres per radian of the ranking score
+    # where the net's own ranking scores start in its outputs (a ranking head: the candidates
+    # are sorted by those, no FK); -1: ranked by FK pose error
+    score_offset: int = -1
 
 
 _MASK63 = (1 << 63) - 1
