@@ -19,6 +19,7 @@ rot_weight: 0.5             # loss (and unrolled LM residual) metres per radian,
 rot_warmup_epochs: 0        # fk loss: the weight grows from 0 over these epochs (positions first)
 self_collision_weight: 0.0  # > 0: + weight x mean over heads of relu(margin - d_self) [m]
 self_collision_margin_m: 0.01  # the self-collision clearance asked of every head [m]
+rank_weight: 0.02           # a ranking head: hybrid=ffnn_pose_lm ranks the heads by it, no FK (0: none, FK ranking)
 batch_size: 512
 max_epochs: 5               # data=small: ~1 min on a 2-core CPU; data=paper: ~30 min
 optimizer:
