@@ -1231,6 +1231,21 @@ def pose_rows_check(t, bound):
 
 # ------------------------------------------------------------------ ranking candidates
 @njit(cache=True, nogil=True)
+def _stable_order(key, k, idx):
+    """idx[:k] = the order of key[:k], lowest first, ties in index order (numpy's stable
+    argsort): an insertion sort, as K is a handful."""
+    for j in range(k):
+        idx[j] = j
+    for j in range(1, k):
+        x = idx[j]
+        i = j - 1
+        while i >= 0 and key[idx[i]] > key[x]:
+            idx[i + 1] = idx[i]
+            i -= 1
+        idx[i + 1] = x
+
+
+@njit(cache=True, nogil=True)
 def _rank_range(lo, hi, row0, kind, q, targets, axis_local, pre, post, limits, tol_m, rot_tol,
                 weight, cgeo, cpairs, out, err_m, rot_rad, ok):  # fmt: skip
     """For targets lo..hi: their K candidates q (B, K, n) clamped into the limits and sorted
@@ -1277,14 +1292,7 @@ def _rank_range(lo, hi, row0, kind, q, targets, axis_local, pre, post, limits, t
             e[j], r[j] = target_errors(kind, t, targets[b], axis_local)
             good[j] = e[j] < tol_m and (kind == KIND_POS or r[j] < rot_tol) and pen == 0.0
             key[j] = e[j] + weight * r[j] + pen + (0.0 if good[j] else 1e12)
-            idx[j] = j
-        for j in range(1, k):  # insertion sort: K is a handful, and it keeps ties in order
-            x = idx[j]
-            i = j - 1
-            while i >= 0 and key[idx[i]] > key[x]:
-                idx[i + 1] = idx[i]
-                i -= 1
-            idx[i + 1] = x
+        _stable_order(key, k, idx)
         for j in range(k):
             s = idx[j]
             for c in range(n):
@@ -1524,14 +1532,7 @@ def _seeded_range(
         for i in range(nb):
             for h in range(n_use):
                 key[h] = heads[i, score_at + h]
-                idx[h] = h
-            for h in range(1, n_use):
-                x_h = idx[h]
-                g = h - 1
-                while g >= 0 and key[idx[g]] > key[x_h]:
-                    idx[g + 1] = idx[g]
-                    g -= 1
-                idx[g + 1] = x_h
+            _stable_order(key, n_use, idx)
             for h in range(n_use):
                 for j in range(n):
                     ranked[i, h, j] = cands[i, idx[h], j]

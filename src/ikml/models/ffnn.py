@@ -263,13 +263,18 @@ class FFNNPredictor(PredictorBase):
             return self._host_many(x)[:, :k]
         return self._host_many(x)
 
-    def _host_many(self, x: np.ndarray) -> np.ndarray:
+    def _host_rows(self, x: np.ndarray, who: str) -> np.ndarray:
+        """A host entry's input x (B, ...) as rows (B, C), checked: ValueError naming ``who``."""
         if type(x) is not np.ndarray or x.ndim not in (2, 3):
-            raise ValueError(f"host_predict_many takes a numpy array (B, ...), got {type(x)}")
+            raise ValueError(f"{who} takes a numpy array (B, ...), got {type(x)}")
         rows = x.reshape(x.shape[0], math.prod(x.shape[1:]))
         if rows.shape[1] not in INPUT_WIDTHS[self.inputs]:
             shapes = "(B, 3) positions" if self.inputs == "position" else "(B, 3, 4) pose rows"
             raise ValueError(f"a {self.inputs} net takes {shapes}, got {x.shape}")
+        return rows
+
+    def _host_many(self, x: np.ndarray) -> np.ndarray:
+        rows = self._host_rows(x, "host_predict_many")
         net = self._compiled
         if net and rows.shape[0] <= _COMPILED_MAX_ROWS:  # the one-target path: nothing more
             return self._split(self._mlp_predict(rows, net))[0]
@@ -303,10 +308,15 @@ class FFNNPredictor(PredictorBase):
             kernels.run_chunks(part, rows.shape[0], kernels.threads_for(rows.shape[0]))
         return out
 
-    @torch.no_grad()
     def _heads(self, targets: Tensor) -> Tensor:
-        """targets -> all M heads (B, M, n) [rad], float64 on the targets' device: the compiled
-        net for small CPU batches, torch otherwise."""
+        """targets -> all M heads (B, M, n) [rad], float64 on the targets' device."""
+        return self._outputs(targets)[0]
+
+    @torch.no_grad()
+    def _outputs(self, targets: Tensor) -> tuple[Tensor, Tensor | None]:
+        """targets -> (all M heads (B, M, n) [rad], the ranking head's scores (B, M) or None),
+        float64 on the targets' device: the compiled net for small CPU batches, torch
+        otherwise."""
         if self.module is None:
             raise ValueError(f"predictor {self.name!r} is not fitted")
         features = input_features(self.inputs, targets).detach()
@@ -314,12 +324,15 @@ class FFNNPredictor(PredictorBase):
             net = self._compiled_net()
             if net is not None:
                 own = net.with_cols(np.arange(features.shape[1]))
-                q = self._host_heads(features.to(torch.float64).numpy(), own)
-                return torch.from_numpy(q)
+                out = self._mlp_predict(features.to(torch.float64).numpy(), own)
+                heads, scores = self._split(out)
+                return (torch.from_numpy(heads),
+                        None if scores is None else torch.from_numpy(scores))  # fmt: skip
         module = self.module.to(features.device).eval()
         x = features.to(torch.float32)
-        out = [module.forward_many(chunk) for chunk in x.split(self.predict_batch)]
-        return torch.cat(out).to(torch.float64)
+        z = torch.cat([module.net(module.in_norm.encode(c)) for c in x.split(self.predict_batch)])
+        scores = module.rank_scores(z).to(torch.float64) if self.ranks else None
+        return module.heads(z).to(torch.float64), scores
 
     def _host_heads(self, rows: np.ndarray, net) -> np.ndarray:
         """Rows (B, C) float64 -> (B, M, n) float64 through the compiled ``net``."""
@@ -338,38 +351,18 @@ class FFNNPredictor(PredictorBase):
         """Whether the net has a ranking head (trained with ``rank_weight`` > 0)."""
         return self.losses.rank_weight > 0
 
-    @torch.no_grad()
     def predict_scored(self, targets: Tensor) -> tuple[Tensor, Tensor]:
         """targets -> (every head's q (B, M, n) [rad], the ranking head's scores (B, M),
         lower first), float64 on the targets' device; ValueError without a ranking head."""
         self._check_ranks()
-        if self.module is None:
-            raise ValueError(f"predictor {self.name!r} is not fitted")
-        features = input_features(self.inputs, targets).detach()
-        if features.device.type == "cpu" and features.shape[0] <= _COMPILED_MAX_ROWS:
-            net = self._compiled_net()
-            if net is not None:
-                own = net.with_cols(np.arange(features.shape[1]))
-                heads, scores = self._split(
-                    self._mlp_predict(features.to(torch.float64).numpy(), own))
-                return torch.from_numpy(heads), torch.from_numpy(scores)
-        module = self.module.to(features.device).eval()
-        x = features.to(torch.float32)
-        parts = [module.forward_scored(chunk) for chunk in x.split(self.predict_batch)]
-        return (torch.cat([h for h, _ in parts]).to(torch.float64),
-                torch.cat([s for _, s in parts]).to(torch.float64))  # fmt: skip
+        return self._outputs(targets)  # type: ignore[return-value]
 
     def host_predict_scored(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`host_predict_many`'s input -> (every head's q (B, M, n) float64 [rad], the ranking
         head's scores (B, M) float64, lower first): the compiled net for small batches, else
         `predict_scored`. ValueError without a ranking head."""
         self._check_ranks()
-        if type(x) is not np.ndarray or x.ndim not in (2, 3):
-            raise ValueError(f"host_predict_scored takes a numpy array (B, ...), got {type(x)}")
-        rows = x.reshape(x.shape[0], math.prod(x.shape[1:]))
-        if rows.shape[1] not in INPUT_WIDTHS[self.inputs]:
-            shapes = "(B, 3) positions" if self.inputs == "position" else "(B, 3, 4) pose rows"
-            raise ValueError(f"a {self.inputs} net takes {shapes}, got {x.shape}")
+        rows = self._host_rows(x, "host_predict_scored")
         net = self._compiled_net() if self.module is not None else None
         if net is not None and rows.shape[0] <= _COMPILED_MAX_ROWS:
             return self._split(self._mlp_predict(rows, net))
