@@ -60,8 +60,10 @@ def test_the_ranking_head_is_m_more_outputs_and_survives_its_checkpoint(iiwa7, r
     assert heads.shape == (20, HEADS, iiwa7.dof) and scores.shape == (20, HEADS)
     # the heads are the same with or without their scores, compiled or on torch
     torch.testing.assert_close(heads, ranked_net.predict_many(poses, HEADS), atol=0, rtol=0)
+    module = ranked_net.module
     with torch.no_grad():
-        h_t, s_t = ranked_net.module.forward_scored(_features(poses))
+        z = module.net(module.in_norm.encode(_features(poses)))
+        h_t, s_t = module.heads(z), module.rank_scores(z)
     torch.testing.assert_close(heads.float(), h_t, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(scores.float(), s_t, atol=1e-5, rtol=1e-5)
     h_np, s_np = ranked_net.host_predict_scored(poses.numpy()[:, :3, :])

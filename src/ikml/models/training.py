@@ -148,12 +148,6 @@ class FFNNModule(L.LightningModule):
             raise ValueError("this net has no ranking head (trained with rank_weight = 0)")
         return z[:, self.n_joint_outputs :]
 
-    def forward_scored(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """x (B, D) input features -> (the M heads' q (B, M, n) [rad], their ranking scores
-        (B, M))."""
-        z = self.net(self.in_norm.encode(x))
-        return self.heads(z), self.rank_scores(z)
-
     def forward(self, x: Tensor) -> Tensor:
         """x (B, D) input features (positions [m] or pose features) -> q (B, n) [rad],
         unclamped: the first head (`forward_many` gives all)."""

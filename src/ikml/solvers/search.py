@@ -306,10 +306,12 @@ class IterativeSolver(SolverBase):
         # the working set: rows[i] is the target of working row i; `out` holds every target
         rows, out, out_iters = torch.arange(b, device=dev), best, iters
         trace = [_trace_row(best, problem, self.rot_weight)] if record else []
-        m_now = self._pose_score(cand)
-        m_prev = torch.full_like(m_now, math.inf)
+        # the round's best pose score now and one iteration before, where the rule needs it
+        track = soft is not None
+        m_now = self._pose_score(cand) if track else None
+        m_prev = torch.full_like(m_now, math.inf) if track else None
         for it in range(self.max_iters if max_iters is None else max_iters):
-            if soft is not None and it >= soft:
+            if track and it >= soft:
                 active = active & (m_now < self.seed_round_contraction * m_prev)
             n_active = int(active.sum())
             if n_active == 0 or _past(deadline_s):
@@ -318,12 +320,13 @@ class IterativeSolver(SolverBase):
                 out, out_iters = _write_back(out, best, rows), out_iters.index_copy(0, rows, iters)
                 keep = active.nonzero()[:, 0]
                 state = _select(state, keep, active.shape[0])
-                rows, targets, iters, active, m_now, m_prev = (
-                    t[keep] for t in (rows, targets, iters, active, m_now, m_prev)
-                )
+                rows, targets, iters, active = (t[keep] for t in (rows, targets, iters, active))
+                if track:
+                    m_now, m_prev = m_now[keep], m_prev[keep]
                 best = _Best(*(None if t is None else t[keep] for t in best))
             state, cand = self.step(problem, targets, state, it, gen)
-            m_prev, m_now = m_now, self._pose_score(cand)
+            if track:
+                m_prev, m_now = m_now, self._pose_score(cand)
             best = self._fold(problem, best, cand, active)
             iters = iters + active.long()
             active = active & ~best.converged
